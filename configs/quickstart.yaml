@@ -1,0 +1,31 @@
+# The embedded default, small but real: what `make demo` runs on a laptop CPU.
+# Every key not written here takes the default documented in veritas_core/config.py (`veritas config show` prints all).
+name: quickstart
+description: Embedded MuJoCo suite, small pretrained policy, offline trace planner (a VLM stand-in), 1 flywheel round.
+seed: 0
+sim:
+  image_size: 128
+pretrain:
+  demos_per_task: 20
+  train_steps: 2000
+generator:
+  kind: embedded
+  chunk_length: 8
+planner:
+  kind: offline          # stand-in for the VLM: draws the trace from privileged scene state
+verifier:
+  name: veritas
+  alpha: 0.5
+  tau: 20.0
+steer:
+  n: 5                   # the paper's N
+  exec_horizon: 4
+rollout:
+  episodes_per_task: 10
+finetune:
+  steps: 500
+  lr: 5.0e-5             # the paper's fine-tuning learning rate
+evaluate:
+  episodes_per_task: 24
+flywheel:
+  rounds: 1

@@ -1,0 +1,70 @@
+import json
+from pathlib import Path
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from flows.cli import app
+
+runner = CliRunner()
+QUICKSTART = Path(__file__).resolve().parents[1] / "configs" / "quickstart.yaml"
+
+
+def _command_paths(group, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    # Typer vendors its own click, so groups are recognised by their `commands`, not by class.
+    paths = []
+    for name, command in group.commands.items():
+        paths.append((*prefix, name))
+        if hasattr(command, "commands"):
+            paths += _command_paths(command, (*prefix, name))
+    return paths
+
+
+ALL_COMMANDS = _command_paths(typer.main.get_command(app))
+
+
+@pytest.mark.parametrize("path", ALL_COMMANDS, ids=" ".join)
+def test_every_command_has_help(path):
+    result = runner.invoke(app, [*path, "--help"])
+    assert result.exit_code == 0, result.output
+    assert "Usage" in result.output
+    assert "--help" in result.output
+
+
+def test_expected_commands_exist():
+    assert {("doctor",), ("config", "show"), ("bench", "render"), ("demo",)} <= set(ALL_COMMANDS)
+
+
+def test_config_show_json_applies_overrides_and_hashes():
+    base = json.loads(runner.invoke(app, ["config", "show", "-c", str(QUICKSTART), "--json"]).stdout)
+    over = runner.invoke(app, ["config", "show", "-c", str(QUICKSTART), "--set", "steer.n=8", "--json"])
+    assert over.exit_code == 0, over.output
+    over = json.loads(over.stdout)
+    assert base["config"]["steer"]["n"] == 5 and over["config"]["steer"]["n"] == 8
+    assert base["config_hash"] != over["config_hash"]
+
+
+def test_config_show_bad_key_exits_2_naming_key_and_file(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: bad\nverifier:\n  tauu: 3\n")
+    result = runner.invoke(app, ["config", "show", "-c", str(bad)])
+    assert result.exit_code == 2
+    assert f"{bad}: unknown key 'verifier.tauu'; did you mean 'tau'?" in result.stderr
+
+
+def test_config_show_missing_file_exits_2():
+    result = runner.invoke(app, ["config", "show", "-c", "configs/does-not-exist.yaml"])
+    assert result.exit_code == 2
+    assert "config file not found: configs/does-not-exist.yaml" in result.stderr
+
+
+def test_bench_render_json_reports_medians_and_ratio():
+    result = runner.invoke(app, ["bench", "render", "--json", "--size", "32", "--frames", "4", "--rounds", "1"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["no_shadows"]["n"] == 3 and report["shadows"]["n"] == 3
+    assert report["no_shadows"]["median_ms"] > 0
+    assert report["shadow_cost_ratio"] == pytest.approx(
+        report["shadows"]["median_ms"] / report["no_shadows"]["median_ms"]
+    )

@@ -1,0 +1,128 @@
+from pathlib import Path
+
+import pytest
+
+from veritas_core.config import ConfigError, ExperimentConfig, config_hash, load_config, parse_override
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def write(tmp_path: Path, text: str, name: str = "exp.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.name)
+def test_every_shipped_config_validates(path):
+    config = load_config(path)
+    assert config.name == path.stem
+
+
+def test_defaults_follow_the_paper(tmp_path):
+    config = load_config(write(tmp_path, "name: x\n"))
+    assert config.steer.n == 5
+    assert config.finetune.lr == pytest.approx(5e-5)
+    assert set(config.sim.tasks) == {"spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket"}
+
+
+def test_name_defaults_to_the_file_stem(tmp_path):
+    assert load_config(write(tmp_path, "seed: 3\n", "my_exp.yaml")).name == "my_exp"
+
+
+def test_unknown_key_names_the_key_the_file_and_a_suggestion(tmp_path):
+    path = write(tmp_path, "name: x\nsteer:\n  nn: 8\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    message = str(err.value)
+    assert str(path) in message
+    assert "steer.nn" in message
+    assert "did you mean 'n'" in message
+
+
+def test_unknown_section_is_rejected(tmp_path):
+    path = write(tmp_path, "name: x\nsteering:\n  n: 8\n")
+    with pytest.raises(ConfigError, match=r"unknown key 'steering'; did you mean 'steer'"):
+        load_config(path)
+
+
+def test_wrong_type_names_the_key_the_file_and_the_value(tmp_path):
+    path = write(tmp_path, "name: x\nsteer:\n  n: eight\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    message = str(err.value)
+    assert f"{path}: steer.n:" in message
+    assert "'eight'" in message
+
+
+def test_out_of_range_value_is_rejected(tmp_path):
+    with pytest.raises(ConfigError, match=r"verifier\.alpha"):
+        load_config(write(tmp_path, "name: x\nverifier:\n  alpha: 1.5\n"))
+
+
+def test_missing_file_names_the_file(tmp_path):
+    missing = tmp_path / "nope.yaml"
+    with pytest.raises(ConfigError, match=r"config file not found: .*nope\.yaml"):
+        load_config(missing)
+
+
+def test_invalid_yaml_and_duplicate_keys_name_the_file(tmp_path):
+    bad = write(tmp_path, "name: x\nsteer: [unclosed\n", "bad.yaml")
+    with pytest.raises(ConfigError, match=r"bad\.yaml: not valid YAML"):
+        load_config(bad)
+    dup = write(tmp_path, "name: x\nsteer:\n  n: 4\n  n: 8\n", "dup.yaml")
+    with pytest.raises(ConfigError, match=r"dup\.yaml: not valid YAML.*duplicate key 'n'"):
+        load_config(dup)
+
+
+def test_top_level_must_be_a_mapping(tmp_path):
+    with pytest.raises(ConfigError, match="top level must be a mapping"):
+        load_config(write(tmp_path, "- a\n- b\n"))
+
+
+def test_overrides_apply_on_top_of_the_file(tmp_path):
+    path = write(tmp_path, "name: x\nsteer:\n  n: 4\n")
+    config = load_config(path, ["steer.n=8", "verifier.params.gripper_aware=true", "sim.tasks=[stack_cube]"])
+    assert config.steer.n == 8
+    assert config.verifier.params == {"gripper_aware": True}
+    assert config.sim.tasks == ("stack_cube",)
+
+
+def test_bad_override_names_the_override(tmp_path):
+    path = write(tmp_path, "name: x\n")
+    with pytest.raises(ConfigError, match=r"--set steer\.nn=8: unknown key 'steer\.nn'"):
+        load_config(path, ["steer.nn=8"])
+    with pytest.raises(ConfigError, match=r"--set steer\.n=many: steer\.n:"):
+        load_config(path, ["steer.n=many"])
+    with pytest.raises(ConfigError, match=r"expected dotted\.key=value"):
+        parse_override("steer.n")
+    with pytest.raises(ConfigError, match=r"steer\.n is a value, not a section"):
+        load_config(path, ["steer.n=3", "steer.n.x=1"])
+
+
+def test_cross_field_rule_names_both_keys(tmp_path):
+    path = write(tmp_path, "name: x\ngenerator:\n  chunk_length: 4\nsteer:\n  exec_horizon: 6\n")
+    with pytest.raises(ConfigError, match=r"steer\.exec_horizon \(6\) cannot exceed generator\.chunk_length \(4\)"):
+        load_config(path)
+
+
+def test_openai_planner_needs_an_endpoint_and_never_a_key_in_the_file(tmp_path):
+    with pytest.raises(ConfigError, match=r"planner\.base_url and planner\.model"):
+        load_config(write(tmp_path, "name: x\nplanner:\n  kind: openai\n"))
+    with pytest.raises(ConfigError, match=r"unknown key 'planner\.api_key'"):
+        load_config(write(tmp_path, "name: x\nplanner:\n  api_key: sk-123\n"))
+
+
+def test_config_hash_is_stable_and_content_sensitive(tmp_path):
+    a = load_config(write(tmp_path, "name: x\nsteer:\n  n: 4\n", "a.yaml"))
+    b = load_config(write(tmp_path, "steer: {n: 4}\nname: x\n", "b.yaml"))
+    c = load_config(write(tmp_path, "name: x\nsteer:\n  n: 5\n", "c.yaml"))
+    assert config_hash(a) == config_hash(b)
+    assert config_hash(a) != config_hash(c)
+    assert len(config_hash(a)) == 16
+
+
+def test_configs_are_frozen():
+    config = ExperimentConfig(name="x")
+    with pytest.raises(ValueError, match="frozen"):
+        config.steer.n = 3  # type: ignore[misc]

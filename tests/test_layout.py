@@ -1,0 +1,70 @@
+"""Architecture rules that are easy to break by accident."""
+
+import ast
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_veritas_core_never_imports_prefect_in_source():
+    offenders = []
+    for path in (ROOT / "veritas_core").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            offenders += [
+                f"{path.relative_to(ROOT)}: {n}" for n in names if n.split(".")[0] in {"prefect", "tasks", "flows"}
+            ]
+    assert not offenders
+
+
+def test_importing_every_veritas_core_module_does_not_load_prefect():
+    modules = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts) for p in (ROOT / "veritas_core").rglob("*.py"))
+    code = (
+        "import importlib, sys\n"
+        f"for m in {modules!r}: importlib.import_module(m.removesuffix('.__init__'))\n"
+        "print('prefect' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.strip() == "False"
+
+
+def test_datasets_folder_is_data_not_a_package_and_hf_datasets_wins():
+    assert not (ROOT / "datasets" / "__init__.py").exists()
+    assert (ROOT / "datasets" / "README.md").is_file()
+    out = subprocess.run(
+        [sys.executable, "-c", "import datasets; print(datasets.__file__); print(datasets.Dataset.__name__)"],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=ROOT,
+    )
+    location, cls = out.stdout.split()
+    assert "site-packages" in location and cls == "Dataset"
+
+
+def test_project_env_keeps_tool_state_inside_the_project():
+    for key in ("PREFECT_HOME", "HF_HOME", "HF_LEROBOT_HOME", "TORCH_HOME", "MPLCONFIGDIR"):
+        assert Path(os.environ[key]).resolve().is_relative_to(ROOT), key
+    assert os.environ["HF_HUB_OFFLINE"] == "1"
+    assert os.environ["MUJOCO_GL"] in {"egl", "osmesa"}
+
+
+def test_user_settings_win_over_project_defaults():
+    from veritas_core.runtime_env import apply_project_env
+
+    env = {"PREFECT_HOME": "/elsewhere"}
+    applied = apply_project_env(env)
+    assert env["PREFECT_HOME"] == "/elsewhere"
+    assert "PREFECT_HOME" not in applied and "HF_HOME" in applied
+
+
+def test_python_version_is_pinned_for_pyenv_and_uv():
+    assert (ROOT / ".python-version").read_text().strip() == "3.12.1"
+    assert sys.version_info[:2] == (3, 12)

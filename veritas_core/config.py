@@ -1,0 +1,266 @@
+"""Experiment configuration: one YAML file describes one experiment completely.
+
+Every section is a frozen pydantic model that rejects unknown keys, so a typo fails at load time with the file and
+the dotted key in the message instead of being silently ignored. Defaults are the paper's where it states one
+(N = 5 samples, fine-tuning lr 5e-5); the YAML file overrides them and `--set a.b=value` overrides the file.
+
+Sections are consumed by the component that owns them; `veritas config show` prints the resolved experiment and
+its content hash, which later steps use as part of their cache keys.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+TaskName = Literal["spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket"]
+ALL_TASKS: tuple[TaskName, ...] = ("spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket")
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used. The message names the file and the dotted key."""
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SimConfig(Section):
+    """The embedded MuJoCo tabletop suite (SimplerEnv's four Bridge tasks)."""
+
+    tasks: tuple[TaskName, ...] = ALL_TASKS
+    image_size: int = Field(128, ge=32, le=1024, description="square RGB side in pixels, verifier camera")
+    control_hz: float = Field(5.0, gt=0, description="SimplerEnv Bridge runs at 5 Hz")
+    layouts: Literal["fixed", "random"] = Field("fixed", description="24 fixed configurations or seeded random")
+    depth: bool = False
+
+
+class PretrainConfig(Section):
+    """Scripted-expert demonstrations -> LeRobot dataset -> lerobot-train. The honest quality knobs live here."""
+
+    demos_per_task: int = Field(20, ge=1)
+    demo_noise: float = Field(0.5, ge=0, description="scale of the expert's action noise and approach variation")
+    train_steps: int = Field(2000, ge=1)
+    batch_size: int = Field(64, ge=1)
+    lr: float = Field(1e-4, gt=0)
+
+
+class GeneratorConfig(Section):
+    """The policy sampled for N action chunks per decision."""
+
+    kind: Literal["embedded", "lerobot"] = "embedded"
+    checkpoint: Path | None = Field(None, description="a LeRobot pretrained_model folder; None = the embedded one")
+    chunk_length: int = Field(8, ge=1, description="H, actions per sampled chunk")
+    noise_scale: float = Field(1.0, gt=0, description="diversity knob: scale of the sampler's initial noise")
+    device: str = "cpu"
+
+    @model_validator(mode="after")
+    def _lerobot_needs_checkpoint(self) -> GeneratorConfig:
+        if self.kind == "lerobot" and self.checkpoint is None:
+            raise ValueError("generator.kind 'lerobot' needs generator.checkpoint (a pretrained_model folder)")
+        return self
+
+
+class PlannerConfig(Section):
+    """Who draws the waypoint trace: the offline stand-in or an OpenAI-compatible VLM endpoint."""
+
+    kind: Literal["offline", "openai"] = "offline"
+    base_url: str | None = None
+    model: str | None = None
+    # The key itself never lives in a config file: only the name of the variable that holds it.
+    api_key_env: str = Field("VERITAS_VLM_API_KEY", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")
+    timeout_s: float = Field(60.0, gt=0)
+    max_retries: int = Field(3, ge=0)
+
+    @model_validator(mode="after")
+    def _endpoint_complete(self) -> PlannerConfig:
+        if self.kind == "openai" and (not self.base_url or not self.model):
+            raise ValueError("planner.kind 'openai' needs planner.base_url and planner.model")
+        return self
+
+
+class VerifierConfig(Section):
+    """Which verifier scores the candidates (by registry name) and its parameters."""
+
+    name: str = "veritas"
+    alpha: float = Field(0.5, ge=0, le=1, description="weight of progress i/K against proximity exp(-d/tau)")
+    tau: float = Field(20.0, gt=0, description="proximity length scale, pixels")
+    params: dict[str, float | int | str | bool] = Field(default_factory=dict)
+
+
+class SteerConfig(Section):
+    """Best-of-N steering (Algorithm 1, Phase 1)."""
+
+    n: int = Field(5, ge=1, le=1024, description="candidates per decision; the paper uses 5")
+    exec_horizon: int = Field(4, ge=1, description="actions executed open-loop before resampling")
+
+
+class RolloutConfig(Section):
+    episodes_per_task: int = Field(10, ge=1)
+    workers: int = Field(1, ge=1)
+    seed: int = Field(0, ge=0)
+
+
+class FinetuneConfig(Section):
+    """Behaviour cloning on D_auto (Algorithm 1, Phase 2)."""
+
+    steps: int = Field(2000, ge=1)
+    lr: float = Field(5e-5, gt=0, description="the paper's fine-tuning learning rate")
+    batch_size: int = Field(64, ge=1)
+    mix_pretrain_fraction: float = Field(0.0, ge=0, le=1)
+
+
+class EvaluateConfig(Section):
+    episodes_per_task: int = Field(24, ge=1)
+    # Far from the collection seeds so that evaluation layouts never repeat training layouts.
+    seed: int = Field(1_000_000, ge=0)
+
+
+class FlywheelConfig(Section):
+    rounds: int = Field(1, ge=1)
+
+
+class RuntimeConfig(Section):
+    task_runner: Literal["process", "thread", "dask"] = "process"
+    dask_address: str | None = Field(None, description="tcp://host:port of a running Dask scheduler")
+    torch_threads: int = Field(1, ge=1, description="1 is fastest on a small shared CPU box")
+    data_root: Path | None = Field(None, description="None = $VERITAS_DATA_ROOT or the project's datasets/")
+
+
+class ExperimentConfig(Section):
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9_-]*$")
+    description: str = ""
+    seed: int = Field(0, ge=0)
+    sim: SimConfig = SimConfig()
+    pretrain: PretrainConfig = PretrainConfig()
+    generator: GeneratorConfig = GeneratorConfig()
+    planner: PlannerConfig = PlannerConfig()
+    verifier: VerifierConfig = VerifierConfig()
+    steer: SteerConfig = SteerConfig()
+    rollout: RolloutConfig = RolloutConfig()
+    finetune: FinetuneConfig = FinetuneConfig()
+    evaluate: EvaluateConfig = EvaluateConfig()
+    flywheel: FlywheelConfig = FlywheelConfig()
+    runtime: RuntimeConfig = RuntimeConfig()
+
+    @model_validator(mode="after")
+    def _horizon_fits_chunk(self) -> ExperimentConfig:
+        if self.steer.exec_horizon > self.generator.chunk_length:
+            raise ValueError(
+                f"steer.exec_horizon ({self.steer.exec_horizon}) cannot exceed generator.chunk_length "
+                f"({self.generator.chunk_length}): only sampled actions can be executed"
+            )
+        return self
+
+
+def config_hash(config: BaseModel) -> str:
+    """Content hash of a resolved config (or one section): the same settings give the same id."""
+    canonical = json.dumps(config.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+
+# --- loading -------------------------------------------------------------------------------------------------
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML keeps the last of two equal keys without a word; a config must not lose a setting that way."""
+
+
+def _construct_unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen: set[Any] = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_unique_mapping)
+
+
+def parse_override(text: str) -> tuple[tuple[str, ...], Any]:
+    """`steer.n=8` -> (("steer", "n"), 8). The value is read as YAML, so numbers, booleans and lists work."""
+    key, sep, raw = text.partition("=")
+    path = tuple(part.strip() for part in key.split("."))
+    if not sep or not all(path):
+        raise ConfigError(f"--set {text!r}: expected dotted.key=value, for example --set steer.n=8")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--set {text!r}: value is not valid YAML: {exc}") from exc
+    return path, value
+
+
+def _apply_override(raw: dict, path: tuple[str, ...], value: Any, text: str) -> None:
+    node = raw
+    for depth, part in enumerate(path[:-1]):
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"--set {text!r}: {'.'.join(path[: depth + 1])} is a value, not a section")
+        node = child
+    node[path[-1]] = value
+
+
+def _allowed_keys(model: type[BaseModel], loc: tuple) -> list[str]:
+    """The field names valid at `loc` (the parent of an offending key), for the error message."""
+    for part in loc:
+        field = model.model_fields.get(str(part)) if isinstance(part, str) else None
+        annotation = field.annotation if field else None
+        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+            return []
+        model = annotation
+    return list(model.model_fields)
+
+
+def _describe_errors(exc: ValidationError, source: str, overrides: Mapping[tuple[str, ...], str]) -> str:
+    lines = []
+    for error in exc.errors():
+        loc = tuple(error["loc"])
+        key = ".".join(str(p) for p in loc) or "(top level)"
+        origin = next((f"--set {t}" for p, t in overrides.items() if loc[: len(p)] == p), source)
+        if error["type"] == "extra_forbidden":
+            allowed = _allowed_keys(ExperimentConfig, loc[:-1])
+            hint = difflib.get_close_matches(str(loc[-1]), allowed, n=1)
+            did_you_mean = f"; did you mean '{hint[0]}'?" if hint else ""
+            lines.append(f"{origin}: unknown key '{key}'{did_you_mean} (allowed here: {', '.join(allowed)})")
+        else:
+            got = f" (got {error['input']!r})" if error["type"] != "missing" else ""
+            message = error["msg"].removeprefix("Value error, ")
+            lines.append(f"{origin}: {key}: {message}{got}")
+    return "invalid config:\n  " + "\n  ".join(lines)
+
+
+def load_config(path: str | Path, overrides: Iterable[str] = ()) -> ExperimentConfig:
+    """Read, override and validate one experiment file. Raises ConfigError naming the file and the key."""
+    path = Path(path)
+    if not path.is_file():
+        siblings = sorted(p.name for p in path.parent.glob("*.yaml")) if path.parent.is_dir() else []
+        known = f" (found here: {', '.join(siblings)})" if siblings else ""
+        raise ConfigError(f"config file not found: {path}{known}")
+    try:
+        raw = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)  # a SafeLoader subclass: no arbitrary objects
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of sections, got {type(raw).__name__}")
+    raw.setdefault("name", path.stem.replace(".", "-").lower())
+
+    applied: dict[tuple[str, ...], str] = {}
+    for text in overrides:
+        key_path, value = parse_override(text)
+        _apply_override(raw, key_path, value, text)
+        applied[key_path] = text
+    try:
+        return ExperimentConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError(_describe_errors(exc, str(path), applied)) from None

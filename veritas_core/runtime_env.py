@@ -1,0 +1,60 @@
+"""Where runs keep their state, and the process environment they need.
+
+Prefect, Hugging Face / LeRobot, torch and matplotlib all default to folders in the user's home. Runs of this
+project keep that state inside the project instead (`.veritas/` beside the code, data under `datasets/`), so a
+checkout is self-contained and two checkouts never share a Prefect database or a dataset cache.
+
+`apply_project_env()` must run before `prefect`, `mujoco` or `lerobot` are imported: each reads its settings once
+at import time. The `veritas` CLI and the test suite (tests/conftest.py) call it first thing.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+def state_dir() -> Path:
+    """Tool homes (Prefect DB, HF cache, torch hub, matplotlib cache)."""
+    return Path(os.environ.get("VERITAS_STATE_DIR", PROJECT_ROOT / ".veritas"))
+
+
+def data_root() -> Path:
+    """Default root for everything runs produce: episode stores, LeRobot datasets, checkpoints, reports."""
+    return Path(os.environ.get("VERITAS_DATA_ROOT", PROJECT_ROOT / "datasets"))
+
+
+def project_env_defaults() -> dict[str, str]:
+    state = state_dir()
+    return {
+        "VERITAS_STATE_DIR": str(state),
+        "VERITAS_DATA_ROOT": str(data_root()),
+        "PREFECT_HOME": str(state / "prefect"),
+        # No internet here or on most robot boxes: never phone home, never wait for it.
+        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+        "PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT": "false",
+        # The temporary server takes 10-13 s on a cold SQLite DB on 2 busy cores; the default 20 s is too tight.
+        "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "90",
+        "HF_HOME": str(state / "huggingface"),
+        "HF_LEROBOT_HOME": str(state / "huggingface" / "lerobot"),
+        # Nothing may be fetched from a hub at run time: fail loudly instead of trying.
+        "HF_HUB_OFFLINE": "1",
+        "HF_DATASETS_OFFLINE": "1",
+        "TORCH_HOME": str(state / "torch"),
+        "MPLCONFIGDIR": str(state / "matplotlib"),
+        # Offscreen rendering with Mesa (llvmpipe on CPU); unset, MuJoCo tries GLFW and fails without a display.
+        "MUJOCO_GL": "egl",
+    }
+
+
+def apply_project_env(environ: dict[str, str] | None = None) -> dict[str, str]:
+    """Fill in the project defaults without overriding anything the user set. Returns what was set."""
+    env = os.environ if environ is None else environ
+    applied = {}
+    for key, value in project_env_defaults().items():
+        if key not in env:
+            env[key] = value
+            applied[key] = value
+    return applied
