@@ -29,7 +29,9 @@ app = typer.Typer(
 config_app = typer.Typer(help="Inspect and validate experiment configs.", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks: speed and memory, medians over repeats.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
+sim_app = typer.Typer(help="The embedded MuJoCo tabletop suite: expert check, contact sheets.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
+app.add_typer(sim_app, name="sim")
 
 console = Console()
 
@@ -117,11 +119,93 @@ def bench_render(
     console.print(f"shadows cost {result['shadow_cost_ratio']:.1f}x per frame")
 
 
+@bench_app.command("sim")
+def bench_sim(
+    task: Annotated[str, typer.Option(help="suite task to step")] = "carrot_on_plate",
+    block_steps: Annotated[int, typer.Option(help="control steps per timed block")] = 30,
+    blocks: Annotated[int, typer.Option(help="timed blocks per worker")] = 8,
+    spawn_wait: Annotated[float, typer.Option(help="seconds for workers to start before timing begins")] = 8.0,
+    json_out: JsonFlag = False,
+) -> None:
+    """Control steps per second with and without rendering, in 1 and 2 spawned workers, and the scaling ratio."""
+    from benchmarks import sim
+
+    result = sim.run(task=task, block_steps=block_steps, blocks=blocks, spawn_wait_s=spawn_wait)
+    if json_out:
+        _print_json(result)
+        return
+    table = Table(title=f"tabletop sim, {task}, expert actions")
+    for column in ("rendering", "1 worker steps/s", "2 workers steps/s", "scaling 2/1"):
+        table.add_column(column)
+    for key in ("no_render", "render"):
+        r = result[key]
+        table.add_row(
+            key,
+            f"{r['workers_1']['steps_per_s']:.0f}",
+            f"{r['workers_2']['steps_per_s']:.0f}",
+            f"{r['scaling_2_over_1']:.2f}",
+        )
+    console.print(table)
+
+
+@sim_app.command("expert")
+def sim_expert(
+    seeds: Annotated[int, typer.Option(help="random layouts per task, besides the fixed ones")] = 100,
+    fixed: Annotated[int, typer.Option(help="fixed configurations per task (the first N of 24)")] = 24,
+    noise: Annotated[float, typer.Option(help="expert noise scale (0 = clean)")] = 0.0,
+    workers: Annotated[int, typer.Option(help="spawned worker processes")] = 2,
+    json_out: JsonFlag = False,
+) -> None:
+    """Scripted-expert success per task on the 24 fixed configurations and on random seeds, with 95% CIs."""
+    from veritas_core.envs.expert_episodes import expert_success_report
+
+    report = expert_success_report(seeds=seeds, noise=noise, workers=workers, fixed=fixed)
+    if json_out:
+        _print_json(report)
+        return
+    table = Table(title=f"scripted expert, noise {noise}: success at the final step (95% Clopper-Pearson)")
+    for column in ("task", f"{fixed} fixed", f"{seeds} random", "failures"):
+        table.add_column(column)
+    for name, entry in report["tasks"].items():
+        cells = []
+        for split in ("fixed", "random"):
+            r = entry[split]
+            cells.append(
+                "-" if r is None else f"{r['successes']}/{r['trials']} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}]"
+            )
+        failures = entry["fixed_failures"] + entry["random_failures"]
+        table.add_row(name, *cells, "; ".join(f"{label}: {reason or 'not placed'}" for label, reason in failures[:3]))
+    console.print(table)
+
+
+@sim_app.command("contact-sheet")
+def sim_contact_sheet(
+    out: Annotated[Path | None, typer.Option(help="output folder (default: <data root>/contact_sheets)")] = None,
+    layout: Annotated[int, typer.Option(help="fixed configuration to show")] = 0,
+    size: Annotated[int, typer.Option(help="camera image side, pixels")] = 128,
+    json_out: JsonFlag = False,
+) -> None:
+    """Write one PNG per task: frames of a scripted-expert episode with the projected end-effector trail."""
+    from veritas_core.envs.contact_sheet import contact_sheet
+    from veritas_core.envs.tabletop.tasks import TASKS
+    from veritas_core.runtime_env import data_root
+
+    folder = out or data_root() / "contact_sheets"
+    written = [contact_sheet(task, folder / f"{task}.png", layout=layout, image_size=size) for task in TASKS]
+    if json_out:
+        _print_json(written)
+        return
+    for sheet in written:
+        console.print(f"{sheet['path']}  (expert {'succeeded' if sheet['success'] else 'FAILED'})", highlight=False)
+
+
 @app.command()
 def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption = None) -> None:
     """Run the main job on the embedded default, as far as it is built today (and say what is not)."""
     from veritas_core.config import config_hash
     from veritas_core.doctor import run_checks
+    from veritas_core.envs.contact_sheet import contact_sheet
+    from veritas_core.runtime_env import data_root
 
     experiment = _load_or_exit(config, set_)
     console.print(f"[bold]veritas demo[/bold]: {config} validated, config hash {config_hash(experiment)}")
@@ -130,10 +214,17 @@ def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption =
         console.print(f"  {STATUS_STYLE[c.status]:<22} {c.name}: {c.detail}", highlight=False)
     if any(c.status == "fail" for c in checks):
         raise typer.Exit(1)
+    console.print("\nThe embedded MuJoCo suite, one scripted-expert episode per task (fixed configuration 0):")
+    folder = data_root() / "contact_sheets"
+    for task in experiment.sim.tasks:
+        sheet = contact_sheet(task, folder / f"{task}.png", image_size=experiment.sim.image_size)
+        verdict = "success" if sheet["success"] else "FAILED"
+        console.print(f"  {task}: expert {verdict} in {sheet['length']} steps -> {sheet['path']}", highlight=False)
     console.print(
-        "\n[yellow]Not built yet:[/yellow] the MuJoCo task suite, the generator, trace planning, verifiers, "
-        "steered rollouts, LeRobot export, fine-tuning and the Prefect flywheel flow.\n"
-        "Nothing was rolled out or trained: this demo ran only the environment checks and config validation."
+        "\n[yellow]Not built yet:[/yellow] the generator (pretrained policy), trace planning, verifiers, "
+        "steered rollouts, the episode store, LeRobot export, fine-tuning and the Prefect flywheel flow.\n"
+        "Nothing was steered or trained: this demo ran the environment checks, config validation and the "
+        "scripted experts of the simulation suite."
     )
 
 

@@ -33,7 +33,10 @@ def test_every_command_has_help(path):
 
 
 def test_expected_commands_exist():
-    assert {("doctor",), ("config", "show"), ("bench", "render"), ("demo",)} <= set(ALL_COMMANDS)
+    assert {
+        ("doctor",), ("config", "show"), ("bench", "render"), ("bench", "sim"), ("sim", "expert"),
+        ("sim", "contact-sheet"), ("demo",),
+    } <= set(ALL_COMMANDS)  # fmt: skip
 
 
 def test_config_show_json_applies_overrides_and_hashes():
@@ -68,3 +71,34 @@ def test_bench_render_json_reports_medians_and_ratio():
     assert report["shadow_cost_ratio"] == pytest.approx(
         report["shadows"]["median_ms"] / report["no_shadows"]["median_ms"]
     )
+
+
+def test_bench_sim_json_reports_throughput_for_1_and_2_workers_and_the_scaling_ratio():
+    args = ["bench", "sim", "--json", "--block-steps", "3", "--blocks", "2", "--spawn-wait", "0"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    for key in ("no_render", "render"):
+        one, two = report[key]["workers_1"]["steps_per_s"], report[key]["workers_2"]["steps_per_s"]
+        assert one > 0 and two > 0
+        assert report[key]["scaling_2_over_1"] == pytest.approx(two / one)
+        assert report[key]["workers_2"]["block"]["n"] == 4  # 2 workers x 2 blocks
+
+
+def test_sim_contact_sheet_writes_one_png_per_task(tmp_path):
+    result = runner.invoke(app, ["sim", "contact-sheet", "--out", str(tmp_path), "--size", "64", "--json"])
+    assert result.exit_code == 0, result.output
+    sheets = json.loads(result.stdout)
+    assert [s["task"] for s in sheets] == ["spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket"]
+    for sheet in sheets:
+        assert sheet["success"]
+        assert Path(sheet["path"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_sim_expert_json_reports_rates_with_intervals():
+    result = runner.invoke(app, ["sim", "expert", "--fixed", "1", "--seeds", "2", "--workers", "0", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    for entry in report["tasks"].values():
+        assert entry["fixed"]["trials"] == 1 and entry["random"]["trials"] == 2
+        assert entry["fixed"]["ci95_low"] <= entry["fixed"]["rate"] <= entry["fixed"]["ci95_high"]

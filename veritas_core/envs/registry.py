@@ -1,0 +1,37 @@
+"""Envs by name, so configs and workers can build one from plain data (a name, a task, keyword options)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from veritas_core.envs.base import Env
+
+ENV_REGISTRY: dict[str, Callable[..., Env]] = {}
+
+
+def register_env(name: str):
+    def decorator(factory: Callable[..., Env]) -> Callable[..., Env]:
+        if name in ENV_REGISTRY:
+            raise ValueError(f"env {name!r} is already registered")
+        ENV_REGISTRY[name] = factory
+        return factory
+
+    return decorator
+
+
+def make_env(task: str, *, env: str = "tabletop", **options: Any) -> Env:
+    """Build env `env` for `task`. Imports the built-in envs on first use so the registry is never empty."""
+    from veritas_core.envs import tabletop  # noqa: F401 - registers "tabletop"
+
+    if env not in ENV_REGISTRY:
+        raise ValueError(f"unknown env {env!r}; registered: {', '.join(sorted(ENV_REGISTRY))}")
+    return ENV_REGISTRY[env](task, **options)
+
+
+def task_names(env: str = "tabletop") -> list[str]:
+    from veritas_core.envs.tabletop.tasks import TASKS
+
+    if env != "tabletop":
+        raise ValueError(f"unknown env {env!r}")
+    return list(TASKS)

@@ -1,0 +1,40 @@
+"""Spawned worker processes for environment work.
+
+Spawn, never fork: a forked child of a process that created a MuJoCo renderer hangs, and one that used deltalake
+panics (../shared/FACTS.md). Each worker builds its own environments and renderers. This is a local pool for one
+machine; scaling out to a cluster goes through Prefect's task runners (prefect-dask), not through this module.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+from veritas_core.runtime_env import apply_project_env
+
+
+def _init_worker() -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    apply_project_env()
+
+
+def spawn_pool(workers: int) -> ProcessPoolExecutor:
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    return ProcessPoolExecutor(
+        max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker
+    )
+
+
+def map_in_workers[T](fn: Callable[..., T], jobs: Iterable[tuple[Any, ...]], workers: int) -> list[T]:
+    """fn(*job) for every job, in `workers` spawned processes (0 = in this process); results in job order.
+    `fn` must be importable at module level so that a spawned process can find it."""
+    jobs = list(jobs)
+    if workers == 0:
+        return [fn(*job) for job in jobs]
+    with spawn_pool(min(workers, max(len(jobs), 1))) as pool:
+        futures = [pool.submit(fn, *job) for job in jobs]
+        return [f.result() for f in futures]

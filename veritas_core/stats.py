@@ -1,0 +1,48 @@
+"""Binomial confidence intervals for success rates."""
+
+from __future__ import annotations
+
+import math
+
+
+def _binom_cdf(k: int, n: int, p: float) -> float:
+    """P(X <= k) for X ~ Binomial(n, p), summed in log space so that n in the thousands stays exact enough."""
+    if k < 0:
+        return 0.0
+    if k >= n:
+        return 1.0
+    if p <= 0.0:
+        return 1.0
+    if p >= 1.0:
+        return 0.0
+    log_p, log_q = math.log(p), math.log1p(-p)
+    terms = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) + i * log_p + (n - i) * log_q
+             for i in range(k + 1)]  # fmt: skip
+    top = max(terms)
+    return min(1.0, math.exp(top) * sum(math.exp(t - top) for t in terms))
+
+
+def _bisect(f, lo: float = 0.0, hi: float = 1.0, iterations: int = 60) -> float:
+    """Root of a function that is decreasing on [lo, hi]."""
+    for _ in range(iterations):
+        mid = (lo + hi) / 2
+        if f(mid) > 0:
+            lo = mid
+        else:
+            hi = mid
+    return (lo + hi) / 2
+
+
+def clopper_pearson(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Exact (Clopper-Pearson) interval for a binomial proportion: conservative, valid at any n."""
+    if trials <= 0 or not 0 <= successes <= trials:
+        raise ValueError(f"need 0 <= successes <= trials and trials > 0, got {successes}/{trials}")
+    alpha = 1 - confidence
+    lower = 0.0 if successes == 0 else _bisect(lambda p: alpha / 2 - (1 - _binom_cdf(successes - 1, trials, p)))
+    upper = 1.0 if successes == trials else _bisect(lambda p: _binom_cdf(successes, trials, p) - alpha / 2)
+    return lower, upper
+
+
+def rate_with_interval(successes: int, trials: int) -> dict[str, float | int]:
+    low, high = clopper_pearson(successes, trials)
+    return {"successes": successes, "trials": trials, "rate": successes / trials, "ci95_low": low, "ci95_high": high}
