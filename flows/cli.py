@@ -33,7 +33,7 @@ sim_app = typer.Typer(help="The embedded MuJoCo tabletop suite: expert check, co
 app.add_typer(bench_app, name="bench")
 app.add_typer(sim_app, name="sim")
 
-console = Console()
+console = Console(soft_wrap=True)
 
 JsonFlag = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of a table.")]
 ConfigPath = Annotated[Path, typer.Option("--config", "-c", help="Experiment YAML file (see configs/).")]
@@ -176,6 +176,24 @@ def sim_expert(
         failures = entry["fixed_failures"] + entry["random_failures"]
         table.add_row(name, *cells, "; ".join(f"{label}: {reason or 'not placed'}" for label, reason in failures[:3]))
     console.print(table)
+
+
+@sim_app.command("calibration")
+def sim_calibration(
+    size: Annotated[int, typer.Option(help="camera image side, pixels")] = 128,
+    json_out: JsonFlag = False,
+) -> None:
+    """Projection error of the camera model against rendered markers at 27 workspace points, in pixels."""
+    from veritas_core.envs.calibration import calibration_report
+
+    report = calibration_report(image_size=size)
+    if json_out:
+        _print_json(report)
+        return
+    console.print(
+        f"camera model vs rendered markers at {size}x{size}, {report['points']} points: "
+        f"mean {report['mean_px']:.2f} px, median {report['median_px']:.2f} px, max {report['max_px']:.2f} px"
+    )
 
 
 @sim_app.command("contact-sheet")

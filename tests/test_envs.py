@@ -122,22 +122,13 @@ def test_layouts_are_fixed_distinct_separated_and_seeded():
         fixed_layout("stack_cube", 24)
 
 
-def test_projection_agrees_with_the_renderer_to_a_fraction_of_a_pixel():
-    env = TabletopEnv("stack_cube")
-    env.reset(layout=0)
-    errors = []
-    rows, cols = np.mgrid[:128, :128]
-    for x in (0.22, 0.4, 0.6):
-        for y in (-0.25, 0.0, 0.25):
-            for z in (0.0, 0.08, 0.2):
-                point = np.array([x, y, z])
-                weight = env.render_marker(point)[..., 0].astype(float)  # magenta marker on black
-                assert weight.sum() > 0, point
-                centroid = np.array([(cols * weight).sum(), (rows * weight).sum()]) / weight.sum()
-                pixel, depth = env.camera.project(point)
-                assert depth > 0
-                errors.append(np.linalg.norm(pixel - centroid))
-    assert max(errors) < 1.0 and np.mean(errors) < 0.5, errors
+@pytest.mark.parametrize("size", [128, 256])
+def test_projection_agrees_with_the_renderer_to_a_fraction_of_a_pixel(size):
+    from veritas_core.envs.calibration import calibration_report
+
+    report = calibration_report(image_size=size)
+    assert report["points"] == 27
+    assert report["max_px"] < 1.0 and report["mean_px"] < 0.5, report
 
 
 def test_camera_round_trips_and_exposes_calibration():
