@@ -148,6 +148,35 @@ def bench_sim(
     console.print(table)
 
 
+@bench_app.command("generator")
+def bench_generator(
+    config: Annotated[Path, typer.Option("--config", "-c", help="experiment whose generator to time")] = Path(
+        "configs/quickstart.yaml"
+    ),
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="a LeRobot pretrained_model folder (default: config's)")
+    ] = None,
+    rounds: Annotated[int, typer.Option(help="interleaved rounds over N = 1, 8, 32")] = 15,
+    json_out: JsonFlag = False,
+) -> None:
+    """Sampling latency for N = 1, 8 and 32 chunks in one batched call, and the ratio N=8 / N=1."""
+    from benchmarks import generator
+    from veritas_core.generators import resolve_checkpoint
+
+    ckpt = checkpoint or resolve_checkpoint(_load_or_exit(config, None))
+    result = generator.run(str(ckpt), rounds=rounds)
+    if json_out:
+        _print_json(result)
+        return
+    table = Table(title=f"generator sampling, {result['parameters'] / 1e6:.2f} M params, H={result['chunk_length']}")
+    for column in ("N", "median ms", "q1-q3 ms"):
+        table.add_column(column)
+    for key, s in result["latency"].items():
+        table.add_row(key.removeprefix("n_"), f"{s['median_ms']:.1f}", f"{s['q1_ms']:.1f}-{s['q3_ms']:.1f}")
+    console.print(table)
+    typer.echo(f"N=8 / N=1: {result['ratio_n8_over_n1']:.2f}x   N=32 / N=1: {result['ratio_n32_over_n1']:.2f}x")
+
+
 @sim_app.command("expert")
 def sim_expert(
     seeds: Annotated[int, typer.Option(help="random layouts per task, besides the fixed ones")] = 100,
@@ -215,6 +244,65 @@ def sim_contact_sheet(
         return
     for sheet in written:
         console.print(f"{sheet['path']}  (expert {'succeeded' if sheet['success'] else 'FAILED'})", highlight=False)
+
+
+@app.command()
+def pretrain(
+    config: ConfigPath,
+    set_: SetOption = None,
+    workers: Annotated[int, typer.Option(help="spawned processes collecting demonstrations")] = 2,
+    json_out: JsonFlag = False,
+) -> None:
+    """Pretrain the embedded base policy: expert demos -> LeRobot dataset -> lerobot-train (reused if done)."""
+    from veritas_core.generators.pretrain import pretrain as run_pretrain
+
+    experiment = _load_or_exit(config, set_)
+    result = run_pretrain(experiment, workers=workers)
+    payload = {"checkpoint": str(result.checkpoint), "dataset": str(result.dataset), "pretrain_id": result.pretrain_id,
+               "reused": result.reused, "seconds": result.seconds}  # fmt: skip
+    if json_out:
+        _print_json(payload)
+        return
+    verb = "reused" if result.reused else f"trained in {result.seconds:.0f} s"
+    typer.echo(f"checkpoint {result.checkpoint} ({verb})\ndemonstrations {result.dataset}")
+
+
+@app.command()
+def rollout(
+    config: ConfigPath,
+    set_: SetOption = None,
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="a LeRobot pretrained_model folder (default: config's)")
+    ] = None,
+    episodes_per_task: Annotated[int | None, typer.Option(help="default: evaluate.episodes_per_task")] = None,
+    n_samples: Annotated[int, typer.Option(help="chunks sampled per decision (only the first is executed)")] = 8,
+    workers: Annotated[int, typer.Option(help="spawned rollout processes")] = 2,
+    json_out: JsonFlag = False,
+) -> None:
+    """Unsteered rollouts of a policy: success per task with 95% CIs, and the spread of its N samples."""
+    from veritas_core.generators import resolve_checkpoint
+    from veritas_core.rollout import evaluate_policy
+
+    experiment = _load_or_exit(config, set_)
+    ckpt = checkpoint or resolve_checkpoint(experiment, workers=workers)
+    report = evaluate_policy(
+        str(ckpt), experiment.sim.tasks, episodes_per_task or experiment.evaluate.episodes_per_task,
+        experiment.evaluate.seed, exec_horizon=experiment.steer.exec_horizon, n_samples=n_samples,
+        noise_scale=experiment.generator.noise_scale, image_size=experiment.sim.image_size, workers=workers,
+    )  # fmt: skip
+    if json_out:
+        _print_json(report)
+        return
+    table = Table(title=f"unsteered policy, noise scale {report['noise_scale']}: success at the final step")
+    for column in ("task", "success [95% CI]", "grasped", "wrong object", "endpoint spread (cm)", "gripper split"):
+        table.add_column(column)
+    for task, r in report["tasks"].items():
+        spread = "-" if r["endpoint_spread_cm_median"] is None else f"{r['endpoint_spread_cm_median']:.2f}"
+        split = "-" if r["gripper_disagreement_mean"] is None else f"{r['gripper_disagreement_mean']:.2f}"
+        table.add_row(task, f"{r['successes']}/{r['trials']} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}]",
+                      f"{r['grasped']:.2f}", f"{r['moved_wrong_obj']:.2f}", spread, split)  # fmt: skip
+    console.print(table)
+    typer.echo(f"checkpoint {ckpt}")
 
 
 @app.command()

@@ -11,14 +11,14 @@ its content hash, which later steps use as part of their cache keys.
 from __future__ import annotations
 
 import difflib
-import hashlib
-import json
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from veritas_core.hashing import content_hash
 
 TaskName = Literal["spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket"]
 ALL_TASKS: tuple[TaskName, ...] = ("spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket")
@@ -43,13 +43,27 @@ class SimConfig(Section):
 
 
 class PretrainConfig(Section):
-    """Scripted-expert demonstrations -> LeRobot dataset -> lerobot-train. The honest quality knobs live here."""
+    """Scripted-expert demonstrations -> LeRobot dataset -> lerobot-train. The honest quality knobs live here:
+    the number of demonstrations, the demonstration noise and the training steps."""
 
     demos_per_task: int = Field(20, ge=1)
     demo_noise: float = Field(0.5, ge=0, description="scale of the expert's action noise and approach variation")
+    demo_seed: int = Field(0, ge=0, description="first random-layout seed for demonstrations")
     train_steps: int = Field(2000, ge=1)
     batch_size: int = Field(64, ge=1)
     lr: float = Field(1e-4, gt=0)
+    down_dims: tuple[int, ...] = Field((32, 64, 128), min_length=1, description="U-Net widths: about 1.2 M params")
+    horizon: int = Field(16, ge=2, description="actions the diffusion model predicts; the first chunk_length run")
+    inference_steps: int = Field(10, ge=1, description="DDIM denoising steps at sampling time")
+
+    @model_validator(mode="after")
+    def _horizon_fits_unet(self) -> PretrainConfig:
+        factor = 2 ** len(self.down_dims)
+        if self.horizon % factor:
+            raise ValueError(
+                f"pretrain.horizon ({self.horizon}) must be a multiple of 2**len(pretrain.down_dims) = {factor}"
+            )
+        return self
 
 
 class GeneratorConfig(Section):
@@ -152,6 +166,11 @@ class ExperimentConfig(Section):
 
     @model_validator(mode="after")
     def _horizon_fits_chunk(self) -> ExperimentConfig:
+        if self.generator.chunk_length > self.pretrain.horizon:
+            raise ValueError(
+                f"generator.chunk_length ({self.generator.chunk_length}) cannot exceed pretrain.horizon "
+                f"({self.pretrain.horizon})"
+            )
         if self.steer.exec_horizon > self.generator.chunk_length:
             raise ValueError(
                 f"steer.exec_horizon ({self.steer.exec_horizon}) cannot exceed generator.chunk_length "
@@ -162,8 +181,7 @@ class ExperimentConfig(Section):
 
 def config_hash(config: BaseModel) -> str:
     """Content hash of a resolved config (or one section): the same settings give the same id."""
-    canonical = json.dumps(config.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+    return content_hash(config.model_dump(mode="json"))
 
 
 # --- loading -------------------------------------------------------------------------------------------------

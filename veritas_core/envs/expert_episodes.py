@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from veritas_core.envs.tabletop.env import TabletopEnv
+from veritas_core.envs.tabletop.env import TabletopEnv, clip_action
 from veritas_core.envs.tabletop.expert import ScriptedExpert
 from veritas_core.envs.tabletop.tasks import TASKS
 from veritas_core.envs.workers import map_in_workers
@@ -23,7 +23,7 @@ class ExpertEpisode:
     failure_reason: str | None
     final_info: dict
     states: np.ndarray  # (T + 1, STATE_DIM)
-    actions: np.ndarray  # (T, ACTION_DIM), as sent (before the env's clipping)
+    actions: np.ndarray  # (T, ACTION_DIM), as executed (after the env's clipping)
     frames: list[np.ndarray] = field(default_factory=list)  # (T + 1) RGB frames when kept
 
 
@@ -41,6 +41,7 @@ def run_expert_episode(
     states, actions, frames = [obs.state], [], [obs.rgb] if keep_frames else []
     while True:
         action = expert.act(obs)
+        clip_action(action)  # record what the robot executed, not what the expert asked for
         result = env.step(action)
         obs = result.observation
         actions.append(action)

@@ -67,6 +67,15 @@ def wrap_angle(a: float) -> float:
     return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
+def clip_action(action: np.ndarray) -> list[str]:
+    """Clip in place to the per-step limits; returns the names of the dimensions that were out of range."""
+    limits = np.array([MAX_TRANSLATION] * 3 + [MAX_ROTATION] * 3)
+    low, high = np.concatenate([-limits, [0.0]]), np.concatenate([limits, [1.0]])
+    out = (action < low) | (action > high)
+    np.clip(action, low, high, out=action)
+    return [ACTION_NAMES[i] for i in np.flatnonzero(out)]
+
+
 class TabletopEnv:
     """One task of the embedded suite. Create it inside the process that uses it (renderers do not survive fork)."""
 
@@ -162,7 +171,7 @@ class TabletopEnv:
         if self._done:
             raise EpisodeOverError("the episode is over: call reset() first")
         action = validate_action(action)  # raises before any physics on NaN, inf or a wrong shape
-        clipped = self._clip(action)
+        clipped = clip_action(action)
         info: dict = {"clipped": bool(clipped), "clipped_dims": clipped}
 
         m, d = self.model, self.data
@@ -241,15 +250,6 @@ class TabletopEnv:
         return self.render(scene_option=option)
 
     # --- safety ------------------------------------------------------------------------------------------------
-
-    @staticmethod
-    def _clip(action: np.ndarray) -> list[str]:
-        """Clip in place to the per-step limits; returns the names of the dimensions that were out of range."""
-        limits = np.array([MAX_TRANSLATION] * 3 + [MAX_ROTATION] * 3)
-        low, high = np.concatenate([-limits, [0.0]]), np.concatenate([limits, [1.0]])
-        out = (action < low) | (action > high)
-        np.clip(action, low, high, out=action)
-        return [ACTION_NAMES[i] for i in np.flatnonzero(out)]
 
     def _warning_counts(self) -> np.ndarray:
         return np.array([w.number for w in self.data.warning])

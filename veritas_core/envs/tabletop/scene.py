@@ -67,7 +67,7 @@ OBJECTS: dict[str, ObjectSpec] = {
             "carrot", (1.0, 0.45, 0.0, 1), 0.013, 0.013, (0.1, 0.026), 0.055, 0.05,
             '<geom name="{name}_root" type="capsule" fromto="-0.035 0 0 0.015 0 0" size="0.013" rgba="{rgba}"/>'
             '<geom name="{name}_tip" type="capsule" fromto="0.015 0 0 0.045 0 0" size="0.008" rgba="{rgba}"/>'
-            '<geom name="{name}_leaves" type="box" pos="-0.052 0 0" size="0.006 0.012 0.004" rgba="0.2 0.6 0.1 1"'
+            '<geom name="{name}_leaves" type="box" pos="-0.052 0 0" size="0.006 0.012 0.004" rgba="0.3 0.42 0.1 1"'
             ' contype="0" conaffinity="0" mass="0"/>',
         ),
         ObjectSpec(
@@ -90,11 +90,11 @@ OBJECTS: dict[str, ObjectSpec] = {
             '<geom name="{name}_look" type="ellipsoid" size="0.046 0.022 0.022" rgba="{rgba}" contype="0"'
             ' conaffinity="0" mass="0"/>'
             '<geom name="{name}_cap" type="cylinder" pos="0.048 0 0" zaxis="1 0 0" size="0.008 0.006"'
-            ' rgba="0.2 0.5 0.1 1" contype="0" conaffinity="0" mass="0"/>',
+            ' rgba="0.3 0.42 0.1 1" contype="0" conaffinity="0" mass="0"/>',
         ),
         ObjectSpec(
             # A yellow wicker basket, darker and less saturated than the yellow cube so the two stay separable.
-            "basket", (0.78, 0.58, 0.2, 1), 0.0, 0.048, (0.15, 0.11), 0.095, 0.4,
+            "basket", (0.85, 0.66, 0.25, 1), 0.0, 0.048, (0.15, 0.11), 0.095, 0.4,
             '<geom name="{name}_floor" type="box" pos="0 0 0.003" size="0.075 0.055 0.003" rgba="{rgba}"/>'
             '<geom name="{name}_wall_px" type="box" pos="0.071 0 0.027" size="0.004 0.055 0.024" rgba="{rgba}"/>'
             '<geom name="{name}_wall_nx" type="box" pos="-0.071 0 0.027" size="0.004 0.055 0.024" rgba="{rgba}"/>'

@@ -1,0 +1,40 @@
+"""Sampling latency of a generator for N = 1, 8 and 32 chunks in one batched call, and the N=8 / N=1 ratio.
+
+The N values are interleaved round by round so that machine noise hits all of them alike; medians are reported.
+"""
+
+from __future__ import annotations
+
+from benchmarks.stats import summarize_seconds
+
+N_VALUES = (1, 8, 32)
+
+
+def run(checkpoint: str, rounds: int = 15, task: str = "carrot_on_plate") -> dict:
+    import torch
+
+    from veritas_core.envs.tabletop.env import TabletopEnv
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+
+    torch.set_num_threads(1)
+    generator = LeRobotGenerator(checkpoint)
+    env = TabletopEnv(task)
+    observation = env.reset(layout=0)
+    for n in N_VALUES:  # warm-up: first calls allocate
+        generator.sample(observation, env.instruction, n, seed=0)
+    seconds: dict[int, list[float]] = {n: [] for n in N_VALUES}
+    for r in range(rounds):
+        for n in N_VALUES:
+            generator.reset()
+            seconds[n].append(generator.sample(observation, env.instruction, n, seed=r).seconds)
+    env.close()
+    latency = {f"n_{n}": summarize_seconds(s) for n, s in seconds.items()}
+    return {
+        "benchmark": "generator",
+        "checkpoint": str(checkpoint),
+        "parameters": generator.parameter_count,
+        "chunk_length": generator.chunk_length,
+        "latency": latency,
+        "ratio_n8_over_n1": latency["n_8"]["median_ms"] / latency["n_1"]["median_ms"],
+        "ratio_n32_over_n1": latency["n_32"]["median_ms"] / latency["n_1"]["median_ms"],
+    }

@@ -1,0 +1,199 @@
+"""The generator: features, demonstrations -> LeRobot dataset -> lerobot-train -> adapter sampling N chunks."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from veritas_core.config import ExperimentConfig
+from veritas_core.envs.tabletop.env import TabletopEnv
+from veritas_core.envs.tabletop.tasks import TASKS
+from veritas_core.generators.base import NonFiniteActionError, check_finite
+from veritas_core.generators.features import FeatureEncoder
+from veritas_core.generators.lerobot_adapter import CheckpointError, LeRobotGenerator, check_checkpoint
+from veritas_core.rollout import chunk_spread, evaluation_episodes
+
+TINY = {
+    "name": "tiny",
+    "sim": {"tasks": ["stack_cube", "carrot_on_plate"]},
+    "pretrain": {"demos_per_task": 2, "train_steps": 4, "batch_size": 8, "demo_noise": 0.3},
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_pretrain(tmp_path_factory):
+    """A real (tiny) pretraining run: 2 expert demos per task -> LeRobot v3 dataset -> lerobot-train, 4 steps."""
+    from veritas_core.generators.pretrain import pretrain
+
+    root = tmp_path_factory.mktemp("data")
+    config = ExperimentConfig.model_validate(TINY)
+    return config, root, pretrain(config, workers=0, root=root)
+
+
+@pytest.fixture(scope="module")
+def generator(tiny_pretrain):
+    return LeRobotGenerator(tiny_pretrain[2].checkpoint)
+
+
+@pytest.fixture(scope="module")
+def observation():
+    env = TabletopEnv("stack_cube")
+    yield env, env.reset(layout=0)
+    env.close()
+
+
+def test_instruction_embeddings_are_deterministic_and_keep_the_tasks_apart():
+    encoder = FeatureEncoder()
+    vectors = np.stack([encoder.instruction_embedding(t.instruction) for t in TASKS.values()])
+    np.testing.assert_allclose(np.linalg.norm(vectors, axis=1), 1.0)
+    cosine = vectors @ vectors.T
+    assert np.all(cosine[~np.eye(4, dtype=bool)] < 0.9)
+    np.testing.assert_array_equal(vectors[0], encoder.instruction_embedding("PUT the spoon, on the towel!"))
+
+
+def test_object_features_come_from_the_image(observation):
+    env, obs = observation
+    encoder = FeatureEncoder()
+    state = encoder.environment_state(obs.rgb, env.instruction)
+    assert state.shape == (encoder.dim,) and state.dtype == np.float32
+    per_object = state[encoder.instruction_dim :].reshape(len(encoder.objects), 5)
+    assert np.all(per_object[:, 0] == 1.0)  # every object visible at reset
+    assert np.all(np.abs(per_object[:, 1:3]) <= 1.0)
+    blank = encoder.environment_state(np.zeros_like(obs.rgb), env.instruction)
+    assert np.all(blank[encoder.instruction_dim :] == 0)  # nothing seen, nothing reported
+    with pytest.raises(ValueError, match="render=True"):
+        encoder.environment_state(None, env.instruction)
+
+
+def test_detector_finds_objects_where_the_camera_model_projects_them(observation):
+    from veritas_core.perception.color_detector import detect_objects
+
+    env, obs = observation
+    detections = detect_objects(obs.rgb)
+    errors = [
+        np.linalg.norm(d.centroid - env.camera.project(obs.object_poses[name][:3])[0]) for name, d in detections.items()
+    ]
+    assert all(d.visible for d in detections.values())
+    assert np.median(errors) < 2.0, errors
+
+
+def test_pretraining_writes_a_real_lerobot_dataset(tiny_pretrain):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    _, _, result = tiny_pretrain
+    dataset = LeRobotDataset(f"local/{result.dataset.name}", root=result.dataset)
+    assert dataset.meta.info.codebase_version == "v3.0"
+    assert dataset.meta.total_episodes == 4
+    assert set(dataset.meta.tasks.index) == {TASKS["stack_cube"].instruction, TASKS["carrot_on_plate"].instruction}
+    frame = dataset[0]
+    assert frame["observation.state"].shape == (7,) and frame["action"].shape == (7,)
+    assert frame["observation.environment_state"].shape == (FeatureEncoder().dim,)
+
+
+def test_checkpoint_is_content_addressed_with_lineage_and_reused(tiny_pretrain):
+    from veritas_core.generators.pretrain import pretrain
+
+    config, root, result = tiny_pretrain
+    assert result.checkpoint.parent.name == f"pretrain-{result.pretrain_id}"
+    for name in ("model.safetensors", "config.json", "veritas_encoder.json", "veritas_lineage.json"):
+        assert (result.checkpoint / name).is_file(), name
+    lineage = json.loads((result.checkpoint / "veritas_lineage.json").read_text())
+    assert lineage["pretrain_id"] == result.pretrain_id and lineage["dataset"] == str(result.dataset)
+    again = pretrain(config, workers=0, root=root)
+    assert again.reused and again.checkpoint == result.checkpoint
+    other = ExperimentConfig.model_validate({**TINY, "seed": 1})
+    from veritas_core.generators.pretrain import pretrain_inputs
+    from veritas_core.hashing import content_hash
+
+    assert content_hash(pretrain_inputs(other, FeatureEncoder())) != result.pretrain_id
+    assert not list(root.glob("checkpoints/.*"))  # no staging folder left behind
+
+
+def test_adapter_samples_n_distinct_chunks_reproducibly(generator, observation):
+    env, obs = observation
+    assert generator.chunk_length == 8 and 1e6 < generator.parameter_count < 5e6
+    batch = generator.sample(obs, env.instruction, 5, seed=3)
+    assert batch.actions.shape == (5, 8, 7) and batch.seconds > 0
+    assert np.all(np.isfinite(batch.actions))
+    assert len({row.tobytes() for row in batch.actions}) == 5  # independent samples differ
+    generator.reset()
+    np.testing.assert_array_equal(generator.sample(obs, env.instruction, 5, seed=3).actions, batch.actions)
+    generator.reset()
+    assert not np.allclose(generator.sample(obs, env.instruction, 5, seed=4).actions, batch.actions)
+    generator.reset()
+    # row 0 of N draws is the single draw (same noise; float32 kernels differ by batch size at 1e-7): the
+    # first-sample rule over N samples is the plain policy
+    single = generator.sample(obs, env.instruction, 1, seed=3).actions[0]
+    np.testing.assert_allclose(single, batch.actions[0], rtol=1e-4, atol=1e-6)
+
+
+def test_noise_scale_is_the_diversity_knob(tiny_pretrain, observation):
+    env, obs = observation
+    spreads = []
+    for scale in (0.2, 1.0):
+        g = LeRobotGenerator(tiny_pretrain[2].checkpoint, noise_scale=scale)
+        spreads.append(chunk_spread(g.sample(obs, env.instruction, 16, seed=0).actions)[0])
+    assert spreads[0] < spreads[1]
+    with pytest.raises(ValueError, match="noise_scale"):
+        LeRobotGenerator(tiny_pretrain[2].checkpoint, noise_scale=0)
+
+
+def test_missing_or_corrupt_checkpoints_name_the_file(tiny_pretrain, tmp_path):
+    with pytest.raises(CheckpointError, match="not found"):
+        check_checkpoint(tmp_path / "nope")
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_pretrain[2].checkpoint, broken)
+    (broken / "model.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(CheckpointError, match=r"broken/model\.safetensors is not a readable safetensors"):
+        LeRobotGenerator(broken)
+    (broken / "config.json").unlink()
+    with pytest.raises(CheckpointError, match=r"has no config\.json"):
+        LeRobotGenerator(broken)
+
+
+def test_non_finite_chunks_never_pass():
+    chunks = np.zeros((3, 8, 7))
+    chunks[1, 2, 0] = np.nan
+    with pytest.raises(NonFiniteActionError, match="1 of 3"):
+        check_finite(chunks)
+
+
+def test_chunk_spread_measures_endpoints_and_gripper_disagreement():
+    chunks = np.zeros((4, 8, 7))
+    chunks[:, :, 0] = np.array([0.0, 0.0, 0.01, 0.01])[:, None]  # endpoints at x = 0, 0, 8, 8 cm
+    chunks[:, :, 6] = 1.0
+    chunks[0, 3, 6] = 0.0  # one of four closes the gripper
+    rms, disagree = chunk_spread(chunks)
+    assert rms == pytest.approx(0.04) and disagree == pytest.approx(0.25)
+
+
+def test_evaluation_episodes_are_fixed_layouts_then_disjoint_random_seeds():
+    specs = evaluation_episodes("stack_cube", 30, first_seed=1_000_000)
+    assert [s.layout for s in specs[:24]] == list(range(24))
+    assert [s.seed for s in specs[24:]] == list(range(1_000_000, 1_000_006))
+    assert len({s.sample_seed for s in specs}) == 30
+
+
+def test_unsteered_rollout_runs_a_whole_episode(generator):
+    from veritas_core.rollout import run_policy_episode
+
+    env = TabletopEnv("stack_cube")
+    result = run_policy_episode(env, generator, evaluation_episodes("stack_cube", 1, 0)[0], exec_horizon=4, n_samples=4)
+    assert result["length"] == TASKS["stack_cube"].max_steps or result["failure_reason"]
+    assert result["endpoint_spread_m"] > 0 and isinstance(result["success"], bool)
+
+
+def test_bench_generator_reports_latency_and_ratio(tiny_pretrain):
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    args = ["bench", "generator", "--checkpoint", str(tiny_pretrain[2].checkpoint), "--rounds", "2", "--json"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert set(report["latency"]) == {"n_1", "n_8", "n_32"}
+    assert report["ratio_n8_over_n1"] == pytest.approx(
+        report["latency"]["n_8"]["median_ms"] / report["latency"]["n_1"]["median_ms"]
+    )

@@ -1,0 +1,125 @@
+"""Scripted-expert demonstrations -> a LeRobot v3 dataset, the pretraining data of the embedded policy.
+
+Frame t of an episode holds the observation before action t (proprioception and the encoder's
+`observation.environment_state`) and the action executed at t; the instruction is the frame's `task`. Only episodes
+that succeed at the final step are kept, as a human teleoperator's failed attempts would be discarded.
+The dataset is written into a temporary folder, finalized, and renamed into place: a killed run leaves no
+half-written dataset (LeRobot's Parquet files have no footer until `finalize()`).
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from veritas_core.envs.base import ACTION_NAMES, STATE_NAMES
+from veritas_core.envs.expert_episodes import run_expert_episode
+from veritas_core.envs.tabletop.env import TabletopEnv
+from veritas_core.envs.workers import map_in_workers
+from veritas_core.generators.features import FeatureEncoder
+
+FPS = 5  # the suite's control rate
+OBS_STATE = "observation.state"
+OBS_ENV_STATE = "observation.environment_state"
+ACTION = "action"
+
+
+@dataclass
+class Demo:
+    task: str
+    instruction: str
+    seed: int
+    states: np.ndarray  # (T, 7) observation before each action
+    env_states: np.ndarray  # (T, D)
+    actions: np.ndarray  # (T, 7) as executed
+
+
+def demo_job(task: str, seeds: list[int], noise: float, encoder: FeatureEncoder, image_size: int) -> list:
+    """Worker job: expert episodes on random layouts `seeds`; returns (seed, Demo or None if it failed)."""
+    env = TabletopEnv(task, image_size=image_size)
+    results = []
+    for seed in seeds:
+        episode = run_expert_episode(env, seed=seed, noise=noise, expert_seed=seed, keep_frames=True)
+        if not episode.success:
+            results.append((seed, None))
+            continue
+        frames = episode.frames[:-1]  # the last frame follows the last action
+        env_states = np.stack([encoder.environment_state(f, env.instruction) for f in frames])
+        results.append((seed, Demo(task, env.instruction, seed, episode.states[:-1], env_states, episode.actions)))
+    env.close()
+    return results
+
+
+def collect_demos(
+    tasks: tuple[str, ...],
+    per_task: int,
+    noise: float,
+    first_seed: int,
+    encoder: FeatureEncoder,
+    image_size: int = 128,
+    workers: int = 2,
+    max_attempts_factor: int = 5,
+) -> dict[str, list[Demo]]:
+    """`per_task` successful expert demonstrations per task, from consecutive random-layout seeds."""
+    demos: dict[str, list[Demo]] = {t: [] for t in tasks}
+    next_seed = dict.fromkeys(tasks, first_seed)
+    while any(len(demos[t]) < per_task for t in tasks):
+        jobs = []
+        for task in tasks:
+            missing = per_task - len(demos[task])
+            if missing <= 0:
+                continue
+            if next_seed[task] - first_seed >= per_task * max_attempts_factor:
+                raise RuntimeError(
+                    f"{task}: only {len(demos[task])} of {per_task} expert demos succeeded in "
+                    f"{next_seed[task] - first_seed} attempts at noise {noise}; lower pretrain.demo_noise"
+                )
+            seeds = list(range(next_seed[task], next_seed[task] + missing))
+            next_seed[task] += missing
+            halves = [seeds[: len(seeds) // 2], seeds[len(seeds) // 2 :]] if len(seeds) > 1 else [seeds]
+            jobs += [(task, half, noise, encoder, image_size) for half in halves if half]
+        for job, results in zip(jobs, map_in_workers(demo_job, jobs, workers), strict=True):
+            demos[job[0]] += [demo for _, demo in results if demo is not None]
+    return {task: sorted(items, key=lambda d: d.seed)[:per_task] for task, items in demos.items()}
+
+
+def dataset_features(env_state_dim: int) -> dict:
+    return {
+        OBS_STATE: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
+        OBS_ENV_STATE: {"dtype": "float32", "shape": (env_state_dim,), "names": None},
+        ACTION: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
+    }
+
+
+def write_lerobot_dataset(demos: list[Demo], root: Path, repo_id: str, env_state_dim: int) -> Path:
+    """Write `demos` as a finalized LeRobot v3 dataset at `root` (which must not exist), atomically."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    if root.exists():
+        raise FileExistsError(f"{root} exists; datasets are immutable, pick a new name")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=root.parent, prefix=f".{root.name}.")) / "dataset"
+    try:
+        dataset = LeRobotDataset.create(
+            repo_id, fps=FPS, features=dataset_features(env_state_dim), root=staging,
+            robot_type="veritas_tabletop_gripper", use_videos=False,
+        )  # fmt: skip
+        for demo in demos:
+            for state, env_state, action in zip(demo.states, demo.env_states, demo.actions, strict=True):
+                dataset.add_frame({
+                    OBS_STATE: state.astype(np.float32),
+                    OBS_ENV_STATE: env_state.astype(np.float32),
+                    ACTION: action.astype(np.float32),
+                    "task": demo.instruction,
+                })  # fmt: skip
+            dataset.save_episode()
+        dataset.finalize()
+        staging.rename(root)
+    finally:
+        shutil.rmtree(staging.parent, ignore_errors=True)
+    return root

@@ -1,0 +1,146 @@
+"""A Generator over any LeRobot `PreTrainedPolicy` checkpoint on disk (diffusion, SmolVLA, pi0, ...).
+
+N chunks come from one batched call: the preprocessed observation is tiled N times along the batch and
+`predict_action_chunk` draws an independent noise sample per row (../shared/FACTS.md). The instruction is passed as
+`task`, which language policies (SmolVLA, pi0) tokenize in their preprocessor. For LeRobot's diffusion policy the
+initial noise is drawn here, from the seed and scaled by `noise_scale` (the diversity knob): with the DDIM
+scheduler the chunks are then a deterministic function of (observation, seed). Other policies are seeded through
+torch's RNG inside a forked RNG scope, so sampling never disturbs the caller's random state.
+
+Checkpoints load from safetensors only; a missing or unreadable file is a `CheckpointError` naming it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from veritas_core.envs.base import Observation
+from veritas_core.generators.base import ChunkBatch, check_finite
+from veritas_core.generators.features import FeatureEncoder
+
+OBS_STATE = "observation.state"
+OBS_ENV_STATE = "observation.environment_state"
+REQUIRED_FILES = ("config.json", "model.safetensors")
+
+
+class CheckpointError(FileNotFoundError):
+    """A checkpoint folder that cannot be loaded; the message names the file."""
+
+
+def check_checkpoint(path: str | Path) -> Path:
+    path = Path(path)
+    if not path.is_dir():
+        raise CheckpointError(f"checkpoint folder not found: {path}")
+    for name in REQUIRED_FILES:
+        if not (path / name).is_file():
+            raise CheckpointError(f"checkpoint {path} has no {name}")
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path / "model.safetensors"), framework="pt") as handle:
+            handle.keys()
+    except Exception as exc:
+        raise CheckpointError(f"{path / 'model.safetensors'} is not a readable safetensors file: {exc}") from None
+    return path
+
+
+class LeRobotGenerator:
+    """Samples action chunks from a LeRobot checkpoint (a `pretrained_model` folder)."""
+
+    def __init__(self, checkpoint: str | Path, *, device: str = "cpu", noise_scale: float = 1.0) -> None:
+        from lerobot.configs.policies import PreTrainedConfig
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        self.checkpoint = check_checkpoint(checkpoint)
+        if noise_scale <= 0:
+            raise ValueError(f"noise_scale must be > 0, got {noise_scale}")
+        try:
+            config = PreTrainedConfig.from_pretrained(self.checkpoint)
+            config.device = device
+            # LeRobot prints while loading; stdout must stay clean for `--json` output.
+            with contextlib.redirect_stdout(sys.stderr):
+                self.policy = get_policy_class(config.type).from_pretrained(self.checkpoint, config=config)
+            self.preprocessor, self.postprocessor = make_pre_post_processors(
+                config, pretrained_path=str(self.checkpoint)
+            )
+        except Exception as exc:
+            raise CheckpointError(f"could not load the LeRobot checkpoint {self.checkpoint}: {exc}") from exc
+        self.policy.eval()
+        self.config = config
+        self.noise_scale = noise_scale
+        self.encoder = FeatureEncoder.load(self.checkpoint)
+        self.chunk_length = int(getattr(config, "n_action_steps", None) or config.chunk_size)
+        self.n_obs_steps = int(getattr(config, "n_obs_steps", 1))
+        self._history: deque[dict[str, torch.Tensor]] = deque(maxlen=self.n_obs_steps)
+
+    @property
+    def parameter_count(self) -> int:
+        return sum(p.numel() for p in self.policy.parameters())
+
+    def reset(self) -> None:
+        self._history.clear()
+        self.policy.reset()
+
+    def _frame(self, observation: Observation, instruction: str) -> dict:
+        """One unbatched frame in LeRobot's keys, from the env observation."""
+        frame: dict = {OBS_STATE: torch.as_tensor(observation.state, dtype=torch.float32), "task": instruction}
+        features = self.config.input_features
+        if OBS_ENV_STATE in features:
+            if self.encoder is None:
+                raise CheckpointError(
+                    f"{self.checkpoint} takes {OBS_ENV_STATE} but has no veritas_encoder.json to compute it"
+                )
+            frame[OBS_ENV_STATE] = torch.as_tensor(self.encoder.environment_state(observation.rgb, instruction))
+        for key in self.config.image_features:
+            if observation.rgb is None:
+                raise ValueError(f"{self.checkpoint} needs camera images ({key}): create the env with render=True")
+            frame[key] = torch.as_tensor(observation.rgb).permute(2, 0, 1).float() / 255.0
+        return frame
+
+    def _batch(self, frame: dict, n: int) -> dict:
+        batch = self.preprocessor(frame)
+        if self.config.type == "diffusion":
+            # Diffusion reads (B, n_obs_steps, D): keep a short history, padded with the first frame at an
+            # episode's start, as its own select_action does.
+            current = {k: batch[k] for k in (OBS_STATE, OBS_ENV_STATE, *self.config.image_features) if k in batch}
+            if not self._history:
+                self._history.extend([current] * self.n_obs_steps)
+            else:
+                self._history.append(current)
+            for key in current:
+                batch[key] = torch.stack([h[key] for h in self._history], dim=1)
+        tiled = {}
+        for key, value in batch.items():
+            if isinstance(value, torch.Tensor) and value.ndim >= 1 and value.shape[0] == 1:
+                tiled[key] = value.expand(n, *value.shape[1:]).contiguous()
+            elif isinstance(value, list) and len(value) == 1:
+                tiled[key] = value * n
+            else:
+                tiled[key] = value
+        return tiled
+
+    def sample(self, observation: Observation, instruction: str, n: int, seed: int | None = None) -> ChunkBatch:
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        start = time.perf_counter()
+        batch = self._batch(self._frame(observation, instruction), n)
+        rng = torch.Generator().manual_seed(int(seed) if seed is not None else int(torch.seed() % 2**63))
+        with torch.no_grad():
+            if self.config.type == "diffusion":
+                action_dim = self.config.action_feature.shape[0]
+                noise = torch.randn((n, self.config.horizon, action_dim), generator=rng) * self.noise_scale
+                chunks = self.policy.predict_action_chunk(batch, noise=noise)
+            else:
+                with torch.random.fork_rng(devices=[]):
+                    torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=rng)))
+                    chunks = self.policy.predict_action_chunk(batch)
+            actions = self.postprocessor(chunks)
+        actions = check_finite(np.asarray(actions.detach().cpu().numpy(), dtype=np.float64))
+        return ChunkBatch(actions=actions[:, : self.chunk_length], seconds=time.perf_counter() - start)

@@ -1,0 +1,84 @@
+"""Run the real `lerobot-train` CLI on a local dataset, offline, on the CPU, and collect its checkpoint."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+class TrainingError(RuntimeError):
+    """lerobot-train failed; the message carries the end of its log."""
+
+
+@dataclass(frozen=True)
+class TrainRun:
+    dataset_root: Path
+    repo_id: str
+    output_dir: Path  # must not exist: lerobot-train refuses to overwrite without --resume
+    steps: int
+    batch_size: int
+    lr: float
+    seed: int = 0
+    policy_args: dict[str, str] = field(default_factory=dict)  # --policy.<key>=<value>
+    init_from: Path | None = None  # a pretrained_model folder to fine-tune from (--policy.path)
+    # One loader process overlaps LeRobot's per-sample reads (about 3 ms each here: they, not the 1 M-parameter
+    # update, dominate a step) with the optimiser step on the other core.
+    num_workers: int = 1
+
+    def arguments(self) -> list[str]:
+        args = [
+            f"--dataset.repo_id={self.repo_id}",
+            f"--dataset.root={self.dataset_root}",
+            "--dataset.video_backend=pyav",
+            f"--output_dir={self.output_dir}",
+            f"--steps={self.steps}",
+            f"--save_freq={self.steps}",
+            f"--log_freq={max(1, min(200, self.steps // 5))}",
+            f"--batch_size={self.batch_size}",
+            f"--seed={self.seed}",
+            f"--num_workers={self.num_workers}",
+            "--wandb.enable=false",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            "--use_policy_training_preset=true",
+            f"--policy.optimizer_lr={self.lr}",
+        ]
+        if self.init_from is not None:
+            args.append(f"--policy.path={self.init_from}")
+        else:
+            args.append("--policy.type=diffusion")
+        args += [f"--policy.{key}={value}" for key, value in self.policy_args.items()]
+        return args
+
+
+def lerobot_train_executable() -> str:
+    """The `lerobot-train` beside the running interpreter (the project's venv), else the one on PATH."""
+    beside = Path(sys.executable).with_name("lerobot-train")
+    if beside.exists():
+        return str(beside)
+    found = shutil.which("lerobot-train")
+    if not found:
+        raise TrainingError("lerobot-train is not installed: run `make sync`")
+    return found
+
+
+def run_lerobot_train(run: TrainRun, log_path: Path, threads: int = 1) -> Path:
+    """Train; returns the final `pretrained_model` folder. The full log goes to `log_path`."""
+    env = dict(os.environ)
+    env.update({"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1"})
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with log_path.open("w") as log:
+        completed = subprocess.run(
+            [lerobot_train_executable(), *run.arguments()], stdout=log, stderr=subprocess.STDOUT, env=env, check=False
+        )
+    if completed.returncode != 0:
+        tail = "\n".join(log_path.read_text().splitlines()[-25:])
+        raise TrainingError(f"lerobot-train exited {completed.returncode}; last lines of {log_path}:\n{tail}")
+    model = run.output_dir / "checkpoints" / "last" / "pretrained_model"
+    if not (model / "model.safetensors").is_file():
+        raise TrainingError(f"lerobot-train finished but wrote no checkpoint at {model}")
+    return model.resolve()

@@ -1,0 +1,112 @@
+"""Pretraining of the embedded base policy, all with real parts:
+scripted-expert demonstrations -> a LeRobot v3 dataset -> the real `lerobot-train` -> a checkpoint.
+
+The checkpoint lives at `<data root>/checkpoints/pretrain-<id>/pretrained_model`, where <id> is a content hash of
+everything that determines it (the pretrain and sim settings, the seed, the feature encoder and the code version of
+the suite, experts and generators), so the same inputs reuse it and different inputs never collide. Training runs
+in a staging folder that is renamed into place only when complete.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from veritas_core.atomic_io import atomic_write_bytes
+from veritas_core.config import ExperimentConfig
+from veritas_core.generators.demos import collect_demos, write_lerobot_dataset
+from veritas_core.generators.features import FeatureEncoder
+from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
+from veritas_core.hashing import content_hash, source_hash
+from veritas_core.runtime_env import data_root
+
+LINEAGE_FILE = "veritas_lineage.json"
+
+
+@dataclass(frozen=True)
+class PretrainResult:
+    checkpoint: Path  # the pretrained_model folder
+    dataset: Path
+    pretrain_id: str
+    reused: bool
+    seconds: float
+
+
+def pretrain_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
+    return {
+        "pretrain": config.pretrain.model_dump(mode="json"),
+        "tasks": list(config.sim.tasks),
+        "image_size": config.sim.image_size,
+        "chunk_length": config.generator.chunk_length,
+        "seed": config.seed,
+        "encoder": asdict(encoder),
+        "code": source_hash("envs", "generators", "perception"),
+    }
+
+
+def policy_arguments(config: ExperimentConfig) -> dict[str, str]:
+    p = config.pretrain
+    return {
+        "n_obs_steps": "1",
+        "horizon": str(p.horizon),
+        "n_action_steps": str(config.generator.chunk_length),
+        "drop_n_last_frames": str(p.horizon - config.generator.chunk_length),
+        "down_dims": "[" + ",".join(map(str, p.down_dims)) + "]",
+        "noise_scheduler_type": "DDIM",
+        "num_inference_steps": str(p.inference_steps),
+        "pretrained_backbone_weights": "null",
+        "scheduler_warmup_steps": str(min(500, p.train_steps // 10)),
+    }
+
+
+def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = None) -> PretrainResult:
+    start = time.perf_counter()
+    root = Path(root or config.runtime.data_root or data_root())
+    encoder = FeatureEncoder()
+    inputs = pretrain_inputs(config, encoder)
+    pretrain_id = content_hash(inputs)
+    final = root / "checkpoints" / f"pretrain-{pretrain_id}"
+    dataset_root = root / "lerobot" / f"demos-{pretrain_id}"
+    if (final / "pretrained_model" / "model.safetensors").is_file():
+        return PretrainResult(final / "pretrained_model", dataset_root, pretrain_id, True, time.perf_counter() - start)
+
+    if not (dataset_root / "meta" / "info.json").is_file():
+        shutil.rmtree(dataset_root, ignore_errors=True)  # a dataset without metadata was never finalized
+        demos = collect_demos(
+            config.sim.tasks, config.pretrain.demos_per_task, config.pretrain.demo_noise,
+            config.pretrain.demo_seed, encoder, image_size=config.sim.image_size, workers=workers,
+        )  # fmt: skip
+        ordered = [demo for task in config.sim.tasks for demo in demos[task]]
+        write_lerobot_dataset(ordered, dataset_root, f"local/demos-{pretrain_id}", encoder.dim)
+
+    final.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}."))
+    try:
+        run = TrainRun(
+            dataset_root=dataset_root,
+            repo_id=f"local/demos-{pretrain_id}",
+            output_dir=staging / "train",
+            steps=config.pretrain.train_steps,
+            batch_size=config.pretrain.batch_size,
+            lr=config.pretrain.lr,
+            seed=config.seed,
+            policy_args=policy_arguments(config),
+        )
+        model = run_lerobot_train(run, staging / "train.log", threads=config.runtime.torch_threads)
+        shutil.move(str(model), staging / "pretrained_model")
+        encoder.save(staging / "pretrained_model")
+        lineage = {"kind": "pretrain", "pretrain_id": pretrain_id, "dataset": str(dataset_root), "inputs": inputs,
+                   "lerobot_train_args": run.arguments()}  # fmt: skip
+        atomic_write_bytes(staging / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
+        shutil.rmtree(staging / "train")
+        if final.exists():  # another process finished the same inputs first: keep theirs
+            shutil.rmtree(staging)
+        else:
+            staging.rename(final)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return PretrainResult(final / "pretrained_model", dataset_root, pretrain_id, False, time.perf_counter() - start)

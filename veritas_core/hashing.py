@@ -1,0 +1,27 @@
+"""Content ids: the same inputs give the same id, so an artefact named by its id can be reused safely."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+PACKAGE_ROOT = Path(__file__).resolve().parent
+
+
+def content_hash(payload: Any, length: int = 16) -> str:
+    """sha256 of the canonical JSON of `payload` (sorted keys; tuples as lists; Paths as strings)."""
+    canonical = json.dumps(payload, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(canonical.encode()).hexdigest()[:length]
+
+
+def source_hash(*subpackages: str) -> str:
+    """Hash of the Python sources of `veritas_core` subpackages (e.g. "envs"): the code version of an artefact.
+    Changing how demonstrations are made must not silently reuse a checkpoint trained on the old ones."""
+    digest = hashlib.sha256()
+    for sub in sorted(subpackages):
+        for path in sorted((PACKAGE_ROOT / sub).rglob("*.py")):
+            digest.update(str(path.relative_to(PACKAGE_ROOT)).encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]

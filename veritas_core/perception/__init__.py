@@ -1,0 +1,1 @@
+"""Perception from camera images: object detection for policy features, trace planning and tracking verifiers."""
