@@ -7,7 +7,9 @@ sim:
   image_size: 128
 pretrain:
   demos_per_task: 20
-  train_steps: 2000
+  train_steps: 1500
+  batch_size: 32
+  lr: 1.0e-3
 generator:
   kind: embedded
   chunk_length: 8

@@ -326,11 +326,30 @@ def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption =
         sheet = contact_sheet(task, folder / f"{task}.png", image_size=experiment.sim.image_size)
         verdict = "success" if sheet["success"] else "FAILED"
         console.print(f"  {task}: expert {verdict} in {sheet['length']} steps -> {sheet['path']}", highlight=False)
+
+    from veritas_core.generators import resolve_checkpoint
+    from veritas_core.rollout import evaluate_policy
+
+    console.print("\nThe embedded base policy (pretrained on first use, then reused):")
+    checkpoint = resolve_checkpoint(experiment)
+    report = evaluate_policy(
+        str(checkpoint), experiment.sim.tasks, 4, experiment.evaluate.seed,
+        exec_horizon=experiment.steer.exec_horizon, n_samples=4, noise_scale=experiment.generator.noise_scale,
+        image_size=experiment.sim.image_size,
+    )  # fmt: skip
+    console.print(f"  checkpoint {checkpoint}", highlight=False)
+    for task, r in report["tasks"].items():
+        console.print(
+            f"  {task}: unsteered {r['successes']}/{r['trials']} (95% CI {r['ci95_low']:.2f}-{r['ci95_high']:.2f}),"
+            f" sample endpoint spread {r['endpoint_spread_cm_median']:.1f} cm",
+            highlight=False,
+        )
     console.print(
-        "\n[yellow]Not built yet:[/yellow] the generator (pretrained policy), trace planning, verifiers, "
-        "steered rollouts, the episode store, LeRobot export, fine-tuning and the Prefect flywheel flow.\n"
-        "Nothing was steered or trained: this demo ran the environment checks, config validation and the "
-        "scripted experts of the simulation suite."
+        "\n[yellow]Not built yet:[/yellow] a base policy of the quality the paper assumes (issue 4 is open: the "
+        "embedded policy does not yet succeed), trace planning, verifiers, steered rollouts, the episode store, "
+        "LeRobot export, fine-tuning and the Prefect flywheel flow.\n"
+        "Nothing was steered or fine-tuned: this demo ran the environment checks, config validation, the scripted "
+        "experts, base-policy pretraining and a few unsteered episodes."
     )
 
 

@@ -43,8 +43,8 @@ def observation():
     env.close()
 
 
-def test_instruction_embeddings_are_deterministic_and_keep_the_tasks_apart():
-    encoder = FeatureEncoder()
+def test_instruction_embeddings_are_deterministic_and_keep_the_tasks_apart(observation):
+    encoder = FeatureEncoder(camera=observation[0].camera)
     vectors = np.stack([encoder.instruction_embedding(t.instruction) for t in TASKS.values()])
     np.testing.assert_allclose(np.linalg.norm(vectors, axis=1), 1.0)
     cosine = vectors @ vectors.T
@@ -52,18 +52,23 @@ def test_instruction_embeddings_are_deterministic_and_keep_the_tasks_apart():
     np.testing.assert_array_equal(vectors[0], encoder.instruction_embedding("PUT the spoon, on the towel!"))
 
 
-def test_object_features_come_from_the_image(observation):
+def test_object_features_come_from_the_image(observation, tmp_path):
     env, obs = observation
-    encoder = FeatureEncoder()
-    state = encoder.environment_state(obs.rgb, env.instruction)
+    encoder = FeatureEncoder(camera=env.camera)
+    state = encoder.environment_state(obs.rgb, env.instruction, obs.ee_pos)
     assert state.shape == (encoder.dim,) and state.dtype == np.float32
     per_object = state[encoder.instruction_dim :].reshape(len(encoder.objects), 5)
     assert np.all(per_object[:, 0] == 1.0)  # every object visible at reset
-    assert np.all(np.abs(per_object[:, 1:3]) <= 1.0)
-    blank = encoder.environment_state(np.zeros_like(obs.rgb), env.instruction)
+    # relative table-plane positions: the back-projected detections land within 2 cm of the true objects
+    for name, row in zip(encoder.objects, per_object, strict=True):
+        truth = (obs.object_poses[name][:2] - obs.ee_pos[:2]) * 5.0
+        assert np.linalg.norm(row[1:3] - truth) / 5.0 < 0.02, name
+    reloaded = FeatureEncoder.load(encoder.save(tmp_path).parent)
+    np.testing.assert_array_equal(reloaded.environment_state(obs.rgb, env.instruction, obs.ee_pos), state)
+    blank = encoder.environment_state(np.zeros_like(obs.rgb), env.instruction, obs.ee_pos)
     assert np.all(blank[encoder.instruction_dim :] == 0)  # nothing seen, nothing reported
     with pytest.raises(ValueError, match="render=True"):
-        encoder.environment_state(None, env.instruction)
+        encoder.environment_state(None, env.instruction, obs.ee_pos)
 
 
 def test_detector_finds_objects_where_the_camera_model_projects_them(observation):
@@ -88,7 +93,7 @@ def test_pretraining_writes_a_real_lerobot_dataset(tiny_pretrain):
     assert set(dataset.meta.tasks.index) == {TASKS["stack_cube"].instruction, TASKS["carrot_on_plate"].instruction}
     frame = dataset[0]
     assert frame["observation.state"].shape == (7,) and frame["action"].shape == (7,)
-    assert frame["observation.environment_state"].shape == (FeatureEncoder().dim,)
+    assert frame["observation.environment_state"].shape == (56,)
 
 
 def test_checkpoint_is_content_addressed_with_lineage_and_reused(tiny_pretrain):
@@ -106,7 +111,9 @@ def test_checkpoint_is_content_addressed_with_lineage_and_reused(tiny_pretrain):
     from veritas_core.generators.pretrain import pretrain_inputs
     from veritas_core.hashing import content_hash
 
-    assert content_hash(pretrain_inputs(other, FeatureEncoder())) != result.pretrain_id
+    encoder = FeatureEncoder.load(result.checkpoint)
+    assert content_hash(pretrain_inputs(config, encoder)) == result.pretrain_id
+    assert content_hash(pretrain_inputs(other, encoder)) != result.pretrain_id
     assert not list(root.glob("checkpoints/.*"))  # no staging folder left behind
 
 
@@ -197,3 +204,21 @@ def test_bench_generator_reports_latency_and_ratio(tiny_pretrain):
     assert report["ratio_n8_over_n1"] == pytest.approx(
         report["latency"]["n_8"]["median_ms"] / report["latency"]["n_1"]["median_ms"]
     )
+
+
+def test_rollout_command_reports_success_with_intervals_and_spread(tiny_pretrain, tmp_path):
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(json.dumps(TINY))  # JSON is YAML
+    args = ["rollout", "-c", str(config), "--checkpoint", str(tiny_pretrain[2].checkpoint), "--episodes-per-task",
+            "1", "--n-samples", "3", "--workers", "0", "--json"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert set(report["tasks"]) == {"stack_cube", "carrot_on_plate"}
+    for entry in report["tasks"].values():
+        assert entry["trials"] == 1 and 0 <= entry["ci95_low"] <= entry["rate"] <= entry["ci95_high"] <= 1
+        assert entry["endpoint_spread_cm_median"] > 0

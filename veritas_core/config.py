@@ -49,9 +49,11 @@ class PretrainConfig(Section):
     demos_per_task: int = Field(20, ge=1)
     demo_noise: float = Field(0.5, ge=0, description="scale of the expert's action noise and approach variation")
     demo_seed: int = Field(0, ge=0, description="first random-layout seed for demonstrations")
-    train_steps: int = Field(2000, ge=1)
-    batch_size: int = Field(64, ge=1)
-    lr: float = Field(1e-4, gt=0)
+    # 1500 steps of 32 at lr 1e-3 take about 2.5 min of lerobot-train here (its per-sample reads, not the update,
+    # set the pace); lr 1e-4 at that budget left the loss at 0.18.
+    train_steps: int = Field(1500, ge=1)
+    batch_size: int = Field(32, ge=1)
+    lr: float = Field(1e-3, gt=0)
     down_dims: tuple[int, ...] = Field((32, 64, 128), min_length=1, description="U-Net widths: about 1.2 M params")
     horizon: int = Field(16, ge=2, description="actions the diffusion model predicts; the first chunk_length run")
     inference_steps: int = Field(10, ge=1, description="DDIM denoising steps at sampling time")

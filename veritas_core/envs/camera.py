@@ -53,6 +53,23 @@ class PinholeCamera:
         v = self.height / 2 - f * local[..., 1] / safe - 0.5
         return np.stack([u, v], axis=-1), depth
 
+    def backproject_to_plane(self, pixels: np.ndarray, plane_z: float) -> np.ndarray:
+        """Pixels (..., 2) -> world points (..., 3) where their viewing rays meet the plane z = plane_z
+        (the inverse of `project` for points known to lie on that plane, e.g. objects on the table)."""
+        pixels = np.asarray(pixels, dtype=np.float64)
+        f = self.focal_px
+        local = np.stack(
+            [
+                (pixels[..., 0] + 0.5 - self.width / 2) / f,
+                -(pixels[..., 1] + 0.5 - self.height / 2) / f,
+                -np.ones(pixels.shape[:-1]),
+            ],
+            axis=-1,
+        )
+        direction = local @ self.axes.T  # camera axes are the columns of `axes`
+        scale = (plane_z - self.position[2]) / direction[..., 2]
+        return self.position + scale[..., None] * direction
+
     def to_dict(self) -> dict:
         return {
             "width": self.width,

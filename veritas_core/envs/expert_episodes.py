@@ -21,6 +21,7 @@ class ExpertEpisode:
     first_success_step: int | None
     length: int
     failure_reason: str | None
+    idle_from: int | None  # first step at which the expert had finished (retreated) and only held still
     final_info: dict
     states: np.ndarray  # (T + 1, STATE_DIM)
     actions: np.ndarray  # (T, ACTION_DIM), as executed (after the env's clipping)
@@ -39,8 +40,11 @@ def run_expert_episode(
     obs = env.reset(layout=layout, seed=seed)
     expert = ScriptedExpert(env.task, noise=noise, seed=expert_seed)
     states, actions, frames = [obs.state], [], [obs.rgb] if keep_frames else []
+    idle_from = None
     while True:
         action = expert.act(obs)
+        if idle_from is None and expert.phase == "idle":
+            idle_from = obs.t
         clip_action(action)  # record what the robot executed, not what the expert asked for
         result = env.step(action)
         obs = result.observation
@@ -58,6 +62,7 @@ def run_expert_episode(
         first_success_step=info["first_success_step"],
         length=obs.t,
         failure_reason=info.get("failure_reason"),
+        idle_from=idle_from,
         final_info=info,
         states=np.stack(states),
         actions=np.stack(actions),

@@ -2,7 +2,10 @@
 
 Frame t of an episode holds the observation before action t (proprioception and the encoder's
 `observation.environment_state`) and the action executed at t; the instruction is the frame's `task`. Only episodes
-that succeed at the final step are kept, as a human teleoperator's failed attempts would be discarded.
+that succeed at the final step are kept, as a human teleoperator's failed attempts would be discarded, and each
+ends IDLE_TAIL frames after the expert has retreated, as a teleoperated recording stops when the operator is done:
+a long tail of "hold still, gripper open, above the table" frames taught the policy to stop right after its
+first approach (measured: 0% success with the tail, the policy idling at hover height from step 4).
 The dataset is written into a temporary folder, finalized, and renamed into place: a killed run leaves no
 half-written dataset (LeRobot's Parquet files have no footer until `finalize()`).
 """
@@ -26,6 +29,7 @@ FPS = 5  # the suite's control rate
 OBS_STATE = "observation.state"
 OBS_ENV_STATE = "observation.environment_state"
 ACTION = "action"
+IDLE_TAIL = 3
 
 
 @dataclass
@@ -47,9 +51,14 @@ def demo_job(task: str, seeds: list[int], noise: float, encoder: FeatureEncoder,
         if not episode.success:
             results.append((seed, None))
             continue
-        frames = episode.frames[:-1]  # the last frame follows the last action
-        env_states = np.stack([encoder.environment_state(f, env.instruction) for f in frames])
-        results.append((seed, Demo(task, env.instruction, seed, episode.states[:-1], env_states, episode.actions)))
+        end = episode.length if episode.idle_from is None else min(episode.length, episode.idle_from + IDLE_TAIL)
+        frames = episode.frames[:end]  # frame t is the observation before action t
+        states = episode.states[:end]
+        env_states = np.stack(
+            [encoder.environment_state(f, env.instruction, x[:3]) for f, x in zip(frames, states, strict=True)]
+        )
+        demo = Demo(task, env.instruction, seed, states, env_states, episode.actions[:end])
+        results.append((seed, demo))
     env.close()
     return results
 

@@ -97,7 +97,8 @@ class LeRobotGenerator:
                 raise CheckpointError(
                     f"{self.checkpoint} takes {OBS_ENV_STATE} but has no veritas_encoder.json to compute it"
                 )
-            frame[OBS_ENV_STATE] = torch.as_tensor(self.encoder.environment_state(observation.rgb, instruction))
+            env_state = self.encoder.environment_state(observation.rgb, instruction, observation.ee_pos)
+            frame[OBS_ENV_STATE] = torch.as_tensor(env_state)
         for key in self.config.image_features:
             if observation.rgb is None:
                 raise ValueError(f"{self.checkpoint} needs camera images ({key}): create the env with render=True")

@@ -13,11 +13,12 @@ import json
 import shutil
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig
+from veritas_core.envs.tabletop.env import TabletopEnv
 from veritas_core.generators.demos import collect_demos, write_lerobot_dataset
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
@@ -43,7 +44,7 @@ def pretrain_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
         "image_size": config.sim.image_size,
         "chunk_length": config.generator.chunk_length,
         "seed": config.seed,
-        "encoder": asdict(encoder),
+        "encoder": encoder.to_dict(),
         "code": source_hash("envs", "generators", "perception"),
     }
 
@@ -66,7 +67,8 @@ def policy_arguments(config: ExperimentConfig) -> dict[str, str]:
 def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = None) -> PretrainResult:
     start = time.perf_counter()
     root = Path(root or config.runtime.data_root or data_root())
-    encoder = FeatureEncoder()
+    camera = TabletopEnv(config.sim.tasks[0], image_size=config.sim.image_size, render=False).camera
+    encoder = FeatureEncoder(camera=camera)
     inputs = pretrain_inputs(config, encoder)
     pretrain_id = content_hash(inputs)
     final = root / "checkpoints" / f"pretrain-{pretrain_id}"
