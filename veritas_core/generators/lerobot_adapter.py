@@ -132,7 +132,12 @@ class LeRobotGenerator:
             raise ValueError(f"n must be >= 1, got {n}")
         start = time.perf_counter()
         batch = self._batch(self._frame(observation, instruction), n)
-        rng = torch.Generator().manual_seed(int(seed) if seed is not None else int(torch.seed() % 2**63))
+        rng = torch.Generator()
+        # Unseeded calls draw fresh entropy for this generator only; torch.seed() would reseed the caller's global RNG.
+        if seed is None:
+            rng.seed()
+        else:
+            rng.manual_seed(int(seed))
         with torch.no_grad():
             if self.config.type == "diffusion":
                 action_dim = self.config.action_feature.shape[0]
