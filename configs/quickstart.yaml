@@ -6,10 +6,11 @@ seed: 0
 sim:
   image_size: 128
 pretrain:
-  demos_per_task: 20
-  train_steps: 1500
+  policy: veritas_flow   # flow-matching MLP written to LeRobot's PreTrainedPolicy interface, trained by lerobot-train
+  demos_per_task: 100
+  demo_noise: 0.5
+  train_steps: 6000
   batch_size: 32
-  lr: 1.0e-3
 generator:
   kind: embedded
   chunk_length: 8

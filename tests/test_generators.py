@@ -17,18 +17,33 @@ from veritas_core.rollout import chunk_spread, evaluation_episodes
 TINY = {
     "name": "tiny",
     "sim": {"tasks": ["stack_cube", "carrot_on_plate"]},
-    "pretrain": {"demos_per_task": 2, "train_steps": 4, "batch_size": 8, "demo_noise": 0.3},
+    "pretrain": {"demos_per_task": 2, "train_steps": 4, "batch_size": 8, "demo_noise": 0.3, "hidden_dim": 64},
 }
+# The same demonstrations, LeRobot's diffusion policy: the adapter must round-trip any lerobot-train checkpoint.
+TINY_DIFFUSION = {**TINY, "pretrain": {**TINY["pretrain"], "policy": "diffusion"}}
 
 
 @pytest.fixture(scope="module")
-def tiny_pretrain(tmp_path_factory):
-    """A real (tiny) pretraining run: 2 expert demos per task -> LeRobot v3 dataset -> lerobot-train, 4 steps."""
+def data_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("data")
+
+
+@pytest.fixture(scope="module")
+def tiny_pretrain(data_root):
+    """A real (tiny) pretraining run of the embedded veritas_flow policy: 2 expert demos per task -> LeRobot v3
+    dataset -> lerobot-train (the policy discovered as a LeRobot plugin), 4 steps."""
     from veritas_core.generators.pretrain import pretrain
 
-    root = tmp_path_factory.mktemp("data")
     config = ExperimentConfig.model_validate(TINY)
-    return config, root, pretrain(config, workers=0, root=root)
+    return config, data_root, pretrain(config, workers=0, root=data_root)
+
+
+@pytest.fixture(scope="module")
+def tiny_diffusion(data_root, tiny_pretrain):
+    from veritas_core.generators.pretrain import pretrain
+
+    config = ExperimentConfig.model_validate(TINY_DIFFUSION)
+    return config, data_root, pretrain(config, workers=0, root=data_root)
 
 
 @pytest.fixture(scope="module")
@@ -57,10 +72,10 @@ def test_object_features_come_from_the_image(observation, tmp_path):
     encoder = FeatureEncoder(camera=env.camera)
     state = encoder.environment_state(obs.rgb, env.instruction, obs.ee_pos)
     assert state.shape == (encoder.dim,) and state.dtype == np.float32
-    per_object = state[encoder.instruction_dim :].reshape(len(encoder.objects), 5)
-    assert np.all(per_object[:, 0] == 1.0)  # every object visible at reset
+    per_object = state[encoder.instruction_dim :].reshape(2, 5)
+    assert np.all(per_object[:, 0] == 1.0)  # the source and the target, both visible at reset
     # relative table-plane positions: the back-projected detections land within 2 cm of the true objects
-    for name, row in zip(encoder.objects, per_object, strict=True):
+    for name, row in zip(("green_cube", "yellow_cube"), per_object, strict=True):
         truth = (obs.object_poses[name][:2] - obs.ee_pos[:2]) * 5.0
         assert np.linalg.norm(row[1:3] - truth) / 5.0 < 0.02, name
     reloaded = FeatureEncoder.load(encoder.save(tmp_path).parent)
@@ -69,6 +84,10 @@ def test_object_features_come_from_the_image(observation, tmp_path):
     assert np.all(blank[encoder.instruction_dim :] == 0)  # nothing seen, nothing reported
     with pytest.raises(ValueError, match="render=True"):
         encoder.environment_state(None, env.instruction, obs.ee_pos)
+    from veritas_core.perception.grounding import GroundingError
+
+    with pytest.raises(GroundingError, match="names 0 known object"):
+        encoder.environment_state(obs.rgb, "dance", obs.ee_pos)
 
 
 def test_detector_finds_objects_where_the_camera_model_projects_them(observation):
@@ -93,7 +112,7 @@ def test_pretraining_writes_a_real_lerobot_dataset(tiny_pretrain):
     assert set(dataset.meta.tasks.index) == {TASKS["stack_cube"].instruction, TASKS["carrot_on_plate"].instruction}
     frame = dataset[0]
     assert frame["observation.state"].shape == (7,) and frame["action"].shape == (7,)
-    assert frame["observation.environment_state"].shape == (56,)
+    assert frame["observation.environment_state"].shape == (26,)
 
 
 def test_checkpoint_is_content_addressed_with_lineage_and_reused(tiny_pretrain):
@@ -108,18 +127,44 @@ def test_checkpoint_is_content_addressed_with_lineage_and_reused(tiny_pretrain):
     again = pretrain(config, workers=0, root=root)
     assert again.reused and again.checkpoint == result.checkpoint
     other = ExperimentConfig.model_validate({**TINY, "seed": 1})
+    longer = ExperimentConfig.model_validate({**TINY, "pretrain": {**TINY["pretrain"], "train_steps": 5}})
     from veritas_core.generators.pretrain import pretrain_inputs
     from veritas_core.hashing import content_hash
 
     encoder = FeatureEncoder.load(result.checkpoint)
     assert content_hash(pretrain_inputs(config, encoder)) == result.pretrain_id
     assert content_hash(pretrain_inputs(other, encoder)) != result.pretrain_id
+    assert content_hash(pretrain_inputs(longer, encoder)) != result.pretrain_id
+    from veritas_core.generators.pretrain import demo_inputs
+
+    # a training-only change keeps the demonstrations: same dataset
+    assert content_hash(demo_inputs(longer, encoder)) == content_hash(demo_inputs(config, encoder))
     assert not list(root.glob("checkpoints/.*"))  # no staging folder left behind
+
+
+def test_embedded_policy_is_a_lerobot_plugin_policy(tiny_pretrain):
+    from lerobot.policies.factory import get_policy_class
+
+    import veritas_core.generators.flow_policy  # noqa: F401
+
+    config = json.loads((tiny_pretrain[2].checkpoint / "config.json").read_text())
+    assert config["type"] == "veritas_flow"
+    assert get_policy_class("veritas_flow").__name__ == "VeritasFlowPolicy"
+
+
+def test_adapter_round_trips_a_diffusion_checkpoint(tiny_diffusion, observation):
+    env, obs = observation
+    g = LeRobotGenerator(tiny_diffusion[2].checkpoint)
+    assert g.config.type == "diffusion" and 1e6 < g.parameter_count < 5e6
+    batch = g.sample(obs, env.instruction, 4, seed=1)
+    assert batch.actions.shape == (4, 8, 7) and len({row.tobytes() for row in batch.actions}) == 4
+    g.reset()
+    np.testing.assert_array_equal(g.sample(obs, env.instruction, 4, seed=1).actions, batch.actions)
 
 
 def test_adapter_samples_n_distinct_chunks_reproducibly(generator, observation):
     env, obs = observation
-    assert generator.chunk_length == 8 and 1e6 < generator.parameter_count < 5e6
+    assert generator.chunk_length == 8 and generator.config.type == "veritas_flow"
     batch = generator.sample(obs, env.instruction, 5, seed=3)
     assert batch.actions.shape == (5, 8, 7) and batch.seconds > 0
     assert np.all(np.isfinite(batch.actions))

@@ -46,22 +46,30 @@ class PretrainConfig(Section):
     """Scripted-expert demonstrations -> LeRobot dataset -> lerobot-train. The honest quality knobs live here:
     the number of demonstrations, the demonstration noise and the training steps."""
 
-    demos_per_task: int = Field(20, ge=1)
+    policy: Literal["veritas_flow", "diffusion"] = Field(
+        "veritas_flow", description="veritas_flow (flow-matching MLP, a LeRobot plugin) or LeRobot's diffusion U-Net"
+    )
+    demos_per_task: int = Field(100, ge=1)
     demo_noise: float = Field(0.5, ge=0, description="scale of the expert's action noise and approach variation")
     demo_seed: int = Field(0, ge=0, description="first random-layout seed for demonstrations")
-    # 1500 steps of 32 at lr 1e-3 take about 2.5 min of lerobot-train here (its per-sample reads, not the update,
-    # set the pace); lr 1e-4 at that budget left the loss at 0.18.
-    train_steps: int = Field(1500, ge=1)
+    # lerobot-train's per-sample reads (about 2 ms each here), not the model update, set the pace: steps x
+    # batch_size samples are read; veritas_flow draws flow_draws_per_sample (noise, time) pairs per sample read.
+    train_steps: int = Field(6000, ge=1)
     batch_size: int = Field(32, ge=1)
     lr: float = Field(1e-3, gt=0)
+    # veritas_flow
+    hidden_dim: int = Field(512, ge=8, description="veritas_flow MLP width: 3 layers of 512 are about 0.6 M params")
+    num_layers: int = Field(3, ge=1)
+    flow_draws_per_sample: int = Field(8, ge=1)
+    # diffusion
     down_dims: tuple[int, ...] = Field((32, 64, 128), min_length=1, description="U-Net widths: about 1.2 M params")
     horizon: int = Field(16, ge=2, description="actions the diffusion model predicts; the first chunk_length run")
-    inference_steps: int = Field(10, ge=1, description="DDIM denoising steps at sampling time")
+    inference_steps: int = Field(10, ge=1, description="sampler steps (DDIM for diffusion, Euler for veritas_flow)")
 
     @model_validator(mode="after")
     def _horizon_fits_unet(self) -> PretrainConfig:
         factor = 2 ** len(self.down_dims)
-        if self.horizon % factor:
+        if self.policy == "diffusion" and self.horizon % factor:
             raise ValueError(
                 f"pretrain.horizon ({self.horizon}) must be a multiple of 2**len(pretrain.down_dims) = {factor}"
             )
@@ -93,7 +101,10 @@ class PlannerConfig(Section):
     # The key itself never lives in a config file: only the name of the variable that holds it.
     api_key_env: str = Field("VERITAS_VLM_API_KEY", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")
     timeout_s: float = Field(60.0, gt=0)
-    max_retries: int = Field(3, ge=0)
+    max_retries: int = Field(3, ge=0, description="retries on 429, 5xx, timeouts and dropped connections")
+    json_mode: bool = Field(True, description="ask for response_format json_object; dropped if the server refuses")
+    extended_prompt: bool = Field(False, description="ask for gripper events and heights beyond the paper's schema")
+    cache: bool = Field(True, description="reuse replies keyed by (model, prompt version, image hash, instruction)")
 
     @model_validator(mode="after")
     def _endpoint_complete(self) -> PlannerConfig:

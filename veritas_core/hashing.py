@@ -17,11 +17,13 @@ def content_hash(payload: Any, length: int = 16) -> str:
 
 
 def source_hash(*subpackages: str) -> str:
-    """Hash of the Python sources of `veritas_core` subpackages (e.g. "envs"): the code version of an artefact.
+    """Hash of the Python sources of `veritas_core` subpackages or files (e.g. "envs", "generators/demos.py"):
+    the code version of an artefact.
     Changing how demonstrations are made must not silently reuse a checkpoint trained on the old ones."""
     digest = hashlib.sha256()
     for sub in sorted(subpackages):
-        for path in sorted((PACKAGE_ROOT / sub).rglob("*.py")):
+        target = PACKAGE_ROOT / sub
+        for path in [target] if target.is_file() else sorted(target.rglob("*.py")):
             digest.update(str(path.relative_to(PACKAGE_ROOT)).encode())
             digest.update(path.read_bytes())
     return digest.hexdigest()[:16]

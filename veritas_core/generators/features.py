@@ -1,18 +1,20 @@
 """What the embedded policy sees: proprioception, plus an `observation.environment_state` vector made from the
 camera image and the instruction.
 
-LeRobot's diffusion policy has no language input, and its image path (a ResNet) is far too slow to train on two
-CPU cores in minutes. So the camera frame goes through a fixed, parameter-free encoder instead: the colour detector
-(`perception.color_detector`) finds each object in the frame; its centroid is back-projected through the calibrated
-camera onto the table plane and expressed relative to the end effector (from proprioception), giving per object
-(visible, dx, dy, cos 2a, sin 2a) with a the image principal axis angle times its elongation. Pixel coordinates
-alone were tried first: the policy then learned the motion pattern but not where to go (0% success, descending
-wherever it was). The instruction becomes a hashed bag-of-words vector
-(signed feature hashing of its lower-cased words). Everything comes from the image and the text: no privileged
-simulator state. The hashing needs no model download, works for any instruction string, keeps the four suite
-instructions well apart (a test checks it), and an unseen instruction that shares words with a known one lands
-near it, as a text embedding would. The encoder's parameters are saved with the checkpoint
-(`veritas_encoder.json`) so that a checkpoint always reads the features it was trained on.
+LeRobot's policies that fit two CPU cores have no language input, and an image backbone (a ResNet) is far too slow
+to train here in minutes. So the camera frame goes through a fixed, parameter-free encoder instead:
+1. the instruction is grounded (`perception.grounding`): the object to move and the place it goes;
+2. the colour detector (`perception.color_detector`) finds those two objects in the frame; each centroid is
+   back-projected through the calibrated camera onto the table plane and expressed relative to the end effector
+   (from proprioception), giving per object (visible, dx, dy, cos 2a * e, sin 2a * e) with a the image principal
+   axis angle and e its elongation;
+3. the instruction also becomes a hashed bag-of-words vector (signed feature hashing of its lower-cased words),
+   which tells the tasks apart (a basket needs a higher carry than a towel).
+Everything comes from the image and the text: no privileged simulator state. What was tried and measured first:
+pixel coordinates alone (the policy learned the motion pattern but not where to go: 0% success); all eight
+objects' features (held-out action error above the action variance at 20 demos per task: the policy cannot learn
+to ignore distractors from so few demonstrations; 0% success). The encoder's parameters are saved with the
+checkpoint (`veritas_encoder.json`) so that a checkpoint always reads the features it was trained on.
 """
 
 from __future__ import annotations
@@ -26,24 +28,26 @@ from pathlib import Path
 import numpy as np
 
 from veritas_core.envs.camera import PinholeCamera
-from veritas_core.perception.color_detector import HSV_WINDOWS, detect_objects
+from veritas_core.perception.color_detector import detect_objects
+from veritas_core.perception.grounding import ground_instruction
 
 ENCODER_FILE = "veritas_encoder.json"
 PER_OBJECT = 5  # visible, dx, dy, cos 2a * e, sin 2a * e
+SLOTS = ("source", "target")
 OBJECT_PLANE_Z = 0.012  # typical height of an object's visible centre above the table
 RELATIVE_SCALE = 5.0  # metres -> about unit range over the workspace
+VERSION = 3
 
 
 @dataclass(frozen=True)
 class FeatureEncoder:
     camera: PinholeCamera
-    objects: tuple[str, ...] = tuple(HSV_WINDOWS)
     instruction_dim: int = 16
-    version: int = 2
+    version: int = VERSION
 
     @property
     def dim(self) -> int:
-        return self.instruction_dim + PER_OBJECT * len(self.objects)
+        return self.instruction_dim + PER_OBJECT * len(SLOTS)
 
     def instruction_embedding(self, instruction: str) -> np.ndarray:
         vector = np.zeros(self.instruction_dim)
@@ -53,10 +57,11 @@ class FeatureEncoder:
         norm = np.linalg.norm(vector)
         return vector / norm if norm > 0 else vector
 
-    def object_features(self, rgb: np.ndarray, ee_position: np.ndarray) -> np.ndarray:
-        detections = detect_objects(rgb, self.objects)
-        features = np.zeros((len(self.objects), PER_OBJECT))
-        for i, name in enumerate(self.objects):
+    def object_features(self, rgb: np.ndarray, objects: tuple[str, ...], ee_position: np.ndarray) -> np.ndarray:
+        """(len(objects) * PER_OBJECT,) features of the named objects, zeros for one not visible."""
+        detections = detect_objects(rgb, objects)
+        features = np.zeros((len(objects), PER_OBJECT))
+        for i, name in enumerate(objects):
             d = detections[name]
             if d.visible:
                 on_table = self.camera.backproject_to_plane(d.centroid, OBJECT_PLANE_Z)
@@ -66,10 +71,12 @@ class FeatureEncoder:
         return features.ravel()
 
     def environment_state(self, rgb: np.ndarray, instruction: str, ee_position: np.ndarray) -> np.ndarray:
-        """(dim,) float32: the instruction embedding, then the per-object features."""
+        """(dim,) float32: the instruction embedding, then the source's and the target's features.
+        Raises `GroundingError` for an instruction that names no known source and target."""
         if rgb is None:
             raise ValueError("the embedded policy needs the camera frame: create the env with render=True")
-        objects = self.object_features(rgb, np.asarray(ee_position))
+        grounded = ground_instruction(instruction)
+        objects = self.object_features(rgb, (grounded.source, grounded.target), np.asarray(ee_position))
         return np.concatenate([self.instruction_embedding(instruction), objects]).astype(np.float32)
 
     def to_dict(self) -> dict:
@@ -87,5 +94,9 @@ class FeatureEncoder:
         if not path.is_file():
             return None
         payload = json.loads(path.read_text())
-        return cls(camera=PinholeCamera.from_dict(payload["camera"]), objects=tuple(payload["objects"]),
-                   instruction_dim=payload["instruction_dim"], version=payload["version"])  # fmt: skip
+        if payload.get("version") != VERSION or "camera" not in payload:
+            raise ValueError(
+                f"{path} was written by feature encoder version {payload.get('version')}; this code reads version "
+                f"{VERSION}: pretrain again (`veritas pretrain`)"
+            )
+        return cls(camera=PinholeCamera.from_dict(payload["camera"]), instruction_dim=payload["instruction_dim"])

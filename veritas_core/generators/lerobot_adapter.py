@@ -2,9 +2,10 @@
 
 N chunks come from one batched call: the preprocessed observation is tiled N times along the batch and
 `predict_action_chunk` draws an independent noise sample per row (../shared/FACTS.md). The instruction is passed as
-`task`, which language policies (SmolVLA, pi0) tokenize in their preprocessor. For LeRobot's diffusion policy the
-initial noise is drawn here, from the seed and scaled by `noise_scale` (the diversity knob): with the DDIM
-scheduler the chunks are then a deterministic function of (observation, seed). Other policies are seeded through
+`task`, which language policies (SmolVLA, pi0) tokenize in their preprocessor. For LeRobot's diffusion policy
+and the embedded `veritas_flow` the initial noise is drawn here, from the seed and scaled by `noise_scale` (the
+diversity knob): with DDIM or Euler sampling the chunks are then a deterministic function of (observation, seed).
+Other policies are seeded through
 torch's RNG inside a forked RNG scope, so sampling never disturbs the caller's random state.
 
 Checkpoints load from safetensors only; a missing or unreadable file is a `CheckpointError` naming it.
@@ -28,6 +29,10 @@ from veritas_core.generators.features import FeatureEncoder
 OBS_STATE = "observation.state"
 OBS_ENV_STATE = "observation.environment_state"
 REQUIRED_FILES = ("config.json", "model.safetensors")
+
+
+# Policy types whose sampler is a deterministic function of an initial noise given as `noise=`.
+NOISE_DRIVEN = ("diffusion", "veritas_flow")
 
 
 class CheckpointError(FileNotFoundError):
@@ -57,6 +62,8 @@ class LeRobotGenerator:
     def __init__(self, checkpoint: str | Path, *, device: str = "cpu", noise_scale: float = 1.0) -> None:
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        import veritas_core.generators.flow_policy  # noqa: F401  registers the embedded policy type with LeRobot
 
         self.checkpoint = check_checkpoint(checkpoint)
         if noise_scale <= 0:
@@ -139,9 +146,15 @@ class LeRobotGenerator:
         else:
             rng.manual_seed(int(seed))
         with torch.no_grad():
-            if self.config.type == "diffusion":
+            if self.config.type in NOISE_DRIVEN:
+                # The initial noise alone decides these samplers' output: seeding it seeds the sample, scaling
+                # it is the diversity knob.
                 action_dim = self.config.action_feature.shape[0]
-                noise = torch.randn((n, self.config.horizon, action_dim), generator=rng) * self.noise_scale
+                length = getattr(self.config, "horizon", None) or self.config.chunk_size
+                # Row by row: torch's CPU sampler orders its draws by tensor size, so one (n, L, A) draw would
+                # give row 0 a different noise for each n; per row, row 0 of N samples is the single sample.
+                noise = torch.stack([torch.randn((length, action_dim), generator=rng) for _ in range(n)])
+                noise = noise * self.noise_scale
                 chunks = self.policy.predict_action_chunk(batch, noise=noise)
             else:
                 with torch.random.fork_rng(devices=[]):

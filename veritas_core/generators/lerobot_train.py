@@ -47,11 +47,14 @@ class TrainRun:
             "--use_policy_training_preset=true",
             f"--policy.optimizer_lr={self.lr}",
         ]
+        policy_args = dict(self.policy_args)
         if self.init_from is not None:
+            # Fine-tuning: the type comes from the checkpoint's config; a plugin must still be discovered.
             args.append(f"--policy.path={self.init_from}")
+            policy_args.pop("type", None)
         else:
-            args.append("--policy.type=diffusion")
-        args += [f"--policy.{key}={value}" for key, value in self.policy_args.items()]
+            policy_args.setdefault("type", "diffusion")
+        args += [f"--policy.{key}={value}" for key, value in policy_args.items()]
         return args
 
 

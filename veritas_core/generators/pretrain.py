@@ -37,6 +37,16 @@ class PretrainResult:
     seconds: float
 
 
+def demo_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
+    """What determines the demonstration dataset: a training-only change (steps, lr) reuses the same demos."""
+    p = config.pretrain
+    return {
+        "demos_per_task": p.demos_per_task, "demo_noise": p.demo_noise, "demo_seed": p.demo_seed,
+        "tasks": list(config.sim.tasks), "image_size": config.sim.image_size, "encoder": encoder.to_dict(),
+        "code": source_hash("envs", "perception", "generators/demos.py", "generators/features.py"),
+    }  # fmt: skip
+
+
 def pretrain_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
     return {
         "pretrain": config.pretrain.model_dump(mode="json"),
@@ -49,9 +59,27 @@ def pretrain_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
     }
 
 
+FLOW_PLUGIN = "veritas_core.generators.flow_policy"
+
+
 def policy_arguments(config: ExperimentConfig) -> dict[str, str]:
+    """--policy.<key>=<value> for lerobot-train, by policy type."""
     p = config.pretrain
+    warmup = str(min(500, p.train_steps // 10))
+    if p.policy == "veritas_flow":
+        return {
+            "type": "veritas_flow",
+            "discover_packages_path": FLOW_PLUGIN,
+            "chunk_size": str(config.generator.chunk_length),
+            "n_action_steps": str(config.generator.chunk_length),
+            "hidden_dim": str(p.hidden_dim),
+            "num_layers": str(p.num_layers),
+            "noise_draws_per_sample": str(p.flow_draws_per_sample),
+            "num_inference_steps": str(p.inference_steps),
+            "scheduler_warmup_steps": warmup,
+        }
     return {
+        "type": "diffusion",
         "n_obs_steps": "1",
         "horizon": str(p.horizon),
         "n_action_steps": str(config.generator.chunk_length),
@@ -60,7 +88,7 @@ def policy_arguments(config: ExperimentConfig) -> dict[str, str]:
         "noise_scheduler_type": "DDIM",
         "num_inference_steps": str(p.inference_steps),
         "pretrained_backbone_weights": "null",
-        "scheduler_warmup_steps": str(min(500, p.train_steps // 10)),
+        "scheduler_warmup_steps": warmup,
     }
 
 
@@ -72,7 +100,8 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
     inputs = pretrain_inputs(config, encoder)
     pretrain_id = content_hash(inputs)
     final = root / "checkpoints" / f"pretrain-{pretrain_id}"
-    dataset_root = root / "lerobot" / f"demos-{pretrain_id}"
+    demos_id = content_hash(demo_inputs(config, encoder))
+    dataset_root = root / "lerobot" / f"demos-{demos_id}"
     if (final / "pretrained_model" / "model.safetensors").is_file():
         return PretrainResult(final / "pretrained_model", dataset_root, pretrain_id, True, time.perf_counter() - start)
 
@@ -83,14 +112,14 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
             config.pretrain.demo_seed, encoder, image_size=config.sim.image_size, workers=workers,
         )  # fmt: skip
         ordered = [demo for task in config.sim.tasks for demo in demos[task]]
-        write_lerobot_dataset(ordered, dataset_root, f"local/demos-{pretrain_id}", encoder.dim)
+        write_lerobot_dataset(ordered, dataset_root, f"local/demos-{demos_id}", encoder.dim)
 
     final.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}."))
     try:
         run = TrainRun(
             dataset_root=dataset_root,
-            repo_id=f"local/demos-{pretrain_id}",
+            repo_id=f"local/demos-{demos_id}",
             output_dir=staging / "train",
             steps=config.pretrain.train_steps,
             batch_size=config.pretrain.batch_size,

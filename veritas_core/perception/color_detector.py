@@ -36,6 +36,7 @@ class Detection:
     area_px: float
     axis_angle: float  # principal axis angle in the image, radians in (-pi/2, pi/2]; 0 when not visible
     elongation: float  # 1 - minor/major eigenvalue ratio: 0 for a disc, -> 1 for a stick
+    box: tuple[float, float, float, float] = (np.nan, np.nan, np.nan, np.nan)  # u0, v0, u1, v1 pixels
 
 
 def detect_objects(rgb: np.ndarray, names: tuple[str, ...] | None = None) -> dict[str, Detection]:
@@ -55,5 +56,9 @@ def detect_objects(rgb: np.ndarray, names: tuple[str, ...] | None = None) -> dic
         spread = np.sqrt(4 * mu11**2 + (mu20 - mu02) ** 2)
         major, minor = (mu20 + mu02 + spread) / 2, (mu20 + mu02 - spread) / 2
         elongation = 1.0 - minor / major if major > 1e-9 else 0.0
-        detections[name] = Detection(name, True, np.array([u, v]), float(m["m00"]), float(angle), float(elongation))
+        x, y, w, h = cv2.boundingRect(mask)
+        box = (float(x), float(y), float(x + w - 1), float(y + h - 1))
+        detections[name] = Detection(
+            name, True, np.array([u, v]), float(m["m00"]), float(angle), float(elongation), box
+        )
     return detections

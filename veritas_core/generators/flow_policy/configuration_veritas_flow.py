@@ -1,0 +1,83 @@
+"""Configuration of the `veritas_flow` policy (see modeling_veritas_flow.py for the model)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
+
+
+@PreTrainedConfig.register_subclass("veritas_flow")
+@dataclass
+class VeritasFlowConfig(PreTrainedConfig):
+    """A flow-matching MLP over action chunks, conditioned on one frame of state and environment state.
+
+    Args:
+        chunk_size: actions predicted per sample (H).
+        n_action_steps: actions `select_action` runs from a chunk before sampling again.
+        hidden_dim, num_layers: the velocity MLP.
+        num_inference_steps: Euler steps from noise (t=0) to an action chunk (t=1).
+        noise_draws_per_sample: (noise, time) pairs drawn per loaded training sample. LeRobot's per-sample reads
+            (about 2 ms each on this machine) set the pace of lerobot-train, not this model's update; several
+            flow-matching draws per loaded sample use the data more fully at the same reading cost.
+        input_clip: normalised inputs are clipped to +-input_clip, so an out-of-range observation cannot blow up
+            the velocity field.
+    """
+
+    n_obs_steps: int = 1
+    chunk_size: int = 8
+    n_action_steps: int = 8
+    hidden_dim: int = 512
+    num_layers: int = 3
+    num_inference_steps: int = 10
+    noise_draws_per_sample: int = 8
+    input_clip: float = 8.0
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "STATE": NormalizationMode.MEAN_STD,
+            # The encoder's features are already unit-scaled; a MEAN_STD on a feature that never varied in the
+            # demos (a slot always visible) would divide by ~0 at the first frame where it does.
+            "ENV": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    optimizer_lr: float = 1e-3
+    optimizer_weight_decay: float = 1e-6
+    scheduler_warmup_steps: int = 200
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.n_obs_steps != 1:
+            raise ValueError(f"veritas_flow conditions on one frame: n_obs_steps must be 1, got {self.n_obs_steps}")
+        if not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ValueError(f"n_action_steps ({self.n_action_steps}) must be in [1, chunk_size={self.chunk_size}]")
+        for name in ("hidden_dim", "num_layers", "num_inference_steps", "noise_draws_per_sample"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"veritas_flow {name} must be >= 1, got {getattr(self, name)}")
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay)
+
+    def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
+        return DiffuserSchedulerConfig(name="cosine", num_warmup_steps=self.scheduler_warmup_steps)
+
+    def validate_features(self) -> None:
+        if self.image_features:
+            raise ValueError("veritas_flow takes state vectors only; encode images into observation.environment_state")
+        if self.robot_state_feature is None and self.env_state_feature is None:
+            raise ValueError("veritas_flow needs observation.state and/or observation.environment_state")
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> list:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

@@ -1,0 +1,85 @@
+"""`veritas_flow`: conditional flow matching over action chunks with an MLP velocity field.
+
+Training (rectified flow, as pi0's action expert): for a normalised chunk a (H x A), noise z ~ N(0, I) and time
+t ~ U(0, 1), the model sees x_t = (1 - t) z + t a and regresses the velocity a - z. Sampling integrates
+dx/dt = v(x, t | obs) from x_0 = noise to t = 1 with Euler steps, so the initial noise alone decides the sample:
+a seeded noise gives a reproducible chunk, and scaling it (the generator's noise_scale) is the diversity knob.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from torch import Tensor, nn
+
+from veritas_core.generators.flow_policy.configuration_veritas_flow import VeritasFlowConfig
+
+
+class VeritasFlowPolicy(PreTrainedPolicy):
+    config_class = VeritasFlowConfig
+    name = "veritas_flow"
+
+    def __init__(self, config: VeritasFlowConfig, **kwargs) -> None:
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.action_dim = config.action_feature.shape[0]
+        self.obs_keys = [k for k in (OBS_STATE, OBS_ENV_STATE) if k in config.input_features]
+        obs_dim = sum(config.input_features[k].shape[0] for k in self.obs_keys)
+        chunk_dim = config.chunk_size * self.action_dim
+        layers: list[nn.Module] = []
+        width = obs_dim + chunk_dim + 1
+        for _ in range(config.num_layers):
+            layers += [nn.Linear(width, config.hidden_dim), nn.GELU()]
+            width = config.hidden_dim
+        layers.append(nn.Linear(width, chunk_dim))
+        self.velocity = nn.Sequential(*layers)
+        self._queue: deque[Tensor] = deque(maxlen=config.n_action_steps)
+
+    def get_optim_params(self) -> dict:
+        return self.parameters()
+
+    def reset(self) -> None:
+        self._queue.clear()
+
+    def _condition(self, batch: dict[str, Tensor]) -> Tensor:
+        parts = [batch[k].reshape(batch[k].shape[0], -1) for k in self.obs_keys]
+        return torch.cat(parts, dim=-1).clamp(-self.config.input_clip, self.config.input_clip)
+
+    def _velocity(self, condition: Tensor, x: Tensor, t: Tensor) -> Tensor:
+        return self.velocity(torch.cat([condition, x, t], dim=-1))
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        condition = self._condition(batch)
+        target = batch[ACTION].reshape(condition.shape[0], -1)
+        k = self.config.noise_draws_per_sample
+        condition, target = condition.repeat(k, 1), target.repeat(k, 1)
+        noise = torch.randn_like(target)
+        t = torch.rand(target.shape[0], 1, device=target.device)
+        x_t = (1 - t) * noise + t * target
+        loss = ((self._velocity(condition, x_t, t) - (target - noise)) ** 2).mean()
+        return loss, {"flow_loss": loss.item()}
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
+        """(B, chunk_size, action_dim) normalised chunks; `noise` (same shape) fixes the samples."""
+        condition = self._condition(batch)
+        b, h = condition.shape[0], self.config.chunk_size
+        if noise is None:
+            noise = torch.randn(b, h, self.action_dim, device=condition.device)
+        x = noise.reshape(b, -1).to(condition.device, condition.dtype)
+        steps = self.config.num_inference_steps
+        for i in range(steps):
+            t = torch.full((b, 1), i / steps, device=condition.device)
+            x = x + self._velocity(condition, x, t) / steps
+        return x.reshape(b, h, self.action_dim)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        if not self._queue:
+            chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
+            self._queue.extend(chunk.transpose(0, 1))
+        return self._queue.popleft()
