@@ -177,6 +177,30 @@ def bench_generator(
     typer.echo(f"N=8 / N=1: {result['ratio_n8_over_n1']:.2f}x   N=32 / N=1: {result['ratio_n32_over_n1']:.2f}x")
 
 
+@bench_app.command("verifier")
+def bench_verifier(
+    rounds: Annotated[int, typer.Option(help="interleaved rounds")] = 50,
+    json_out: JsonFlag = False,
+) -> None:
+    """Verifier scoring latency: VERITAS at N = 5, 64, 1024 (H = 8, 10 waypoints) and every verifier at N = 8."""
+    from benchmarks import verifier
+
+    result = verifier.run(rounds=rounds)
+    if json_out:
+        _print_json(result)
+        return
+    table = Table(title=f"verifier scoring, H={result['horizon']}, {result['waypoints']} waypoints")
+    for column in ("verifier", "N", "median ms", "q1-q3 ms"):
+        table.add_column(column)
+    for key, s in result["veritas"].items():
+        table.add_row("veritas", key.removeprefix("n_"), f"{s['median_ms']:.3f}", f"{s['q1_ms']:.3f}-{s['q3_ms']:.3f}")
+    for name, s in result["all_at_n8"].items():
+        table.add_row(name, "8", f"{s['median_ms']:.3f}", f"{s['q1_ms']:.3f}-{s['q3_ms']:.3f}")
+    console.print(table)
+    verdict = "meets" if result["veritas_n1024_meets_goal"] else "misses"
+    typer.echo(f"VERITAS at N=1024 {verdict} the 0.5 ms goal")
+
+
 @sim_app.command("expert")
 def sim_expert(
     seeds: Annotated[int, typer.Option(help="random layouts per task, besides the fixed ones")] = 100,
@@ -303,6 +327,73 @@ def rollout(
                       f"{r['grasped']:.2f}", f"{r['moved_wrong_obj']:.2f}", spread, split)  # fmt: skip
     console.print(table)
     typer.echo(f"checkpoint {ckpt}")
+
+
+@app.command()
+def plan(
+    task: Annotated[str, typer.Option(help="suite task, e.g. carrot_on_plate")] = "carrot_on_plate",
+    seed: Annotated[int | None, typer.Option(help="random layout seed (default: fixed layout 0)")] = None,
+    planner: Annotated[str, typer.Option(help="offline (stand-in for a VLM) or openai (an OpenAI-compatible VLM)")] = (
+        "offline"
+    ),
+    base_url: Annotated[str | None, typer.Option(help="VLM endpoint, e.g. http://127.0.0.1:8000/v1")] = None,
+    model: Annotated[str | None, typer.Option(help="VLM model name")] = None,
+    api_key_env: Annotated[str, typer.Option(help="environment variable holding the key")] = "VERITAS_VLM_API_KEY",
+    extended: Annotated[bool, typer.Option(help="ask the VLM for gripper events and heights too")] = False,
+    image_size: Annotated[int, typer.Option(help="verifier camera side, pixels")] = 128,
+    out: Annotated[Path | None, typer.Option(help="overlay PNG (default: <data root>/plans/...)")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """Render a task's first frame, plan its trace, print the validated plan and write the overlay PNG.
+
+    Exits 1 with the typed reason when the planner's reply is rejected: check a new VLM endpoint with this
+    before spending a night of rollouts on it."""
+    from pydantic import ValidationError
+
+    from veritas_core.config import PlannerConfig
+    from veritas_core.envs.registry import make_env
+    from veritas_core.planning.overlay import save_overlay
+    from veritas_core.planning.planners import PlanningFrame, make_planner
+    from veritas_core.planning.trace import PlanRejected
+    from veritas_core.planning.vlm_client import VLMError
+    from veritas_core.runtime_env import data_root
+
+    try:
+        settings = PlannerConfig(kind=planner, base_url=base_url, model=model, api_key_env=api_key_env,
+                                 extended_prompt=extended)  # fmt: skip
+    except ValidationError as exc:
+        typer.echo(f"error: {exc.errors()[0]['msg']}", err=True)
+        raise typer.Exit(2) from None
+    env = make_env(task, image_size=image_size)
+    obs = env.reset(layout=0) if seed is None else env.reset(seed=seed)
+    frame = PlanningFrame(obs.rgb, env.instruction, env.camera, obs.ee_pos)
+    env.close()
+    try:
+        result = make_planner(settings, cache_dir=data_root() / "vlm_cache").plan(frame)
+    except (PlanRejected, VLMError) as exc:
+        if json_out:
+            _print_json({"ok": False, "error": type(exc).__name__, "reason": str(exc)})
+        else:
+            typer.echo(f"{type(exc).__name__}: {exc}", err=True)
+        raise typer.Exit(1) from None
+    where = "fixed-0" if seed is None else f"seed-{seed}"
+    path = out or data_root() / "plans" / f"{task}-{where}-{planner}.png"
+    save_overlay(path, frame.rgb, result)
+    payload = {"ok": True, "overlay": str(path), **result.to_dict()}
+    if json_out:
+        _print_json(payload)
+        return
+    label = " (stand-in for a VLM)" if result.stand_in else ""
+    typer.echo(f"{result.planner}{label}: {result.instruction!r}")
+    for o in result.objects:
+        typer.echo(f"  {o.role:<7} {o.name:<12} box {tuple(round(b) for b in o.box)}")
+    for k, w in enumerate(result.trace.waypoints):
+        extra = "".join([f" gripper={w.gripper}" if w.gripper else "", f" z={w.height_m}m" if w.height_m else ""])
+        typer.echo(f"  w{k}: uv=({w.uv[0]:.1f}, {w.uv[1]:.1f}) tol={w.tol_px:.1f}px hold={w.min_hold} "
+                   f"skip={w.skippable}{extra}")  # fmt: skip
+    for r in result.trace.repairs:
+        typer.echo(f"  repaired: {r}")
+    typer.echo(f"overlay {path}")
 
 
 @app.command()
