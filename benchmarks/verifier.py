@@ -1,0 +1,83 @@
+"""Verifier scoring latency: VERITAS for N = 5, 64 and 1024 candidates at H = 8 against 10 waypoints (the goal:
+N = 1024 under 0.5 ms; the paper reports under 1 ms at N = 5), and every registered verifier at N = 8.
+
+Inputs are a real first frame and the offline planner's plan on the embedded suite, with random chunks; the N
+values and verifiers are interleaved round by round so machine noise hits them alike; medians are reported.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from benchmarks.stats import summarize_seconds
+
+VERITAS_N = (5, 64, 1024)
+HORIZON = 8
+WAYPOINTS = 10
+
+
+def _timed(fn, *args) -> float:
+    start = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - start
+
+
+def run(rounds: int = 50, task: str = "carrot_on_plate") -> dict:
+    from veritas_core.envs.tabletop.env import TabletopEnv
+    from veritas_core.planning.planners import OfflinePlanner, PlanningFrame
+    from veritas_core.planning.repair import validate_trace
+    from veritas_core.planning.trace import Plan
+    from veritas_core.verifiers import VERIFIER_REGISTRY, make_verifier
+    from veritas_core.verifiers.base import VerifierContext
+
+    env = TabletopEnv(task, image_size=128)
+    obs = env.reset(layout=0)
+    plan = OfflinePlanner().plan(PlanningFrame(obs.rgb, env.instruction, env.camera, obs.ee_pos))
+    # 10 waypoints, as the issue asks: the planner's 7, densified by the same validation a VLM reply goes through
+    uv = plan.trace.uv
+    dense = np.concatenate([np.linspace(uv[i], uv[i + 1], 3)[:-1] for i in range(len(uv) - 1)] + [uv[-1:]])
+    keep = np.round(np.linspace(0, len(dense) - 1, WAYPOINTS)).astype(int)
+    reply = {"waypoints": [{"uv": list(map(float, dense[k])), "tol_px": 8.0, "min_hold": 1} for k in keep],
+             "confidence": 1.0}  # fmt: skip
+    plan10 = Plan(plan.instruction, plan.objects, validate_trace(reply, (128, 128)), plan.reference, "offline", True)
+    context = VerifierContext(obs.state, obs.rgb)
+    rng = np.random.default_rng(0)
+
+    def chunks(n: int) -> np.ndarray:
+        c = np.zeros((n, HORIZON, 7))
+        c[..., :3] = rng.normal(0, 0.02, (n, HORIZON, 3))
+        c[..., 6] = rng.random((n, HORIZON)) > 0.2
+        return c
+
+    veritas = make_verifier("veritas")
+    veritas.reset(env.instruction, obs.rgb, plan10, env.camera, obs.state)
+    batches = {n: chunks(n) for n in VERITAS_N}
+    others = {}
+    for name in sorted(VERIFIER_REGISTRY):
+        v = make_verifier(name)
+        v.reset(env.instruction, obs.rgb, plan10, env.camera, obs.state)
+        others[name] = v
+    batch8 = chunks(8)
+    for n in VERITAS_N:  # warm-up
+        veritas.score(context, batches[n])
+    veritas_s: dict[int, list[float]] = {n: [] for n in VERITAS_N}
+    others_s: dict[str, list[float]] = {name: [] for name in others}
+    for _ in range(rounds):
+        for n in VERITAS_N:
+            veritas_s[n].append(_timed(veritas.score, context, batches[n]))
+        for name, v in others.items():
+            others_s[name].append(_timed(v.score, context, batch8))
+    env.close()
+    veritas_latency = {f"n_{n}": summarize_seconds(s) for n, s in veritas_s.items()}
+    return {
+        "benchmark": "verifier",
+        "horizon": HORIZON,
+        "waypoints": len(plan10.trace.waypoints),
+        "rounds": rounds,
+        "veritas": veritas_latency,
+        "veritas_n1024_goal_ms": 0.5,
+        "veritas_n1024_meets_goal": veritas_latency["n_1024"]["median_ms"] < 0.5,
+        "all_at_n8": {name: summarize_seconds(s) for name, s in others_s.items()},
+    }

@@ -1,0 +1,38 @@
+"""Baselines with the verifier interface: `first_sample` (always candidate 0: exactly the unsteered policy, since
+the first of N independent samples is distributed as one sample) and `random` (a uniform choice, seeded)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from veritas_core.verifiers.base import ExecutedStep, Scores, VerifierContext, register_verifier
+
+
+@register_verifier("first_sample")
+class FirstSampleVerifier:
+    def reset(self, instruction, first_frame, plan, camera, state) -> None:
+        pass
+
+    def score(self, context: VerifierContext, chunks: np.ndarray) -> Scores:
+        scores = np.zeros(len(chunks))
+        scores[0] = 1.0
+        return Scores(scores, {})
+
+    def observe(self, step: ExecutedStep) -> None:
+        pass
+
+
+@register_verifier("random")
+class RandomVerifier:
+    def __init__(self, seed: int = 0) -> None:
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, instruction, first_frame, plan, camera, state) -> None:
+        pass
+
+    def score(self, context: VerifierContext, chunks: np.ndarray) -> Scores:
+        return Scores(self.rng.random(len(chunks)), {})
+
+    def observe(self, step: ExecutedStep) -> None:
+        pass
