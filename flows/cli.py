@@ -295,6 +295,86 @@ def pretrain(
 def rollout(
     config: ConfigPath,
     set_: SetOption = None,
+    checkpoint: Annotated[Path | None, typer.Option(help="a LeRobot pretrained_model folder (default: config's)")] = (
+        None
+    ),
+    episodes_per_task: Annotated[int | None, typer.Option("--episodes", help="default: rollout.episodes_per_task")] = (
+        None
+    ),
+    evaluation: Annotated[
+        bool, typer.Option(help="the evaluation layouts (fixed, then evaluate.seed) instead")
+    ] = False,
+    sample_seed: Annotated[int, typer.Option(help="sampling seed offset (repeat layouts with new samples)")] = 0,
+    round_: Annotated[int, typer.Option("--round", help="flywheel round recorded with the episodes")] = 0,
+    split: Annotated[str, typer.Option(help="split recorded with the episodes")] = "train",
+    store: Annotated[Path | None, typer.Option(help="episode store folder (default: <data root>/store)")] = None,
+    workers: Annotated[int | None, typer.Option(help="spawned rollout processes (default: rollout.workers)")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """Steered rollouts (Best-of-N with the config's verifier) into the episode store, with MCAP logs: success
+    per task with 95% CIs and the new store version."""
+    from veritas_core.batch import BatchError, SteerSettings, run_batch
+    from veritas_core.config import config_hash
+    from veritas_core.generators import resolve_checkpoint
+    from veritas_core.rollout import collection_episodes, evaluation_episodes
+    from veritas_core.runtime_env import data_root
+    from veritas_core.stats import rate_with_interval
+    from veritas_core.store import EpisodeStore
+
+    experiment = _load_or_exit(config, set_)
+    root = Path(experiment.runtime.data_root or data_root())
+    ckpt = Path(checkpoint or resolve_checkpoint(experiment))
+    count = episodes_per_task or (experiment.evaluate.episodes_per_task if evaluation else
+                                  experiment.rollout.episodes_per_task)  # fmt: skip
+    specs = []
+    for task in experiment.sim.tasks:
+        if evaluation:
+            specs += evaluation_episodes(task, count, experiment.evaluate.seed, sample_seed=sample_seed)
+        else:
+            specs += collection_episodes(task, count, experiment.rollout.seed + 10_000 * round_, sample_seed)
+    v = experiment.verifier
+    params = (
+        {"alpha": v.alpha, "tau": v.tau, **v.params} if v.name in ("veritas", "vlm_constraints") else dict(v.params)
+    )
+    meta = {"config_hash": config_hash(experiment), "checkpoint_id": ckpt.parent.name, "round": round_, "split": split}
+    settings = SteerSettings(str(ckpt), experiment.steer.n, experiment.steer.exec_horizon, v.name, params,
+                             experiment.planner.model_dump(mode="json"), experiment.generator.noise_scale,
+                             experiment.sim.image_size, str(root / "mcap"), meta)  # fmt: skip
+    episode_store = EpisodeStore(store or root / "store")
+
+    def progress(done: int, total: int) -> None:
+        if not json_out:
+            typer.echo(f"  {done}/{total} episodes committed", err=True)
+
+    try:
+        version, rows = run_batch(settings, specs, episode_store, workers=experiment.rollout.workers
+                                  if workers is None else workers, per_job=experiment.rollout.episodes_per_job,
+                                  on_progress=progress)  # fmt: skip
+    except BatchError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    report = {"store": str(episode_store.root), "store_version": version, "verifier": v.name, "n": settings.n,
+              "exec_horizon": settings.exec_horizon, "checkpoint": str(ckpt), "tasks": {}}  # fmt: skip
+    for task in experiment.sim.tasks:
+        mine = [r for r in rows if r["task"] == task]
+        report["tasks"][task] = rate_with_interval(sum(r["success"] for r in mine), len(mine))
+    report["overall"] = rate_with_interval(sum(r["success"] for r in rows), len(rows))
+    if json_out:
+        _print_json(report)
+        return
+    table = Table(title=f"{v.name} steering, N={settings.n}, H_exec={settings.exec_horizon}: success at the final step")
+    for column in ("task", "success [95% CI]"):
+        table.add_column(column)
+    for task, r in report["tasks"].items():
+        table.add_row(task, f"{r['successes']}/{r['trials']} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}]")
+    console.print(table)
+    typer.echo(f"store {episode_store.root} version {version}")
+
+
+@app.command()
+def spread(
+    config: ConfigPath,
+    set_: SetOption = None,
     checkpoint: Annotated[
         Path | None, typer.Option(help="a LeRobot pretrained_model folder (default: config's)")
     ] = None,

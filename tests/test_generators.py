@@ -5,6 +5,7 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import TINY
 
 from veritas_core.config import ExperimentConfig
 from veritas_core.envs.tabletop.env import TabletopEnv
@@ -13,37 +14,6 @@ from veritas_core.generators.base import NonFiniteActionError, check_finite
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.generators.lerobot_adapter import CheckpointError, LeRobotGenerator, check_checkpoint
 from veritas_core.rollout import chunk_spread, evaluation_episodes
-
-TINY = {
-    "name": "tiny",
-    "sim": {"tasks": ["stack_cube", "carrot_on_plate"]},
-    "pretrain": {"demos_per_task": 2, "train_steps": 4, "batch_size": 8, "demo_noise": 0.3, "hidden_dim": 64},
-}
-# The same demonstrations, LeRobot's diffusion policy: the adapter must round-trip any lerobot-train checkpoint.
-TINY_DIFFUSION = {**TINY, "pretrain": {**TINY["pretrain"], "policy": "diffusion"}}
-
-
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory):
-    return tmp_path_factory.mktemp("data")
-
-
-@pytest.fixture(scope="module")
-def tiny_pretrain(data_root):
-    """A real (tiny) pretraining run of the embedded veritas_flow policy: 2 expert demos per task -> LeRobot v3
-    dataset -> lerobot-train (the policy discovered as a LeRobot plugin), 4 steps."""
-    from veritas_core.generators.pretrain import pretrain
-
-    config = ExperimentConfig.model_validate(TINY)
-    return config, data_root, pretrain(config, workers=0, root=data_root)
-
-
-@pytest.fixture(scope="module")
-def tiny_diffusion(data_root, tiny_pretrain):
-    from veritas_core.generators.pretrain import pretrain
-
-    config = ExperimentConfig.model_validate(TINY_DIFFUSION)
-    return config, data_root, pretrain(config, workers=0, root=data_root)
 
 
 @pytest.fixture(scope="module")

@@ -130,9 +130,13 @@ class SteerConfig(Section):
 
 
 class RolloutConfig(Section):
+    """Steered data collection: random layouts from `seed` (round r adds r * 10,000), apart from the
+    demonstration seeds (from 0) and the evaluation seeds (from 1,000,000)."""
+
     episodes_per_task: int = Field(10, ge=1)
-    workers: int = Field(1, ge=1)
-    seed: int = Field(0, ge=0)
+    workers: int = Field(2, ge=0, description="spawned rollout processes (0 = in this process)")
+    episodes_per_job: int = Field(6, ge=1, description="episodes one worker runs per store commit")
+    seed: int = Field(500_000, ge=0)
 
 
 class FinetuneConfig(Section):

@@ -9,26 +9,18 @@ The steering issue grows this loop into Best-of-N with a verifier.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from veritas_core.envs.tabletop.env import TabletopEnv
 from veritas_core.envs.tabletop.tasks import TASKS
 from veritas_core.envs.workers import map_in_workers
 from veritas_core.stats import rate_with_interval
+from veritas_core.steering import EpisodeSpec
 
 
-@dataclass(frozen=True)
-class EpisodeSpec:
-    task: str
-    layout: int | None
-    seed: int | None
-    sample_seed: int
-
-    @property
-    def label(self) -> str:
-        return f"{self.task}/{'fixed/' + str(self.layout) if self.layout is not None else 'random/' + str(self.seed)}"
+def collection_episodes(task: str, count: int, first_seed: int, sample_seed: int = 0) -> list[EpisodeSpec]:
+    """Random layouts from `first_seed` for steered data collection."""
+    return [EpisodeSpec(task, None, first_seed + i, sample_seed * 1_000 + i) for i in range(count)]
 
 
 def evaluation_episodes(task: str, count: int, first_seed: int, sample_seed: int = 0) -> list[EpisodeSpec]:

@@ -63,6 +63,7 @@ class VeritasVerifier:
         # expected gripper state after passing waypoint k: the last event at or before k (None: no event yet)
         events = [w.gripper for w in trace.waypoints]
         self.has_events = any(e is not None for e in events)
+        self.has_event = np.array([e is not None for e in events])
         self.expected_open_after = np.empty(self.K + 1)  # index i -> expected "open" while heading to waypoint i
         state_open = float(state[6] > 0.5)
         self.expected_open_after[0] = state_open
@@ -128,7 +129,11 @@ class VeritasVerifier:
             if self.gripper_weight and self.has_events:
                 expected_open = self.expected_open_after[np.minimum(index, self.K)]
                 commanded_open = (chunks[:, step, 6] > 0.5).astype(float)
-                mismatch += np.abs(commanded_open - expected_open) / h
+                # Near a pending event waypoint (within twice its tolerance) either command is fine: the event
+                # is due there, and the index only advances after min_hold frames inside the tolerance.
+                k = np.minimum(index, self.K - 1)
+                due = (index < self.K) & self.has_event[k] & (d < 2 * self.tol[k])
+                mismatch += np.where(due, 0.0, np.abs(commanded_open - expected_open)) / h
         progress = index / self.K
         scores = self.alpha * progress + (1 - self.alpha) * np.exp(-d / self.tau)
         scores = np.where(index >= self.K, 1.0, scores)

@@ -8,6 +8,8 @@ finger position actuators are commanded to the gripper value. The episode always
 
 from __future__ import annotations
 
+import time
+
 import mujoco
 import numpy as np
 
@@ -118,6 +120,7 @@ class TabletopEnv:
         free, slide = mujoco.mjtJoint.mjJNT_FREE, mujoco.mjtJoint.mjJNT_SLIDE
         self._linear_dof = (joint_type == slide) | ((joint_type == free) & (dof_in_joint < 3))
         self._object_qpos = {name: m.jnt_qposadr[m.joint(f"{name}_free").id] for name in OBJECTS}
+        self.last_render_seconds = 0.0
         self._renderer: mujoco.Renderer | None = None
         self._depth_renderer: mujoco.Renderer | None = None
 
@@ -219,13 +222,11 @@ class TabletopEnv:
         opening = float(np.mean([d.qpos[q] for q in self._finger_qpos]) / FINGER_MAX)
         state = np.concatenate([d.site_xpos[self._tcp], rpy, [opening]])
         poses = {name: np.concatenate([d.xpos[b], d.xquat[b]]) for name, b in self._object_body.items()}
-        return Observation(
-            t=self._t,
-            state=state,
-            object_poses=poses,
-            rgb=self.render() if self.render_rgb else None,
-            depth=self.render_depth_map() if self.render_depth else None,
-        )
+        start = time.perf_counter()
+        rgb = self.render() if self.render_rgb else None
+        depth = self.render_depth_map() if self.render_depth else None
+        self.last_render_seconds = time.perf_counter() - start  # the steering loop reports render time apart
+        return Observation(t=self._t, state=state, object_poses=poses, rgb=rgb, depth=depth)
 
     def render(self, scene_option: mujoco.MjvOption | None = None) -> np.ndarray:
         if self._renderer is None:

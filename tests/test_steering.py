@@ -1,0 +1,238 @@
+"""Steering, the episode store, MCAP logs, success filtering and parallel batches."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from veritas_core.generators.base import ChunkBatch
+from veritas_core.steering import EpisodeSpec, run_steered_episode, select_best
+
+
+class ExpertAmongDecoys:
+    """A constructed generator: one candidate (never row 0) is the scripted expert's next action, held over the
+    chunk; the others are that action with its horizontal motion turned by 60-180 degrees (going somewhere
+    else at the same speed). The expert reads privileged state: tests only."""
+
+    def __init__(self, env) -> None:
+        from veritas_core.envs.tabletop.expert import ScriptedExpert
+
+        self.env, self.expert_cls, self.expert = env, ScriptedExpert, None
+
+    def reset(self) -> None:
+        self.expert = None
+
+    def sample(self, observation, instruction, n, seed=None) -> ChunkBatch:
+        if self.expert is None:
+            self.expert = self.expert_cls(self.env.task)
+        rng = np.random.default_rng(seed)
+        action = self.expert.act(observation)
+        chunks = np.repeat(action[None, None], n, axis=0).repeat(2, axis=1)
+        angles = rng.uniform(np.pi / 3, np.pi, n) * rng.choice([-1, 1], n)
+        c, s = np.cos(angles), np.sin(angles)
+        dx, dy = action[0], action[1]
+        chunks[:, :, 0] = (c * dx - s * dy)[:, None]
+        chunks[:, :, 1] = (s * dx + c * dy)[:, None]
+        chunks[1 + (seed or 0) % (n - 1)] = action
+        return ChunkBatch(chunks, 0.0)
+
+
+@pytest.fixture(scope="module")
+def env():
+    from veritas_core.envs.tabletop.env import TabletopEnv
+
+    e = TabletopEnv("carrot_on_plate", image_size=128)
+    yield e
+    e.close()
+
+
+def run(env, verifier_name, layout=0, **params):
+    from veritas_core.planning.planners import OfflinePlanner
+    from veritas_core.verifiers import make_verifier
+
+    spec = EpisodeSpec("carrot_on_plate", layout, None, sample_seed=layout)
+    planner = OfflinePlanner() if verifier_name == "veritas" else None
+    return run_steered_episode(env, ExpertAmongDecoys(env), make_verifier(verifier_name, **params), planner, spec,
+                               n=4, exec_horizon=1)  # fmt: skip
+
+
+def test_ties_go_to_the_lowest_index_and_nan_never_wins():
+    assert select_best(np.array([0.2, 0.5, 0.5])) == 1
+    assert select_best(np.array([np.nan, 0.1])) == 1
+
+
+def test_veritas_steering_beats_first_sample_on_a_constructed_case(env):
+    """The expert's action hides among decoys: first-sample always runs a decoy, VERITAS finds the expert.
+    Depth-aware: in the paper's pixel-only form the carry above the plate already lands on the last waypoints'
+    pixels (the viewing ray hides height), the trace completes early, every candidate then scores 1, and the
+    tie goes to row 0, a decoy here (measured: 0/2 on these layouts; 2/2 depth-aware)."""
+    first = [run(env, "first_sample", layout) for layout in (0, 5)]
+    steered = [run(env, "veritas", layout, depth_aware=True) for layout in (0, 5)]
+    assert sum(r.episode["success"] for r in steered) > sum(r.episode["success"] for r in first)
+    record = steered[0]
+    assert record.plan["stand_in"] and record.episode["decisions"] == len(record.decisions)
+    assert len(record.steps) == record.episode["length"]
+    assert all(len(s["scores"]) == 4 for s in record.steps)
+    for key in ("sample_s", "verify_s", "act_s", "render_s"):
+        assert record.episode[key] >= 0
+    assert record.episode["render_s"] > 0 and record.episode["act_s"] > 0
+
+
+def test_store_round_trip_versions_and_readers(env, tmp_path):
+    import duckdb
+    import polars as pl
+
+    from datasets import Dataset
+    from veritas_core.store import EpisodeStore
+
+    store = EpisodeStore(tmp_path / "store")
+    a = run(env, "first_sample", 0)
+    b = run(env, "first_sample", 3)
+    v0 = store.append([a], round=0, split="train", config_hash="cfg", checkpoint_id="ck")
+    v1 = store.append([b], round=1, split="eval", config_hash="cfg", checkpoint_id="ck")
+    assert v1 == v0 + 1 == store.version()
+    assert store.episodes(version=v0).num_rows == 1 and store.episodes().num_rows == 2
+    row = store.episodes(version=v0).to_pylist()[0]
+    assert row["episode_id"] == a.episode["episode_id"] and row["round"] == 0 and row["split"] == "train"
+    steps = store.steps([a.episode["episode_id"]])
+    assert steps.num_rows == a.episode["length"]
+    assert steps.column("t").to_pylist() == sorted(steps.column("t").to_pylist())
+    assert steps.column("frame_png")[0].as_py()[:8] == b"\x89PNG\r\n\x1a\n"
+    np.testing.assert_allclose(steps.column("action")[0].as_py(), a.steps[0]["action"])
+    # other readers see the same table
+    path = str(store.episodes_path)
+    files = store.parquet_files("episodes")
+    assert duckdb.sql(f"select count(*) from read_parquet({files!r})").fetchall()[0][0] == 2
+    assert pl.read_delta(path).height == 2
+    assert pl.read_delta(path, version=v0).height == 1
+    assert Dataset.from_parquet(store.parquet_files("episodes")).num_rows == 2
+
+
+def test_mcap_file_reads_back_with_schemas_and_counts(env, tmp_path):
+    from mcap.reader import make_reader
+
+    from veritas_core.mcap_log import write_episode_mcap
+
+    record = run(env, "veritas", 0)
+    path = write_episode_mcap(tmp_path / "e.mcap", record, env.camera, {"episode_id": "e1", "config_hash": "abc"})
+    with path.open("rb") as stream:
+        reader = make_reader(stream)
+        summary = reader.get_summary()
+        schemas = {s.name for s in summary.schemas.values()}
+        counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+        first_annotation = next(json.loads(m.data) for _, c, m in reader.iter_messages(topics=["/candidates"]))
+    assert {"foxglove.CompressedImage", "foxglove.ImageAnnotations", "foxglove.FrameTransform"} <= schemas
+    steps, decisions = record.episode["length"], record.episode["decisions"]
+    assert counts == {"/camera": steps, "/ee": steps, "/trace": 1, "/candidates": decisions, "/decision": decisions}
+    assert metadata["veritas"] == {"episode_id": "e1", "config_hash": "abc"}
+    thickness = [p["thickness"] for p in first_annotation["points"]]
+    assert len(thickness) == 4 and thickness.count(2.0) == 1  # the chosen candidate is drawn distinct
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_selection_rules_and_ids(env, tmp_path):
+    from veritas_core.selection import OfflineJudge, select_episodes
+    from veritas_core.store import EpisodeStore
+
+    store = EpisodeStore(tmp_path / "store")
+    good = run(env, "veritas", 0, depth_aware=True)
+    bad = run(env, "first_sample", 0)
+    store.append([good, bad], round=0, split="train")
+    sim = select_episodes(store, rule="sim_success")
+    assert set(sim.episode_ids) == {r.episode["episode_id"] for r in (good, bad) if r.episode["success"]}
+    assert sim.episode_ids and sim.selection_id == select_episodes(store, rule="sim_success").selection_id
+    judged = select_episodes(store, rule="vlm_judge", judge=OfflineJudge())
+    assert OfflineJudge.stand_in and set(judged.judged) == {good.episode["episode_id"], bad.episode["episode_id"]}
+    assert judged.judged[good.episode["episode_id"]] == good.episode["success"]
+    assert select_episodes(store, rule="sim_success", rounds=[1]).episode_ids == ()
+    with pytest.raises(ValueError, match="unknown selection rule"):
+        select_episodes(store, rule="vibes")
+
+
+def tiny_settings(tiny_pretrain, tmp_path, verifier="veritas"):
+    from veritas_core.batch import SteerSettings
+
+    params = {"depth_aware": True} if verifier == "veritas" else {}
+    meta = {"config_hash": "cfg", "checkpoint_id": "tiny", "round": 0, "split": "train"}
+    return SteerSettings(str(tiny_pretrain[2].checkpoint), n=3, exec_horizon=4, verifier=verifier,
+                         verifier_params=params, planner={"kind": "offline"}, mcap_dir=str(tmp_path / "mcap"),
+                         meta=meta)  # fmt: skip
+
+
+def whole_episodes_only(store) -> bool:
+    rows = store.episodes().to_pylist()
+    steps = store.steps().to_pylist()
+    per_episode = {}
+    for s in steps:
+        per_episode[s["episode_id"]] = per_episode.get(s["episode_id"], 0) + 1
+    return all(per_episode.get(r["episode_id"]) == r["length"] for r in rows)
+
+
+def test_parallel_batch_commits_whole_episodes_with_mcap(tiny_pretrain, tmp_path):
+    from veritas_core.batch import run_batch
+    from veritas_core.rollout import collection_episodes
+    from veritas_core.store import EpisodeStore
+
+    store = EpisodeStore(tmp_path / "store")
+    specs = collection_episodes("stack_cube", 2, 500_000) + collection_episodes("carrot_on_plate", 2, 500_000)
+    version, rows = run_batch(tiny_settings(tiny_pretrain, tmp_path), specs, store, workers=2, per_job=1)
+    assert version == 3 and len(rows) == 4 == store.episodes().num_rows  # one commit per job
+    assert whole_episodes_only(store)
+    row = store.episodes().to_pylist()[0]
+    assert (
+        row["config_hash"] == "cfg" and row["verifier"] == "veritas" and row["n"] == 3 and row["planner"] == "offline"
+    )
+    assert json.loads(row["verifier_params"]) == {"depth_aware": True} and json.loads(row["plan_json"])["stand_in"]
+    assert all(os.path.getsize(r["mcap_path"]) > 0 for r in store.episodes().to_pylist())
+
+
+def test_a_killed_worker_leaves_no_partial_episode_and_the_next_batch_commits(tiny_pretrain, tmp_path):
+    import multiprocessing
+
+    from veritas_core.batch import BatchError, run_batch
+    from veritas_core.rollout import collection_episodes
+    from veritas_core.store import EpisodeStore
+
+    store = EpisodeStore(tmp_path / "store")
+    settings = tiny_settings(tiny_pretrain, tmp_path, verifier="first_sample")
+    specs = collection_episodes("stack_cube", 6, 500_000)
+    killed = []
+
+    def kill_one(done, total):  # after the first commit, kill a worker that is mid-episode
+        if not killed:
+            victim = multiprocessing.active_children()[0]
+            os.kill(victim.pid, signal.SIGKILL)
+            killed.append(victim.pid)
+
+    with pytest.raises(BatchError, match="did not finish") as err:
+        run_batch(settings, specs, store, workers=2, per_job=1, on_progress=kill_one)
+    assert killed and err.value.committed >= 1
+    assert store.episodes().num_rows == err.value.committed and whole_episodes_only(store)
+    before = store.version()
+    version, _ = run_batch(settings, collection_episodes("stack_cube", 1, 600_000), store, workers=0)
+    assert version == before + 1 and whole_episodes_only(store)
+
+
+def test_rollout_command_runs_a_steered_batch_into_the_store(tiny_pretrain, tmp_path):
+    from conftest import TINY
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(
+        json.dumps({**TINY, "steer": {"n": 2, "exec_horizon": 4}, "runtime": {"data_root": str(tmp_path)}})
+    )
+    args = ["rollout", "-c", str(config), "--checkpoint", str(tiny_pretrain[2].checkpoint), "--episodes", "1",
+            "--workers", "0", "--json"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["store_version"] == 1 and report["verifier"] == "veritas" and report["n"] == 2
+    assert set(report["tasks"]) == {"stack_cube", "carrot_on_plate"}
+    assert (tmp_path / "store" / "episodes" / "_delta_log").is_dir() and list((tmp_path / "mcap").glob("*.mcap"))

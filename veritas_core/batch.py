@@ -1,0 +1,131 @@
+"""Parallel steered rollouts into the episode store: a batch of episodes over spawned worker processes.
+
+Each job (a few episodes of one task) runs in a worker that builds its own env, generator, planner and verifier,
+writes one MCAP file per episode and returns whole episode records. The parent commits each job's episodes to the
+store as the job finishes, so the store only ever holds whole episodes: a worker killed mid-episode loses that
+job's episodes (reported in the error), never leaves part of one, and the next batch commits normally.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from concurrent.futures import as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+from veritas_core.steering import EpisodeSpec
+
+
+class BatchError(RuntimeError):
+    """Some jobs of a batch did not finish; the episodes of the jobs that did are committed."""
+
+    def __init__(self, message: str, version: int | None, committed: int) -> None:
+        super().__init__(message)
+        self.version, self.committed = version, committed
+
+
+@dataclass(frozen=True)
+class SteerSettings:
+    checkpoint: str
+    n: int
+    exec_horizon: int
+    verifier: str
+    verifier_params: dict
+    planner: dict  # PlannerConfig as a dict
+    noise_scale: float = 1.0
+    image_size: int = 128
+    mcap_dir: str | None = None
+    meta: dict | None = None  # columns for every episode row: config_hash, checkpoint_id, round, split, ...
+
+
+def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
+    """Worker job: the episodes `specs` (one task), each a whole `EpisodeRecord` (frames dropped)."""
+    import torch
+
+    from veritas_core.config import PlannerConfig
+    from veritas_core.envs.registry import make_env
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+    from veritas_core.mcap_log import write_episode_mcap
+    from veritas_core.planning.planners import make_planner
+    from veritas_core.runtime_env import data_root
+    from veritas_core.steering import run_steered_episode
+    from veritas_core.verifiers import make_verifier
+
+    torch.set_num_threads(1)
+    generator = LeRobotGenerator(settings.checkpoint, noise_scale=settings.noise_scale)
+    env = make_env(specs[0].task, image_size=settings.image_size)
+    planner_config = PlannerConfig(**settings.planner)
+    needs_plan = settings.verifier not in ("first_sample", "random")
+    planner = make_planner(planner_config, cache_dir=data_root() / "vlm_cache") if needs_plan else None
+    records = []
+    for spec in specs:
+        verifier = make_verifier(settings.verifier, **settings.verifier_params)
+        record = run_steered_episode(
+            env, generator, verifier, planner, spec, n=settings.n, exec_horizon=settings.exec_horizon,
+            meta=settings.meta, keep_frames=False,
+        )  # fmt: skip
+        record.episode["verifier_params"] = json.dumps(settings.verifier_params, sort_keys=True)
+        record.episode["planner"] = planner_config.kind if needs_plan else None
+        if settings.mcap_dir:
+            path = Path(settings.mcap_dir) / f"{record.episode['episode_id']}.mcap"
+            meta = {"episode_id": record.episode["episode_id"], "task": spec.task, "label": spec.label,
+                    **{k: v for k, v in (settings.meta or {}).items() if v is not None}}  # fmt: skip
+            record.episode["mcap_path"] = str(write_episode_mcap(path, record, env.camera, meta))
+        records.append(record)
+    env.close()
+    return records
+
+
+def split_jobs(specs: list[EpisodeSpec], per_job: int) -> list[list[EpisodeSpec]]:
+    """Jobs of at most `per_job` episodes, each of one task (a worker builds one env per job)."""
+    jobs: list[list[EpisodeSpec]] = []
+    for task in dict.fromkeys(s.task for s in specs):
+        mine = [s for s in specs if s.task == task]
+        jobs += [mine[i : i + per_job] for i in range(0, len(mine), per_job)]
+    return jobs
+
+
+def run_batch(
+    settings: SteerSettings,
+    specs: list[EpisodeSpec],
+    store,
+    *,
+    workers: int = 2,
+    per_job: int = 6,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> tuple[int, list[dict]]:
+    """Run `specs`, committing each finished job to `store`. Returns (store version, episode rows)."""
+    from veritas_core.envs.workers import spawn_pool
+
+    jobs = split_jobs(specs, per_job)
+    rows: list[dict] = []
+    version = store.version()
+    done = 0
+
+    def commit(records) -> None:
+        nonlocal version, done
+        version = store.append(records, **(settings.meta or {}))
+        rows.extend(r.episode for r in records)
+        done += len(records)
+        if on_progress:
+            on_progress(done, len(specs))
+
+    if workers == 0:
+        for job in jobs:
+            commit(steer_job(settings, job))
+        return version, rows
+    failures = []
+    with spawn_pool(min(workers, len(jobs))) as pool:
+        futures = {pool.submit(steer_job, settings, job): job for job in jobs}
+        for future in as_completed(futures):
+            try:
+                records = future.result()
+            except Exception as exc:  # a killed or crashed worker: its job's episodes are lost whole
+                failures.append(f"{futures[future][0].label} (+{len(futures[future]) - 1}): {type(exc).__name__}")
+                continue
+            commit(records)
+    if failures:
+        raise BatchError(f"{len(failures)} of {len(jobs)} jobs did not finish: {'; '.join(failures[:5])}; "
+                         f"{done} episodes committed (store version {version})", version, done)  # fmt: skip
+    return version, rows

@@ -1,0 +1,112 @@
+"""Success filtering: which episodes become training data, as a selection named by a content hash.
+
+A selection is (store version, filters: rounds / tasks / split, rule) -> episode ids; its id hashes all of that
+and the ids, so a dataset built from it can be cached on the id. Rules:
+- `sim_success`: the simulator's ground truth at the final step (the embedded suite's default);
+- `verifier_complete`: the verifier's trace was finished (no ground truth needed);
+- `vlm_judge`: a yes/no question about the final frame, as SOAR asks it, for real robots. `OfflineJudge` is the
+  embedded stand-in for that VLM (colour detection: is the source on the target in the final frame?), named so
+  everywhere; `VLMJudge` asks an OpenAI-compatible endpoint.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from veritas_core.hashing import content_hash
+
+RULES = ("sim_success", "verifier_complete", "vlm_judge")
+JUDGE_PROMPT = ("The image shows a robot workspace after an attempt at: {instruction}. Was the task completed? "
+                "Answer with one word: yes or no.")  # fmt: skip
+JUDGE_PROMPT_VERSION = "veritas-judge-v1"
+
+
+@dataclass(frozen=True)
+class Selection:
+    selection_id: str
+    store_version: int
+    rule: str
+    filters: dict
+    episode_ids: tuple[str, ...]
+    judged: dict | None = None  # vlm_judge: episode id -> answer
+
+    def to_dict(self) -> dict:
+        return {"selection_id": self.selection_id, "store_version": self.store_version, "rule": self.rule,
+                "filters": self.filters, "episode_ids": list(self.episode_ids), "judged": self.judged}  # fmt: skip
+
+
+def _decode(png: bytes) -> np.ndarray:
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+class OfflineJudge:
+    """Stand-in for a VLM judge: the instruction's source detected inside the target's box in the final frame."""
+
+    stand_in = True
+
+    def __call__(self, final_rgb: np.ndarray, instruction: str) -> bool:
+        from veritas_core.perception.detector import ColorDetector
+        from veritas_core.perception.grounding import ground_instruction
+
+        g = ground_instruction(instruction)
+        found = ColorDetector().detect(final_rgb, (g.source, g.target))
+        src, tgt = found[g.source], found[g.target]
+        if not (src.visible and tgt.visible):
+            return False
+        u0, v0, u1, v1 = tgt.box
+        return bool(u0 <= src.center[0] <= u1 and v0 <= src.center[1] <= v1)
+
+
+class VLMJudge:
+    stand_in = False
+
+    def __init__(self, client) -> None:
+        self.client = client
+
+    def __call__(self, final_rgb: np.ndarray, instruction: str) -> bool:
+        reply = self.client.complete(JUDGE_PROMPT.format(instruction=instruction), final_rgb, call="judge",
+                                     prompt_version=JUDGE_PROMPT_VERSION, instruction=instruction)  # fmt: skip
+        word = reply.text.strip().lower().lstrip("*\"' ").split()[:1]
+        return bool(word) and word[0].startswith("yes")
+
+
+def select_episodes(
+    store,
+    *,
+    rule: str = "sim_success",
+    version: int | None = None,
+    rounds: list[int] | None = None,
+    tasks: list[str] | None = None,
+    split: str | None = None,
+    judge: Callable[[np.ndarray, str], bool] | None = None,
+) -> Selection:
+    if rule not in RULES:
+        raise ValueError(f"unknown selection rule {rule!r}; rules: {', '.join(RULES)}")
+    table = store.episodes(version)
+    pinned = store.version() if version is None else version
+    rows = table.to_pylist()
+    if rounds is not None:
+        rows = [r for r in rows if r["round"] in rounds]
+    if tasks is not None:
+        rows = [r for r in rows if r["task"] in tasks]
+    if split is not None:
+        rows = [r for r in rows if r["split"] == split]
+    judged = None
+    if rule == "sim_success":
+        keep = [r for r in rows if r["success"]]
+    elif rule == "verifier_complete":
+        keep = [r for r in rows if r["verifier_complete"]]
+    else:
+        judge = judge or OfflineJudge()
+        judged = {r["episode_id"]: bool(r["final_frame_png"]) and judge(_decode(r["final_frame_png"]), r["instruction"])
+                  for r in rows}  # fmt: skip
+        keep = [r for r in rows if judged[r["episode_id"]]]
+    ids = tuple(sorted(r["episode_id"] for r in keep))
+    filters = {"rounds": rounds, "tasks": tasks, "split": split,
+               "judge": None if judge is None else type(judge).__name__}  # fmt: skip
+    selection_id = content_hash({"version": pinned, "rule": rule, "filters": filters, "ids": ids})
+    return Selection(selection_id, pinned, rule, filters, ids, judged)

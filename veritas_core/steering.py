@@ -1,0 +1,152 @@
+"""Best-of-N steering (Phase 1 of the paper's Algorithm 1), with complete capture of what happened.
+
+Every `exec_horizon` steps: sample N chunks from the generator, score them with the verifier, take the argmax
+(ties go to the lowest index, so N = 1, or the first-sample verifier, is exactly the plain policy), execute it
+open-loop for `exec_horizon` actions (at most the chunk length), feeding each executed step back to the verifier.
+Per decision the time spent sampling, verifying, acting (physics) and rendering is recorded. The planner is
+asked once per episode, on the first frame; a rejected plan is recorded and the episode runs unsteered
+(first-sample) rather than being dropped, so a bad VLM shows up in the numbers instead of vanishing from them.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from veritas_core.envs.base import Observation
+from veritas_core.planning.planners import Planner, PlanningFrame
+from veritas_core.planning.trace import PlanRejected
+from veritas_core.verifiers.base import ExecutedStep, Verifier, VerifierContext, forecast_positions, make_verifier
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    task: str
+    layout: int | None
+    seed: int | None
+    sample_seed: int
+
+    @property
+    def label(self) -> str:
+        where = f"fixed/{self.layout}" if self.layout is not None else f"random/{self.seed}"
+        return f"{self.task}/{where}"
+
+
+@dataclass
+class EpisodeRecord:
+    """One whole episode: the summary row, the step rows, the plan and the per-decision log."""
+
+    episode: dict
+    steps: list[dict]
+    plan: dict | None
+    decisions: list[dict] = field(default_factory=list)
+    frames: list[np.ndarray] = field(default_factory=list)  # the camera frame before each step (for MCAP)
+
+
+def png_bytes(rgb: np.ndarray) -> bytes:
+    ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError("could not encode a frame")
+    return png.tobytes()
+
+
+def select_best(scores: np.ndarray) -> int:
+    """argmax with ties to the lowest index (np.argmax's rule); NaN scores never win."""
+    scores = np.where(np.isfinite(scores), scores, -np.inf)
+    return int(np.argmax(scores))
+
+
+def run_steered_episode(
+    env,
+    generator,
+    verifier: Verifier,
+    planner: Planner | None,
+    spec: EpisodeSpec,
+    *,
+    n: int,
+    exec_horizon: int,
+    meta: dict | None = None,
+    keep_frames: bool = True,
+) -> EpisodeRecord:
+    if exec_horizon < 1:
+        raise ValueError(f"exec_horizon must be >= 1, got {exec_horizon}")
+    episode_id = uuid.uuid4().hex[:16]
+    generator.reset()
+    start = time.perf_counter()
+    obs: Observation = env.reset(layout=spec.layout, seed=spec.seed)
+    reset_s = time.perf_counter() - start
+    plan, plan_error = None, None
+    if planner is not None:
+        try:
+            plan = planner.plan(PlanningFrame(obs.rgb, env.instruction, env.camera, obs.ee_pos))
+        except PlanRejected as exc:
+            plan_error = exc.reason
+    active = verifier
+    try:
+        active.reset(env.instruction, obs.rgb, plan, env.camera, obs.state)
+    except ValueError as exc:  # the verifier cannot work without a plan: run unsteered and say so
+        plan_error = plan_error or str(exc)
+        active = make_verifier("first_sample")
+        active.reset(env.instruction, obs.rgb, None, env.camera, obs.state)
+    steps, decisions, frames = [], [], []
+    timing = {"sample_s": 0.0, "verify_s": 0.0, "act_s": 0.0, "render_s": 0.0}
+    decision, result = 0, None
+    while True:
+        batch = generator.sample(obs, env.instruction, n, seed=spec.sample_seed * 100_003 + decision)
+        t0 = time.perf_counter()
+        scored = active.score(VerifierContext(obs.state, obs.rgb, obs.t), batch.actions)
+        verify_s = time.perf_counter() - t0
+        chosen = select_best(np.asarray(scored.scores, dtype=float))
+        decision_t, decision_ee = int(obs.t), obs.ee_pos.copy()
+        chunk = batch.actions[chosen, : min(exec_horizon, batch.actions.shape[1])]
+        act_s = render_s = 0.0
+        for action in chunk:
+            ee_px, _ = env.camera.project(obs.ee_pos)
+            steps.append({
+                "episode_id": episode_id, "t": int(obs.t), "decision": decision, "state": obs.state.tolist(),
+                "action": action.tolist(), "chosen": chosen, "scores": [float(s) for s in scored.scores],
+                "ee_px": [float(ee_px[0]), float(ee_px[1])],
+                "frame_png": png_bytes(obs.rgb) if obs.rgb is not None else b"",
+            })  # fmt: skip
+            if keep_frames and obs.rgb is not None:
+                frames.append(obs.rgb)
+            t1 = time.perf_counter()
+            result = env.step(action)
+            step_s = time.perf_counter() - t1
+            render = getattr(env, "last_render_seconds", 0.0)
+            act_s += step_s - render
+            render_s += render
+            obs = result.observation
+            active.observe(ExecutedStep(action, obs.state, obs.rgb, obs.t))
+            if result.done:
+                break
+        decisions.append({
+            "decision": decision, "t": decision_t, "chosen": chosen, "scores": [float(s) for s in scored.scores],
+            "sample_s": batch.seconds, "verify_s": verify_s, "act_s": act_s, "render_s": render_s,
+            "candidates_xyz": forecast_positions(decision_ee, batch.actions).round(4).tolist(),
+        })  # fmt: skip
+        timing["sample_s"] += batch.seconds
+        timing["verify_s"] += verify_s
+        timing["act_s"] += act_s
+        timing["render_s"] += render_s
+        decision += 1
+        if result.done:
+            break
+    info = result.info
+    complete = bool(getattr(active, "index", 0) >= getattr(active, "K", 1 << 30))
+    episode = {
+        "episode_id": episode_id, "task": spec.task, "instruction": env.instruction, "label": spec.label,
+        "layout": spec.layout, "seed": spec.seed, "sample_seed": spec.sample_seed,
+        "verifier": getattr(verifier, "name", type(verifier).__name__), "n": n, "exec_horizon": exec_horizon,
+        "success": bool(info["success"]), "first_success_step": info.get("first_success_step"),
+        "grasped": bool(info.get("ever_grasped", False)), "moved_wrong_obj": bool(info.get("moved_wrong_obj", False)),
+        "failure_reason": info.get("failure_reason"), "length": int(obs.t), "decisions": decision,
+        "verifier_complete": complete, "plan_error": plan_error, "reset_s": reset_s, **timing,
+        "final_frame_png": png_bytes(obs.rgb) if obs.rgb is not None else None,
+        **(meta or {}),
+    }  # fmt: skip
+    return EpisodeRecord(episode, steps, plan.to_dict() if plan else None, decisions, frames)

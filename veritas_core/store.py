@@ -1,0 +1,111 @@
+"""The episode store: two Delta Lake tables of Parquet files (`episodes`, `steps`) under one folder.
+
+- Every write is one atomic Delta commit per table. Steps are committed first, then the episode rows that refer
+  to them (with the steps table version they landed in): an episode is in the store exactly when its row is in
+  `episodes`, so a process killed between the two commits leaves unreferenced step rows, never a partial episode.
+- The store version is the `episodes` table's Delta version; `EpisodeStore(path).episodes(version=v)` reads the
+  store as it was (time travel), and `steps(...)` for those episodes reads the steps table at the version they
+  were committed in.
+- Any Delta or Parquet reader works: DuckDB (`delta_scan`), Polars (`pl.read_delta`), HF `datasets`
+  (`Dataset.from_parquet(store.parquet_files("episodes"))`).
+
+Schema (README, "The episode store"): see EPISODE_SCHEMA and STEP_SCHEMA below.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pyarrow as pa
+
+EPISODE_SCHEMA = pa.schema([
+    ("episode_id", pa.string()), ("batch_id", pa.string()), ("task", pa.string()), ("instruction", pa.string()),
+    ("label", pa.string()), ("layout", pa.int32()), ("seed", pa.int64()), ("sample_seed", pa.int64()),
+    ("config_hash", pa.string()), ("checkpoint_id", pa.string()), ("verifier", pa.string()),
+    ("verifier_params", pa.string()), ("planner", pa.string()), ("n", pa.int32()), ("exec_horizon", pa.int32()),
+    ("round", pa.int32()), ("split", pa.string()), ("success", pa.bool_()), ("first_success_step", pa.int32()),
+    ("grasped", pa.bool_()), ("moved_wrong_obj", pa.bool_()), ("verifier_complete", pa.bool_()),
+    ("failure_reason", pa.string()), ("plan_error", pa.string()), ("length", pa.int32()), ("decisions", pa.int32()),
+    ("reset_s", pa.float64()), ("sample_s", pa.float64()), ("verify_s", pa.float64()), ("act_s", pa.float64()),
+    ("render_s", pa.float64()), ("mcap_path", pa.string()), ("plan_json", pa.string()),
+    ("steps_version", pa.int64()), ("final_frame_png", pa.binary()),
+])  # fmt: skip
+STEP_SCHEMA = pa.schema([
+    ("episode_id", pa.string()), ("t", pa.int32()), ("decision", pa.int32()), ("state", pa.list_(pa.float64())),
+    ("action", pa.list_(pa.float64())), ("chosen", pa.int32()), ("scores", pa.list_(pa.float64())),
+    ("ee_px", pa.list_(pa.float64())), ("frame_png", pa.binary()),
+])  # fmt: skip
+
+
+class StoreError(RuntimeError):
+    pass
+
+
+def _as_schema(table: pa.Table, schema: pa.Schema) -> pa.Table:
+    """The table in the declared types (Delta's datafusion reader returns string_view / binary_view columns)."""
+    return pa.Table.from_arrays([table.column(f.name).cast(f.type) for f in schema], schema=schema)
+
+
+class EpisodeStore:
+    """Protocol-sized: `append(records, **columns) -> version`, `episodes(version)`, `steps(ids, version)`."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.episodes_path = self.root / "episodes"
+        self.steps_path = self.root / "steps"
+
+    def exists(self) -> bool:
+        return (self.episodes_path / "_delta_log").is_dir()
+
+    def version(self) -> int | None:
+        from deltalake import DeltaTable
+
+        return DeltaTable(str(self.episodes_path)).version() if self.exists() else None
+
+    def append(self, records: list, **columns) -> int:
+        """Commit whole episodes (`steering.EpisodeRecord`s); `columns` fill episode fields the records lack
+        (round, split, config_hash, checkpoint_id, ...). Returns the new store version."""
+        from deltalake import DeltaTable, write_deltalake
+
+        if not records:
+            raise StoreError("nothing to append")
+        steps = [row for r in records for row in r.steps]
+        write_deltalake(str(self.steps_path), pa.Table.from_pylist(steps, schema=STEP_SCHEMA), mode="append")
+        steps_version = DeltaTable(str(self.steps_path)).version()
+        rows = []
+        for r in records:
+            row = {**columns, **r.episode, "plan_json": json.dumps(r.plan) if r.plan else None,
+                   "steps_version": steps_version}  # fmt: skip
+            if isinstance(row.get("verifier_params"), dict):
+                row["verifier_params"] = json.dumps(row["verifier_params"], sort_keys=True)
+            rows.append({name: row.get(name) for name in EPISODE_SCHEMA.names})
+        write_deltalake(str(self.episodes_path), pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA), mode="append")
+        return DeltaTable(str(self.episodes_path)).version()
+
+    def episodes(self, version: int | None = None) -> pa.Table:
+        from deltalake import DeltaTable
+
+        if not self.exists():
+            raise StoreError(f"no episode store at {self.root}")
+        return _as_schema(DeltaTable(str(self.episodes_path), version=version).to_pyarrow_table(engine="datafusion"),
+                          EPISODE_SCHEMA)  # fmt: skip
+
+    def steps(self, episode_ids: list[str] | None = None, version: int | None = None) -> pa.Table:
+        """Step rows of the given episodes (default: all episodes at `version`), in (episode, t) order."""
+        import pyarrow.compute as pc
+        from deltalake import DeltaTable
+
+        episodes = self.episodes(version)
+        wanted = episode_ids if episode_ids is not None else episodes.column("episode_id").to_pylist()
+        steps_version = max(episodes.column("steps_version").to_pylist(), default=None)
+        table = DeltaTable(str(self.steps_path), version=steps_version).to_pyarrow_table(engine="datafusion")
+        table = _as_schema(table, STEP_SCHEMA)
+        table = table.filter(pc.is_in(table.column("episode_id"), value_set=pa.array(wanted, pa.string())))
+        return table.sort_by([("episode_id", "ascending"), ("t", "ascending")])
+
+    def parquet_files(self, table: str = "episodes", version: int | None = None) -> list[str]:
+        from deltalake import DeltaTable
+
+        path = self.episodes_path if table == "episodes" else self.steps_path
+        return DeltaTable(str(path), version=version).file_uris()
