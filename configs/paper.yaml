@@ -3,10 +3,10 @@ name: paper
 description: Paper-scale run on the embedded suite (hours on a CPU; use a Dask cluster or a GPU box).
 seed: 0
 pretrain:
-  demos_per_task: 20
+  demos_per_task: 100
   train_steps: 20000
 steer:
-  n: 5
+  n: 5                   # the paper's N; its simulation runs execute 4 of 8 actions
   exec_horizon: 4
 rollout:
   episodes_per_task: 200

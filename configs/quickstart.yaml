@@ -9,7 +9,7 @@ pretrain:
   policy: veritas_flow   # flow-matching MLP written to LeRobot's PreTrainedPolicy interface, trained by lerobot-train
   demos_per_task: 100
   demo_noise: 0.5
-  train_steps: 6000
+  train_steps: 9000
   batch_size: 32
 generator:
   kind: embedded

@@ -201,6 +201,34 @@ def bench_verifier(
     typer.echo(f"VERITAS at N=1024 {verdict} the 0.5 ms goal")
 
 
+@bench_app.command("steer")
+def bench_steer(
+    config: Annotated[Path, typer.Option("--config", "-c", help="experiment whose generator to run")] = Path(
+        "configs/quickstart.yaml"
+    ),
+    checkpoint: Annotated[Path | None, typer.Option(help="a LeRobot pretrained_model folder")] = None,
+    episodes: Annotated[int, typer.Option(help="episodes per condition")] = 8,
+    json_out: JsonFlag = False,
+) -> None:
+    """Effective control rate (env steps/s, everything included) at N = 1 and 8, with 1 and 2 workers."""
+    from benchmarks import steer
+    from veritas_core.generators import resolve_checkpoint
+
+    ckpt = checkpoint or resolve_checkpoint(_load_or_exit(config, None))
+    result = steer.run(str(ckpt), episodes=episodes)
+    if json_out:
+        _print_json(result)
+        return
+    table = Table(title="steered rollouts, effective control rate")
+    for column in ("N", "workers", "episodes", "env steps/s (wall, start-up included)", "in-episode steps/s/worker"):
+        table.add_column(column)
+    for key, r in result["results"].items():
+        if "ratio" not in key:
+            table.add_row(str(r["n"]), str(r["workers"]), str(r["episodes"]), f"{r['steps_per_s']:.1f}",
+                          f"{r['in_episode_steps_per_s_per_worker']:.1f}")  # fmt: skip
+    console.print(table)
+
+
 @sim_app.command("expert")
 def sim_expert(
     seeds: Annotated[int, typer.Option(help="random layouts per task, besides the fixed ones")] = 100,
@@ -476,6 +504,70 @@ def plan(
     typer.echo(f"overlay {path}")
 
 
+experiment_app = typer.Typer(help="Experiments behind the README's figures (slow; seeds and CIs reported).",
+                             no_args_is_help=True)  # fmt: skip
+app.add_typer(experiment_app, name="experiment")
+
+
+@experiment_app.command("steering")
+def experiment_steering(
+    config: ConfigPath,
+    set_: SetOption = None,
+    checkpoint: Annotated[Path | None, typer.Option(help="a LeRobot pretrained_model folder")] = None,
+    episodes_per_task: Annotated[int, typer.Option(help="evaluation layouts per task")] = 50,
+    base_seeds: Annotated[int, typer.Option(help="unsteered runs per layout (the ceiling uses min(N, this))")] = 8,
+    steer_seeds: Annotated[int, typer.Option(help="steered runs per layout, paired with base runs")] = 3,
+    verifier: Annotated[list[str] | None, typer.Option(help="label=name[:k=v,...], repeatable")] = None,
+    out: Annotated[Path | None, typer.Option(help="write the JSON report here too")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """Base vs steered success per task, paired on layouts and sampling seeds, beside the ceiling."""
+    import yaml
+
+    from veritas_core.experiments import steering_experiment
+    from veritas_core.generators import resolve_checkpoint
+    from veritas_core.runtime_env import data_root
+
+    experiment = _load_or_exit(config, set_)
+    ckpt = str(checkpoint or resolve_checkpoint(experiment))
+    verifiers = {}
+    for item in verifier or [f"veritas=veritas:alpha={experiment.verifier.alpha},tau={experiment.verifier.tau}"]:
+        label, _, spec = item.partition("=")
+        name, _, raw = spec.partition(":")
+        params = {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in raw.split(",") if p)}
+        verifiers[label] = (name, params)
+    root = Path(experiment.runtime.data_root or data_root())
+    import time as _time
+
+    store_root = root / "experiments" / f"steering-{int(_time.time())}"
+    report = steering_experiment(
+        ckpt, experiment.sim.tasks, episodes_per_task=episodes_per_task, first_seed=experiment.evaluate.seed,
+        base_seeds=base_seeds, steer_seeds=steer_seeds, n=experiment.steer.n,
+        exec_horizon=experiment.steer.exec_horizon, verifiers=verifiers, store_root=store_root,
+        planner=experiment.planner.model_dump(mode="json"), noise_scale=experiment.generator.noise_scale,
+        image_size=experiment.sim.image_size,
+        on_progress=None if json_out else lambda d, t: typer.echo(f"  {d}/{t}", err=True),
+    )  # fmt: skip
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report, indent=2))
+    if json_out:
+        _print_json(report)
+        return
+    table = Table(title=f"steering, N={report['n']}, {episodes_per_task} layouts/task")
+    fmt = lambda r: f"{r['rate']:.2f} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}]"  # noqa: E731
+    labels = list(verifiers)
+    for column in ("task", "base", *labels, *(f"{lb} - base" for lb in labels), "ceiling"):
+        table.add_column(column)
+    for task, e in report["tasks"].items():
+        ceiling = next(v for k, v in e.items() if k.startswith("ceiling"))
+        diffs = [e[f"{lb}_minus_base_paired"] for lb in labels]
+        table.add_row(task, fmt(e["base"]), *(fmt(e[lb]) for lb in labels),
+                      *(f"{d['mean']:+.2f} [{d['ci95_low']:+.2f}, {d['ci95_high']:+.2f}]" for d in diffs),
+                      fmt(ceiling))  # fmt: skip
+    console.print(table)
+
+
 @app.command()
 def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption = None) -> None:
     """Run the main job on the embedded default, as far as it is built today (and say what is not)."""
@@ -515,12 +607,44 @@ def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption =
             f" sample endpoint spread {r['endpoint_spread_cm_median']:.1f} cm",
             highlight=False,
         )
+    console.print("\nA trace plan per task (offline planner, a stand-in for a VLM), overlays:")
+    from veritas_core.envs.registry import make_env
+    from veritas_core.planning.overlay import save_overlay
+    from veritas_core.planning.planners import PlanningFrame, make_planner
+
+    planner = make_planner(experiment.planner, cache_dir=data_root() / "vlm_cache")
+    for task in experiment.sim.tasks:
+        env = make_env(task, image_size=experiment.sim.image_size)
+        obs = env.reset(layout=0)
+        plan = planner.plan(PlanningFrame(obs.rgb, env.instruction, env.camera, obs.ee_pos))
+        path = save_overlay(data_root() / "plans" / f"{task}-demo.png", obs.rgb, plan)
+        env.close()
+        console.print(f"  {task}: {len(plan.trace.waypoints)} waypoints -> {path}", highlight=False)
+
+    from veritas_core.batch import SteerSettings, run_batch
+    from veritas_core.rollout import collection_episodes
+    from veritas_core.store import EpisodeStore
+
+    v = experiment.verifier
+    console.print(f"\nSteered rollouts ({v.name}, N={experiment.steer.n}) into the episode store, with MCAP logs:")
+    params = (
+        {"alpha": v.alpha, "tau": v.tau, **v.params} if v.name in ("veritas", "vlm_constraints") else dict(v.params)
+    )
+    meta = {"config_hash": config_hash(experiment), "checkpoint_id": checkpoint.parent.name, "round": 0,
+            "split": "demo"}  # fmt: skip
+    settings = SteerSettings(str(checkpoint), experiment.steer.n, experiment.steer.exec_horizon, v.name, params,
+                             experiment.planner.model_dump(mode="json"), experiment.generator.noise_scale,
+                             experiment.sim.image_size, str(data_root() / "mcap"), meta)  # fmt: skip
+    specs = [s for task in experiment.sim.tasks for s in collection_episodes(task, 2, experiment.rollout.seed)]
+    store = EpisodeStore(data_root() / "store")
+    version, rows = run_batch(settings, specs, store, workers=experiment.rollout.workers, per_job=2)
+    for task in experiment.sim.tasks:
+        mine = [r for r in rows if r["task"] == task]
+        console.print(f"  {task}: steered {sum(r['success'] for r in mine)}/{len(mine)}", highlight=False)
+    console.print(f"  store {store.root} version {version}; MCAP files in {data_root() / 'mcap'}", highlight=False)
     console.print(
-        "\n[yellow]Not built yet:[/yellow] a base policy of the quality the paper assumes (issue 4 is open: the "
-        "embedded policy does not yet succeed), trace planning, verifiers, steered rollouts, the episode store, "
-        "LeRobot export, fine-tuning and the Prefect flywheel flow.\n"
-        "Nothing was steered or fine-tuned: this demo ran the environment checks, config validation, the scripted "
-        "experts, base-policy pretraining and a few unsteered episodes."
+        "\n[yellow]Not built yet:[/yellow] LeRobot export of the selected episodes, BC fine-tuning, re-evaluation "
+        "and the Prefect flywheel flow (issues 8-9). Nothing was fine-tuned."
     )
 
 

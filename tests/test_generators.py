@@ -228,7 +228,7 @@ def test_rollout_command_reports_success_with_intervals_and_spread(tiny_pretrain
 
     config = tmp_path / "tiny.yaml"
     config.write_text(json.dumps(TINY))  # JSON is YAML
-    args = ["rollout", "-c", str(config), "--checkpoint", str(tiny_pretrain[2].checkpoint), "--episodes-per-task",
+    args = ["spread", "-c", str(config), "--checkpoint", str(tiny_pretrain[2].checkpoint), "--episodes-per-task",
             "1", "--n-samples", "3", "--workers", "0", "--json"]  # fmt: skip
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output

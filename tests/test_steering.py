@@ -236,3 +236,17 @@ def test_rollout_command_runs_a_steered_batch_into_the_store(tiny_pretrain, tmp_
     assert report["store_version"] == 1 and report["verifier"] == "veritas" and report["n"] == 2
     assert set(report["tasks"]) == {"stack_cube", "carrot_on_plate"}
     assert (tmp_path / "store" / "episodes" / "_delta_log").is_dir() and list((tmp_path / "mcap").glob("*.mcap"))
+
+
+def test_steering_experiment_pairs_runs_and_reports_the_ceiling(tiny_pretrain, tmp_path):
+    from veritas_core.experiments import steering_experiment
+
+    report = steering_experiment(
+        str(tiny_pretrain[2].checkpoint), ("stack_cube",), episodes_per_task=2, first_seed=1_000_000, base_seeds=2,
+        steer_seeds=1, n=2, exec_horizon=4, verifiers={"veritas": ("veritas", {})}, store_root=tmp_path / "s",
+        planner={"kind": "offline"}, workers=0,
+    )  # fmt: skip
+    entry = report["tasks"]["stack_cube"]
+    assert entry["base"]["trials"] == 4 and entry["veritas"]["trials"] == 2
+    assert entry["ceiling_any_of_2"]["trials"] == 2 and entry["veritas_minus_base_paired"]["pairs"] == 2
+    assert entry["ceiling_any_of_2"]["rate"] >= entry["base"]["rate"] - 1e-9

@@ -309,3 +309,17 @@ def test_baselines():
     a, b = make_verifier("random", seed=3), make_verifier("random", seed=3)
     np.testing.assert_array_equal(a.score(VerifierContext(STATE0), chunks).scores,
                                   b.score(VerifierContext(STATE0), chunks).scores)  # fmt: skip
+
+
+def test_bench_verifier_reports_every_verifier():
+    import json
+
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    result = CliRunner().invoke(app, ["bench", "verifier", "--rounds", "2", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert set(report["veritas"]) == {"n_5", "n_64", "n_1024"} and report["waypoints"] == 10
+    assert set(report["all_at_n8"]) >= {"veritas", "vlm_constraints", "heuristic", "first_sample", "random"}

@@ -54,13 +54,13 @@ class PretrainConfig(Section):
     demo_seed: int = Field(0, ge=0, description="first random-layout seed for demonstrations")
     # lerobot-train's per-sample reads (about 2 ms each here), not the model update, set the pace: steps x
     # batch_size samples are read; veritas_flow draws flow_draws_per_sample (noise, time) pairs per sample read.
-    train_steps: int = Field(6000, ge=1)
+    train_steps: int = Field(9000, ge=1)
     batch_size: int = Field(32, ge=1)
     lr: float = Field(1e-3, gt=0)
     # veritas_flow
     hidden_dim: int = Field(512, ge=8, description="veritas_flow MLP width: 3 layers of 512 are about 0.6 M params")
     num_layers: int = Field(3, ge=1)
-    flow_draws_per_sample: int = Field(8, ge=1)
+    flow_draws_per_sample: int = Field(16, ge=1, description="flow-matching draws per loaded sample (free here)")
     # diffusion
     down_dims: tuple[int, ...] = Field((32, 64, 128), min_length=1, description="U-Net widths: about 1.2 M params")
     horizon: int = Field(16, ge=2, description="actions the diffusion model predicts; the first chunk_length run")

@@ -46,3 +46,17 @@ def clopper_pearson(successes: int, trials: int, confidence: float = 0.95) -> tu
 def rate_with_interval(successes: int, trials: int) -> dict[str, float | int]:
     low, high = clopper_pearson(successes, trials)
     return {"successes": successes, "trials": trials, "rate": successes / trials, "ci95_low": low, "ci95_high": high}
+
+
+def paired_difference(pairs: list[tuple[bool, bool]], resamples: int = 4000, seed: int = 0) -> dict[str, float]:
+    """Mean of (b - a) over paired outcomes (same layout, same sampling seed) with a 95% percentile bootstrap
+    interval over the pairs."""
+    import numpy as np
+
+    if not pairs:
+        raise ValueError("no pairs")
+    diff = np.array([float(b) - float(a) for a, b in pairs])
+    rng = np.random.default_rng(seed)
+    means = diff[rng.integers(0, len(diff), (resamples, len(diff)))].mean(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return {"mean": float(diff.mean()), "ci95_low": float(low), "ci95_high": float(high), "pairs": len(diff)}

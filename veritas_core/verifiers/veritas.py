@@ -60,6 +60,8 @@ class VeritasVerifier:
         self.min_hold = np.array([w.min_hold for w in trace.waypoints])
         self.skippable = np.array([w.skippable for w in trace.waypoints])
         self.K = len(trace.waypoints)
+        self.tol_padded = np.append(self.tol, -1.0)
+        self.hold_padded = np.append(self.min_hold, 1 << 30)
         # expected gripper state after passing waypoint k: the last event at or before k (None: no event yet)
         events = [w.gripper for w in trace.waypoints]
         self.has_events = any(e is not None for e in events)
@@ -85,10 +87,20 @@ class VeritasVerifier:
         k = np.minimum(index, self.K - 1)
         if self.goals_3d is not None and positions is not None:
             return np.linalg.norm(positions - self.goals_3d[k], axis=-1) * self.px_per_m[k]
-        return np.linalg.norm(pixels - self.uv[k], axis=-1)
+        goal = self.uv[k]
+        du, dv = pixels[:, 0] - goal[:, 0], pixels[:, 1] - goal[:, 1]
+        return np.sqrt(du * du + dv * dv)
 
     def _advance(self, pixels, positions, index, hold):
         """One step of the rule for a batch: returns (d before advancing, new index, new hold)."""
+        if not self.skip_ahead:
+            # The paper's rule, with per-waypoint tables padded by one "done" entry (tolerance -1: never inside)
+            # so no index clamping is needed: the hot path at N = 1024.
+            d = self._distance(pixels, positions, index)
+            inside = d < self.tol_padded[index]
+            hold = (hold + 1) * inside
+            advance = hold >= self.hold_padded[index]
+            return d, index + advance, hold * ~advance
         active = index < self.K
         d = self._distance(pixels, positions, index)
         k = np.minimum(index, self.K - 1)
