@@ -504,6 +504,50 @@ def plan(
     typer.echo(f"overlay {path}")
 
 
+export_app = typer.Typer(help="Materialise selections of the episode store for other tools.", no_args_is_help=True)
+app.add_typer(export_app, name="export")
+
+
+@export_app.command("lerobot")
+def export_lerobot_command(
+    config: ConfigPath,
+    set_: SetOption = None,
+    store: Annotated[Path | None, typer.Option(help="episode store folder (default: <data root>/store)")] = None,
+    rule: Annotated[str, typer.Option(help="sim_success, verifier_complete or vlm_judge")] = "sim_success",
+    round_: Annotated[list[int] | None, typer.Option("--round", help="rounds to include (repeatable)")] = None,
+    task: Annotated[list[str] | None, typer.Option(help="tasks to include (repeatable)")] = None,
+    split: Annotated[str | None, typer.Option(help="split to include")] = None,
+    version: Annotated[int | None, typer.Option(help="store version to read (default: latest)")] = None,
+    checkpoint: Annotated[Path | None, typer.Option(help="checkpoint whose encoder defines the features")] = None,
+    out: Annotated[Path | None, typer.Option(help="data root for the dataset (default: the config's)")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """A store selection -> a finalized LeRobot v3 dataset named by the selection hash (reused when complete)."""
+    from veritas_core.export import ExportError, export_lerobot
+    from veritas_core.generators import resolve_checkpoint
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.runtime_env import data_root
+    from veritas_core.selection import select_episodes
+    from veritas_core.store import EpisodeStore
+
+    experiment = _load_or_exit(config, set_)
+    root = Path(out or experiment.runtime.data_root or data_root())
+    episode_store = EpisodeStore(store or root / "store")
+    selection = select_episodes(episode_store, rule=rule, version=version, rounds=round_, tasks=task, split=split)
+    encoder = FeatureEncoder.load(checkpoint or resolve_checkpoint(experiment))
+    try:
+        path = export_lerobot(episode_store, selection, encoder, root)
+    except ExportError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    payload = {"dataset": str(path), "repo_id": f"local/{path.name}", "selection_id": selection.selection_id,
+               "episodes": len(selection.episode_ids), "store_version": selection.store_version}  # fmt: skip
+    if json_out:
+        _print_json(payload)
+        return
+    typer.echo(f"{payload['episodes']} episodes (selection {selection.selection_id}) -> {path}")
+
+
 experiment_app = typer.Typer(help="Experiments behind the README's figures (slow; seeds and CIs reported).",
                              no_args_is_help=True)  # fmt: skip
 app.add_typer(experiment_app, name="experiment")

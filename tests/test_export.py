@@ -1,0 +1,130 @@
+"""Materialising a selection as a LeRobot v3 dataset: it loads offline, lerobot-train trains on it, and a killed
+export leaves nothing half-written under the final name."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tiny_pretrain, tmp_path_factory):
+    from veritas_core.batch import SteerSettings, run_batch
+    from veritas_core.rollout import collection_episodes
+    from veritas_core.store import EpisodeStore
+
+    root = tmp_path_factory.mktemp("export")
+    store = EpisodeStore(root / "store")
+    settings = SteerSettings(str(tiny_pretrain[2].checkpoint), 2, 4, "first_sample", {}, {"kind": "offline"},
+                             meta={"round": 0, "split": "train"})  # fmt: skip
+    specs = collection_episodes("stack_cube", 2, 500_000) + collection_episodes("carrot_on_plate", 1, 500_000)
+    run_batch(settings, specs, store, workers=0)
+    return root, store
+
+
+def every_episode(store):
+    from veritas_core.selection import Selection
+
+    ids = tuple(sorted(store.episodes().column("episode_id").to_pylist()))
+    return Selection(f"all-{len(ids)}", store.version(), "all", {}, ids)
+
+
+def test_export_loads_offline_and_lerobot_train_runs_on_it(tiny_pretrain, tiny_store, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from veritas_core.export import export_lerobot
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
+    from veritas_core.generators.pretrain import FLOW_PLUGIN
+
+    root, store = tiny_store
+    selection = every_episode(store)
+    encoder = FeatureEncoder.load(tiny_pretrain[2].checkpoint)
+    path = export_lerobot(store, selection, encoder, root)
+    dataset = LeRobotDataset(f"local/{path.name}", root=path)
+    lengths = sorted(store.episodes().column("length").to_pylist())
+    assert dataset.meta.info.codebase_version == "v3.0" and dataset.meta.total_episodes == 3
+    assert dataset.meta.total_frames == sum(lengths)
+    assert dataset[0]["observation.environment_state"].shape == (encoder.dim,)
+    assert json.loads((path / "veritas_export.json").read_text())["selection"]["selection_id"] == "all-3"
+    assert export_lerobot(store, selection, encoder, root) == path  # reused, not rebuilt
+    run = TrainRun(
+        path,
+        f"local/{path.name}",
+        tmp_path / "train",
+        steps=2,
+        batch_size=4,
+        lr=1e-4,
+        num_workers=0,
+        policy_args={"type": "veritas_flow", "discover_packages_path": FLOW_PLUGIN, "hidden_dim": "32"},
+    )
+    model = run_lerobot_train(run, tmp_path / "train.log")
+    assert (model / "model.safetensors").is_file()
+
+
+KILL_MIDWAY = """
+import os, signal, sys
+from veritas_core.runtime_env import apply_project_env
+apply_project_env()
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from veritas_core.export import export_lerobot
+from veritas_core.generators.features import FeatureEncoder
+from veritas_core.selection import Selection
+from veritas_core.store import EpisodeStore
+
+original = LeRobotDataset.save_episode
+def save_then_die(self, *args, **kwargs):
+    original(self, *args, **kwargs)
+    os.kill(os.getpid(), signal.SIGKILL)  # killed after the first episode: no finalize, no rename
+LeRobotDataset.save_episode = save_then_die
+root, ckpt = sys.argv[1], sys.argv[2]
+store = EpisodeStore(root + "/store")
+ids = tuple(sorted(store.episodes().column("episode_id").to_pylist()))
+export_lerobot(store, Selection("killed", store.version(), "all", {}, ids), FeatureEncoder.load(ckpt), root)
+"""
+
+
+def test_a_killed_export_leaves_no_dataset_and_the_next_one_completes(tiny_pretrain, tiny_store):
+    from veritas_core.export import export_lerobot
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.selection import Selection
+
+    root, store = tiny_store
+    ckpt = tiny_pretrain[2].checkpoint
+    done = subprocess.run([sys.executable, "-c", KILL_MIDWAY, str(root), str(ckpt)], capture_output=True)
+    assert done.returncode == -9
+    final = root / "lerobot" / "auto-killed"
+    assert not final.exists() and list(final.parent.glob(".auto-killed.*"))  # only hidden staging is left
+    ids = tuple(sorted(store.episodes().column("episode_id").to_pylist()))
+    path = export_lerobot(store, Selection("killed", store.version(), "all", {}, ids), FeatureEncoder.load(ckpt), root)
+    assert (path / "meta" / "info.json").is_file() and not list(final.parent.glob(".auto-killed.*"))
+
+
+def test_an_empty_selection_is_refused(tiny_pretrain, tiny_store):
+    from veritas_core.export import ExportError, export_lerobot
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.selection import Selection
+
+    root, store = tiny_store
+    with pytest.raises(ExportError, match="holds no episodes"):
+        export_lerobot(
+            store, Selection("none", 0, "sim_success", {}, ()), FeatureEncoder.load(tiny_pretrain[2].checkpoint), root
+        )
+
+
+def test_export_command_refuses_an_empty_selection_loudly(tiny_pretrain, tiny_store, tmp_path):
+    from conftest import TINY
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    _, store = tiny_store
+    config = tmp_path / "tiny.yaml"
+    config.write_text(json.dumps(TINY))
+    args = ["export", "lerobot", "-c", str(config), "--store", str(store.root), "--rule", "verifier_complete",
+            "--checkpoint", str(tiny_pretrain[2].checkpoint), "--out", str(tmp_path), "--json"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 1 and "holds no episodes" in result.output
