@@ -686,9 +686,19 @@ def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption =
         mine = [r for r in rows if r["task"] == task]
         console.print(f"  {task}: steered {sum(r['success'] for r in mine)}/{len(mine)}", highlight=False)
     console.print(f"  store {store.root} version {version}; MCAP files in {data_root() / 'mcap'}", highlight=False)
+    from veritas_core.export import export_lerobot
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.selection import select_episodes
+
+    selection = select_episodes(store, rule="sim_success", split="demo")
+    if selection.episode_ids:
+        path = export_lerobot(store, selection, FeatureEncoder.load(checkpoint), data_root())
+        console.print(f"  {len(selection.episode_ids)} verified successes -> LeRobot dataset {path}", highlight=False)
+    else:
+        console.print("  no successes among the demo's episodes: nothing to export this time")
     console.print(
-        "\n[yellow]Not built yet:[/yellow] LeRobot export of the selected episodes, BC fine-tuning, re-evaluation "
-        "and the Prefect flywheel flow (issues 8-9). Nothing was fine-tuned."
+        "\n[yellow]Not built yet:[/yellow] BC fine-tuning on the exported successes, re-evaluation reports and the "
+        "Prefect flywheel flow (issues 8-9). Nothing was fine-tuned."
     )
 
 
