@@ -548,6 +548,55 @@ def export_lerobot_command(
     typer.echo(f"{payload['episodes']} episodes (selection {selection.selection_id}) -> {path}")
 
 
+@app.command()
+def finetune(
+    config: ConfigPath,
+    dataset: Annotated[Path, typer.Option(help="an exported LeRobot dataset (veritas export lerobot)")],
+    set_: SetOption = None,
+    checkpoint: Annotated[Path | None, typer.Option(help="the checkpoint to fine-tune (default: config's)")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """BC fine-tuning with the real lerobot-train from a checkpoint on D_auto (finetune.steps, finetune.lr);
+    keeps the base checkpoint's normalisation statistics; records the lineage."""
+    from veritas_core.config import config_hash
+    from veritas_core.finetune import finetune as run_finetune
+    from veritas_core.generators import resolve_checkpoint
+    from veritas_core.runtime_env import data_root
+
+    experiment = _load_or_exit(config, set_)
+    base = Path(checkpoint or resolve_checkpoint(experiment))
+    f = experiment.finetune
+    root = Path(experiment.runtime.data_root or data_root())
+    model = run_finetune(base, dataset, root, steps=f.steps, lr=f.lr, batch_size=f.batch_size, seed=experiment.seed,
+                         config_hash=config_hash(experiment))  # fmt: skip
+    if json_out:
+        _print_json({"checkpoint": str(model), "parent": str(base), "dataset": str(dataset)})
+        return
+    typer.echo(f"fine-tuned {base} on {dataset} -> {model}")
+
+
+@app.command()
+def lineage(checkpoint: Annotated[Path, typer.Argument(help="a pretrained_model folder")], json_out: JsonFlag = False):
+    """The chain from a checkpoint back to the rollouts and demonstrations that trained it."""
+    from veritas_core.finetune import lineage_chain
+
+    chain = lineage_chain(checkpoint)
+    if json_out:
+        _print_json(chain)
+        return
+    for depth, link in enumerate(chain):
+        pad = "  " * depth
+        if link["kind"] == "finetune":
+            typer.echo(f"{pad}finetune {link['id']}: {link['steps']} steps at lr {link['lr']} on {link['dataset']}")
+            source = f"selection {link['selection_id']} ({link['rule']}, {link['episodes']} episodes)"
+            typer.echo(f"{pad}  <- {source} of store {link['store']} version {link['store_version']}, "
+                       f"config {link['config_hash']}")  # fmt: skip
+        elif link["kind"] == "pretrain":
+            typer.echo(f"{pad}pretrain {link['id']} on scripted demonstrations {link['dataset']}")
+        else:
+            typer.echo(f"{pad}{link}")
+
+
 experiment_app = typer.Typer(help="Experiments behind the README's figures (slow; seeds and CIs reported).",
                              no_args_is_help=True)  # fmt: skip
 app.add_typer(experiment_app, name="experiment")

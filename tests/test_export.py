@@ -128,3 +128,36 @@ def test_export_command_refuses_an_empty_selection_loudly(tiny_pretrain, tiny_st
             "--checkpoint", str(tiny_pretrain[2].checkpoint), "--out", str(tmp_path), "--json"]  # fmt: skip
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 1 and "holds no episodes" in result.output
+
+
+def test_finetuning_changes_the_policy_and_records_its_lineage(tiny_pretrain, tiny_store, tmp_path):
+    import numpy as np
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+    from veritas_core.envs.tabletop.env import TabletopEnv
+    from veritas_core.export import export_lerobot
+    from veritas_core.finetune import checkpoint_stats, finetune
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+
+    root, store = tiny_store
+    base = tiny_pretrain[2].checkpoint
+    dataset = export_lerobot(store, every_episode(store), FeatureEncoder.load(base), root)
+    tuned = finetune(base, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4, config_hash="cfg")
+    env = TabletopEnv("stack_cube")
+    obs = env.reset(layout=0)
+    before = LeRobotGenerator(base).sample(obs, env.instruction, 4, seed=0).actions
+    after = LeRobotGenerator(tuned).sample(obs, env.instruction, 4, seed=0).actions
+    env.close()
+    assert not np.allclose(before, after)
+    # the base checkpoint's normalisation statistics were kept, not replaced by D_auto's
+    for feature in ("observation.state", "action"):
+        np.testing.assert_allclose(checkpoint_stats(tuned)[feature]["mean"], checkpoint_stats(base)[feature]["mean"])
+    result = CliRunner().invoke(app, ["lineage", str(tuned), "--json"])
+    assert result.exit_code == 0, result.output
+    chain = json.loads(result.stdout)
+    assert [c["kind"] for c in chain] == ["finetune", "pretrain"]
+    assert chain[0]["selection_id"] == "all-3" and chain[0]["store_version"] == store.version()
+    assert chain[0]["config_hash"] == "cfg" and chain[1]["id"] == tiny_pretrain[2].pretrain_id
+    assert finetune(base, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4) == tuned  # same inputs: reused

@@ -1,0 +1,143 @@
+"""Behaviour cloning on D_auto (Algorithm 1, Phase 2; the paper's Eq. 5): the real `lerobot-train` from the current
+checkpoint on an exported selection, and the lineage that ties the new checkpoint to the rollouts behind it.
+
+Normalisation statistics, deliberately: the fine-tune keeps the **base checkpoint's** statistics. The network's
+weights are calibrated to them, and D_auto (successes only, a few dozen episodes) has narrower action ranges:
+re-normalising with its statistics would shift every input and output the network has learned before a single
+gradient step (LeRobot 0.6.1's lerobot-train does exactly that when given a dataset, replacing the checkpoint's
+stats with the dataset's). So training runs on a view of the exported dataset whose meta/stats.json carries the
+base statistics for the policy's features; the exported dataset itself is left as it is.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from veritas_core.atomic_io import atomic_write_bytes
+from veritas_core.hashing import content_hash
+
+LINEAGE_FILE = "veritas_lineage.json"
+FLOW_PLUGIN = "veritas_core.generators.flow_policy"
+POLICY_FEATURES = ("observation.state", "observation.environment_state", "action")
+
+
+def checkpoint_stats(checkpoint: Path) -> dict[str, dict[str, list]]:
+    """The normaliser statistics saved with a checkpoint's preprocessor, as stats.json-style lists."""
+    from safetensors.numpy import load_file
+
+    files = sorted(Path(checkpoint).glob("policy_preprocessor_step_*_normalizer_processor.safetensors"))
+    if not files:
+        raise FileNotFoundError(f"{checkpoint} has no saved normaliser statistics")
+    flat = load_file(str(files[0]))
+    stats: dict[str, dict[str, list]] = {}
+    for key, value in flat.items():
+        feature, _, stat = key.rpartition(".")
+        stats.setdefault(feature, {})[stat] = np.asarray(value).tolist()
+    return stats
+
+
+def _finetune_run_class():
+    from dataclasses import dataclass
+
+    from veritas_core.generators.lerobot_train import TrainRun
+
+    @dataclass(frozen=True)
+    class FinetuneRun(TrainRun):
+        """A lerobot-train run from `--policy.path`. LeRobot re-parses the --policy.* arguments against the
+        checkpoint's config when a path is given, and rejects --policy.discover_packages_path there; a plugin
+        discovery argument under another prefix is honoured and filtered out before parsing."""
+
+        plugin: str | None = None
+
+        def arguments(self) -> list[str]:
+            args = super().arguments()
+            return [*args, f"--env.discover_packages_path={self.plugin}"] if self.plugin else args
+
+    return FinetuneRun
+
+
+def lineage_of(checkpoint: Path) -> dict:
+    path = Path(checkpoint) / LINEAGE_FILE
+    return json.loads(path.read_text()) if path.is_file() else {"kind": "external", "checkpoint": str(checkpoint)}
+
+
+def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, batch_size: int, seed: int = 0,
+             config_hash: str | None = None, threads: int = 1) -> Path:  # fmt: skip
+    """Fine-tune `base` on the exported LeRobot dataset `dataset`; returns the new pretrained_model folder
+    (`<root>/checkpoints/ft-<id>/pretrained_model`, reused when the same inputs were trained before)."""
+    from veritas_core.generators.lerobot_train import run_lerobot_train
+
+    FinetuneRun = _finetune_run_class()
+    base, dataset = Path(base), Path(dataset)
+    export = (
+        json.loads((dataset / "veritas_export.json").read_text()) if (dataset / "veritas_export.json").is_file() else {}
+    )
+    parent = lineage_of(base)
+    inputs = {"parent": str(base), "parent_id": parent.get("pretrain_id") or parent.get("finetune_id"),
+              "dataset": dataset.name, "selection_id": export.get("selection", {}).get("selection_id"),
+              "steps": steps, "lr": lr, "batch_size": batch_size, "seed": seed, "stats": "base"}  # fmt: skip
+    finetune_id = content_hash(inputs)
+    final = Path(root) / "checkpoints" / f"ft-{finetune_id}"
+    if (final / "pretrained_model" / "model.safetensors").is_file():
+        return final / "pretrained_model"
+    final.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}."))
+    start = time.perf_counter()
+    try:
+        view = staging / "dataset"
+        shutil.copytree(dataset, view)
+        stats = json.loads((view / "meta" / "stats.json").read_text())
+        base_stats = checkpoint_stats(base)
+        for feature in POLICY_FEATURES:
+            if feature in base_stats:
+                stats[feature] = base_stats[feature]
+        (view / "meta" / "stats.json").write_text(json.dumps(stats))
+        config = json.loads((base / "config.json").read_text())
+        plugin = FLOW_PLUGIN if config.get("type") == "veritas_flow" else None
+        run = FinetuneRun(view, f"local/{dataset.name}", staging / "train", steps=steps, batch_size=batch_size, lr=lr,
+                          seed=seed, init_from=base, plugin=plugin)  # fmt: skip
+        model = run_lerobot_train(run, staging / "train.log", threads=threads)
+        shutil.move(str(model), staging / "pretrained_model")
+        for extra in ("veritas_encoder.json",):
+            if (base / extra).is_file():
+                shutil.copy2(base / extra, staging / "pretrained_model" / extra)
+        lineage = {"kind": "finetune", "finetune_id": finetune_id, "parent": str(base), "parent_lineage": parent,
+                   "dataset": str(dataset), "dataset_id": dataset.name, "selection": export.get("selection"),
+                   "store": export.get("store"), "config_hash": config_hash, "inputs": inputs,
+                   "seconds": time.perf_counter() - start, "lerobot_train_args": run.arguments()}  # fmt: skip
+        atomic_write_bytes(staging / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
+        shutil.rmtree(staging / "train")
+        shutil.rmtree(view)
+        if final.exists():
+            shutil.rmtree(staging)
+        else:
+            staging.rename(final)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return final / "pretrained_model"
+
+
+def lineage_chain(checkpoint: Path) -> list[dict]:
+    """From `checkpoint` back to its pretraining: one entry per checkpoint, newest first."""
+    chain, current = [], lineage_of(checkpoint)
+    while True:
+        if current.get("kind") == "finetune":
+            selection = current.get("selection") or {}
+            chain.append({"kind": "finetune", "id": current["finetune_id"], "dataset": current["dataset"],
+                          "selection_id": selection.get("selection_id"), "rule": selection.get("rule"),
+                          "store": current.get("store"), "store_version": selection.get("store_version"),
+                          "episodes": len(selection.get("episode_ids", [])), "config_hash": current.get("config_hash"),
+                          "steps": current["inputs"]["steps"], "lr": current["inputs"]["lr"]})  # fmt: skip
+            current = current.get("parent_lineage") or {}
+            continue
+        if current.get("kind") == "pretrain":
+            chain.append({"kind": "pretrain", "id": current["pretrain_id"], "dataset": current.get("dataset")})
+        elif current:
+            chain.append(current)
+        return chain
