@@ -564,8 +564,11 @@ def finetune(
     from veritas_core.runtime_env import data_root
 
     experiment = _load_or_exit(config, set_)
-    base = Path(checkpoint or resolve_checkpoint(experiment))
     f = experiment.finetune
+    if f.mix_pretrain_fraction > 0:  # a knob that silently did nothing would be worse than an error
+        typer.echo("error: finetune.mix_pretrain_fraction > 0 is not implemented yet; set it to 0", err=True)
+        raise typer.Exit(2)
+    base = Path(checkpoint or resolve_checkpoint(experiment))
     root = Path(experiment.runtime.data_root or data_root())
     model = run_finetune(base, dataset, root, steps=f.steps, lr=f.lr, batch_size=f.batch_size, seed=experiment.seed,
                          config_hash=config_hash(experiment))  # fmt: skip

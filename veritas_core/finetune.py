@@ -74,7 +74,7 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
     from veritas_core.generators.lerobot_train import run_lerobot_train
 
     FinetuneRun = _finetune_run_class()
-    base, dataset = Path(base), Path(dataset)
+    base, dataset = Path(base).resolve(), Path(dataset).resolve()
     export = (
         json.loads((dataset / "veritas_export.json").read_text()) if (dataset / "veritas_export.json").is_file() else {}
     )
