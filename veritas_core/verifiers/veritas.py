@@ -136,8 +136,19 @@ class VeritasVerifier:
         hold = np.full(n, self.hold)
         mismatch = np.zeros(n)
         d = np.zeros(n)
+        fast = not self.skip_ahead and self.goals_3d is None
+        if fast:  # the paper's rule in pixels, on per-step contiguous columns (the N = 1024 hot path)
+            us, vs = np.ascontiguousarray(pixels[..., 0].T), np.ascontiguousarray(pixels[..., 1].T)
+            goal_u, goal_v = np.append(self.uv[:, 0], self.uv[-1, 0]), np.append(self.uv[:, 1], self.uv[-1, 1])
         for step in range(h):
-            d, index, hold = self._advance(pixels[:, step], positions[:, step], index, hold)
+            if fast:
+                du, dv = us[step] - goal_u[index], vs[step] - goal_v[index]
+                d = np.sqrt(du * du + dv * dv)
+                hold = (hold + 1) * (d < self.tol_padded[index])
+                advance = hold >= self.hold_padded[index]
+                index, hold = index + advance, hold * ~advance
+            else:
+                d, index, hold = self._advance(pixels[:, step], positions[:, step], index, hold)
             if self.gripper_weight and self.has_events:
                 expected_open = self.expected_open_after[np.minimum(index, self.K)]
                 commanded_open = (chunks[:, step, 6] > 0.5).astype(float)
