@@ -399,6 +399,28 @@ def rollout(
     typer.echo(f"store {episode_store.root} version {version}")
 
 
+@app.command("eval")
+def evaluate(
+    config: ConfigPath,
+    set_: SetOption = None,
+    checkpoint: Annotated[Path | None, typer.Option(help="a LeRobot pretrained_model folder (default: config's)")] = (
+        None
+    ),
+    episodes_per_task: Annotated[int | None, typer.Option("--episodes", help="default: evaluate.episodes_per_task")] = (
+        None
+    ),
+    sample_seed: Annotated[int, typer.Option(help="sampling seed offset")] = 0,
+    round_: Annotated[int, typer.Option("--round", help="flywheel round recorded with the episodes")] = 0,
+    store: Annotated[Path | None, typer.Option(help="episode store folder (default: <data root>/store)")] = None,
+    workers: Annotated[int | None, typer.Option(help="spawned rollout processes (default: rollout.workers)")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """Evaluate (checkpoint, the config's verifier, N, H) on the fixed evaluation layouts (the 24 fixed
+    configurations, then evaluate.seed, disjoint from collection seeds) into the store as split "eval"."""
+    rollout(config, set_, checkpoint, episodes_per_task, evaluation=True, sample_seed=sample_seed, round_=round_,
+            split="eval", store=store, workers=workers, json_out=json_out)  # fmt: skip
+
+
 @app.command()
 def spread(
     config: ConfigPath,

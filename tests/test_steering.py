@@ -250,3 +250,21 @@ def test_steering_experiment_pairs_runs_and_reports_the_ceiling(tiny_pretrain, t
     assert entry["base"]["trials"] == 4 and entry["veritas"]["trials"] == 2
     assert entry["ceiling_any_of_2"]["trials"] == 2 and entry["veritas_minus_base_paired"]["pairs"] == 2
     assert entry["ceiling_any_of_2"]["rate"] >= entry["base"]["rate"] - 1e-9
+
+
+def test_eval_command_runs_the_evaluation_layouts_as_split_eval(tiny_pretrain, tmp_path):
+    from conftest import TINY
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+    from veritas_core.store import EpisodeStore
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(json.dumps({**TINY, "steer": {"n": 2}, "verifier": {"name": "first_sample"},
+                                  "runtime": {"data_root": str(tmp_path)}}))  # fmt: skip
+    args = ["eval", "-c", str(config), "--checkpoint", str(tiny_pretrain[2].checkpoint), "--episodes", "1",
+            "--workers", "0", "--json"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    rows = EpisodeStore(tmp_path / "store").episodes().to_pylist()
+    assert {r["split"] for r in rows} == {"eval"} and {r["layout"] for r in rows} == {0}  # fixed configuration 0
