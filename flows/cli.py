@@ -360,14 +360,8 @@ def rollout(
             specs += evaluation_episodes(task, count, experiment.evaluate.seed, sample_seed=sample_seed)
         else:
             specs += collection_episodes(task, count, experiment.rollout.seed + 10_000 * round_, sample_seed)
-    v = experiment.verifier
-    params = (
-        {"alpha": v.alpha, "tau": v.tau, **v.params} if v.name in ("veritas", "vlm_constraints") else dict(v.params)
-    )
     meta = {"config_hash": config_hash(experiment), "checkpoint_id": ckpt.parent.name, "round": round_, "split": split}
-    settings = SteerSettings(str(ckpt), experiment.steer.n, experiment.steer.exec_horizon, v.name, params,
-                             experiment.planner.model_dump(mode="json"), experiment.generator.noise_scale,
-                             experiment.sim.image_size, str(root / "mcap"), meta)  # fmt: skip
+    settings = SteerSettings.from_config(experiment, str(ckpt), str(root / "mcap"), meta)
     episode_store = EpisodeStore(store or root / "store")
 
     def progress(done: int, total: int) -> None:
@@ -381,8 +375,8 @@ def rollout(
     except BatchError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    report = {"store": str(episode_store.root), "store_version": version, "verifier": v.name, "n": settings.n,
-              "exec_horizon": settings.exec_horizon, "checkpoint": str(ckpt), "tasks": {}}  # fmt: skip
+    report = {"store": str(episode_store.root), "store_version": version, "verifier": settings.verifier,
+              "n": settings.n, "exec_horizon": settings.exec_horizon, "checkpoint": str(ckpt), "tasks": {}}  # fmt: skip
     for task in experiment.sim.tasks:
         mine = [r for r in rows if r["task"] == task]
         report["tasks"][task] = rate_with_interval(sum(r["success"] for r in mine), len(mine))
@@ -390,7 +384,9 @@ def rollout(
     if json_out:
         _print_json(report)
         return
-    table = Table(title=f"{v.name} steering, N={settings.n}, H_exec={settings.exec_horizon}: success at the final step")
+    table = Table(
+        title=f"{settings.verifier} steering, N={settings.n}, H_exec={settings.exec_horizon}: success at the final step"
+    )
     for column in ("task", "success [95% CI]"):
         table.add_column(column)
     for task, r in report["tasks"].items():
@@ -745,14 +741,9 @@ def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption =
 
     v = experiment.verifier
     console.print(f"\nSteered rollouts ({v.name}, N={experiment.steer.n}) into the episode store, with MCAP logs:")
-    params = (
-        {"alpha": v.alpha, "tau": v.tau, **v.params} if v.name in ("veritas", "vlm_constraints") else dict(v.params)
-    )
     meta = {"config_hash": config_hash(experiment), "checkpoint_id": checkpoint.parent.name, "round": 0,
             "split": "demo"}  # fmt: skip
-    settings = SteerSettings(str(checkpoint), experiment.steer.n, experiment.steer.exec_horizon, v.name, params,
-                             experiment.planner.model_dump(mode="json"), experiment.generator.noise_scale,
-                             experiment.sim.image_size, str(data_root() / "mcap"), meta)  # fmt: skip
+    settings = SteerSettings.from_config(experiment, str(checkpoint), str(data_root() / "mcap"), meta)
     specs = [s for task in experiment.sim.tasks for s in collection_episodes(task, 2, experiment.rollout.seed)]
     store = EpisodeStore(data_root() / "store")
     version, rows = run_batch(settings, specs, store, workers=experiment.rollout.workers, per_job=2)

@@ -38,6 +38,18 @@ class SteerSettings:
     mcap_dir: str | None = None
     meta: dict | None = None  # columns for every episode row: config_hash, checkpoint_id, round, split, ...
 
+    @classmethod
+    def from_config(cls, experiment, checkpoint: str, mcap_dir: str | None, meta: dict) -> SteerSettings:
+        """The experiment's steering: its verifier (alpha and tau for the trace verifiers, plus its params),
+        N, horizon, planner and generator noise scale."""
+        v = experiment.verifier
+        params = (
+            {"alpha": v.alpha, "tau": v.tau, **v.params} if v.name in ("veritas", "vlm_constraints") else dict(v.params)
+        )
+        return cls(str(checkpoint), experiment.steer.n, experiment.steer.exec_horizon, v.name, params,
+                   experiment.planner.model_dump(mode="json"), experiment.generator.noise_scale,
+                   experiment.sim.image_size, mcap_dir, meta)  # fmt: skip
+
 
 def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
     """Worker job: the episodes `specs` (one task), each a whole `EpisodeRecord` (frames dropped)."""

@@ -17,22 +17,18 @@ import json
 import shutil
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.generators.demos import Demo, write_lerobot_dataset
 from veritas_core.generators.features import FeatureEncoder
+from veritas_core.images import decode_png
 
 LINEAGE_FILE = "veritas_export.json"
 
 
 class ExportError(RuntimeError):
     pass
-
-
-def _decode(png: bytes) -> np.ndarray:
-    return cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 def export_lerobot(store, selection, encoder: FeatureEncoder, root: Path, *, repo_prefix: str = "local") -> Path:
@@ -63,7 +59,7 @@ def export_lerobot(store, selection, encoder: FeatureEncoder, root: Path, *, rep
             raise ExportError(f"episode {episode_id}: {len(rows)} step rows for length {ep['length']}")
         states = np.array([r["state"] for r in rows])
         env_states = np.stack([
-            encoder.environment_state(_decode(r["frame_png"]), ep["instruction"], np.asarray(r["state"][:3]))
+            encoder.environment_state(decode_png(r["frame_png"]), ep["instruction"], np.asarray(r["state"][:3]))
             for r in rows
         ])  # fmt: skip
         demos.append(Demo(ep["task"], ep["instruction"], ep["seed"] or 0, states, env_states,

@@ -14,10 +14,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from veritas_core.hashing import content_hash
+from veritas_core.images import decode_png
 
 RULES = ("sim_success", "verifier_complete", "vlm_judge")
 JUDGE_PROMPT = ("The image shows a robot workspace after an attempt at: {instruction}. Was the task completed? "
@@ -37,10 +37,6 @@ class Selection:
     def to_dict(self) -> dict:
         return {"selection_id": self.selection_id, "store_version": self.store_version, "rule": self.rule,
                 "filters": self.filters, "episode_ids": list(self.episode_ids), "judged": self.judged}  # fmt: skip
-
-
-def _decode(png: bytes) -> np.ndarray:
-    return cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 class OfflineJudge:
@@ -102,8 +98,10 @@ def select_episodes(
         keep = [r for r in rows if r["verifier_complete"]]
     else:
         judge = judge or OfflineJudge()
-        judged = {r["episode_id"]: bool(r["final_frame_png"]) and judge(_decode(r["final_frame_png"]), r["instruction"])
-                  for r in rows}  # fmt: skip
+        judged = {
+            r["episode_id"]: bool(r["final_frame_png"]) and judge(decode_png(r["final_frame_png"]), r["instruction"])
+            for r in rows
+        }
         keep = [r for r in rows if judged[r["episode_id"]]]
     ids = tuple(sorted(r["episode_id"] for r in keep))
     filters = {"rounds": rounds, "tasks": tasks, "split": split,

@@ -14,10 +14,10 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from veritas_core.envs.base import Observation
+from veritas_core.images import encode_png
 from veritas_core.planning.planners import Planner, PlanningFrame
 from veritas_core.planning.trace import PlanRejected
 from veritas_core.verifiers.base import ExecutedStep, Verifier, VerifierContext, forecast_positions, make_verifier
@@ -45,13 +45,6 @@ class EpisodeRecord:
     plan: dict | None
     decisions: list[dict] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # the camera frame before each step (for MCAP)
-
-
-def png_bytes(rgb: np.ndarray) -> bytes:
-    ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise ValueError("could not encode a frame")
-    return png.tobytes()
 
 
 def select_best(scores: np.ndarray) -> int:
@@ -110,7 +103,7 @@ def run_steered_episode(
                 "episode_id": episode_id, "t": int(obs.t), "decision": decision, "state": obs.state.tolist(),
                 "action": action.tolist(), "chosen": chosen, "scores": [float(s) for s in scored.scores],
                 "ee_px": [float(ee_px[0]), float(ee_px[1])],
-                "frame_png": png_bytes(obs.rgb) if obs.rgb is not None else b"",
+                "frame_png": encode_png(obs.rgb) if obs.rgb is not None else b"",
             })  # fmt: skip
             if keep_frames and obs.rgb is not None:
                 frames.append(obs.rgb)
@@ -146,7 +139,7 @@ def run_steered_episode(
         "grasped": bool(info.get("ever_grasped", False)), "moved_wrong_obj": bool(info.get("moved_wrong_obj", False)),
         "failure_reason": info.get("failure_reason"), "length": int(obs.t), "decisions": decision,
         "verifier_complete": complete, "plan_error": plan_error, "reset_s": reset_s, **timing,
-        "final_frame_png": png_bytes(obs.rgb) if obs.rgb is not None else None,
+        "final_frame_png": encode_png(obs.rgb) if obs.rgb is not None else None,
         **(meta or {}),
     }  # fmt: skip
     return EpisodeRecord(episode, steps, plan.to_dict() if plan else None, decisions, frames)

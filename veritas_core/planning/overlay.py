@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from veritas_core.atomic_io import atomic_write_bytes
+from veritas_core.images import encode_png
 from veritas_core.planning.trace import Plan
 
 ROLE_COLOURS = {"source": (255, 140, 0), "target": (0, 200, 255), "other": (180, 180, 180)}  # RGB
@@ -41,8 +42,4 @@ def draw_plan(rgb: np.ndarray, plan: Plan, scale: int = 4, ee_path: np.ndarray |
 
 
 def save_overlay(path: str | Path, rgb: np.ndarray, plan: Plan, **kwargs) -> Path:
-    image = draw_plan(rgb, plan, **kwargs)
-    ok, png = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise ValueError("could not encode the overlay")
-    return atomic_write_bytes(path, png.tobytes())
+    return atomic_write_bytes(path, encode_png(draw_plan(rgb, plan, **kwargs)))

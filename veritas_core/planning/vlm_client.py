@@ -22,12 +22,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import httpx
 import numpy as np
 
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.hashing import content_hash
+from veritas_core.images import encode_png
 
 log = logging.getLogger(__name__)
 MAX_RETRY_AFTER_S = 30.0
@@ -44,13 +44,6 @@ class VLMReply:
     attempts: int
     seconds: float
     cache_key: str
-
-
-def image_png_bytes(rgb: np.ndarray) -> bytes:
-    ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise ValueError("could not encode the frame as PNG")
-    return png.tobytes()
 
 
 def image_sha256(rgb: np.ndarray) -> str:
@@ -112,7 +105,7 @@ class ChatCompletionsClient:
                 log.warning("ignoring an unreadable VLM cache entry %s", path)
         content: list[dict] = [{"type": "text", "text": prompt}]
         if rgb is not None:
-            data = base64.b64encode(image_png_bytes(rgb)).decode()
+            data = base64.b64encode(encode_png(rgb)).decode()
             content.append({"type": "image_url", "image_url": {"url": f"data:image/png;base64,{data}"}})
         text, attempts = self._post_with_retries(content)
         if path is not None:
