@@ -682,9 +682,120 @@ def experiment_steering(
     console.print(table)
 
 
+UI_HOST, UI_PORT = "127.0.0.1", 4200
+
+
+def _prefect_server() -> str | None:
+    """The Prefect API to report to: PREFECT_API_URL if set, else the project's server when it is up (`make ui`)
+    so that runs appear in its UI; None means Prefect's temporary per-process server (same database, so the runs
+    still show in the UI started later). Must run before prefect is imported: it reads the URL at import."""
+    import os
+    import urllib.request
+
+    if os.environ.get("PREFECT_API_URL"):
+        return os.environ["PREFECT_API_URL"]
+    url = f"http://{UI_HOST}:{UI_PORT}/api"
+    try:
+        with urllib.request.urlopen(f"{url}/health", timeout=1) as reply:
+            if reply.status == 200:
+                os.environ["PREFECT_API_URL"] = url
+                return url
+    except OSError:
+        pass
+    return None
+
+
+def _round_rows(report: Path) -> tuple[dict, dict]:
+    summary = json.loads((Path(report).parent / "summary.json").read_text())
+    return summary, summary["eval"]
+
+
+def _print_round(report: str) -> None:
+    summary, table = _round_rows(Path(report))
+    per_task = summary["eval_episodes_per_task"]
+    title = f"round {summary['round']}: success at the final step, 95% CI ({per_task} per task)"
+    out = Table(title=title)
+    out.add_column("task")
+    for label in table:
+        out.add_column(label)
+    for task in next(iter(table.values())):
+        out.add_row(task, *(f"{table[label][task]['rate']:.2f} [{table[label][task]['ci95_low']:.2f}, "
+                            f"{table[label][task]['ci95_high']:.2f}]" for label in table))  # fmt: skip
+    console.print(out)
+    console.print(f"  report      {report}", highlight=False)
+    console.print(f"  D_auto      {summary['dataset']['auto']}", highlight=False)
+    console.print(f"  checkpoint  {summary['checkpoint_out']}", highlight=False)
+    console.print(f"  MCAP logs   {summary['mcap_dir']}", highlight=False)
+    console.print(f"  store       {summary['store']} (version {summary['store_version']})", highlight=False)
+
+
+def _run_flywheel(experiment) -> dict:
+    api = _prefect_server()
+    from flows.flywheel import flywheel as flywheel_flow
+
+    result = flywheel_flow(experiment.model_dump(mode="json"))
+    result["prefect_api"] = api
+    return result
+
+
+@app.command()
+def flywheel(config: ConfigPath, set_: SetOption = None, json_out: JsonFlag = False) -> None:
+    """The flywheel as Prefect flows (Algorithm 1, flywheel.rounds rounds): steered rollouts -> success filter ->
+    LeRobot dataset -> BC fine-tune -> evaluation -> report, every step cached across runs."""
+    experiment = _load_or_exit(config, set_)
+    result = _run_flywheel(experiment)
+    if json_out:
+        _print_json(result)
+        return
+    for r in result["rounds"]:
+        _print_round(r["report"])
+    where = result["prefect_api"] or f"`make ui`, then http://{UI_HOST}:{UI_PORT} (runs are in .veritas/prefect)"
+    console.print(f"Prefect UI: {where}", highlight=False)
+
+
+@app.command()
+def schedule(
+    config: ConfigPath,
+    cron: Annotated[str, typer.Option(help='cron schedule, e.g. "0 2 * * *" (every night at 02:00)')],
+    set_: SetOption = None,
+    name: Annotated[str | None, typer.Option(help="deployment name (default: <config name>-flywheel)")] = None,
+) -> None:
+    """Serve a deployment of the flywheel on a cron schedule (needs a Prefect server: `make ui`, or
+    PREFECT_API_URL). Runs until stopped; each scheduled run is cached like any other."""
+    experiment = _load_or_exit(config, set_)
+    from prefect.client.schemas.schedules import CronSchedule
+
+    try:
+        CronSchedule(cron=cron)
+    except ValueError as exc:
+        typer.echo(f"error: --cron {cron!r} is not a valid cron expression: {exc}", err=True)
+        raise typer.Exit(2) from None
+    if _prefect_server() is None:
+        typer.echo(f"error: scheduling needs a running Prefect server; start one with `make ui` "
+                   f"(http://{UI_HOST}:{UI_PORT}) or set PREFECT_API_URL", err=True)  # fmt: skip
+        raise typer.Exit(1)
+    from flows.flywheel import flywheel as flywheel_flow
+
+    deployment = name or f"{experiment.name}-flywheel"
+    typer.echo(f"serving deployment flywheel/{deployment} on {cron!r}; Ctrl-C stops it")
+    flywheel_flow.serve(name=deployment, cron=cron, parameters={"config": experiment.model_dump(mode="json")})
+
+
+@app.command()
+def ui(port: Annotated[int, typer.Option(help="port on 127.0.0.1")] = UI_PORT) -> None:
+    """Start the Prefect server and its UI on 127.0.0.1 with the project's Prefect home (.veritas/prefect)."""
+    import os
+
+    prefect = Path(sys.executable).with_name("prefect")
+    typer.echo(f"Prefect UI: http://{UI_HOST}:{port} (database in {os.environ['PREFECT_HOME']}). Flows and "
+               f"runs: Runs; round tables and reports: Artifacts. Ctrl-C stops it.")  # fmt: skip
+    os.execv(str(prefect), [str(prefect), "server", "start", "--host", UI_HOST, "--port", str(port)])
+
+
 @app.command()
 def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption = None) -> None:
-    """Run the main job on the embedded default, as far as it is built today (and say what is not)."""
+    """The main job on the embedded default: check the machine, show the suite, run the flywheel (pretraining
+    the base policy on first use), and say where the report, dataset, MCAP logs and UI are."""
     from veritas_core.config import config_hash
     from veritas_core.doctor import run_checks
     from veritas_core.envs.contact_sheet import contact_sheet
@@ -698,73 +809,21 @@ def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption =
     if any(c.status == "fail" for c in checks):
         raise typer.Exit(1)
     console.print("\nThe embedded MuJoCo suite, one scripted-expert episode per task (fixed configuration 0):")
-    folder = data_root() / "contact_sheets"
+    folder = Path(experiment.runtime.data_root or data_root()) / "contact_sheets"
     for task in experiment.sim.tasks:
         sheet = contact_sheet(task, folder / f"{task}.png", image_size=experiment.sim.image_size)
         verdict = "success" if sheet["success"] else "FAILED"
         console.print(f"  {task}: expert {verdict} in {sheet['length']} steps -> {sheet['path']}", highlight=False)
-
-    from veritas_core.generators import resolve_checkpoint
-    from veritas_core.rollout import evaluate_policy
-
-    console.print("\nThe embedded base policy (pretrained on first use, then reused):")
-    checkpoint = resolve_checkpoint(experiment)
-    report = evaluate_policy(
-        str(checkpoint), experiment.sim.tasks, 4, experiment.evaluate.seed,
-        exec_horizon=experiment.steer.exec_horizon, n_samples=4, noise_scale=experiment.generator.noise_scale,
-        image_size=experiment.sim.image_size,
-    )  # fmt: skip
-    console.print(f"  checkpoint {checkpoint}", highlight=False)
-    for task, r in report["tasks"].items():
-        console.print(
-            f"  {task}: unsteered {r['successes']}/{r['trials']} (95% CI {r['ci95_low']:.2f}-{r['ci95_high']:.2f}),"
-            f" sample endpoint spread {r['endpoint_spread_cm_median']:.1f} cm",
-            highlight=False,
-        )
-    console.print("\nA trace plan per task (offline planner, a stand-in for a VLM), overlays:")
-    from veritas_core.envs.registry import make_env
-    from veritas_core.planning.overlay import save_overlay
-    from veritas_core.planning.planners import PlanningFrame, make_planner
-
-    planner = make_planner(experiment.planner, cache_dir=data_root() / "vlm_cache")
-    for task in experiment.sim.tasks:
-        env = make_env(task, image_size=experiment.sim.image_size)
-        obs = env.reset(layout=0)
-        plan = planner.plan(PlanningFrame(obs.rgb, env.instruction, env.camera, obs.ee_pos))
-        path = save_overlay(data_root() / "plans" / f"{task}-demo.png", obs.rgb, plan)
-        env.close()
-        console.print(f"  {task}: {len(plan.trace.waypoints)} waypoints -> {path}", highlight=False)
-
-    from veritas_core.batch import SteerSettings, run_batch
-    from veritas_core.rollout import collection_episodes
-    from veritas_core.store import EpisodeStore
-
-    v = experiment.verifier
-    console.print(f"\nSteered rollouts ({v.name}, N={experiment.steer.n}) into the episode store, with MCAP logs:")
-    meta = {"config_hash": config_hash(experiment), "checkpoint_id": checkpoint.parent.name, "round": 0,
-            "split": "demo"}  # fmt: skip
-    settings = SteerSettings.from_config(experiment, str(checkpoint), str(data_root() / "mcap"), meta)
-    specs = [s for task in experiment.sim.tasks for s in collection_episodes(task, 2, experiment.rollout.seed)]
-    store = EpisodeStore(data_root() / "store")
-    version, rows = run_batch(settings, specs, store, workers=experiment.rollout.workers, per_job=2)
-    for task in experiment.sim.tasks:
-        mine = [r for r in rows if r["task"] == task]
-        console.print(f"  {task}: steered {sum(r['success'] for r in mine)}/{len(mine)}", highlight=False)
-    console.print(f"  store {store.root} version {version}; MCAP files in {data_root() / 'mcap'}", highlight=False)
-    from veritas_core.export import export_lerobot
-    from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.selection import select_episodes
-
-    selection = select_episodes(store, rule="sim_success", split="demo")
-    if selection.episode_ids:
-        path = export_lerobot(store, selection, FeatureEncoder.load(checkpoint), data_root())
-        console.print(f"  {len(selection.episode_ids)} verified successes -> LeRobot dataset {path}", highlight=False)
-    else:
-        console.print("  no successes among the demo's episodes: nothing to export this time")
     console.print(
-        "\n[yellow]Not built yet:[/yellow] BC fine-tuning on the exported successes, re-evaluation reports and the "
-        "Prefect flywheel flow (issues 8-9). Nothing was fine-tuned."
+        f"\nThe flywheel ({experiment.flywheel.rounds} round(s); the base policy is pretrained on first use, about "
+        "11 min here, then reused; planner: offline, a stand-in for the VLM):"
     )
+    result = _run_flywheel(experiment)
+    for r in result["rounds"]:
+        _print_round(r["report"])
+    where = result["prefect_api"] or f"run `make ui`, then open http://{UI_HOST}:{UI_PORT}"
+    console.print(f"\nPrefect UI: {where} (flow runs: flywheel / round-k; tables and reports: Artifacts)",
+                  highlight=False)  # fmt: skip
 
 
 if __name__ == "__main__":

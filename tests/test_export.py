@@ -161,3 +161,49 @@ def test_finetuning_changes_the_policy_and_records_its_lineage(tiny_pretrain, ti
     assert chain[0]["selection_id"] == "all-3" and chain[0]["store_version"] == store.version()
     assert chain[0]["config_hash"] == "cfg" and chain[1]["id"] == tiny_pretrain[2].pretrain_id
     assert finetune(base, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4) == tuned  # same inputs: reused
+
+
+@pytest.mark.parametrize("mode", ["image", "video"])
+def test_export_with_camera_frames_loads_in_lerobot(tiny_pretrain, tiny_store, mode):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from veritas_core.export import IMAGE_KEY, export_lerobot
+    from veritas_core.generators.features import FeatureEncoder
+
+    root, store = tiny_store
+    path = export_lerobot(store, every_episode(store), FeatureEncoder.load(tiny_pretrain[2].checkpoint), root,
+                          images=mode)  # fmt: skip
+    assert path.name.endswith(f"-{mode}")
+    dataset = LeRobotDataset(f"local/{path.name}", root=path)
+    assert dataset.meta.features[IMAGE_KEY]["dtype"] == mode and dataset.meta.total_episodes == 3
+    frame = dataset[0][IMAGE_KEY]
+    assert tuple(frame.shape) == (3, 128, 128) and float(frame.max()) > 0.1  # a real picture, CHW in [0, 1]
+    if mode == "video":
+        assert list(path.rglob("*.mp4"))
+
+
+def test_mixing_pretraining_episodes_reaches_the_asked_frame_share(tiny_pretrain, tiny_store):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from veritas_core.export import ExportError, export_lerobot, mix_with_pretraining, read_episodes
+    from veritas_core.generators.features import FeatureEncoder
+
+    root, store = tiny_store
+    auto = export_lerobot(store, every_episode(store), FeatureEncoder.load(tiny_pretrain[2].checkpoint), root)
+    demos = tiny_pretrain[2].dataset
+    mixed = mix_with_pretraining(auto, demos, 0.3, root, seed=0)
+    lineage = json.loads((mixed / "veritas_export.json").read_text())["mix"]
+    auto_frames = sum(len(e.actions) for e in read_episodes(auto))
+    assert lineage["auto_episodes"] == 3 and 1 <= lineage["pretraining_episodes"] < 4  # 4 tiny demos to draw from
+    share = lineage["pretraining_frames"] / (lineage["pretraining_frames"] + auto_frames)
+    assert share >= 0.3 and not lineage["exhausted"]  # whole episodes: at least the asked share
+    dataset = LeRobotDataset(f"local/{mixed.name}", root=mixed)
+    assert dataset.meta.total_frames == auto_frames + lineage["pretraining_frames"]
+    export = json.loads((mixed / "veritas_export.json").read_text())
+    assert export["selection"]["selection_id"] == "all-3"  # the lineage still leads back to the rollouts
+    assert mix_with_pretraining(auto, demos, 0.3, root, seed=0) == mixed
+    assert json.loads((mix_with_pretraining(auto, demos, 0.9, root) / "veritas_export.json").read_text())["mix"][
+        "exhausted"
+    ]  # asked for more than there is: all of it, and the lineage says so
+    with pytest.raises(ExportError, match="mix_pretrain_fraction"):
+        mix_with_pretraining(auto, demos, 1.0, root)

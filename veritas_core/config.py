@@ -145,7 +145,12 @@ class FinetuneConfig(Section):
     steps: int = Field(2000, ge=1)
     lr: float = Field(5e-5, gt=0, description="the paper's fine-tuning learning rate")
     batch_size: int = Field(64, ge=1)
-    mix_pretrain_fraction: float = Field(0.0, ge=0, le=1)
+    mix_pretrain_fraction: float = Field(
+        0.0, ge=0, lt=1, description="share of fine-tuning frames drawn from the pretraining data (0 = D_auto only)"
+    )
+    mix_dataset: Path | None = Field(
+        None, description="LeRobot dataset to mix in; None = the demonstrations the embedded base was pretrained on"
+    )
 
 
 class EvaluateConfig(Section):
@@ -155,10 +160,24 @@ class EvaluateConfig(Section):
 
 
 class FlywheelConfig(Section):
+    """Algorithm 1 repeated: each round collects with the previous round's checkpoint."""
+
     rounds: int = Field(1, ge=1)
+    selection_rule: Literal["sim_success", "verifier_complete", "vlm_judge", "all"] = Field(
+        "sim_success", description="which episodes become D_auto; all = unfiltered (a baseline)"
+    )
+    export_images: Literal["none", "image", "video"] = Field(
+        "none", description="camera frames in the exported datasets (the embedded policy reads none)"
+    )
+    evaluate_steered: bool = Field(True, description="also evaluate each checkpoint with steering")
+    report_overlays: int = Field(4, ge=0, description="trace-overlay images per round report")
 
 
 class RuntimeConfig(Section):
+    """Where rollout batches run. process: Prefect threads each driving one spawned worker process
+    (rollout.workers at a time); thread: in the flow's process (tests, debugging); dask: prefect-dask's
+    DaskTaskRunner on the scheduler at dask_address (or a LocalCluster on 127.0.0.1 when None)."""
+
     task_runner: Literal["process", "thread", "dask"] = "process"
     dask_address: str | None = Field(None, description="tcp://host:port of a running Dask scheduler")
     torch_threads: int = Field(1, ge=1, description="1 is fastest on a small shared CPU box")

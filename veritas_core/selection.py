@@ -4,6 +4,7 @@ A selection is (store version, filters: rounds / tasks / split, rule) -> episode
 and the ids, so a dataset built from it can be cached on the id. Rules:
 - `sim_success`: the simulator's ground truth at the final step (the embedded suite's default);
 - `verifier_complete`: the verifier's trace was finished (no ground truth needed);
+- `all`: no filtering, every episode (the unverified baseline: what fine-tuning on unfiltered data does);
 - `vlm_judge`: a yes/no question about the final frame, as SOAR asks it, for real robots. `OfflineJudge` is the
   embedded stand-in for that VLM (colour detection: is the source on the target in the final frame?), named so
   everywhere; `VLMJudge` asks an OpenAI-compatible endpoint.
@@ -19,7 +20,7 @@ import numpy as np
 from veritas_core.hashing import content_hash
 from veritas_core.images import decode_png
 
-RULES = ("sim_success", "verifier_complete", "vlm_judge")
+RULES = ("sim_success", "verifier_complete", "vlm_judge", "all")
 JUDGE_PROMPT = ("The image shows a robot workspace after an attempt at: {instruction}. Was the task completed? "
                 "Answer with one word: yes or no.")  # fmt: skip
 JUDGE_PROMPT_VERSION = "veritas-judge-v1"
@@ -78,6 +79,7 @@ def select_episodes(
     rounds: list[int] | None = None,
     tasks: list[str] | None = None,
     split: str | None = None,
+    batches: list[str] | None = None,
     judge: Callable[[np.ndarray, str], bool] | None = None,
 ) -> Selection:
     if rule not in RULES:
@@ -91,9 +93,13 @@ def select_episodes(
         rows = [r for r in rows if r["task"] in tasks]
     if split is not None:
         rows = [r for r in rows if r["split"] == split]
+    if batches is not None:  # a flywheel round's own collection batches, whatever else the store holds
+        rows = [r for r in rows if r["batch_id"] in batches]
     judged = None
     if rule == "sim_success":
         keep = [r for r in rows if r["success"]]
+    elif rule == "all":
+        keep = rows
     elif rule == "verifier_complete":
         keep = [r for r in rows if r["verifier_complete"]]
     else:
@@ -106,5 +112,7 @@ def select_episodes(
     ids = tuple(sorted(r["episode_id"] for r in keep))
     filters = {"rounds": rounds, "tasks": tasks, "split": split,
                "judge": None if judge is None else type(judge).__name__}  # fmt: skip
+    if batches is not None:
+        filters["batches"] = sorted(batches)
     selection_id = content_hash({"version": pinned, "rule": rule, "filters": filters, "ids": ids})
     return Selection(selection_id, pinned, rule, filters, ids, judged)

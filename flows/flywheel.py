@@ -1,0 +1,193 @@
+"""The data flywheel as Prefect flows: the paper's Algorithm 1, one subflow per round.
+
+    flywheel(config):  checkpoint <- pretrain;  for k in 1..R:  checkpoint <- round-k(checkpoint)
+    round-k(checkpoint):
+        Phase 1   steered rollouts (Best-of-N with the verifier), one task run per sim task
+                  -> success filter -> D_auto as a LeRobot dataset (optionally mixed with pretraining data)
+        Phase 2   BC fine-tune on D_auto -> checkpoint'
+        evaluate  checkpoint and checkpoint', each unsteered and steered, on the fixed evaluation layouts
+        report    tables, plots, overlays -> Markdown + Prefect artifacts
+
+Every step is a cached task (tasks/steps.py), so a finished flywheel re-runs in seconds with every task Cached and
+a crashed one, run again, continues from the last finished task (a half-finished rollout batch runs only the
+episodes it lacks).
+"""
+
+from __future__ import annotations
+
+import base64
+from pathlib import Path
+
+from prefect import flow
+from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
+
+from tasks.steps import (
+    data_root_of,
+    finetune_task,
+    materialise_task,
+    pretrain_task,
+    report_task,
+    rollouts_task,
+    select_task,
+    with_results,
+)
+from veritas_core import flywheel as lib
+from veritas_core.config import ExperimentConfig, config_hash
+from veritas_core.hashing import content_hash
+
+
+def task_runner(experiment: ExperimentConfig):
+    """From runtime.task_runner: local threads each driving a spawned process (default), threads in this
+    process, or prefect-dask's DaskTaskRunner (a cluster at dask_address, else a LocalCluster on 127.0.0.1)."""
+    from prefect.task_runners import ThreadPoolTaskRunner
+
+    runtime = experiment.runtime
+    if runtime.task_runner == "dask":
+        from prefect_dask import DaskTaskRunner
+
+        if runtime.dask_address:
+            return DaskTaskRunner(address=runtime.dask_address)
+        # No address: a LocalCluster of worker threads in this process (in-process transport: no ports opened).
+        return DaskTaskRunner(cluster_kwargs={"n_workers": max(experiment.rollout.workers, 1),
+                                              "threads_per_worker": 1, "processes": False,
+                                              "dashboard_address": None})  # fmt: skip
+    return ThreadPoolTaskRunner(max_workers=max(experiment.rollout.workers, 1))
+
+
+def rollout_workers(experiment: ExperimentConfig) -> int:
+    """Processes each rollout task spawns: one under the local runner; none where the runner is the parallelism."""
+    return 1 if experiment.runtime.task_runner == "process" and experiment.rollout.workers > 0 else 0
+
+
+def artifact_key(*parts: object) -> str:
+    """Prefect artifact keys are lowercase letters, digits and dashes."""
+    text = "-".join(str(p) for p in parts).lower()
+    return "".join(c if c.isalnum() else "-" for c in text).strip("-")
+
+
+@flow(name="flywheel-round", flow_run_name="round-{round_k}")
+def flywheel_round(config: dict, checkpoint: str, round_k: int) -> dict:
+    experiment = ExperimentConfig.model_validate(config)
+    root = data_root_of(config)
+    rollouts, select, materialise, finetune, report = (
+        with_results(t, root) for t in (rollouts_task, select_task, materialise_task, finetune_task, report_task)
+    )
+    workers, tasks = rollout_workers(experiment), experiment.sim.tasks
+
+    def batches(ckpt: str, purpose: str, condition: str, k: int) -> list:
+        return [rollouts.submit(config, ckpt, t, purpose, condition, k, workers) for t in tasks]
+
+    # Phase 1: steered rollouts with the current generator, then success filtering into D_auto
+    collected = [f.result() for f in batches(checkpoint, "collect", "steered", round_k)]
+    store = collected[0]["store"]
+    selection = select(config, store, max(b["store_version"] for b in collected), [b["batch_id"] for b in collected])
+    dataset, tuned = None, checkpoint
+    if selection["episodes"]:
+        dataset = materialise(config, selection["path"], selection["selection_id"], checkpoint)
+        # Phase 2: behaviour cloning on D_auto
+        tuned = finetune(config, checkpoint, dataset["dataset"])["checkpoint"]
+
+    # Evaluation: before and after, unsteered and steered, on the same layouts and sampling seeds
+    conditions = ["base"] + (["steered"] if experiment.flywheel.evaluate_steered else [])
+    labels = {(checkpoint, "base"): "base", (checkpoint, "steered"): "steered",
+              (tuned, "base"): "fine-tuned", (tuned, "steered"): "fine-tuned + steered"}  # fmt: skip
+    futures = {labels[(c, cond)]: batches(c, "eval", cond, 0) for c in dict.fromkeys([checkpoint, tuned])
+               for cond in conditions}  # fmt: skip
+    evaluated = [b | {"label": label} for label, fs in futures.items() for b in (f.result() for f in fs)]
+    ids = {label: [b["batch_id"] for b in evaluated if b["label"] == label] for label in futures}
+    differences = {}
+    if tuned != checkpoint:
+        differences["fine-tuned - base"] = lib.paired_differences(store, ids["base"], ids["fine-tuned"])
+    if "steered" in ids:
+        differences["steered - base"] = lib.paired_differences(store, ids["base"], ids["steered"])
+    if "fine-tuned + steered" in ids:
+        differences["fine-tuned + steered - base"] = lib.paired_differences(
+            store, ids["base"], ids["fine-tuned + steered"]
+        )
+
+    summary = {
+        "round": round_k, "config_name": experiment.name, "config_hash": config_hash(experiment),
+        "code_version": lib.code_version(), "planner": experiment.planner.kind
+        + (" (VLM stand-in)" if experiment.planner.kind == "offline" else ""),
+        "verifier": experiment.verifier.name, "n": experiment.steer.n, "exec_horizon": experiment.steer.exec_horizon,
+        "collect": collected, "selection": selection, "eval": lib.success_table(evaluated),
+        "eval_batches": evaluated, "differences": differences,
+        "eval_episodes_per_task": experiment.evaluate.episodes_per_task, "eval_seed": experiment.evaluate.seed,
+        "checkpoint_in": checkpoint, "checkpoint_out": tuned,
+        "dataset": dataset or {"auto": "none (no verified successes: not fine-tuned)", "dataset": "none"},
+        "store": store, "store_version": max(b["store_version"] for b in collected + evaluated),
+        "mcap_dir": str(root / "mcap"),
+    }  # fmt: skip
+    summary["summary_id"] = content_hash(summary)
+    written = report(config, summary)
+    publish(summary, written, round_k)
+    return {"round": round_k, "checkpoint": tuned, "report": written["report"], "summary": summary}
+
+
+def table_rows(table: dict[str, dict[str, dict]]) -> list[dict]:
+    return [{"condition": label, "task": task, "success": round(r["rate"], 3), "ci95_low": round(r["ci95_low"], 3),
+             "ci95_high": round(r["ci95_high"], 3), "episodes": r["trials"]}
+            for label, per_task in table.items() for task, r in per_task.items()]  # fmt: skip
+
+
+def publish(summary: dict, written: dict, round_k: int) -> None:
+    """Per round in the Prefect UI: the success table, the report (plot inlined), and links to the data."""
+    name = summary["config_name"]
+    create_table_artifact(
+        key=artifact_key(name, "round", round_k, "success"),
+        table=table_rows(summary["eval"]),
+        description=f"Round {round_k}: success per task and condition, 95% Clopper-Pearson",
+    )
+    markdown = written["markdown"]
+    if written.get("plot"):  # the UI cannot read local files: inline the plot
+        encoded = base64.b64encode(Path(written["plot"]).read_bytes()).decode()
+        markdown = (
+            markdown.replace("(success.png)", f"(data:image/png;base64,{encoded})")
+            + f"\n\nReport on disk: `{written['report']}`\n"
+        )
+    create_markdown_artifact(key=artifact_key(name, "round", round_k, "report"), markdown=markdown,
+                             description=f"Round {round_k} report")  # fmt: skip
+    links = {"report": written["report"], "checkpoint": summary["checkpoint_out"],
+             "dataset": summary["dataset"]["dataset"], "mcap": summary["mcap_dir"],
+             "store": summary["store"]}  # fmt: skip
+    for what, path in links.items():
+        if path and Path(path).exists():
+            create_link_artifact(key=artifact_key(name, "round", round_k, what), link=Path(path).resolve().as_uri(),
+                                 link_text=f"{what}: {path}")  # fmt: skip
+
+
+@flow(name="flywheel")
+def flywheel(config: dict) -> dict:
+    """R rounds of Algorithm 1; each round's generator is the previous round's checkpoint."""
+    experiment = ExperimentConfig.model_validate(config)
+    root = data_root_of(config)
+    checkpoint = with_results(pretrain_task, root)(config)
+    rounds = []
+    for k in range(1, experiment.flywheel.rounds + 1):
+        result = flywheel_round.with_options(task_runner=task_runner(experiment))(config, checkpoint, k)
+        rounds.append({key: result[key] for key in ("round", "checkpoint", "report")})
+        checkpoint = result["checkpoint"]
+    return {"checkpoint": checkpoint, "rounds": rounds}
+
+
+@flow(name="pretrain")
+def pretrain_flow(config: dict) -> str:
+    return with_results(pretrain_task, data_root_of(config))(config)
+
+
+@flow(name="evaluate")
+def evaluate_flow(config: dict, checkpoint: str | None = None) -> dict:
+    """Any checkpoint (default: the base), unsteered and steered, on the evaluation layouts."""
+    experiment = ExperimentConfig.model_validate(config)
+    root = data_root_of(config)
+    checkpoint = checkpoint or with_results(pretrain_task, root)(config)
+    rollouts = with_results(rollouts_task, root)
+    conditions = ["base"] + (["steered"] if experiment.flywheel.evaluate_steered else [])
+    runner_workers = rollout_workers(experiment)
+    futures = {cond: [rollouts.submit(config, checkpoint, t, "eval", cond, 0, runner_workers)
+                      for t in experiment.sim.tasks] for cond in conditions}  # fmt: skip
+    evaluated = [b | {"label": cond} for cond, fs in futures.items() for b in (f.result() for f in fs)]
+    table = lib.success_table(evaluated)
+    create_table_artifact(key=artifact_key(experiment.name, "evaluate", lib.checkpoint_id(checkpoint)),
+                          table=table_rows(table))  # fmt: skip
+    return {"checkpoint": checkpoint, "success": table}

@@ -1,0 +1,94 @@
+"""The flywheel's steps as Prefect tasks, each one `veritas_core.flywheel` call.
+
+Caching: a task's key is a content hash of its inputs (the config without its `runtime` section, checkpoint ids
+and paths, which are content-addressed folders, store versions, selection ids) and of the library's code version,
+so a second run of the same flywheel finds every result and shows every task `Cached`, while a change to the
+config or the code recomputes. Results are persisted under `<data root>/prefect-results` (with_results below) so
+the cache holds across processes. The library steps are idempotent on their own as well (a dataset or checkpoint
+built before is found by its id), so a lost Prefect database costs minutes, not results.
+"""
+
+from __future__ import annotations
+
+from datetime import timedelta
+from pathlib import Path
+
+from prefect import task
+
+from veritas_core import flywheel
+from veritas_core.config import ExperimentConfig
+from veritas_core.hashing import content_hash
+
+# Parameters that say how to run a step, not what it computes: never part of a cache key.
+HOW_NOT_WHAT = ("workers",)
+
+
+def content_key(context, parameters: dict) -> str:
+    inputs = {k: v for k, v in parameters.items() if k not in HOW_NOT_WHAT}
+    if isinstance(inputs.get("config"), dict):
+        inputs["config"] = {k: v for k, v in inputs["config"].items() if k != "runtime"}
+    return f"{context.task.name}-{content_hash({'inputs': inputs, 'code': flywheel.code_version()})}"
+
+
+CACHED = {"cache_key_fn": content_key, "persist_result": True,
+          "cache_expiration": timedelta(days=365)}  # fmt: skip
+
+
+def results_dir(root: Path) -> Path:
+    return Path(root) / "prefect-results"
+
+
+def with_results(prefect_task, root: Path):
+    """The task writing its persisted results under this project's data root (a Path: a str is a block name)."""
+    return prefect_task.with_options(result_storage=results_dir(root))
+
+
+def _config(config: dict) -> ExperimentConfig:
+    return ExperimentConfig.model_validate(config)
+
+
+def data_root_of(config: dict) -> Path:
+    from veritas_core.runtime_env import data_root
+
+    return Path(_config(config).runtime.data_root or data_root())
+
+
+@task(name="pretrain", **CACHED)
+def pretrain_task(config: dict) -> str:
+    """The base checkpoint: the configured LeRobot checkpoint, or the embedded policy (trained once, by id)."""
+    from veritas_core.generators import resolve_checkpoint
+
+    experiment = _config(config)
+    return str(resolve_checkpoint(experiment, workers=experiment.rollout.workers))
+
+
+@task(name="rollouts", task_run_name="{purpose}-{condition}-{task}", **CACHED)
+def rollouts_task(config: dict, checkpoint: str, task: str, purpose: str, condition: str, round_k: int,
+                  workers: int = 1) -> dict:  # fmt: skip
+    """One batch of episodes (one sim task, one condition) into the store: its summary and batch id."""
+    return flywheel.rollouts(_config(config), checkpoint, task, purpose=purpose, condition=condition,
+                             round_k=round_k, root=data_root_of(config), workers=workers)  # fmt: skip
+
+
+@task(name="select", **CACHED)
+def select_task(config: dict, store: str, store_version: int, batch_ids: list[str]) -> dict:
+    return flywheel.select(store, store_version, sorted(batch_ids), _config(config).flywheel.selection_rule,
+                           data_root_of(config))  # fmt: skip
+
+
+@task(name="materialise", **CACHED)
+def materialise_task(config: dict, selection_path: str, selection_id: str, checkpoint: str) -> dict:
+    return flywheel.materialise(_config(config), selection_path, checkpoint, data_root_of(config))
+
+
+@task(name="finetune", **CACHED)
+def finetune_task(config: dict, checkpoint: str, dataset: str) -> dict:
+    return flywheel.finetune(_config(config), checkpoint, dataset, data_root_of(config))
+
+
+@task(name="report", **CACHED)
+def report_task(config: dict, summary: dict) -> dict:
+    from veritas_core.report import write_round_report
+
+    out = data_root_of(config) / "reports" / f"{summary['config_name']}-{summary['summary_id']}"
+    return write_round_report(summary, out, overlays=_config(config).flywheel.report_overlays)

@@ -1,0 +1,167 @@
+"""The flywheel as Prefect flows: a tiny two-round flywheel, run twice (the second run all Cached), a run killed
+during rollouts and resumed (no duplicated or missing episodes), and the Dask task runner on a LocalCluster."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import TINY
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def harness():
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=90):
+        yield
+
+
+def tiny_flywheel(data_root: Path, **overrides) -> dict:
+    """Two tasks, 2 collection and 2 evaluation episodes per task, a few fine-tuning steps. Rule `all` (the
+    unfiltered baseline) because a 4-step policy succeeds at nothing; everything else is the real pipeline."""
+    config = {
+        **TINY,
+        "steer": {"n": 2, "exec_horizon": 4},
+        "rollout": {"episodes_per_task": 2, "episodes_per_job": 1, "workers": 1},
+        "evaluate": {"episodes_per_task": 2},
+        "finetune": {"steps": 2, "batch_size": 4, "lr": 1e-3, "mix_pretrain_fraction": 0.3},
+        "flywheel": {"rounds": 2, "selection_rule": "all", "report_overlays": 2},
+        "runtime": {"task_runner": "thread", "data_root": str(data_root)},
+    }
+    for section, values in overrides.items():
+        config[section] = {**config.get(section, {}), **values}
+    from veritas_core.config import ExperimentConfig
+
+    return ExperimentConfig.model_validate(config).model_dump(mode="json")
+
+
+def task_run_states(flow_run_ids: list) -> list[tuple[str, str]]:
+    """(task name, state name) of every task run under the given flow runs (and their subflows)."""
+    import asyncio
+
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterParentFlowRunId
+
+    async def fetch():
+        async with get_client() as client:
+            children = await client.read_flow_runs(
+                flow_run_filter=FlowRunFilter(parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=flow_run_ids))
+            )
+            ids = [*flow_run_ids, *(c.id for c in children)]
+            runs = await client.read_task_runs(flow_run_filter=FlowRunFilter(id={"any_": ids}))
+            return [(r.name, r.state.name) for r in runs if not r.name.startswith("flywheel-round")]
+
+    return asyncio.run(fetch())
+
+
+def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain):
+    from flows.flywheel import flywheel
+    from veritas_core.finetune import lineage_chain
+    from veritas_core.store import EpisodeStore
+
+    config = tiny_flywheel(tiny_pretrain[1])  # the session data root, where the tiny base is already trained
+    first = flywheel(config, return_state=True)
+    result = first.result()
+    assert len(result["rounds"]) == 2
+    chain = lineage_chain(Path(result["checkpoint"]))
+    assert [c["kind"] for c in chain] == ["finetune", "finetune", "pretrain"]  # round 2 fine-tuned round 1's
+    report = Path(result["rounds"][1]["report"])
+    text = report.read_text()
+    assert "fine-tuned + steered" in text and "![success per task" in text and "(VLM stand-in)" in text
+    assert (report.parent / "success.png").stat().st_size > 1000 and list((report.parent / "overlays").glob("*.png"))
+    mixed = json.loads((Path(chain[0]["dataset"]) / "veritas_export.json").read_text())["mix"]
+    assert mixed["pretraining_episodes"] >= 1  # finetune.mix_pretrain_fraction reached the training data
+    episodes = EpisodeStore(Path(config["runtime"]["data_root"]) / "store").episodes().to_pylist()
+    train = [e for e in episodes if e["split"] == "train" and e["config_hash"] == episodes[-1]["config_hash"]]
+    assert len(train) == 2 * 2 * 2  # 2 rounds x 2 tasks x 2 episodes
+    count = len(episodes)
+
+    start = time.perf_counter()
+    second = flywheel(config, return_state=True)
+    seconds = time.perf_counter() - start
+    assert second.result() == result
+    states = task_run_states([second.state_details.flow_run_id])
+    names = {name.split("-")[0] for name, _ in states}
+    assert {"pretrain", "select", "materialise", "finetune", "report"} <= names and len(states) >= 20
+    assert {state for _, state in states} == {"Cached"}, [s for s in states if s[1] != "Cached"]
+    assert len(EpisodeStore(Path(config["runtime"]["data_root"]) / "store").episodes()) == count  # nothing re-ran
+    assert seconds < 60
+
+
+KILL_DURING_ROLLOUTS = """
+import json, sys
+from veritas_core.runtime_env import apply_project_env
+apply_project_env()
+from flows.flywheel import flywheel
+flywheel(json.loads(sys.argv[1]))
+"""
+
+
+def test_a_flywheel_killed_during_rollouts_resumes_without_duplicates(harness, tiny_pretrain, tmp_path):
+    from prefect.settings import PREFECT_API_URL
+
+    from flows.flywheel import flywheel
+    from veritas_core.store import EpisodeStore
+
+    checkpoint = str(tiny_pretrain[2].checkpoint)
+    config = tiny_flywheel(tmp_path, generator={"kind": "lerobot", "checkpoint": checkpoint},
+                           rollout={"episodes_per_task": 4}, flywheel={"rounds": 1},
+                           finetune={"mix_pretrain_fraction": 0.0})  # fmt: skip
+    store = EpisodeStore(tmp_path / "store")
+    env = {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value(), "PYTHONPATH": str(ROOT)}
+    child = subprocess.Popen([sys.executable, "-c", KILL_DURING_ROLLOUTS, json.dumps(config)], env=env, cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and child.poll() is None:
+        if store.exists() and len(store.episodes()) >= 2:  # some jobs committed, the rest still running
+            break
+        time.sleep(0.2)
+    assert child.poll() is None, "the flywheel finished (or died) before it could be killed"
+    os.killpg(child.pid, signal.SIGKILL)
+    child.wait()
+    before = len(store.episodes())
+    assert 2 <= before < 8
+
+    result = flywheel(config)
+    episodes = store.episodes().to_pylist()
+    collected = [e for e in episodes if e["split"] == "train"]
+    keys = [(e["batch_id"], e["label"], e["sample_seed"]) for e in collected]
+    assert len(keys) == len(set(keys)) == 2 * 4  # every collection episode exactly once
+    summary = json.loads((Path(result["rounds"][0]["report"]).parent / "summary.json").read_text())
+    assert sum(b["resumed"] for b in summary["collect"]) >= 2  # the killed run's episodes were kept, not re-run
+    assert sum(b["trials"] for b in summary["collect"]) == 8
+
+
+def test_rollouts_fan_out_on_a_dask_cluster_bound_to_localhost(harness, tiny_pretrain, tmp_path, monkeypatch):
+    from distributed import LocalCluster
+    from prefect.settings import PREFECT_API_URL
+
+    from flows.flywheel import evaluate_flow, task_runner
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.store import EpisodeStore
+
+    # Worker processes report their task runs to this test's Prefect server, not a temporary one each.
+    monkeypatch.setenv("PREFECT_API_URL", PREFECT_API_URL.value())
+    checkpoint = str(tiny_pretrain[2].checkpoint)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:  # fmt: skip
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        config = tiny_flywheel(tmp_path, generator={"kind": "lerobot", "checkpoint": checkpoint},
+                               runtime={"task_runner": "dask", "dask_address": cluster.scheduler_address})  # fmt: skip
+        runner = task_runner(ExperimentConfig.model_validate(config))
+        assert type(runner).__name__ == "DaskTaskRunner"
+        result = evaluate_flow.with_options(task_runner=runner)(config, checkpoint)
+        workers = {w["id"] for w in cluster.scheduler_info["workers"].values()}
+    table = result["success"]
+    assert set(table) == {"base", "steered"} and len(workers) == 2
+    assert all(table[c][t]["trials"] == 2 for c in table for t in ("stack_cube", "carrot_on_plate"))
+    assert len(EpisodeStore(tmp_path / "store").episodes()) == 2 * 2 * 2  # 2 conditions x 2 tasks x 2 episodes

@@ -1,0 +1,209 @@
+"""The flywheel's steps (the paper's Algorithm 1) as plain functions over content ids and paths.
+
+Each step takes ids and paths, does its work idempotently and returns a small JSON-able dict; `tasks/` wraps each
+as a cached Prefect task and `flows/` chains them. The id of each step's result is a content hash of its inputs,
+so a step asked again for the same inputs finds its earlier result instead of redoing it:
+- `rollouts`: one batch (one sim task, one condition) -> episodes in the store tagged with the batch id. Episodes
+  of the batch already in the store (a run killed midway) are not run again, so a resumed round neither repeats
+  nor duplicates episodes, and the batch returns exactly its own episodes.
+- `select`: the batches' episodes at a pinned store version -> a selection (saved as JSON under its id).
+- `materialise`: selection -> LeRobot dataset (D_auto), optionally mixed with pretraining episodes.
+- `finetune`: (checkpoint, dataset) -> new checkpoint with its lineage.
+- the evaluation conditions: "base" is the plain policy (one sample, executed), "steered" is Best-of-N with the
+  config's verifier; both run on the fixed evaluation layouts.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+from veritas_core.atomic_io import atomic_write_bytes
+from veritas_core.config import ExperimentConfig, config_hash
+from veritas_core.hashing import content_hash, source_hash
+from veritas_core.stats import rate_with_interval
+
+CONDITIONS = ("base", "steered")
+PURPOSES = ("collect", "eval")
+
+
+def code_version() -> str:
+    """Hash of the library's sources: results computed by other code are not reused."""
+    return source_hash(".")
+
+
+def checkpoint_id(checkpoint: str | Path) -> str:
+    """Content-addressed checkpoints live at .../<id>/pretrained_model; anything else is named by its path."""
+    path = Path(checkpoint)
+    return path.parent.name if path.name == "pretrained_model" else content_hash(str(path.resolve()))
+
+
+def batch_specs(config: ExperimentConfig, task: str, purpose: str, round_k: int):
+    from veritas_core.rollout import collection_episodes, evaluation_episodes
+
+    if purpose == "collect":  # new random layouts every round (round k starts at seed + 10,000 k)
+        return collection_episodes(task, config.rollout.episodes_per_task, config.rollout.seed + 10_000 * round_k)
+    if purpose == "eval":  # the same layouts and sampling seeds for every checkpoint: paired comparisons
+        return evaluation_episodes(task, config.evaluate.episodes_per_task, config.evaluate.seed)
+    raise ValueError(f"unknown purpose {purpose!r}; purposes: {', '.join(PURPOSES)}")
+
+
+def steer_settings(config: ExperimentConfig, checkpoint: str, condition: str, mcap_dir: str | None, meta: dict):
+    from veritas_core.batch import SteerSettings
+
+    settings = SteerSettings.from_config(config, checkpoint, mcap_dir, meta)
+    if condition == "base":  # the plain policy: one sample, no plan, executed as drawn
+        return replace(settings, n=1, verifier="first_sample", verifier_params={})
+    if condition != "steered":
+        raise ValueError(f"unknown condition {condition!r}; conditions: {', '.join(CONDITIONS)}")
+    return settings
+
+
+def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: str, condition: str, round_k: int):
+    """The batch id: everything that decides which episodes a batch runs and how. An evaluation does not depend
+    on the round that asks for it: a checkpoint evaluated as round k's result is round k+1's base, run once."""
+    settings = steer_settings(config, checkpoint, condition, None, {})
+    specs = [(s.label, s.sample_seed) for s in batch_specs(config, task, purpose, round_k)]
+    collect_round = round_k if purpose == "collect" else None
+    return content_hash({"checkpoint": checkpoint_id(checkpoint), "task": task, "purpose": purpose,
+                         "condition": condition, "round": collect_round, "n": settings.n, "h": settings.exec_horizon,
+                         "verifier": settings.verifier, "params": settings.verifier_params,
+                         "planner": settings.planner, "noise": settings.noise_scale, "image": settings.image_size,
+                         "specs": specs, "code": code_version()})  # fmt: skip
+
+
+def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: str, condition: str, round_k: int,
+             root: Path, workers: int = 1) -> dict:  # fmt: skip
+    """Run one batch into `<root>/store` (skipping its episodes already there); its summary."""
+    from veritas_core.batch import run_batch
+    from veritas_core.store import EpisodeStore
+
+    store = EpisodeStore(Path(root) / "store")
+    batch_id = rollout_key(config, checkpoint, task, purpose, condition, round_k)
+    split = "train" if purpose == "collect" else "eval"
+    meta = {"config_hash": config_hash(config), "checkpoint_id": checkpoint_id(checkpoint), "round": round_k,
+            "split": split, "batch_id": batch_id}  # fmt: skip
+    settings = steer_settings(config, str(checkpoint), condition, str(Path(root) / "mcap"), meta)
+    specs = batch_specs(config, task, purpose, round_k)
+    done = {(r["label"], r["sample_seed"]) for r in batch_rows(store, [batch_id])}
+    todo = [s for s in specs if (s.label, s.sample_seed) not in done]
+    if todo:
+        run_batch(settings, todo, store, workers=workers, per_job=config.rollout.episodes_per_job)
+    rows = batch_rows(store, [batch_id])
+    keys = [(r["label"], r["sample_seed"]) for r in rows]
+    if len(keys) != len(set(keys)) or set(keys) != {(s.label, s.sample_seed) for s in specs}:
+        raise RuntimeError(f"batch {batch_id}: the store holds {len(keys)} episodes for {len(specs)} specs")
+    return {"batch_id": batch_id, "task": task, "purpose": purpose, "condition": condition, "round": round_k,
+            "checkpoint": str(checkpoint), "store": str(store.root), "store_version": store.version(),
+            "n": settings.n, "verifier": settings.verifier, "resumed": len(done), "ran": len(todo),
+            **rate_with_interval(sum(r["success"] for r in rows), len(rows))}  # fmt: skip
+
+
+def batch_rows(store, batch_ids: list[str], version: int | None = None) -> list[dict]:
+    """Episode rows of the given batches (without frames)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if not store.exists():
+        return []
+    table = store.episodes(version)
+    table = table.filter(pc.is_in(table.column("batch_id"), value_set=pa.array(batch_ids, pa.string())))
+    return table.drop_columns(["final_frame_png"]).to_pylist()
+
+
+def select(store_root: str, store_version: int, batch_ids: list[str], rule: str, root: Path) -> dict:
+    """Success filtering over the round's collection batches, pinned to a store version."""
+    from veritas_core.selection import select_episodes
+    from veritas_core.store import EpisodeStore
+
+    selection = select_episodes(EpisodeStore(store_root), rule=rule, version=store_version, batches=batch_ids)
+    path = Path(root) / "selections" / f"{selection.selection_id}.json"
+    if not path.is_file():
+        atomic_write_bytes(path, json.dumps(selection.to_dict() | {"store": store_root}, indent=2).encode())
+    return {"selection_id": selection.selection_id, "path": str(path), "episodes": len(selection.episode_ids),
+            "store_version": store_version, "rule": rule}  # fmt: skip
+
+
+def load_selection(path: str | Path):
+    from veritas_core.selection import Selection
+
+    payload = json.loads(Path(path).read_text())
+    return Selection(payload["selection_id"], payload["store_version"], payload["rule"], payload["filters"],
+                     tuple(payload["episode_ids"]), payload.get("judged")), payload["store"]  # fmt: skip
+
+
+def pretraining_dataset(config: ExperimentConfig, checkpoint: str | Path) -> Path:
+    """The data to mix into a fine-tune: the configured dataset, else the demonstrations at the root of the
+    checkpoint's lineage (the embedded base)."""
+    from veritas_core.finetune import lineage_chain
+
+    if config.finetune.mix_dataset is not None:
+        return Path(config.finetune.mix_dataset)
+    root = lineage_chain(Path(checkpoint))[-1]
+    if root.get("kind") != "pretrain" or not root.get("dataset"):
+        raise ValueError(f"{checkpoint} was not pretrained here: set finetune.mix_dataset to mix pretraining data")
+    return Path(root["dataset"])
+
+
+def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, root: Path) -> dict:
+    """Selection -> D_auto as a LeRobot dataset (features from the checkpoint's encoder); mixed with pretraining
+    episodes when finetune.mix_pretrain_fraction > 0. Returns the dataset to train on."""
+    from veritas_core.export import export_lerobot, mix_with_pretraining
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.store import EpisodeStore
+
+    selection, store_root = load_selection(selection_path)
+    encoder = FeatureEncoder.load(checkpoint)
+    auto = export_lerobot(EpisodeStore(store_root), selection, encoder, Path(root))
+    result = {"auto": str(auto), "dataset": str(auto), "episodes": len(selection.episode_ids)}
+    if config.flywheel.export_images != "none":
+        images = export_lerobot(EpisodeStore(store_root), selection, encoder, Path(root),
+                                images=config.flywheel.export_images)  # fmt: skip
+        result["with_images"] = str(images)
+    fraction = config.finetune.mix_pretrain_fraction
+    if fraction > 0:
+        mixed = mix_with_pretraining(auto, pretraining_dataset(config, checkpoint), fraction, Path(root),
+                                     seed=config.seed)  # fmt: skip
+        result["dataset"] = str(mixed)
+    return result
+
+
+def finetune(config: ExperimentConfig, checkpoint: str, dataset: str, root: Path) -> dict:
+    from veritas_core.finetune import finetune as run_finetune
+
+    f = config.finetune
+    model = run_finetune(Path(checkpoint), Path(dataset), Path(root), steps=f.steps, lr=f.lr,
+                         batch_size=f.batch_size, seed=config.seed, config_hash=config_hash(config),
+                         threads=config.runtime.torch_threads)  # fmt: skip
+    return {"checkpoint": str(model), "parent": str(checkpoint), "dataset": str(dataset)}
+
+
+def success_table(batches: list[dict]) -> dict[str, dict[str, dict]]:
+    """condition label -> task -> rate with interval (plus "overall"), from batch summaries."""
+    table: dict[str, dict[str, dict]] = {}
+    for b in batches:
+        table.setdefault(b["label"], {})[b["task"]] = {k: b[k] for k in ("successes", "trials", "rate",
+                                                                          "ci95_low", "ci95_high")}  # fmt: skip
+    for rows in table.values():
+        wins, trials = sum(r["successes"] for r in rows.values()), sum(r["trials"] for r in rows.values())
+        rows["overall"] = rate_with_interval(wins, trials)
+    return table
+
+
+def paired_differences(store_root: str, a: list[str], b: list[str]) -> dict[str, dict]:
+    """Per task (and overall): success(b) - success(a) over episodes paired by layout and sampling seed."""
+    from veritas_core.stats import paired_difference
+    from veritas_core.store import EpisodeStore
+
+    store = EpisodeStore(store_root)
+    left = {(r["label"], r["sample_seed"]): r for r in batch_rows(store, a)}
+    right = {(r["label"], r["sample_seed"]): r for r in batch_rows(store, b)}
+    pairs: dict[str, list] = {}
+    for key, row in left.items():
+        if key in right:
+            pairs.setdefault(row["task"], []).append((row["success"], right[key]["success"]))
+    out = {task: paired_difference(p) for task, p in pairs.items()}
+    if pairs:
+        out["overall"] = paired_difference([p for ps in pairs.values() for p in ps])
+    return out

@@ -1,0 +1,136 @@
+"""Per-round reports: success bars with 95% interval error bars (matplotlib PNG), trace overlays of a few
+steered episodes, and a Markdown report with the tables and where the round's data, checkpoint and logs are."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from veritas_core.atomic_io import atomic_write_bytes
+
+
+def fmt_rate(r: dict) -> str:
+    return f"{r['rate']:.2f} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}] ({r['successes']}/{r['trials']})"
+
+
+def fmt_diff(d: dict) -> str:
+    return f"{d['mean']:+.2f} [{d['ci95_low']:+.2f}, {d['ci95_high']:+.2f}]"
+
+
+def plot_success(table: dict[str, dict[str, dict]], path: Path, title: str) -> Path:
+    """Grouped bars: one group per task (and overall), one bar per condition, Clopper-Pearson error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = list(table)
+    tasks = [t for t in next(iter(table.values())) if t != "overall"] + ["overall"]
+    width = 0.8 / max(len(labels), 1)
+    fig, ax = plt.subplots(figsize=(1.6 + 1.7 * len(tasks), 3.6), dpi=110)
+    for i, label in enumerate(labels):
+        rows = [table[label].get(t) for t in tasks]
+        x = np.arange(len(tasks)) + (i - (len(labels) - 1) / 2) * width
+        rate = np.array([r["rate"] if r else np.nan for r in rows])
+        low = np.array([r["rate"] - r["ci95_low"] if r else 0 for r in rows])
+        high = np.array([r["ci95_high"] - r["rate"] if r else 0 for r in rows])
+        ax.bar(x, rate, width, yerr=[low, high], capsize=3, label=label)
+    ax.set_xticks(np.arange(len(tasks)), [t.replace("_", "\n") for t in tasks], fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success at the final step")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="upper left", ncols=min(len(labels), 4))
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    plt.close(fig)
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+def trace_overlays(store_root: str, batch_ids: list[str], out_dir: Path, count: int) -> list[Path]:
+    """The plan and the executed end-effector path on the first frame, for up to `count` steered episodes
+    (successes and failures alternately, so both are seen)."""
+    from veritas_core.flywheel import batch_rows
+    from veritas_core.images import decode_png
+    from veritas_core.planning.overlay import save_overlay
+    from veritas_core.planning.trace import Plan
+    from veritas_core.store import EpisodeStore
+
+    store = EpisodeStore(store_root)
+    rows = [r for r in batch_rows(store, batch_ids) if r["plan_json"]]
+    wins, losses = [r for r in rows if r["success"]], [r for r in rows if not r["success"]]
+    picked = [r for pair in zip(wins, losses, strict=False) for r in pair][:count]
+    picked += [r for r in wins + losses if r not in picked][: count - len(picked)]
+    if not picked:
+        return []
+    steps = store.steps([r["episode_id"] for r in picked]).to_pylist()
+    paths = []
+    for r in picked:
+        mine = [s for s in steps if s["episode_id"] == r["episode_id"]]
+        first = decode_png(mine[0]["frame_png"])
+        path = Path(out_dir) / f"{r['task']}-{r['episode_id']}-{'success' if r['success'] else 'failure'}.png"
+        save_overlay(path, first, Plan.from_dict(json.loads(r["plan_json"])),
+                     ee_path=np.array([s["ee_px"] for s in mine]))  # fmt: skip
+        paths.append(path)
+    return paths
+
+
+def round_markdown(summary: dict, plot: Path | None, overlays: list[Path], out_dir: Path) -> str:
+    """The round report. `summary` is what `flows.flywheel.flywheel_round` gathers (ids, paths, tables)."""
+    k = summary["round"]
+    lines = [f"# Flywheel round {k}: {summary['config_name']}", "",
+             f"Config hash `{summary['config_hash']}`, code `{summary['code_version']}`. Planner: "
+             f"{summary['planner']}; verifier `{summary['verifier']}`, N = {summary['n']}, "
+             f"H_exec = {summary['exec_horizon']}. Success is the simulator's, at the final step; intervals are 95% "
+             "Clopper-Pearson; differences are paired by layout and sampling seed with 95% bootstrap intervals.", "",
+             "## Collection (steered, Algorithm 1 phase 1)", "",
+             "| task | episodes | successes |", "|---|---|---|"]  # fmt: skip
+    for b in summary["collect"]:
+        lines.append(f"| {b['task']} | {b['trials']} | {fmt_rate(b)} |")
+    sel = summary["selection"]
+    lines += ["", f"Selection `{sel['selection_id']}` ({sel['rule']}, store version {sel['store_version']}): "
+              f"{sel['episodes']} episodes -> D_auto.", ""]  # fmt: skip
+    table, tasks = summary["eval"], None
+    lines += ["## Evaluation", "", f"{summary['eval_episodes_per_task']} evaluation layouts per task "
+              f"(24 fixed, then random from seed {summary['eval_seed']}), sampling seed 0.", ""]  # fmt: skip
+    labels = list(table)
+    tasks = [t for t in next(iter(table.values()))] if table else []
+    lines += ["| task | " + " | ".join(labels) + " |", "|---" * (len(labels) + 1) + "|"]
+    for t in tasks:
+        lines.append(f"| {t} | " + " | ".join(fmt_rate(table[label][t]) for label in labels) + " |")
+    if summary.get("differences"):
+        lines += ["", "Paired differences:", "", "| task | " + " | ".join(summary["differences"]) + " |",
+                  "|---" * (len(summary["differences"]) + 1) + "|"]  # fmt: skip
+        for t in tasks:
+            cells = [fmt_diff(d[t]) if t in d else "-" for d in summary["differences"].values()]
+            lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    if plot is not None:
+        lines += ["", f"![success per task and condition]({plot.relative_to(out_dir)})"]
+    if overlays:
+        lines += ["", "## Trace overlays", "", "Plan (waypoints with tolerance circles, object boxes) and the executed "
+                  "end-effector path (magenta) on the first frame. Offline planner = VLM stand-in.", ""]  # fmt: skip
+        lines += [f"![{p.stem}]({p.relative_to(out_dir)})" for p in overlays]
+    lines += ["", "## Where things are", "", f"- base checkpoint: `{summary['checkpoint_in']}`",
+              f"- fine-tuned checkpoint: `{summary['checkpoint_out']}` (`veritas lineage` prints its chain)",
+              f"- D_auto: `{summary['dataset']['auto']}`", f"- trained on: `{summary['dataset']['dataset']}`",
+              f"- episode store: `{summary['store']}` (version {summary['store_version']})",
+              f"- MCAP logs: `{summary['mcap_dir']}` (one file per episode, named by episode id)"]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def write_round_report(summary: dict, out_dir: Path, overlays: int = 4) -> dict:
+    """report.md, success.png and overlays/ under `out_dir`; returns their paths and the Markdown."""
+    out_dir = Path(out_dir)
+    title = f"round {summary['round']}: success per task (95% CI)"
+    plot = plot_success(summary["eval"], out_dir / "success.png", title) if summary["eval"] else None
+    steered = [b["batch_id"] for b in summary["collect"]]
+    images = trace_overlays(summary["store"], steered, out_dir / "overlays", overlays) if overlays else []
+    markdown = round_markdown(summary, plot, images, out_dir)
+    report = atomic_write_bytes(out_dir / "report.md", markdown.encode())
+    atomic_write_bytes(out_dir / "summary.json", json.dumps(summary, indent=2).encode())
+    return {"report": str(report), "plot": str(plot) if plot else None, "overlays": [str(p) for p in images],
+            "markdown": markdown}  # fmt: skip
