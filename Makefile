@@ -18,7 +18,7 @@ endif
 
 PYTEST_ARGS ?=
 
-.PHONY: help sync test test-slow lint format demo doctor bench-render clean
+.PHONY: help sync test test-slow lint format demo ui doctor bench-render clean
 
 help:  ## list targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -48,6 +48,9 @@ format: sync  ## apply ruff fixes and formatting
 
 demo: sync  ## run the main job on the embedded default (configs/quickstart.yaml)
 	OMP_NUM_THREADS=1 $(VENV_BIN)/veritas demo --config configs/quickstart.yaml
+
+ui: sync  ## Prefect server and UI on http://127.0.0.1:4200 (project-local database in .veritas/prefect)
+	$(VENV_BIN)/veritas ui
 
 doctor: sync  ## check the environment
 	$(VENV_BIN)/veritas doctor

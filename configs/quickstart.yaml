@@ -15,7 +15,7 @@ generator:
   kind: embedded
   chunk_length: 8
 planner:
-  kind: offline          # stand-in for the VLM: draws the trace from privileged scene state
+  kind: offline          # stand-in for the VLM: colour detection + calibration, never the simulator's state
 verifier:
   name: veritas
   alpha: 0.5
@@ -27,8 +27,11 @@ rollout:
   episodes_per_task: 10
 finetune:
   steps: 500
+  batch_size: 32
   lr: 5.0e-5             # the paper's fine-tuning learning rate
+  mix_pretrain_fraction: 0.5   # half of the fine-tuning frames from the pretraining demos (D_auto alone hurt: README)
 evaluate:
   episodes_per_task: 24
 flywheel:
   rounds: 1
+  selection_rule: sim_success

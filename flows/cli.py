@@ -531,13 +531,14 @@ def export_lerobot_command(
     config: ConfigPath,
     set_: SetOption = None,
     store: Annotated[Path | None, typer.Option(help="episode store folder (default: <data root>/store)")] = None,
-    rule: Annotated[str, typer.Option(help="sim_success, verifier_complete or vlm_judge")] = "sim_success",
+    rule: Annotated[str, typer.Option(help="sim_success, verifier_complete, vlm_judge or all")] = "sim_success",
     round_: Annotated[list[int] | None, typer.Option("--round", help="rounds to include (repeatable)")] = None,
     task: Annotated[list[str] | None, typer.Option(help="tasks to include (repeatable)")] = None,
     split: Annotated[str | None, typer.Option(help="split to include")] = None,
     version: Annotated[int | None, typer.Option(help="store version to read (default: latest)")] = None,
     checkpoint: Annotated[Path | None, typer.Option(help="checkpoint whose encoder defines the features")] = None,
     out: Annotated[Path | None, typer.Option(help="data root for the dataset (default: the config's)")] = None,
+    images: Annotated[str, typer.Option(help="camera frames: none, image (PNG in Parquet) or video (MP4)")] = "none",
     json_out: JsonFlag = False,
 ) -> None:
     """A store selection -> a finalized LeRobot v3 dataset named by the selection hash (reused when complete)."""
@@ -554,7 +555,7 @@ def export_lerobot_command(
     selection = select_episodes(episode_store, rule=rule, version=version, rounds=round_, tasks=task, split=split)
     encoder = FeatureEncoder.load(checkpoint or resolve_checkpoint(experiment))
     try:
-        path = export_lerobot(episode_store, selection, encoder, root)
+        path = export_lerobot(episode_store, selection, encoder, root, images=images)
     except ExportError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
@@ -583,11 +584,18 @@ def finetune(
 
     experiment = _load_or_exit(config, set_)
     f = experiment.finetune
-    if f.mix_pretrain_fraction > 0:  # a knob that silently did nothing would be worse than an error
-        typer.echo("error: finetune.mix_pretrain_fraction > 0 is not implemented yet; set it to 0", err=True)
-        raise typer.Exit(2)
     base = Path(checkpoint or resolve_checkpoint(experiment))
     root = Path(experiment.runtime.data_root or data_root())
+    if f.mix_pretrain_fraction > 0:
+        from veritas_core.export import ExportError, mix_with_pretraining
+        from veritas_core.flywheel import pretraining_dataset
+
+        try:
+            dataset = mix_with_pretraining(dataset, pretraining_dataset(experiment, base), f.mix_pretrain_fraction,
+                                           root, seed=experiment.seed)  # fmt: skip
+        except (ExportError, ValueError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1) from None
     model = run_finetune(base, dataset, root, steps=f.steps, lr=f.lr, batch_size=f.batch_size, seed=experiment.seed,
                          config_hash=config_hash(experiment))  # fmt: skip
     if json_out:
@@ -682,6 +690,60 @@ def experiment_steering(
     console.print(table)
 
 
+@experiment_app.command("run")
+def experiment_run(
+    name: Annotated[str, typer.Argument(help="verifiers, n-sweep, horizon-sweep or rounds")],
+    config: ConfigPath,
+    set_: SetOption = None,
+    checkpoint: Annotated[Path | None, typer.Option(help="checkpoint to evaluate (default: the config's base)")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """One of the paper's experiments as a Prefect flow (cached like the flywheel): its table with 95% CIs,
+    paired differences, plots, report.md and UI artifacts. Sizes come from the config (configs/smoke.yaml runs
+    every experiment tiny; configs/paper.yaml at the paper's scale)."""
+    experiment = _load_or_exit(config, set_)
+    api = _prefect_server()
+    from flows.experiments import EXPERIMENTS, command_line
+
+    if name not in EXPERIMENTS:
+        typer.echo(f"error: unknown experiment {name!r}; experiments: {', '.join(EXPERIMENTS)}", err=True)
+        raise typer.Exit(2)
+    command = command_line(name, str(config), list(set_ or []))
+    try:
+        result = EXPERIMENTS[name](experiment.model_dump(mode="json"), str(checkpoint) if checkpoint else None,
+                                   command)  # fmt: skip
+    except ValueError as exc:  # a bad condition string, named before anything runs
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    if json_out:
+        _print_json({k: v for k, v in result.items() if k != "markdown"})
+        return
+    console.print(result["markdown"], highlight=False, markup=False)
+    console.print(f"report {result['report']}; Prefect: {api or 'temporary server (make ui to browse)'}",
+                  highlight=False)  # fmt: skip
+
+
+@experiment_app.command("results")
+def experiment_results(
+    readme: Annotated[Path, typer.Option(help="Markdown file whose results section is regenerated")] = Path(
+        "README.md"
+    ),
+    config_name: Annotated[str | None, typer.Option("--config-name", help="only this config's results")] = None,
+) -> None:
+    """Regenerate the README's results section (between its results markers) from the latest experiment
+    outputs under <data root>/experiments/: nothing in it is typed by hand."""
+    from veritas_core.report import render_results_section, replace_results_section
+    from veritas_core.runtime_env import data_root
+
+    section = render_results_section(data_root() / "experiments", config_name)
+    try:
+        replace_results_section(readme, section)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    typer.echo(f"{readme}: results section regenerated ({section.count('### ')} experiments)")
+
+
 UI_HOST, UI_PORT = "127.0.0.1", 4200
 
 
@@ -729,11 +791,11 @@ def _print_round(report: str) -> None:
     console.print(f"  store       {summary['store']} (version {summary['store_version']})", highlight=False)
 
 
-def _run_flywheel(experiment) -> dict:
+def _run_flywheel(experiment, command: str = "") -> dict:
     api = _prefect_server()
     from flows.flywheel import flywheel as flywheel_flow
 
-    result = flywheel_flow(experiment.model_dump(mode="json"))
+    result = flywheel_flow(experiment.model_dump(mode="json"), command)
     result["prefect_api"] = api
     return result
 
@@ -742,8 +804,13 @@ def _run_flywheel(experiment) -> dict:
 def flywheel(config: ConfigPath, set_: SetOption = None, json_out: JsonFlag = False) -> None:
     """The flywheel as Prefect flows (Algorithm 1, flywheel.rounds rounds): steered rollouts -> success filter ->
     LeRobot dataset -> BC fine-tune -> evaluation -> report, every step cached across runs."""
+    import shlex
+
     experiment = _load_or_exit(config, set_)
-    result = _run_flywheel(experiment)
+    command = " ".join(
+        ["veritas flywheel -c", shlex.quote(str(config)), *(f"--set {shlex.quote(o)}" for o in set_ or [])]
+    )
+    result = _run_flywheel(experiment, command)
     if json_out:
         _print_json(result)
         return
@@ -774,11 +841,13 @@ def schedule(
         typer.echo(f"error: scheduling needs a running Prefect server; start one with `make ui` "
                    f"(http://{UI_HOST}:{UI_PORT}) or set PREFECT_API_URL", err=True)  # fmt: skip
         raise typer.Exit(1)
-    from flows.flywheel import flywheel as flywheel_flow
+    from prefect import serve
 
-    deployment = name or f"{experiment.name}-flywheel"
-    typer.echo(f"serving deployment flywheel/{deployment} on {cron!r}; Ctrl-C stops it")
-    flywheel_flow.serve(name=deployment, cron=cron, parameters={"config": experiment.model_dump(mode="json")})
+    from flows.flywheel import flywheel_deployment
+
+    deployment = flywheel_deployment(experiment, cron, name)
+    typer.echo(f"serving deployment flywheel/{deployment.name} on {cron!r}; Ctrl-C stops it")
+    serve(deployment)
 
 
 @app.command()

@@ -16,6 +16,7 @@ episodes it lacks).
 from __future__ import annotations
 
 import base64
+import json
 from pathlib import Path
 
 from prefect import flow
@@ -32,6 +33,7 @@ from tasks.steps import (
     with_results,
 )
 from veritas_core import flywheel as lib
+from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.hashing import content_hash
 
@@ -66,7 +68,7 @@ def artifact_key(*parts: object) -> str:
 
 
 @flow(name="flywheel-round", flow_run_name="round-{round_k}")
-def flywheel_round(config: dict, checkpoint: str, round_k: int) -> dict:
+def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "") -> dict:
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     rollouts, select, materialise, finetune, report = (
@@ -116,11 +118,14 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int) -> dict:
         "checkpoint_in": checkpoint, "checkpoint_out": tuned,
         "dataset": dataset or {"auto": "none (no verified successes: not fine-tuned)", "dataset": "none"},
         "store": store, "store_version": max(b["store_version"] for b in collected + evaluated),
-        "mcap_dir": str(root / "mcap"),
+        "mcap_dir": str(root / "mcap"), "command": command,
     }  # fmt: skip
     summary["summary_id"] = content_hash(summary)
     written = report(config, summary)
     publish(summary, written, round_k)
+    pointer = {"results": str(Path(written["report"]).parent / "summary.json"), "report": written["report"]}
+    atomic_write_bytes(root / "experiments" / "flywheel" / f"latest-{experiment.name}.json",
+                       json.dumps(pointer).encode())  # fmt: skip
     return {"round": round_k, "checkpoint": tuned, "report": written["report"], "summary": summary}
 
 
@@ -157,17 +162,24 @@ def publish(summary: dict, written: dict, round_k: int) -> None:
 
 
 @flow(name="flywheel")
-def flywheel(config: dict) -> dict:
+def flywheel(config: dict, command: str = "") -> dict:
     """R rounds of Algorithm 1; each round's generator is the previous round's checkpoint."""
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     checkpoint = with_results(pretrain_task, root)(config)
     rounds = []
     for k in range(1, experiment.flywheel.rounds + 1):
-        result = flywheel_round.with_options(task_runner=task_runner(experiment))(config, checkpoint, k)
+        result = flywheel_round.with_options(task_runner=task_runner(experiment))(config, checkpoint, k, command)
         rounds.append({key: result[key] for key in ("round", "checkpoint", "report")})
         checkpoint = result["checkpoint"]
     return {"checkpoint": checkpoint, "rounds": rounds}
+
+
+def flywheel_deployment(experiment: ExperimentConfig, cron: str, name: str | None = None):
+    """The flywheel on a cron schedule, with the resolved config as its parameter (`veritas schedule`)."""
+    return flywheel.to_deployment(name=name or f"{experiment.name}-flywheel", cron=cron,
+                                  parameters={"config": experiment.model_dump(mode="json")},
+                                  description=experiment.description or None)  # fmt: skip
 
 
 @flow(name="pretrain")

@@ -21,13 +21,16 @@ from veritas_core.hashing import content_hash
 
 # Parameters that say how to run a step, not what it computes: never part of a cache key.
 HOW_NOT_WHAT = ("workers",)
+# Task name -> the library step whose sources version its results (veritas_core.flywheel.STEP_SOURCES).
+TASK_STEP = {"experiment-report": "report"}
 
 
 def content_key(context, parameters: dict) -> str:
     inputs = {k: v for k, v in parameters.items() if k not in HOW_NOT_WHAT}
     if isinstance(inputs.get("config"), dict):
         inputs["config"] = {k: v for k, v in inputs["config"].items() if k != "runtime"}
-    return f"{context.task.name}-{content_hash({'inputs': inputs, 'code': flywheel.code_version()})}"
+    step = TASK_STEP.get(context.task.name, context.task.name)
+    return f"{context.task.name}-{content_hash({'inputs': inputs, 'code': flywheel.code_version(step)})}"
 
 
 CACHED = {"cache_key_fn": content_key, "persist_result": True,
@@ -62,7 +65,15 @@ def pretrain_task(config: dict) -> str:
     return str(resolve_checkpoint(experiment, workers=experiment.rollout.workers))
 
 
-@task(name="rollouts", task_run_name="{purpose}-{condition}-{task}", **CACHED)
+def rollout_run_name() -> str:
+    """e.g. eval-steered-stack_cube@ft-1a2b3c4d5e6f7a8b: which batch, of which checkpoint, in the UI."""
+    from prefect.runtime import task_run
+
+    p = task_run.parameters
+    return f"{p['purpose']}-{p['condition']}-{p['task']}@{flywheel.checkpoint_id(p['checkpoint'])}"
+
+
+@task(name="rollouts", task_run_name=rollout_run_name, **CACHED)
 def rollouts_task(config: dict, checkpoint: str, task: str, purpose: str, condition: str, round_k: int,
                   workers: int = 1) -> dict:  # fmt: skip
     """One batch of episodes (one sim task, one condition) into the store: its summary and batch id."""
@@ -92,3 +103,18 @@ def report_task(config: dict, summary: dict) -> dict:
 
     out = data_root_of(config) / "reports" / f"{summary['config_name']}-{summary['summary_id']}"
     return write_round_report(summary, out, overlays=_config(config).flywheel.report_overlays)
+
+
+@task(name="experiment-report", **CACHED)
+def experiment_report_task(config: dict, experiment: str, evaluated: list[dict], meta: dict) -> dict:
+    """Tables, paired differences, calibration (verifier comparison), plots and report.md of one experiment."""
+    from veritas_core.experiments import summarise_conditions
+    from veritas_core.report import write_experiment_report
+
+    parsed = _config(config)
+    store = evaluated[0]["store"]
+    numbers = summarise_conditions(store, evaluated, calibrate=meta.get("calibrate", False),
+                                   bins=parsed.experiments.calibration_bins)  # fmt: skip
+    summary = {**meta, **numbers, "experiment": experiment, "store": store, "batches": evaluated}
+    out = data_root_of(config) / "experiments" / experiment / f"{parsed.name}-{content_hash(summary)}"
+    return write_experiment_report(summary, out)

@@ -44,3 +44,12 @@ def tiny_diffusion(data_root, tiny_pretrain):
 
     config = ExperimentConfig.model_validate(TINY_DIFFUSION)
     return config, data_root, pretrain(config, workers=0, root=data_root)
+
+
+@pytest.fixture(scope="session")
+def harness():
+    """One temporary Prefect server (and database) for every flow test."""
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=90):
+        yield

@@ -35,7 +35,7 @@ def test_every_command_has_help(path):
 def test_expected_commands_exist():
     assert {
         ("doctor",), ("config", "show"), ("bench", "render"), ("bench", "sim"), ("sim", "expert"),
-        ("sim", "contact-sheet"), ("sim", "calibration"), ("demo",),
+        ("sim", "contact-sheet"), ("sim", "calibration"), ("demo",), ("flywheel",), ("schedule",), ("ui",),
     } <= set(ALL_COMMANDS)  # fmt: skip
 
 

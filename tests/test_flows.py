@@ -11,18 +11,9 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
 from conftest import TINY
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def harness():
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=90):
-        yield
 
 
 def tiny_flywheel(data_root: Path, **overrides) -> dict:
@@ -165,3 +156,22 @@ def test_rollouts_fan_out_on_a_dask_cluster_bound_to_localhost(harness, tiny_pre
     assert set(table) == {"base", "steered"} and len(workers) == 2
     assert all(table[c][t]["trials"] == 2 for c in table for t in ("stack_cube", "carrot_on_plate"))
     assert len(EpisodeStore(tmp_path / "store").episodes()) == 2 * 2 * 2  # 2 conditions x 2 tasks x 2 episodes
+
+
+def test_schedule_validates_the_cron_and_needs_a_server(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    import flows.cli as cli
+    from flows.flywheel import flywheel_deployment
+    from veritas_core.config import ExperimentConfig
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(json.dumps(TINY))
+    bad = CliRunner().invoke(cli.app, ["schedule", "-c", str(config), "--cron", "every night"])
+    assert bad.exit_code == 2 and "not a valid cron expression" in bad.output
+    monkeypatch.setattr(cli, "_prefect_server", lambda: None)
+    no_server = CliRunner().invoke(cli.app, ["schedule", "-c", str(config), "--cron", "0 2 * * *"])
+    assert no_server.exit_code == 1 and "make ui" in no_server.output
+    deployment = flywheel_deployment(ExperimentConfig.model_validate(TINY), "0 2 * * *")
+    assert deployment.name == "tiny-flywheel" and deployment.schedules[0].schedule.cron == "0 2 * * *"
+    assert deployment.parameters["config"]["name"] == "tiny" and deployment.entrypoint.endswith(":flywheel")

@@ -173,6 +173,17 @@ class FlywheelConfig(Section):
     report_overlays: int = Field(4, ge=0, description="trace-overlay images per round report")
 
 
+class ExperimentsConfig(Section):
+    """The paper's experiments (`veritas experiment run NAME`): the conditions each one compares. A condition is
+    "base" (the plain policy), "steered" (the config's steering) or "VERIFIER[:k=v,...]" with n=N / h=H to
+    override N and the execution horizon (e.g. "random", "veritas:depth_aware=true")."""
+
+    verifiers: tuple[str, ...] = ("base", "veritas", "vlm_constraints", "heuristic", "random")
+    n_values: tuple[int, ...] = Field((1, 2, 4, 8, 16, 32), description="the N sweep (paper: saturates past 8)")
+    horizons: tuple[int, ...] = Field((1, 2, 4, 8), description="the execution-horizon sweep")
+    calibration_bins: int = Field(5, ge=2)
+
+
 class RuntimeConfig(Section):
     """Where rollout batches run. process: Prefect threads each driving one spawned worker process
     (rollout.workers at a time); thread: in the flow's process (tests, debugging); dask: prefect-dask's
@@ -198,6 +209,7 @@ class ExperimentConfig(Section):
     finetune: FinetuneConfig = FinetuneConfig()
     evaluate: EvaluateConfig = EvaluateConfig()
     flywheel: FlywheelConfig = FlywheelConfig()
+    experiments: ExperimentsConfig = ExperimentsConfig()
     runtime: RuntimeConfig = RuntimeConfig()
 
     @model_validator(mode="after")

@@ -86,3 +86,66 @@ def steering_experiment(
             entry[f"{label}_trace_complete"] = sum(r["verifier_complete"] for r in s) / max(len(s), 1)
         report["tasks"][task] = entry
     return report
+
+
+def episode_scores(store: EpisodeStore, episode_ids: list[str]) -> dict[str, float]:
+    """Per episode, the mean over decisions of the executed candidate's score: what the verifier believed about
+    the chunks it chose. The calibration experiment asks how well this predicts success."""
+    steps = store.steps(episode_ids, columns=["decision", "chosen", "scores"]).to_pylist()
+    per_episode: dict[str, dict[int, float]] = defaultdict(dict)
+    for row in steps:
+        if row["scores"]:
+            per_episode[row["episode_id"]].setdefault(row["decision"], row["scores"][row["chosen"]])
+    return {e: sum(d.values()) / len(d) for e, d in per_episode.items() if d}
+
+
+def calibration(rows: list[dict], scores: dict[str, float], bins: int = 5) -> dict:
+    """AUROC of the episode score for success, and a reliability table: the score rescaled to [0, 1] by its
+    range over these episodes (verifier scores are not probabilities), in equal-width bins, with the success
+    rate and its 95% interval per bin."""
+    import numpy as np
+
+    from veritas_core.stats import auroc
+
+    kept = [r for r in rows if r["episode_id"] in scores]
+    s = np.array([scores[r["episode_id"]] for r in kept])
+    y = [bool(r["success"]) for r in kept]
+    result = {"auroc": auroc(list(s), y) if len(kept) else None, "episodes": len(kept), "bins": []}
+    if not len(kept):
+        return result
+    span = s.max() - s.min()
+    scaled = (s - s.min()) / span if span > 0 else np.zeros_like(s)
+    which = np.minimum((scaled * bins).astype(int), bins - 1)
+    for b in range(bins):
+        members = [y[i] for i in np.flatnonzero(which == b)]
+        entry = {"bin": b, "score_low": b / bins, "score_high": (b + 1) / bins, "episodes": len(members)}
+        if members:
+            entry |= rate_with_interval(sum(members), len(members))
+        result["bins"].append(entry)
+    return result
+
+
+def summarise_conditions(store_root: str, evaluated: list[dict], *, calibrate: bool, bins: int = 5) -> dict:
+    """From evaluation batch summaries (each with its condition `label`): success per task and condition,
+    paired differences against "base" (when it was run), and per steered condition the calibration of its
+    episode scores."""
+    from veritas_core.flywheel import batch_rows, paired_differences, success_table
+
+    table = success_table(evaluated)
+    ids = defaultdict(list)
+    for b in evaluated:
+        ids[b["label"]].append(b["batch_id"])
+    differences = {}
+    if "base" in ids:
+        differences = {f"{label} - base": paired_differences(store_root, ids["base"], ids[label])
+                       for label in ids if label != "base"}  # fmt: skip
+    result = {"table": table, "differences": differences, "calibration": {}}
+    if calibrate:
+        store = EpisodeStore(store_root)
+        for label, batch_ids in ids.items():
+            rows = batch_rows(store, batch_ids)
+            if label == "base" or not rows or rows[0]["verifier"] in ("first_sample",):
+                continue
+            result["calibration"][label] = calibration(rows, episode_scores(store, [r["episode_id"] for r in rows]),
+                                                       bins)  # fmt: skip
+    return result

@@ -24,13 +24,25 @@ from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.hashing import content_hash, source_hash
 from veritas_core.stats import rate_with_interval
 
-CONDITIONS = ("base", "steered")
 PURPOSES = ("collect", "eval")
 
 
-def code_version() -> str:
-    """Hash of the library's sources: results computed by other code are not reused."""
-    return source_hash(".")
+# The sources each step's result depends on: results computed by other code are not reused, while an edit to,
+# say, the report leaves the rollouts (the expensive part) cached.
+STEP_SOURCES = {
+    "pretrain": ("envs", "generators", "perception"),
+    "rollouts": ("envs", "generators", "perception", "planning", "verifiers", "steering.py", "batch.py",
+                 "rollout.py", "mcap_log.py", "images.py"),
+    "select": ("selection.py",),
+    "materialise": ("export.py", "generators/demos.py", "generators/features.py", "perception"),
+    "finetune": ("finetune.py", "generators"),
+    "report": ("report.py", "experiments.py", "stats.py", "flywheel.py", "planning/overlay.py"),
+}  # fmt: skip
+
+
+def code_version(step: str | None = None) -> str:
+    """Hash of the sources behind `step` (all of the library when None or not listed)."""
+    return source_hash(*STEP_SOURCES[step]) if step in STEP_SOURCES else source_hash(".")
 
 
 def checkpoint_id(checkpoint: str | Path) -> str:
@@ -49,15 +61,45 @@ def batch_specs(config: ExperimentConfig, task: str, purpose: str, round_k: int)
     raise ValueError(f"unknown purpose {purpose!r}; purposes: {', '.join(PURPOSES)}")
 
 
+def parse_condition(condition: str) -> tuple[str, dict]:
+    """`name[:k=v,...]` -> (verifier name, overrides). `n` and `h` set N and the execution horizon; other keys
+    are verifier parameters. "base" and "steered" are the plain policy and the config's steering."""
+    import yaml
+
+    name, _, raw = condition.partition(":")
+    try:
+        overrides = {k.strip(): yaml.safe_load(v) for k, v in (p.split("=", 1) for p in raw.split(",") if p)}
+    except ValueError:
+        raise ValueError(f"condition {condition!r}: expected name[:key=value,...]") from None
+    return name, overrides
+
+
 def steer_settings(config: ExperimentConfig, checkpoint: str, condition: str, mcap_dir: str | None, meta: dict):
+    """How a condition runs: "base" = the plain policy (one sample, no plan, executed as drawn); "steered" = the
+    config's verifier, N and horizon; "NAME[:k=v,...]" = verifier NAME (its parameters from the config when it is
+    the config's verifier, then k=v), with n=N and h=H overriding N and the horizon (e.g. "random:n=8",
+    "veritas:n=16", "steered:h=2")."""
     from veritas_core.batch import SteerSettings
 
     settings = SteerSettings.from_config(config, checkpoint, mcap_dir, meta)
-    if condition == "base":  # the plain policy: one sample, no plan, executed as drawn
+    if condition == "base":
         return replace(settings, n=1, verifier="first_sample", verifier_params={})
-    if condition != "steered":
-        raise ValueError(f"unknown condition {condition!r}; conditions: {', '.join(CONDITIONS)}")
-    return settings
+    name, overrides = parse_condition(condition)
+    n, h = overrides.pop("n", settings.n), overrides.pop("h", settings.exec_horizon)
+    if name != "steered":
+        from veritas_core import verifiers  # noqa: F401 - registers the built-in verifiers
+        from veritas_core.verifiers.base import VERIFIER_REGISTRY
+
+        if name not in VERIFIER_REGISTRY:
+            raise ValueError(f"condition {condition!r}: unknown verifier {name!r}; "
+                             f"registered: {', '.join(sorted(VERIFIER_REGISTRY))}")  # fmt: skip
+        base_params = settings.verifier_params if name == settings.verifier else {}
+        settings = replace(settings, verifier=name, verifier_params={**base_params, **overrides})
+    elif overrides:
+        settings = replace(settings, verifier_params={**settings.verifier_params, **overrides})
+    if not 1 <= int(h) <= config.generator.chunk_length:
+        raise ValueError(f"condition {condition!r}: h must be in 1..{config.generator.chunk_length}")
+    return replace(settings, n=int(n), exec_horizon=int(h))
 
 
 def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: str, condition: str, round_k: int):
@@ -70,7 +112,7 @@ def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: s
                          "condition": condition, "round": collect_round, "n": settings.n, "h": settings.exec_horizon,
                          "verifier": settings.verifier, "params": settings.verifier_params,
                          "planner": settings.planner, "noise": settings.noise_scale, "image": settings.image_size,
-                         "specs": specs, "code": code_version()})  # fmt: skip
+                         "specs": specs, "code": code_version("rollouts")})  # fmt: skip
 
 
 def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: str, condition: str, round_k: int,

@@ -28,7 +28,8 @@ def plot_success(table: dict[str, dict[str, dict]], path: Path, title: str) -> P
     import matplotlib.pyplot as plt
 
     labels = list(table)
-    tasks = [t for t in next(iter(table.values())) if t != "overall"] + ["overall"]
+    first = next(iter(table.values()))
+    tasks = [t for t in first if t != "overall"] + (["overall"] if "overall" in first else [])
     width = 0.8 / max(len(labels), 1)
     fig, ax = plt.subplots(figsize=(1.6 + 1.7 * len(tasks), 3.6), dpi=110)
     for i, label in enumerate(labels):
@@ -134,3 +135,137 @@ def write_round_report(summary: dict, out_dir: Path, overlays: int = 4) -> dict:
     atomic_write_bytes(out_dir / "summary.json", json.dumps(summary, indent=2).encode())
     return {"report": str(report), "plot": str(plot) if plot else None, "overlays": [str(p) for p in images],
             "markdown": markdown}  # fmt: skip
+
+
+def plot_reliability(calibrations: dict[str, dict], path: Path, title: str) -> Path:
+    """Success rate per score bin (score rescaled to [0, 1] per verifier), with 95% intervals, one line each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(4.6, 3.6), dpi=110)
+    for label, c in calibrations.items():
+        bins = [b for b in c["bins"] if b["episodes"]]
+        if not bins:
+            continue
+        x = np.array([(b["score_low"] + b["score_high"]) / 2 for b in bins])
+        rate = np.array([b["rate"] for b in bins])
+        err = [rate - np.array([b["ci95_low"] for b in bins]), np.array([b["ci95_high"] for b in bins]) - rate]
+        auc = c["auroc"]["auroc"] if c["auroc"] else float("nan")
+        ax.errorbar(x, rate, yerr=err, marker="o", capsize=3, label=f"{label} (AUROC {auc:.2f})")
+    ax.plot([0, 1], [0, 1], color="grey", linestyle=":", linewidth=1)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.05)
+    ax.set_xlabel("episode score (rescaled to its range)")
+    ax.set_ylabel("success rate")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    plt.close(fig)
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+def table_markdown(table: dict[str, dict[str, dict]], differences: dict[str, dict] | None = None) -> list[str]:
+    labels = list(table)
+    tasks = list(next(iter(table.values())))
+    lines = ["| task | " + " | ".join(labels) + " |", "|---" * (len(labels) + 1) + "|"]
+    for t in tasks:
+        lines.append(f"| {t} | " + " | ".join(fmt_rate(table[label][t]) if t in table[label] else "-"
+                                                for label in labels) + " |")  # fmt: skip
+    if differences:
+        lines += ["", "Paired differences (same layouts and sampling seeds), 95% bootstrap intervals:", "",
+                  "| task | " + " | ".join(differences) + " |", "|---" * (len(differences) + 1) + "|"]  # fmt: skip
+        for t in tasks:
+            cells = [fmt_diff(d[t]) if t in d else "-" for d in differences.values()]
+            lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def write_experiment_report(summary: dict, out_dir: Path) -> dict:
+    """An experiment's report.md, success.png (and reliability.png with calibration), results.json."""
+    out_dir = Path(out_dir)
+    lines = [f"# Experiment `{summary['experiment']}`: {summary['config_name']}", "", summary["description"], "",
+             f"Checkpoint `{summary['checkpoint']}`; config hash `{summary['config_hash']}`, code "
+             f"`{summary['code_version']}`; {summary['episodes_per_task']} evaluation layouts per task (the fixed "
+             f"layouts first, then random from seed {summary['eval_seed']}), sampling seed 0; success is the "
+             "simulator's at the final step; 95% Clopper-Pearson intervals. Planner: "
+             f"{summary['planner']}.", ""]  # fmt: skip
+    lines += table_markdown(summary["table"], summary.get("differences"))
+    plot = plot_success(summary["table"], out_dir / "success.png", f"{summary['experiment']}: success (95% CI)")
+    lines += ["", f"![success]({plot.name})"]
+    reliability = None
+    if summary.get("calibration"):
+        lines += ["", "## Calibration: does the verifier's score predict success?", "",
+                  "Episode score = mean over decisions of the executed candidate's score. AUROC for success with a "
+                  "95% bootstrap interval; reliability = success rate per score bin (score rescaled to its range).",
+                  "", "| verifier | AUROC [95% CI] | episodes | successes |", "|---|---|---|---|"]  # fmt: skip
+        for label, c in summary["calibration"].items():
+            a = c["auroc"]
+            cell = f"{a['auroc']:.2f} [{a['ci95_low']:.2f}, {a['ci95_high']:.2f}]" if a else "- (one class only)"
+            lines.append(f"| {label} | {cell} | {c['episodes']} | {a['successes'] if a else '-'} |")
+        reliability = plot_reliability(summary["calibration"], out_dir / "reliability.png", "verifier calibration")
+        lines += ["", f"![reliability]({reliability.name})"]
+    lines += ["", f"Command: `{summary['command']}`. Episode store: `{summary['store']}`."]
+    markdown = "\n".join(lines) + "\n"
+    report = atomic_write_bytes(out_dir / "report.md", markdown.encode())
+    atomic_write_bytes(out_dir / "results.json", json.dumps(summary, indent=2).encode())
+    return {"report": str(report), "plot": str(plot), "reliability": str(reliability) if reliability else None,
+            "markdown": markdown, "results": str(out_dir / "results.json")}  # fmt: skip
+
+
+RESULTS_BEGIN, RESULTS_END = "<!-- results:begin (veritas experiment results) -->", "<!-- results:end -->"
+EXPERIMENT_ORDER = ("flywheel", "verifiers", "n-sweep", "horizon-sweep", "rounds")
+
+
+def render_results_section(experiments_root: Path, config_name: str | None = None) -> str:
+    """Markdown for the latest output of every experiment under `experiments_root` (`latest-<config>.json`)."""
+    experiments_root = Path(experiments_root)
+    pointers = sorted(experiments_root.glob("*/latest-*.json"))
+    if config_name:
+        pointers = [p for p in pointers if p.stem == f"latest-{config_name}"]
+    rank = {name: i for i, name in enumerate(EXPERIMENT_ORDER)}
+    pointers.sort(key=lambda p: (rank.get(p.parent.name, 99), p.stem))
+    lines = ["Generated by `veritas experiment results` from the latest outputs in `datasets/experiments/`; each "
+             "block names the command that produced it.", ""]  # fmt: skip
+    for pointer in pointers:
+        where = json.loads(pointer.read_text())
+        results = json.loads(Path(where["results"]).read_text())
+        name, config = pointer.parent.name, pointer.stem.removeprefix("latest-")
+        if name == "flywheel":  # a round summary (flows.flywheel): collection, selection, evaluation
+            lines += [f"### flywheel round {results['round']} ({config})", "",
+                      f"Collection: {sum(b['trials'] for b in results['collect'])} steered episodes "
+                      f"({results['verifier']}, N = {results['n']}) -> {results['selection']['episodes']} kept "
+                      f"({results['selection']['rule']}). Evaluation: {results['eval_episodes_per_task']} layouts per "
+                      f"task, sampling seed 0. Planner: {results['planner']}.", ""]  # fmt: skip
+            lines += table_markdown(results["eval"], results.get("differences"))
+            command = results.get("command") or "veritas flywheel"
+            lines += ["", f"Command: `{command}`; report `{where['report']}`.", ""]
+            continue
+        lines += [f"### {name} ({config})", "", results["description"],
+                  f"{results['episodes_per_task']} evaluation layouts per task, sampling seed 0, checkpoint "
+                  f"`{Path(results['checkpoint']).parent.name}`; planner: {results['planner']}.", ""]  # fmt: skip
+        lines += table_markdown(results["table"], results.get("differences"))
+        for label, c in (results.get("calibration") or {}).items():
+            a = c["auroc"]
+            if a:
+                interval = f"[{a['ci95_low']:.2f}, {a['ci95_high']:.2f}]"
+                lines.append(f"- calibration, {label}: AUROC {a['auroc']:.2f} {interval} over {a['episodes']} "
+                             f"episodes ({a['successes']} successes)")  # fmt: skip
+        lines += ["", f"Command: `{results['command']}`.", ""]
+    if not pointers:
+        lines.append("No experiment outputs yet: run `veritas experiment run NAME -c CONFIG`.")
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def replace_results_section(readme: Path, section: str) -> Path:
+    """Swap the text between the results markers of `readme` for `section` (atomically)."""
+    text = Path(readme).read_text()
+    if RESULTS_BEGIN not in text or RESULTS_END not in text:
+        raise ValueError(f"{readme} has no results markers ({RESULTS_BEGIN} ... {RESULTS_END})")
+    head, rest = text.split(RESULTS_BEGIN, 1)
+    _, tail = rest.split(RESULTS_END, 1)
+    return atomic_write_bytes(readme, f"{head}{RESULTS_BEGIN}\n{section}{RESULTS_END}{tail}".encode())

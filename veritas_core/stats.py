@@ -60,3 +60,29 @@ def paired_difference(pairs: list[tuple[bool, bool]], resamples: int = 4000, see
     means = diff[rng.integers(0, len(diff), (resamples, len(diff)))].mean(axis=1)
     low, high = np.percentile(means, [2.5, 97.5])
     return {"mean": float(diff.mean()), "ci95_low": float(low), "ci95_high": float(high), "pairs": len(diff)}
+
+
+def auroc(scores: list[float], labels: list[bool], resamples: int = 2000, seed: int = 0) -> dict[str, float] | None:
+    """Area under the ROC curve of `scores` predicting `labels` (the Mann-Whitney probability that a random
+    positive outscores a random negative, ties counted half), with a 95% percentile bootstrap interval over
+    episodes. None when one class is missing (no AUROC exists)."""
+    import numpy as np
+
+    s, y = np.asarray(scores, dtype=float), np.asarray(labels, dtype=bool)
+    if y.all() or not y.any():
+        return None
+
+    def area(s: np.ndarray, y: np.ndarray) -> float:
+        pos, neg = s[y], s[~y]
+        greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
+        return float(greater / (len(pos) * len(neg)))
+
+    rng = np.random.default_rng(seed)
+    draws = []
+    for _ in range(resamples):
+        idx = rng.integers(0, len(s), len(s))
+        if y[idx].any() and not y[idx].all():
+            draws.append(area(s[idx], y[idx]))
+    low, high = np.percentile(draws, [2.5, 97.5])
+    return {"auroc": area(s, y), "ci95_low": float(low), "ci95_high": float(high), "episodes": len(s),
+            "successes": int(y.sum())}  # fmt: skip

@@ -91,16 +91,23 @@ class EpisodeStore:
         return _as_schema(DeltaTable(str(self.episodes_path), version=version).to_pyarrow_table(engine="datafusion"),
                           EPISODE_SCHEMA)  # fmt: skip
 
-    def steps(self, episode_ids: list[str] | None = None, version: int | None = None) -> pa.Table:
-        """Step rows of the given episodes (default: all episodes at `version`), in (episode, t) order."""
+    def steps(self, episode_ids: list[str] | None = None, version: int | None = None,
+              columns: list[str] | None = None) -> pa.Table:  # fmt: skip
+        """Step rows of the given episodes (default: all episodes at `version`), in (episode, t) order; only
+        `columns` (plus episode_id and t) when given: the frames are most of the bytes."""
         import pyarrow.compute as pc
         from deltalake import DeltaTable
 
         episodes = self.episodes(version)
         wanted = episode_ids if episode_ids is not None else episodes.column("episode_id").to_pylist()
         steps_version = max(episodes.column("steps_version").to_pylist(), default=None)
-        table = DeltaTable(str(self.steps_path), version=steps_version).to_pyarrow_table(engine="datafusion")
-        table = _as_schema(table, STEP_SCHEMA)
+        schema = STEP_SCHEMA
+        if columns is not None:
+            schema = pa.schema([f for f in STEP_SCHEMA if f.name in {"episode_id", "t", *columns}])
+        table = DeltaTable(str(self.steps_path), version=steps_version).to_pyarrow_table(
+            columns=schema.names, engine="datafusion"
+        )
+        table = _as_schema(table, schema)
         table = table.filter(pc.is_in(table.column("episode_id"), value_set=pa.array(wanted, pa.string())))
         return table.sort_by([("episode_id", "ascending"), ("t", "ascending")])
 

@@ -1,0 +1,120 @@
+"""The paper's experiments (Sections 5.2-5.5) as flows over the same cached tasks as the flywheel.
+
+Each evaluates conditions (see `veritas_core.flywheel.steer_settings`) on the fixed evaluation layouts, one
+rollout task per (condition, sim task), then writes a report with a table, paired differences against the plain
+policy, plots, and a Prefect table + Markdown artifact:
+- `verifiers`: base vs each verifier at the config's N (experiments.verifiers), with calibration: how well each
+  verifier's episode score predicts success (AUROC, reliability plot);
+- `n-sweep`: the config's verifier at N in experiments.n_values (N = 1 is the plain policy);
+- `horizon-sweep`: the config's verifier at execution horizons experiments.horizons;
+- `rounds`: the flywheel (flywheel.rounds rounds), base / steered / fine-tuned / fine-tuned + steered per round.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+from pathlib import Path
+
+from prefect import flow
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
+
+from flows.flywheel import artifact_key, flywheel, rollout_workers, table_rows, task_runner
+from tasks.steps import data_root_of, experiment_report_task, pretrain_task, rollouts_task, with_results
+from veritas_core import flywheel as lib
+from veritas_core.atomic_io import atomic_write_bytes
+from veritas_core.config import ExperimentConfig, config_hash
+
+
+def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str]) -> list[dict]:
+    """One rollout task per (condition, sim task) on the evaluation layouts; every condition is checked first so
+    a typo fails before any episode runs."""
+    experiment = ExperimentConfig.model_validate(config)
+    for condition in conditions:
+        lib.steer_settings(experiment, checkpoint, condition, None, {})
+    rollouts = with_results(rollouts_task, data_root_of(config))
+    workers = rollout_workers(experiment)
+    futures = {c: [rollouts.submit(config, checkpoint, t, "eval", c, 0, workers) for t in experiment.sim.tasks]
+               for c in conditions}  # fmt: skip
+    return [b | {"label": c} for c, fs in futures.items() for b in (f.result() for f in fs)]
+
+
+def report_experiment(config: dict, name: str, checkpoint: str, evaluated: list[dict], description: str,
+                      command: str, calibrate: bool = False) -> dict:  # fmt: skip
+    experiment = ExperimentConfig.model_validate(config)
+    root = data_root_of(config)
+    meta = {"config_name": experiment.name, "config_hash": config_hash(experiment), "code_version": lib.code_version(),
+            "checkpoint": checkpoint, "episodes_per_task": experiment.evaluate.episodes_per_task,
+            "eval_seed": experiment.evaluate.seed, "description": description, "calibrate": calibrate,
+            "planner": experiment.planner.kind + (" (VLM stand-in)" if experiment.planner.kind == "offline" else ""),
+            "command": command or f"veritas experiment run {name} -c CONFIG (config {experiment.name})"}  # fmt: skip
+    written = with_results(experiment_report_task, root)(config, name, evaluated, meta)
+    results = json.loads(Path(written["results"]).read_text())
+    latest = root / "experiments" / name / f"latest-{experiment.name}.json"
+    atomic_write_bytes(latest, json.dumps({"results": written["results"], "report": written["report"]}).encode())
+    create_table_artifact(key=artifact_key(experiment.name, "experiment", name), table=table_rows(results["table"]),
+                          description=f"{name}: success per task and condition, 95% Clopper-Pearson")  # fmt: skip
+    create_markdown_artifact(key=artifact_key(experiment.name, "experiment", name, "report"),
+                             markdown=written["markdown"],
+                             description=f"{name} report ({written['report']})")  # fmt: skip
+    return written | {"table": results["table"]}
+
+
+def _base_checkpoint(config: dict, checkpoint: str | None) -> str:
+    return checkpoint or with_results(pretrain_task, data_root_of(config))(config)
+
+
+@flow(name="experiment-verifiers")
+def verifier_comparison(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
+    experiment = ExperimentConfig.model_validate(config)
+    checkpoint = _base_checkpoint(config, checkpoint)
+    conditions = list(experiment.experiments.verifiers)
+    evaluated = evaluate_conditions(config, checkpoint, conditions)
+    description = (f"Verifier comparison at N = {experiment.steer.n}, H_exec = {experiment.steer.exec_horizon}: "
+                   f"{', '.join(conditions)}.")  # fmt: skip
+    return report_experiment(config, "verifiers", checkpoint, evaluated, description, command, calibrate=True)
+
+
+@flow(name="experiment-n-sweep")
+def n_sweep(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
+    experiment = ExperimentConfig.model_validate(config)
+    checkpoint = _base_checkpoint(config, checkpoint)
+    conditions = ["base" if n == 1 else f"steered:n={n}" for n in experiment.experiments.n_values]
+    evaluated = evaluate_conditions(config, checkpoint, conditions)
+    values = ", ".join(map(str, experiment.experiments.n_values))
+    description = f"{experiment.verifier.name} at N = {values} (N = 1 is the plain policy)."
+    return report_experiment(config, "n-sweep", checkpoint, evaluated, description, command)
+
+
+@flow(name="experiment-horizon-sweep")
+def horizon_sweep(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
+    experiment = ExperimentConfig.model_validate(config)
+    checkpoint = _base_checkpoint(config, checkpoint)
+    conditions = ["base"] + [f"steered:h={h}" for h in experiment.experiments.horizons]
+    evaluated = evaluate_conditions(config, checkpoint, conditions)
+    values = ", ".join(map(str, experiment.experiments.horizons))
+    description = f"{experiment.verifier.name} at N = {experiment.steer.n} with execution horizons {values}."
+    return report_experiment(config, "horizon-sweep", checkpoint, evaluated, description, command)
+
+
+@flow(name="experiment-rounds")
+def rounds_experiment(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
+    """The flywheel's rounds side by side: per round, base / steered / fine-tuned / fine-tuned + steered."""
+    experiment = ExperimentConfig.model_validate(config)
+    result = flywheel.with_options(task_runner=task_runner(experiment))(config)
+    evaluated = []
+    for r in result["rounds"]:
+        summary = json.loads((Path(r["report"]).parent / "summary.json").read_text())
+        evaluated += [b | {"label": f"round {r['round']}: {b['label']}"} for b in summary["eval_batches"]
+                      if r["round"] == 1 or b["label"].startswith("fine-tuned")]  # fmt: skip
+    description = f"{experiment.flywheel.rounds} flywheel rounds; round k's base is round k-1's fine-tuned checkpoint."
+    return report_experiment(config, "rounds", result["checkpoint"], evaluated, description, command)
+
+
+EXPERIMENTS = {"verifiers": verifier_comparison, "n-sweep": n_sweep, "horizon-sweep": horizon_sweep,
+               "rounds": rounds_experiment}  # fmt: skip
+
+
+def command_line(name: str, config_path: str, overrides: list[str]) -> str:
+    return " ".join(["veritas experiment run", name, "-c", shlex.quote(config_path),
+                     *(f"--set {shlex.quote(o)}" for o in overrides)])  # fmt: skip

@@ -1,0 +1,90 @@
+"""The paper's experiments at the smoke profile (configs/smoke.yaml): every one runs end to end as a flow, writes
+its report, tables and plots, and the README's results section is regenerated from their outputs."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def smoke(tiny_pretrain):
+    from veritas_core.config import load_config
+
+    config = load_config(ROOT / "configs" / "smoke.yaml", [f"runtime.data_root={tiny_pretrain[1]}"])
+    return config.model_dump(mode="json")
+
+
+def test_smoke_profile_pretrains_the_same_tiny_base_as_the_tests(smoke, tiny_pretrain):
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.generators.pretrain import pretrain
+
+    assert pretrain(ExperimentConfig.model_validate(smoke), workers=0).checkpoint == tiny_pretrain[2].checkpoint
+
+
+def test_verifier_comparison_reports_success_differences_and_calibration(harness, smoke):
+    from flows.experiments import verifier_comparison
+
+    result = verifier_comparison(smoke, command="veritas experiment run verifiers -c configs/smoke.yaml")
+    table = result["table"]
+    assert list(table) == ["base", "veritas", "vlm_constraints", "heuristic", "random"]
+    assert all(table[c][t]["trials"] == 2 for c in table for t in ("stack_cube", "carrot_on_plate"))
+    results = json.loads(Path(result["results"]).read_text())
+    assert set(results["differences"]) == {f"{c} - base" for c in list(table)[1:]}
+    assert set(results["calibration"]) == {"veritas", "vlm_constraints", "heuristic", "random"}
+    assert all(c["episodes"] == 4 for c in results["calibration"].values())
+    assert Path(result["reliability"]).stat().st_size > 1000 and Path(result["plot"]).stat().st_size > 1000
+    assert "## Calibration" in Path(result["report"]).read_text()
+
+
+def test_n_and_horizon_sweeps_run_as_conditions(harness, smoke):
+    from flows.experiments import horizon_sweep, n_sweep
+    from veritas_core.store import EpisodeStore
+
+    n = n_sweep(smoke)
+    assert list(n["table"]) == ["base", "steered:n=2", "steered:n=4"]
+    h = horizon_sweep(smoke)
+    assert list(h["table"]) == ["base", "steered:h=2", "steered:h=4"]
+    rows = EpisodeStore(Path(smoke["runtime"]["data_root"]) / "store").episodes().to_pylist()
+    assert {r["n"] for r in rows if r["split"] == "eval"} >= {1, 2, 4}
+    assert {r["exec_horizon"] for r in rows if r["split"] == "eval"} >= {2, 4}
+
+
+def test_rounds_experiment_and_the_generated_results_section(harness, smoke, tmp_path):
+    from flows.experiments import rounds_experiment
+    from veritas_core.report import RESULTS_BEGIN, RESULTS_END, render_results_section, replace_results_section
+
+    result = rounds_experiment(smoke)
+    labels = list(result["table"])
+    assert labels[:2] == ["round 1: base", "round 1: steered"] and "round 2: fine-tuned + steered" in labels
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n\n{RESULTS_BEGIN}\nold\n{RESULTS_END}\n\nafter\n")
+    section = render_results_section(Path(smoke["runtime"]["data_root"]) / "experiments", "smoke")
+    replace_results_section(readme, section)
+    text = readme.read_text()
+    assert "old" not in text and text.endswith("after\n")
+    for heading in ("### flywheel round 2 (smoke)", "### verifiers (smoke)", "### n-sweep (smoke)", "### rounds"):
+        assert heading in text
+    assert re.search(r"\d\.\d\d \[\d\.\d\d, \d\.\d\d\] \(\d+/\d+\)", section)  # every rate with its interval
+    bare = tmp_path / "bare.md"
+    bare.write_text("no markers here")
+    with pytest.raises(ValueError, match="no results markers"):
+        replace_results_section(bare, section)
+
+
+def test_a_bad_condition_is_refused_before_anything_runs(smoke):
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.flywheel import steer_settings
+
+    config = ExperimentConfig.model_validate(smoke)
+    with pytest.raises(ValueError, match="unknown verifier 'veritass'"):
+        steer_settings(config, "ckpt", "veritass:n=4", None, {})
+    with pytest.raises(ValueError, match=r"h must be in 1\.\.8"):
+        steer_settings(config, "ckpt", "steered:h=9", None, {})
+    settings = steer_settings(config, "ckpt", "veritas:n=16,depth_aware=true", None, {})
+    assert settings.n == 16 and settings.verifier_params["depth_aware"] is True and "alpha" in settings.verifier_params
