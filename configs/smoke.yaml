@@ -30,5 +30,6 @@ experiments:
   verifiers: [base, veritas, vlm_constraints, heuristic, random]
   n_values: [1, 2, 4]
   horizons: [2, 4]
+  vgps_steps: 100
 runtime:
   task_runner: thread

@@ -704,14 +704,15 @@ def experiment_run(
     experiment = _load_or_exit(config, set_)
     api = _prefect_server()
     from flows.experiments import EXPERIMENTS, command_line
+    from flows.flywheel import task_runner
 
     if name not in EXPERIMENTS:
         typer.echo(f"error: unknown experiment {name!r}; experiments: {', '.join(EXPERIMENTS)}", err=True)
         raise typer.Exit(2)
     command = command_line(name, str(config), list(set_ or []))
     try:
-        result = EXPERIMENTS[name](experiment.model_dump(mode="json"), str(checkpoint) if checkpoint else None,
-                                   command)  # fmt: skip
+        run = EXPERIMENTS[name].with_options(task_runner=task_runner(experiment))
+        result = run(experiment.model_dump(mode="json"), str(checkpoint) if checkpoint else None, command)
     except ValueError as exc:  # a bad condition string, named before anything runs
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None

@@ -20,15 +20,24 @@ from prefect import flow
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
 from flows.flywheel import artifact_key, flywheel, rollout_workers, table_rows, task_runner
-from tasks.steps import data_root_of, experiment_report_task, pretrain_task, rollouts_task, with_results
+from tasks.steps import (
+    data_root_of,
+    experiment_report_task,
+    pretrain_task,
+    rollouts_task,
+    train_vgps_task,
+    with_results,
+)
 from veritas_core import flywheel as lib
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
 
 
-def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str]) -> list[dict]:
+def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str],
+                        labels: dict[str, str] | None = None) -> list[dict]:  # fmt: skip
     """One rollout task per (condition, sim task) on the evaluation layouts; every condition is checked first so
-    a typo fails before any episode runs."""
+    a typo fails before any episode runs. `labels` renames conditions in the tables (default: the condition)."""
+    labels = labels or {}
     experiment = ExperimentConfig.model_validate(config)
     for condition in conditions:
         lib.steer_settings(experiment, checkpoint, condition, None, {})
@@ -36,7 +45,7 @@ def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str]) ->
     workers = rollout_workers(experiment)
     futures = {c: [rollouts.submit(config, checkpoint, t, "eval", c, 0, workers) for t in experiment.sim.tasks]
                for c in conditions}  # fmt: skip
-    return [b | {"label": c} for c, fs in futures.items() for b in (f.result() for f in fs)]
+    return [b | {"label": labels.get(c, c)} for c, fs in futures.items() for b in (f.result() for f in fs)]
 
 
 def report_experiment(config: dict, name: str, checkpoint: str, evaluated: list[dict], description: str,
@@ -64,12 +73,31 @@ def _base_checkpoint(config: dict, checkpoint: str | None) -> str:
     return checkpoint or with_results(pretrain_task, data_root_of(config))(config)
 
 
+def train_value_baseline(config: dict, checkpoint: str) -> dict:
+    """V-GPS's offline data: the plain policy on the collection layouts (rollout.episodes_per_task per task,
+    disjoint from the evaluation layouts), with their success labels."""
+    experiment = ExperimentConfig.model_validate(config)
+    root = data_root_of(config)
+    rollouts = with_results(rollouts_task, root)
+    workers = rollout_workers(experiment)
+    futures = [rollouts.submit(config, checkpoint, t, "collect", "base", 0, workers) for t in experiment.sim.tasks]
+    batches = [f.result() for f in futures]
+    return with_results(train_vgps_task, root)(config, checkpoint, batches[0]["store"],
+                                               max(b["store_version"] for b in batches),
+                                               [b["batch_id"] for b in batches])  # fmt: skip
+
+
 @flow(name="experiment-verifiers")
 def verifier_comparison(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     experiment = ExperimentConfig.model_validate(config)
     checkpoint = _base_checkpoint(config, checkpoint)
-    conditions = list(experiment.experiments.verifiers)
-    evaluated = evaluate_conditions(config, checkpoint, conditions)
+    conditions, labels = list(experiment.experiments.verifiers), {}
+    if experiment.experiments.vgps:  # the learned baseline, trained on the base policy's collection episodes
+        vgps = train_value_baseline(config, checkpoint)
+        condition = f"vgps:model={vgps['model']},beta={experiment.experiments.vgps_beta}"
+        conditions.append(condition)
+        labels[condition] = "vgps"
+    evaluated = evaluate_conditions(config, checkpoint, conditions, labels)
     description = (f"Verifier comparison at N = {experiment.steer.n}, H_exec = {experiment.steer.exec_horizon}: "
                    f"{', '.join(conditions)}.")  # fmt: skip
     return report_experiment(config, "verifiers", checkpoint, evaluated, description, command, calibrate=True)

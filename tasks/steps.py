@@ -10,6 +10,8 @@ built before is found by its id), so a lost Prefect database costs minutes, not 
 
 from __future__ import annotations
 
+import contextlib
+import threading
 from datetime import timedelta
 from pathlib import Path
 
@@ -22,7 +24,7 @@ from veritas_core.hashing import content_hash
 # Parameters that say how to run a step, not what it computes: never part of a cache key.
 HOW_NOT_WHAT = ("workers",)
 # Task name -> the library step whose sources version its results (veritas_core.flywheel.STEP_SOURCES).
-TASK_STEP = {"experiment-report": "report"}
+TASK_STEP = {"experiment-report": "report", "train-vgps": "learned"}
 
 
 def content_key(context, parameters: dict) -> str:
@@ -44,6 +46,15 @@ def results_dir(root: Path) -> Path:
 def with_results(prefect_task, root: Path):
     """The task writing its persisted results under this project's data root (a Path: a str is a block name)."""
     return prefect_task.with_options(result_storage=results_dir(root))
+
+
+_SLOTS: dict[int, threading.BoundedSemaphore] = {}
+_SLOTS_LOCK = threading.Lock()
+
+
+def _process_slots(count: int) -> threading.BoundedSemaphore:
+    with _SLOTS_LOCK:
+        return _SLOTS.setdefault(count, threading.BoundedSemaphore(count))
 
 
 def _config(config: dict) -> ExperimentConfig:
@@ -76,9 +87,13 @@ def rollout_run_name() -> str:
 @task(name="rollouts", task_run_name=rollout_run_name, **CACHED)
 def rollouts_task(config: dict, checkpoint: str, task: str, purpose: str, condition: str, round_k: int,
                   workers: int = 1) -> dict:  # fmt: skip
-    """One batch of episodes (one sim task, one condition) into the store: its summary and batch id."""
-    return flywheel.rollouts(_config(config), checkpoint, task, purpose=purpose, condition=condition,
-                             round_k=round_k, root=data_root_of(config), workers=workers)  # fmt: skip
+    """One batch of episodes (one sim task, one condition) into the store: its summary and batch id. At most
+    rollout.workers batches spawn processes at once in this process, whatever task runner submitted them (a flow
+    called without the config's runner would otherwise start one process per batch)."""
+    experiment = _config(config)
+    with _process_slots(max(experiment.rollout.workers, 1)) if workers else contextlib.nullcontext():
+        return flywheel.rollouts(experiment, checkpoint, task, purpose=purpose, condition=condition,
+                                 round_k=round_k, root=data_root_of(config), workers=workers)  # fmt: skip
 
 
 @task(name="select", **CACHED)
@@ -118,3 +133,10 @@ def experiment_report_task(config: dict, experiment: str, evaluated: list[dict],
     summary = {**meta, **numbers, "experiment": experiment, "store": store, "batches": evaluated}
     out = data_root_of(config) / "experiments" / experiment / f"{parsed.name}-{content_hash(summary)}"
     return write_experiment_report(summary, out)
+
+
+@task(name="train-vgps", **CACHED)
+def train_vgps_task(config: dict, checkpoint: str, store: str, store_version: int, batch_ids: list[str]) -> dict:
+    """The learned V-GPS-style baseline (IQL on the batches' episodes): its model path."""
+    return flywheel.train_value_baseline(_config(config), checkpoint, store, store_version, sorted(batch_ids),
+                                         data_root_of(config))  # fmt: skip

@@ -32,11 +32,15 @@ def test_verifier_comparison_reports_success_differences_and_calibration(harness
 
     result = verifier_comparison(smoke, command="veritas experiment run verifiers -c configs/smoke.yaml")
     table = result["table"]
-    assert list(table) == ["base", "veritas", "vlm_constraints", "heuristic", "random"]
+    assert list(table) == ["base", "veritas", "vlm_constraints", "heuristic", "random", "vgps"]
     assert all(table[c][t]["trials"] == 2 for c in table for t in ("stack_cube", "carrot_on_plate"))
     results = json.loads(Path(result["results"]).read_text())
     assert set(results["differences"]) == {f"{c} - base" for c in list(table)[1:]}
-    assert set(results["calibration"]) == {"veritas", "vlm_constraints", "heuristic", "random"}
+    assert set(results["calibration"]) == {"veritas", "vlm_constraints", "heuristic", "random", "vgps"}
+    vgps = next(b for b in results["batches"] if b["label"] == "vgps")
+    assert vgps["verifier"] == "vgps"
+    metas = [json.loads(p.read_text()) for p in (Path(smoke["runtime"]["data_root"]) / "learned").glob("vgps-*.json")]
+    assert any(m["episodes"] == 2 * 2 and m["iql"]["steps"] == 100 for m in metas)  # trained on collection episodes
     assert all(c["episodes"] == 4 for c in results["calibration"].values())
     assert Path(result["reliability"]).stat().st_size > 1000 and Path(result["plot"]).stat().st_size > 1000
     assert "## Calibration" in Path(result["report"]).read_text()

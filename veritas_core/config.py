@@ -182,6 +182,9 @@ class ExperimentsConfig(Section):
     n_values: tuple[int, ...] = Field((1, 2, 4, 8, 16, 32), description="the N sweep (paper: saturates past 8)")
     horizons: tuple[int, ...] = Field((1, 2, 4, 8), description="the execution-horizon sweep")
     calibration_bins: int = Field(5, ge=2)
+    vgps: bool = Field(True, description="add the learned V-GPS-style baseline to the verifier comparison")
+    vgps_steps: int = Field(3000, ge=1, description="IQL gradient steps")
+    vgps_beta: float = Field(0.0, ge=0, description="0 = argmax Q; > 0 = sample from softmax(Q / beta)")
 
 
 class RuntimeConfig(Section):

@@ -36,6 +36,7 @@ STEP_SOURCES = {
     "select": ("selection.py",),
     "materialise": ("export.py", "generators/demos.py", "generators/features.py", "perception"),
     "finetune": ("finetune.py", "generators"),
+    "learned": ("learned.py", "perception", "generators/features.py"),
     "report": ("report.py", "experiments.py", "stats.py", "flywheel.py", "planning/overlay.py"),
 }  # fmt: skip
 
@@ -249,3 +250,21 @@ def paired_differences(store_root: str, a: list[str], b: list[str]) -> dict[str,
     if pairs:
         out["overall"] = paired_difference([p for ps in pairs.values() for p in ps])
     return out
+
+
+def train_value_baseline(config: ExperimentConfig, checkpoint: str, store_root: str, store_version: int,
+                         batch_ids: list[str], root: Path) -> dict:  # fmt: skip
+    """The V-GPS-style Q-function, trained with IQL on the given (collection) batches' episodes and their
+    success labels; features from the checkpoint's encoder."""
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.learned import IQLSettings, fit_from_store
+    from veritas_core.store import EpisodeStore
+
+    store = EpisodeStore(store_root)
+    rows = batch_rows(store, batch_ids, store_version)
+    encoder = FeatureEncoder.load(checkpoint)
+    if encoder is None:
+        raise ValueError(f"{checkpoint} has no feature encoder: the V-GPS baseline needs the embedded features")
+    settings = IQLSettings(steps=config.experiments.vgps_steps, seed=config.seed)
+    path = fit_from_store(store, [r["episode_id"] for r in rows], encoder, Path(root), settings, store_version)
+    return {"model": str(path), "episodes": len(rows), "successes": sum(r["success"] for r in rows)}
