@@ -157,8 +157,8 @@ def publish(summary: dict, written: dict, round_k: int) -> None:
              "store": summary["store"]}  # fmt: skip
     for what, path in links.items():
         if path and Path(path).exists():
-            create_link_artifact(key=artifact_key(name, "round", round_k, what), link=Path(path).resolve().as_uri(),
-                                 link_text=f"{what}: {path}")  # fmt: skip
+            create_link_artifact(key=artifact_key(name, "round", round_k, what, "link"),
+                                 link=Path(path).resolve().as_uri(), link_text=f"{what}: {path}")  # fmt: skip
 
 
 @flow(name="flywheel")

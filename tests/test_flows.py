@@ -54,6 +54,18 @@ def task_run_states(flow_run_ids: list) -> list[tuple[str, str]]:
     return asyncio.run(fetch())
 
 
+def artifact_keys() -> set[str]:
+    import asyncio
+
+    from prefect.client.orchestration import get_client
+
+    async def fetch():
+        async with get_client() as client:
+            return {a.key for a in await client.read_artifacts(limit=200) if a.key}
+
+    return asyncio.run(fetch())
+
+
 def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain):
     from flows.flywheel import flywheel
     from veritas_core.finetune import lineage_chain
@@ -69,6 +81,10 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     text = report.read_text()
     assert "fine-tuned + steered" in text and "![success per task" in text and "(VLM stand-in)" in text
     assert (report.parent / "success.png").stat().st_size > 1000 and list((report.parent / "overlays").glob("*.png"))
+    keys = artifact_keys()
+    for k in (1, 2):  # per round in the UI: the table, the report, and links to where things are
+        assert {f"tiny-round-{k}-success", f"tiny-round-{k}-report", f"tiny-round-{k}-checkpoint-link",
+                f"tiny-round-{k}-mcap-link", f"tiny-round-{k}-dataset-link"} <= keys  # fmt: skip
     mixed = json.loads((Path(chain[0]["dataset"]) / "veritas_export.json").read_text())["mix"]
     assert mixed["pretraining_episodes"] >= 1  # finetune.mix_pretrain_fraction reached the training data
     episodes = EpisodeStore(Path(config["runtime"]["data_root"]) / "store").episodes().to_pylist()
