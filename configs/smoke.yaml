@@ -31,5 +31,7 @@ experiments:
   n_values: [1, 2, 4]
   horizons: [2, 4]
   vgps_steps: 100
+  robomonkey_steps: 100
+  robomonkey_k: 4
 runtime:
   task_runner: thread

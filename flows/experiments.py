@@ -25,6 +25,7 @@ from tasks.steps import (
     experiment_report_task,
     pretrain_task,
     rollouts_task,
+    train_robomonkey_task,
     train_vgps_task,
     with_results,
 )
@@ -97,6 +98,11 @@ def verifier_comparison(config: dict, checkpoint: str | None = None, command: st
         condition = f"vgps:model={vgps['model']},beta={experiment.experiments.vgps_beta}"
         conditions.append(condition)
         labels[condition] = "vgps"
+    if experiment.experiments.robomonkey:  # proposals around the samples, ranked by a scorer fit to the demos
+        scorer = with_results(train_robomonkey_task, data_root_of(config))(config, checkpoint)
+        condition = f"robomonkey:model={scorer['model']},k={experiment.experiments.robomonkey_k}"
+        conditions.append(condition)
+        labels[condition] = "robomonkey"
     evaluated = evaluate_conditions(config, checkpoint, conditions, labels)
     description = (f"Verifier comparison at N = {experiment.steer.n}, H_exec = {experiment.steer.exec_horizon}: "
                    f"{', '.join(conditions)}.")  # fmt: skip

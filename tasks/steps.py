@@ -24,7 +24,7 @@ from veritas_core.hashing import content_hash
 # Parameters that say how to run a step, not what it computes: never part of a cache key.
 HOW_NOT_WHAT = ("workers",)
 # Task name -> the library step whose sources version its results (veritas_core.flywheel.STEP_SOURCES).
-TASK_STEP = {"experiment-report": "report", "train-vgps": "learned"}
+TASK_STEP = {"experiment-report": "report", "train-vgps": "learned", "train-robomonkey": "learned"}
 
 
 def content_key(context, parameters: dict) -> str:
@@ -140,3 +140,9 @@ def train_vgps_task(config: dict, checkpoint: str, store: str, store_version: in
     """The learned V-GPS-style baseline (IQL on the batches' episodes): its model path."""
     return flywheel.train_value_baseline(_config(config), checkpoint, store, store_version, sorted(batch_ids),
                                          data_root_of(config))  # fmt: skip
+
+
+@task(name="train-robomonkey", **CACHED)
+def train_robomonkey_task(config: dict, checkpoint: str) -> dict:
+    """The RoboMonkey-style action scorer (on the pretraining demonstrations): its model path."""
+    return flywheel.train_action_scorer(_config(config), checkpoint, data_root_of(config))

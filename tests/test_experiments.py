@@ -32,11 +32,11 @@ def test_verifier_comparison_reports_success_differences_and_calibration(harness
 
     result = verifier_comparison(smoke, command="veritas experiment run verifiers -c configs/smoke.yaml")
     table = result["table"]
-    assert list(table) == ["base", "veritas", "vlm_constraints", "heuristic", "random", "vgps"]
+    assert list(table) == ["base", "veritas", "vlm_constraints", "heuristic", "random", "vgps", "robomonkey"]
     assert all(table[c][t]["trials"] == 2 for c in table for t in ("stack_cube", "carrot_on_plate"))
     results = json.loads(Path(result["results"]).read_text())
     assert set(results["differences"]) == {f"{c} - base" for c in list(table)[1:]}
-    assert set(results["calibration"]) == {"veritas", "vlm_constraints", "heuristic", "random", "vgps"}
+    assert set(results["calibration"]) == {"veritas", "vlm_constraints", "heuristic", "random", "vgps", "robomonkey"}
     vgps = next(b for b in results["batches"] if b["label"] == "vgps")
     assert vgps["verifier"] == "vgps"
     metas = [json.loads(p.read_text()) for p in (Path(smoke["runtime"]["data_root"]) / "learned").glob("vgps-*.json")]

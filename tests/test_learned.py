@@ -67,3 +67,45 @@ def test_vgps_trains_from_store_episodes_and_steers(tiny_pretrain, tmp_path):
     assert rows[0]["verifier"] == "vgps" and rows[0]["n"] == 3
     with pytest.raises(ValueError, match="needs model="):
         make_verifier("vgps")
+
+
+def test_action_scorer_prefers_actions_near_the_demonstrated_ones():
+    from veritas_core.learned import ScorerSettings, train_action_scorer
+
+    rng = np.random.default_rng(1)
+    s = rng.normal(size=(3000, 3))
+    a = np.stack([s[:, 0], -s[:, 1]], axis=1)  # the "expert" action is a function of the state
+    scorer, losses = train_action_scorer(s, a, ScorerSettings(steps=800, hidden=64, batch_size=128))
+    probe = rng.normal(size=(300, 3))
+    expert = np.stack([probe[:, 0], -probe[:, 1]], axis=1)
+    off = expert + rng.choice([-1.0, 1.0], size=expert.shape) * 0.8
+    assert (scorer.score(probe, expert) > scorer.score(probe, off)).mean() > 0.85 and np.isfinite(losses["loss"])
+
+
+def test_robomonkey_proposals_follow_the_samples_and_it_steers(tiny_pretrain, tmp_path):
+    from veritas_core.batch import SteerSettings, run_batch
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.learned import ScorerSettings, fit_scorer_from_dataset
+    from veritas_core.rollout import collection_episodes
+    from veritas_core.store import EpisodeStore
+    from veritas_core.verifiers import make_verifier
+    from veritas_core.verifiers.base import VerifierContext
+
+    ckpt = tiny_pretrain[2].checkpoint
+    path = fit_scorer_from_dataset(tiny_pretrain[2].dataset, FeatureEncoder.load(ckpt), tmp_path,
+                                   ScorerSettings(steps=50, hidden=32))  # fmt: skip
+    verifier = make_verifier("robomonkey", model=str(path), k=6)
+    rng = np.random.default_rng(0)
+    chunks = rng.normal(scale=0.01, size=(4, 8, 7))
+    chunks[:, :, 6] = [[1.0], [1.0], [1.0], [-1.0]]  # three of four say close
+    proposed = verifier.propose(VerifierContext(np.zeros(7)), chunks)
+    assert proposed.shape == (10, 8, 7) and np.array_equal(proposed[:4], chunks)
+    assert (proposed[4:, :, 6] == 1.0).all()  # the majority's gripper command
+    spread = proposed[4:, 0, :6].std(axis=0)
+    assert (spread > 0).all() and (spread < 0.05).all()  # around the samples, not anywhere
+    store = EpisodeStore(tmp_path / "store")
+    settings = SteerSettings(str(ckpt), 3, 4, "robomonkey", {"model": str(path), "k": 4}, {"kind": "offline"},
+                             meta={"round": 0, "split": "eval"})  # fmt: skip
+    _, rows = run_batch(settings, collection_episodes("stack_cube", 1, 600_000), store, workers=0)
+    chosen = store.steps(columns=["chosen", "scores"]).to_pylist()
+    assert rows[0]["verifier"] == "robomonkey" and all(len(r["scores"]) == 3 + 4 for r in chosen)

@@ -68,7 +68,7 @@ def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
     generator = LeRobotGenerator(settings.checkpoint, noise_scale=settings.noise_scale)
     env = make_env(specs[0].task, image_size=settings.image_size)
     planner_config = PlannerConfig(**settings.planner)
-    needs_plan = settings.verifier not in ("first_sample", "random", "vgps")
+    needs_plan = settings.verifier not in ("first_sample", "random", "vgps", "robomonkey")
     planner = make_planner(planner_config, cache_dir=data_root() / "vlm_cache") if needs_plan else None
     records = []
     for spec in specs:

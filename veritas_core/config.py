@@ -185,6 +185,9 @@ class ExperimentsConfig(Section):
     vgps: bool = Field(True, description="add the learned V-GPS-style baseline to the verifier comparison")
     vgps_steps: int = Field(3000, ge=1, description="IQL gradient steps")
     vgps_beta: float = Field(0.0, ge=0, description="0 = argmax Q; > 0 = sample from softmax(Q / beta)")
+    robomonkey: bool = Field(True, description="add the RoboMonkey-style baseline to the verifier comparison")
+    robomonkey_k: int = Field(16, ge=1, description="candidates drawn around the N samples")
+    robomonkey_steps: int = Field(3000, ge=1, description="action-scorer gradient steps")
 
 
 class RuntimeConfig(Section):

@@ -36,7 +36,7 @@ STEP_SOURCES = {
     "select": ("selection.py",),
     "materialise": ("export.py", "generators/demos.py", "generators/features.py", "perception"),
     "finetune": ("finetune.py", "generators"),
-    "learned": ("learned.py", "perception", "generators/features.py"),
+    "learned": ("learned.py", "perception", "generators/features.py", "export.py"),
     "report": ("report.py", "experiments.py", "stats.py", "flywheel.py", "planning/overlay.py"),
 }  # fmt: skip
 
@@ -268,3 +268,17 @@ def train_value_baseline(config: ExperimentConfig, checkpoint: str, store_root: 
     settings = IQLSettings(steps=config.experiments.vgps_steps, seed=config.seed)
     path = fit_from_store(store, [r["episode_id"] for r in rows], encoder, Path(root), settings, store_version)
     return {"model": str(path), "episodes": len(rows), "successes": sum(r["success"] for r in rows)}
+
+
+def train_action_scorer(config: ExperimentConfig, checkpoint: str, root: Path) -> dict:
+    """The RoboMonkey-style action scorer, trained on the pretraining demonstrations (their states with
+    perturbed actions ranked by distance to the demonstrated action)."""
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.learned import ScorerSettings, fit_scorer_from_dataset
+
+    encoder = FeatureEncoder.load(checkpoint)
+    if encoder is None:
+        raise ValueError(f"{checkpoint} has no feature encoder: the RoboMonkey baseline needs the embedded features")
+    dataset = pretraining_dataset(config, checkpoint)
+    settings = ScorerSettings(steps=config.experiments.robomonkey_steps, seed=config.seed)
+    return {"model": str(fit_scorer_from_dataset(dataset, encoder, Path(root), settings)), "dataset": str(dataset)}

@@ -184,10 +184,123 @@ def load_model(path: str | Path):
     """(QModel, FeatureEncoder, meta) from a file written by `fit_from_store`."""
     import torch
 
+    payload = torch.load(str(path), weights_only=False)
+    return QModel.from_state_dict(payload["model"]), _encoder(payload["encoder"]), payload["meta"]
+
+
+# --- RoboMonkey-style action scorer ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ScorerSettings:
+    steps: int = 3000
+    batch_size: int = 256
+    lr: float = 3e-4
+    hidden: int = 256
+    max_noise: float = 1.0  # perturbation scale, in units of each action dimension's standard deviation
+    seed: int = 0
+
+
+class ActionScorer:
+    """R(s, a): higher when `a` is closer to what the demonstrations did in `s` (RoboMonkey's reward model,
+    trained Bradley-Terry on synthetic pairs ranked by distance to the dataset action)."""
+
+    def __init__(self, state_dim: int, action_dim: int, hidden: int, mean: np.ndarray, std: np.ndarray):
+        import torch
+
+        self.state_dim, self.action_dim, self.hidden = state_dim, action_dim, hidden
+        self.mean, self.std = np.asarray(mean, np.float32), np.asarray(std, np.float32)
+        self.net = _mlp(state_dim + action_dim, hidden)
+        self._torch = torch
+
+    def score(self, s: np.ndarray, a: np.ndarray) -> np.ndarray:
+        with self._torch.no_grad():
+            x = (np.concatenate([s, a], axis=-1) - self.mean) / self.std
+            return self.net(self._torch.as_tensor(x, dtype=self._torch.float32)).squeeze(-1).numpy()
+
+    def state_dict(self) -> dict:
+        return {"net": self.net.state_dict(), "mean": self.mean, "std": self.std, "state_dim": self.state_dim,
+                "action_dim": self.action_dim, "hidden": self.hidden}  # fmt: skip
+
+    @classmethod
+    def from_state_dict(cls, payload: dict) -> ActionScorer:
+        scorer = cls(payload["state_dim"], payload["action_dim"], payload["hidden"], payload["mean"], payload["std"])
+        scorer.net.load_state_dict(payload["net"])
+        return scorer
+
+
+def train_action_scorer(s, a, settings: ScorerSettings = ScorerSettings()) -> tuple[ActionScorer, dict]:
+    """Pairs (a + e1, a + e2) of perturbations of each dataset action, the closer one preferred; loss
+    -log sigmoid(R(s, closer) - R(s, farther))."""
+    import torch
+
+    torch.manual_seed(settings.seed)
+    s, a = np.asarray(s, np.float32), np.asarray(a, np.float32)
+    both = np.concatenate([s, a], axis=1)
+    mean, std = both.mean(axis=0), both.std(axis=0) + 1e-3
+    scorer = ActionScorer(s.shape[1], a.shape[1], settings.hidden, mean, std)
+    opt = torch.optim.Adam(scorer.net.parameters(), lr=settings.lr)
+    S, A = torch.as_tensor(s), torch.as_tensor(a)
+    a_std = torch.as_tensor(std[s.shape[1] :])
+    mean_t, std_t = torch.as_tensor(mean), torch.as_tensor(std)
+    generator = torch.Generator().manual_seed(settings.seed)
+    loss = torch.tensor(0.0)
+    for _ in range(settings.steps):
+        idx = torch.randint(0, len(s), (min(settings.batch_size, len(s)),), generator=generator)
+        scale = settings.max_noise * torch.rand(len(idx), 2, 1, generator=generator)
+        noise = torch.randn(len(idx), 2, a.shape[1], generator=generator) * scale * a_std
+        pair = A[idx, None, :] + noise  # (B, 2, A)
+        dist = (noise / a_std).norm(dim=-1)  # (B, 2)
+        x = (torch.cat([S[idx, None, :].expand(-1, 2, -1), pair], dim=-1) - mean_t) / std_t
+        r = scorer.net(x).squeeze(-1)  # (B, 2)
+        closer_first = (dist[:, 0] < dist[:, 1]).float()
+        margin = (r[:, 0] - r[:, 1]) * (2 * closer_first - 1)
+        loss = torch.nn.functional.softplus(-margin).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return scorer, {"loss": float(loss)}
+
+
+def fit_scorer_from_dataset(dataset: Path, encoder, root: Path, settings: ScorerSettings = ScorerSettings()) -> Path:
+    """Train on a LeRobot dataset's (state + environment state, action) frames; `<root>/learned/robomonkey-<id>.pt`.
+    `encoder` is the one that computed the dataset's environment states, saved so the verifier computes the same."""
+    import io
+
+    import torch
+
+    from veritas_core.export import read_episodes
+    from veritas_core.hashing import source_hash
+
+    dataset = Path(dataset).resolve()
+    model_id = content_hash({"dataset": dataset.name, "settings": asdict(settings), "encoder": encoder.to_dict(),
+                             "code": source_hash("learned.py")})  # fmt: skip
+    path = Path(root) / "learned" / f"robomonkey-{model_id}.pt"
+    if path.is_file():
+        return path
+    episodes = read_episodes(dataset)
+    s = np.concatenate([np.concatenate([e.states, e.env_states], axis=1) for e in episodes])
+    a = np.concatenate([e.actions for e in episodes])
+    scorer, losses = train_action_scorer(s, a, settings)
+    meta = {"model_id": model_id, "dataset": str(dataset), "frames": len(s), "episodes": len(episodes),
+            "settings": asdict(settings), "losses": losses}  # fmt: skip
+    buffer = io.BytesIO()
+    torch.save({"scorer": scorer.state_dict(), "encoder": encoder.to_dict(), "meta": meta}, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+    atomic_write_bytes(path.with_suffix(".json"), json.dumps(meta, indent=2).encode())
+    return path
+
+
+def load_scorer(path: str | Path):
+    """(ActionScorer, FeatureEncoder, meta) from a file written by `fit_scorer_from_dataset`."""
+    import torch
+
+    payload = torch.load(str(path), weights_only=False)
+    return ActionScorer.from_state_dict(payload["scorer"]), _encoder(payload["encoder"]), payload["meta"]
+
+
+def _encoder(payload: dict):
     from veritas_core.envs.camera import PinholeCamera
     from veritas_core.generators.features import FeatureEncoder
 
-    payload = torch.load(str(path), weights_only=False)
-    enc = payload["encoder"]
-    encoder = FeatureEncoder(camera=PinholeCamera.from_dict(enc["camera"]), instruction_dim=enc["instruction_dim"])
-    return QModel.from_state_dict(payload["model"]), encoder, payload["meta"]
+    return FeatureEncoder(camera=PinholeCamera.from_dict(payload["camera"]), instruction_dim=payload["instruction_dim"])

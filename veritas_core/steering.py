@@ -91,11 +91,15 @@ def run_steered_episode(
     while True:
         batch = generator.sample(obs, env.instruction, n, seed=spec.sample_seed * 100_003 + decision)
         t0 = time.perf_counter()
-        scored = active.score(VerifierContext(obs.state, obs.rgb, obs.t), batch.actions)
+        context = VerifierContext(obs.state, obs.rgb, obs.t)
+        candidates = batch.actions
+        if hasattr(active, "propose"):  # a verifier that adds candidates of its own (RoboMonkey-style)
+            candidates = active.propose(context, batch.actions)
+        scored = active.score(context, candidates)
         verify_s = time.perf_counter() - t0
         chosen = select_best(np.asarray(scored.scores, dtype=float))
         decision_t, decision_ee = int(obs.t), obs.ee_pos.copy()
-        chunk = batch.actions[chosen, : min(exec_horizon, batch.actions.shape[1])]
+        chunk = candidates[chosen, : min(exec_horizon, candidates.shape[1])]
         act_s = render_s = 0.0
         for action in chunk:
             ee_px, _ = env.camera.project(obs.ee_pos)
@@ -120,7 +124,7 @@ def run_steered_episode(
         decisions.append({
             "decision": decision, "t": decision_t, "chosen": chosen, "scores": [float(s) for s in scored.scores],
             "sample_s": batch.seconds, "verify_s": verify_s, "act_s": act_s, "render_s": render_s,
-            "candidates_xyz": forecast_positions(decision_ee, batch.actions).round(4).tolist(),
+            "candidates_xyz": forecast_positions(decision_ee, candidates).round(4).tolist(),
         })  # fmt: skip
         timing["sample_s"] += batch.seconds
         timing["verify_s"] += verify_s
