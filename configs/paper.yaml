@@ -27,3 +27,4 @@ experiments:
   verifiers: [base, veritas, "veritas:depth_aware=true", vlm_constraints, heuristic, random]
   n_values: [1, 2, 4, 8, 16, 32]
   horizons: [1, 2, 4, 8]
+  data_sizes: [20, 30, 50, 100]   # trajectories per task; auto needs that many verified successes per task

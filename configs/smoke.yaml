@@ -33,5 +33,6 @@ experiments:
   vgps_steps: 100
   robomonkey_steps: 100
   robomonkey_k: 4
+  data_sizes: [1, 2]
 runtime:
   task_runner: thread

@@ -21,10 +21,14 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
 from flows.flywheel import artifact_key, flywheel, rollout_workers, table_rows, task_runner
 from tasks.steps import (
+    auto_subsets_task,
     data_root_of,
     experiment_report_task,
+    expert_subsets_task,
+    finetune_task,
     pretrain_task,
     rollouts_task,
+    select_task,
     train_robomonkey_task,
     train_vgps_task,
     with_results,
@@ -145,8 +149,42 @@ def rounds_experiment(config: dict, checkpoint: str | None = None, command: str 
     return report_experiment(config, "rounds", result["checkpoint"], evaluated, description, command)
 
 
+@flow(name="experiment-data-scaling")
+def data_scaling(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
+    """Fine-tune on K autonomous verified trajectories per task versus K scripted-expert ones, K in
+    experiments.data_sizes; evaluate every checkpoint unsteered on the same layouts."""
+    experiment = ExperimentConfig.model_validate(config)
+    root = data_root_of(config)
+    checkpoint = _base_checkpoint(config, checkpoint)
+    rollouts, select, finetune = (with_results(t, root) for t in (rollouts_task, select_task, finetune_task))
+    workers, sizes = rollout_workers(experiment), list(experiment.experiments.data_sizes)
+    collected = [f.result() for f in [rollouts.submit(config, checkpoint, t, "collect", "steered", 0, workers)
+                                      for t in experiment.sim.tasks]]  # fmt: skip
+    selection = select(config, collected[0]["store"], max(b["store_version"] for b in collected),
+                       [b["batch_id"] for b in collected])  # fmt: skip
+    auto = with_results(auto_subsets_task, root)(config, selection["path"], selection["selection_id"], checkpoint,
+                                                 sizes)  # fmt: skip
+    demo_workers = experiment.rollout.workers if experiment.runtime.task_runner == "process" else 0
+    expert = with_results(expert_subsets_task, root)(config, checkpoint, sizes, demo_workers)
+    tuned = {}
+    for k in sizes:
+        for source, subsets in (("auto", auto), ("expert", expert)):
+            if subsets[str(k)]["dataset"]:
+                got = min(subsets[str(k)]["per_task"].values(), default=0)
+                label = f"{source} K={k}" + ("" if got >= k else f" (only {got} for some task)")
+                tuned[label] = finetune(config, checkpoint, subsets[str(k)]["dataset"])["checkpoint"]
+    evaluated = evaluate_conditions(config, checkpoint, ["base"])
+    for label, ckpt in tuned.items():
+        evaluated += [b | {"label": label} for b in evaluate_conditions(config, ckpt, ["base"])]
+    description = (f"Fine-tuned on K trajectories per task (K = {', '.join(map(str, sizes))}): autonomous "
+                   f"verified successes ({selection['episodes']} collected with {experiment.verifier.name}, "
+                   f"N = {experiment.steer.n}) versus scripted-expert demonstrations; each evaluated unsteered. "
+                   f"Pretraining mix {experiment.finetune.mix_pretrain_fraction}.")  # fmt: skip
+    return report_experiment(config, "data-scaling", checkpoint, evaluated, description, command)
+
+
 EXPERIMENTS = {"verifiers": verifier_comparison, "n-sweep": n_sweep, "horizon-sweep": horizon_sweep,
-               "rounds": rounds_experiment}  # fmt: skip
+               "rounds": rounds_experiment, "data-scaling": data_scaling}  # fmt: skip
 
 
 def command_line(name: str, config_path: str, overrides: list[str]) -> str:

@@ -24,7 +24,8 @@ from veritas_core.hashing import content_hash
 # Parameters that say how to run a step, not what it computes: never part of a cache key.
 HOW_NOT_WHAT = ("workers",)
 # Task name -> the library step whose sources version its results (veritas_core.flywheel.STEP_SOURCES).
-TASK_STEP = {"experiment-report": "report", "train-vgps": "learned", "train-robomonkey": "learned"}
+TASK_STEP = {"experiment-report": "report", "train-vgps": "learned", "train-robomonkey": "learned",
+             "auto-subsets": "scaling", "expert-subsets": "scaling"}  # fmt: skip
 
 
 def content_key(context, parameters: dict) -> str:
@@ -146,3 +147,19 @@ def train_vgps_task(config: dict, checkpoint: str, store: str, store_version: in
 def train_robomonkey_task(config: dict, checkpoint: str) -> dict:
     """The RoboMonkey-style action scorer (on the pretraining demonstrations): its model path."""
     return flywheel.train_action_scorer(_config(config), checkpoint, data_root_of(config))
+
+
+@task(name="auto-subsets", **CACHED)
+def auto_subsets_task(config: dict, selection_path: str, selection_id: str, checkpoint: str, sizes: list[int]) -> dict:
+    """K -> the dataset of the first K verified successes per task (mixed as the fine-tune is configured)."""
+    from veritas_core.scaling import auto_subsets
+
+    return auto_subsets(_config(config), selection_path, checkpoint, sizes, data_root_of(config))
+
+
+@task(name="expert-subsets", **CACHED)
+def expert_subsets_task(config: dict, checkpoint: str, sizes: list[int], workers: int = 0) -> dict:
+    """K -> the dataset of K scripted-expert demonstrations per task on fresh layouts."""
+    from veritas_core.scaling import expert_subsets
+
+    return expert_subsets(_config(config), checkpoint, sizes, data_root_of(config), workers=workers)

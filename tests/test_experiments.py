@@ -92,3 +92,17 @@ def test_a_bad_condition_is_refused_before_anything_runs(smoke):
         steer_settings(config, "ckpt", "steered:h=9", None, {})
     settings = steer_settings(config, "ckpt", "veritas:n=16,depth_aware=true", None, {})
     assert settings.n == 16 and settings.verifier_params["depth_aware"] is True and "alpha" in settings.verifier_params
+
+
+def test_data_scaling_fine_tunes_on_auto_and_expert_data_of_equal_size(harness, smoke):
+    from flows.experiments import data_scaling
+    from veritas_core.finetune import lineage_chain
+
+    result = data_scaling(smoke)
+    labels = list(result["table"])
+    assert labels == ["base", "auto K=1", "expert K=1", "auto K=2", "expert K=2"]
+    results = json.loads(Path(result["results"]).read_text())
+    tuned = {b["label"]: b["checkpoint"] for b in results["batches"]}
+    assert len(set(tuned.values())) == 5  # base plus four distinct fine-tunes
+    expert_dataset = lineage_chain(Path(tuned["expert K=2"]))[0]["dataset"]
+    assert Path(expert_dataset).name.startswith("expert-")  # smoke mixes nothing in: the expert data itself

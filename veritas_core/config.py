@@ -188,6 +188,7 @@ class ExperimentsConfig(Section):
     robomonkey: bool = Field(True, description="add the RoboMonkey-style baseline to the verifier comparison")
     robomonkey_k: int = Field(16, ge=1, description="candidates drawn around the N samples")
     robomonkey_steps: int = Field(3000, ge=1, description="action-scorer gradient steps")
+    data_sizes: tuple[int, ...] = Field((20, 30, 50, 100), description="trajectories per task, auto vs expert")
 
 
 class RuntimeConfig(Section):

@@ -73,7 +73,7 @@ def write_dataset(episodes: list[Demo], root: Path, repo_id: str, env_state_dim:
     return root
 
 
-def _reuse_or_clear(final: Path) -> bool:
+def reuse_or_clear(final: Path) -> bool:
     """True when a finalized dataset is already at `final`; clears staging left by killed builds."""
     if (final / "meta" / "info.json").is_file():
         return True
@@ -105,7 +105,7 @@ def export_lerobot(store, selection, encoder: FeatureEncoder, root: Path, *, rep
     name = f"auto-{selection.selection_id}" + ("" if images == "none" else f"-{images}")
     final = Path(root) / "lerobot" / name
     repo_id = f"{repo_prefix}/{name}"
-    if _reuse_or_clear(final):
+    if reuse_or_clear(final):
         return final
     episodes = {r["episode_id"]: r for r in store.episodes(selection.store_version).to_pylist()}
     steps = store.steps(list(selection.episode_ids), selection.store_version).to_pylist()
@@ -168,7 +168,7 @@ def mix_with_pretraining(auto: Path, pretraining: Path, fraction: float, root: P
             raise ExportError(f"{path} is not a finalized LeRobot dataset")
     mix_id = content_hash({"auto": auto.name, "pretraining": pretraining.name, "fraction": fraction, "seed": seed})
     final = Path(root) / "lerobot" / f"mix-{mix_id}"
-    if _reuse_or_clear(final):
+    if reuse_or_clear(final):
         return final
     own, theirs = read_episodes(auto), read_episodes(pretraining)
     if own[0].env_states.shape[1] != theirs[0].env_states.shape[1]:

@@ -37,6 +37,7 @@ STEP_SOURCES = {
     "materialise": ("export.py", "generators/demos.py", "generators/features.py", "perception"),
     "finetune": ("finetune.py", "generators"),
     "learned": ("learned.py", "perception", "generators/features.py", "export.py"),
+    "scaling": ("scaling.py", "export.py", "envs", "generators", "perception"),
     "report": ("report.py", "experiments.py", "stats.py", "flywheel.py", "planning/overlay.py"),
 }  # fmt: skip
 
