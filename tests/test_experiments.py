@@ -106,3 +106,28 @@ def test_data_scaling_fine_tunes_on_auto_and_expert_data_of_equal_size(harness, 
     assert len(set(tuned.values())) == 5  # base plus four distinct fine-tunes
     expert_dataset = lineage_chain(Path(tuned["expert K=2"]))[0]["dataset"]
     assert Path(expert_dataset).name.startswith("expert-")  # smoke mixes nothing in: the expert data itself
+
+
+def test_two_names_for_the_same_steering_run_its_episodes_once(harness, smoke):
+    from prefect import flow
+
+    from flows.experiments import evaluate_conditions
+    from veritas_core.store import EpisodeStore
+
+    @flow
+    def both(config: dict) -> list[dict]:
+        return evaluate_conditions(config, config["generator"]["checkpoint"], ["steered", "veritas"])
+
+    config = {**smoke, "generator": {**smoke["generator"], "kind": "lerobot"}}
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.generators.pretrain import pretrain
+
+    config["generator"]["checkpoint"] = str(pretrain(ExperimentConfig.model_validate(smoke), workers=0).checkpoint)
+    batches = both(config)
+    by_label = {}
+    for b in batches:
+        by_label.setdefault(b["label"], set()).add(b["batch_id"])
+    assert by_label["steered"] == by_label["veritas"]  # the same settings are the same batch
+    rows = EpisodeStore(Path(smoke["runtime"]["data_root"]) / "store").episodes().to_pylist()
+    keys = [(r["batch_id"], r["label"], r["sample_seed"]) for r in rows if r["batch_id"] in by_label["steered"]]
+    assert len(keys) == len(set(keys)) == 2 * 2  # 2 tasks x 2 layouts, once

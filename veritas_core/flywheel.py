@@ -15,7 +15,9 @@ so a step asked again for the same inputs finds its earlier result instead of re
 
 from __future__ import annotations
 
+import contextlib
 import json
+import threading
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,6 +27,8 @@ from veritas_core.hashing import content_hash, source_hash
 from veritas_core.stats import rate_with_interval
 
 PURPOSES = ("collect", "eval")
+_THREAD_LOCKS: dict[str, threading.Lock] = {}  # flock alone does not exclude threads of one process reliably
+_THREAD_LOCKS_GUARD = threading.Lock()
 
 
 # The sources each step's result depends on: results computed by other code are not reused, while an edit to,
@@ -105,13 +109,15 @@ def steer_settings(config: ExperimentConfig, checkpoint: str, condition: str, mc
 
 
 def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: str, condition: str, round_k: int):
-    """The batch id: everything that decides which episodes a batch runs and how. An evaluation does not depend
-    on the round that asks for it: a checkpoint evaluated as round k's result is round k+1's base, run once."""
+    """The batch id: everything that decides which episodes a batch runs and how, and nothing else. An
+    evaluation does not depend on the round that asks for it (a checkpoint evaluated as round k's result is round
+    k+1's base, run once), nor on the condition's name ("steered" and "veritas" with the config's parameters are
+    the same episodes)."""
     settings = steer_settings(config, checkpoint, condition, None, {})
     specs = [(s.label, s.sample_seed) for s in batch_specs(config, task, purpose, round_k)]
     collect_round = round_k if purpose == "collect" else None
     return content_hash({"checkpoint": checkpoint_id(checkpoint), "task": task, "purpose": purpose,
-                         "condition": condition, "round": collect_round, "n": settings.n, "h": settings.exec_horizon,
+                         "round": collect_round, "n": settings.n, "h": settings.exec_horizon,
                          "verifier": settings.verifier, "params": settings.verifier_params,
                          "planner": settings.planner, "noise": settings.noise_scale, "image": settings.image_size,
                          "specs": specs, "code": code_version("rollouts")})  # fmt: skip
@@ -130,11 +136,12 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
             "split": split, "batch_id": batch_id}  # fmt: skip
     settings = steer_settings(config, str(checkpoint), condition, str(Path(root) / "mcap"), meta)
     specs = batch_specs(config, task, purpose, round_k)
-    done = {(r["label"], r["sample_seed"]) for r in batch_rows(store, [batch_id])}
-    todo = [s for s in specs if (s.label, s.sample_seed) not in done]
-    if todo:
-        run_batch(settings, todo, store, workers=workers, per_job=config.rollout.episodes_per_job)
-    rows = batch_rows(store, [batch_id])
+    with batch_lock(Path(root) / "locks" / f"{batch_id}.lock"):  # the same batch asked twice at once runs once
+        done = {(r["label"], r["sample_seed"]) for r in batch_rows(store, [batch_id])}
+        todo = [s for s in specs if (s.label, s.sample_seed) not in done]
+        if todo:
+            run_batch(settings, todo, store, workers=workers, per_job=config.rollout.episodes_per_job)
+        rows = batch_rows(store, [batch_id])
     keys = [(r["label"], r["sample_seed"]) for r in rows]
     if len(keys) != len(set(keys)) or set(keys) != {(s.label, s.sample_seed) for s in specs}:
         raise RuntimeError(f"batch {batch_id}: the store holds {len(keys)} episodes for {len(specs)} specs")
@@ -142,6 +149,22 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
             "checkpoint": str(checkpoint), "store": str(store.root), "store_version": store.version(),
             "n": settings.n, "verifier": settings.verifier, "resumed": len(done), "ran": len(todo),
             **rate_with_interval(sum(r["success"] for r in rows), len(rows))}  # fmt: skip
+
+
+@contextlib.contextmanager
+def batch_lock(path: Path):
+    """An exclusive lock file (flock: released by the kernel if the holder dies), across threads and processes."""
+    import fcntl
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with _THREAD_LOCKS_GUARD:
+        thread_lock = _THREAD_LOCKS.setdefault(str(path), threading.Lock())
+    with thread_lock, open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def batch_rows(store, batch_ids: list[str], version: int | None = None) -> list[dict]:

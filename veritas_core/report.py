@@ -95,20 +95,10 @@ def round_markdown(summary: dict, plot: Path | None, overlays: list[Path], out_d
     sel = summary["selection"]
     lines += ["", f"Selection `{sel['selection_id']}` ({sel['rule']}, store version {sel['store_version']}): "
               f"{sel['episodes']} episodes -> D_auto.", ""]  # fmt: skip
-    table, tasks = summary["eval"], None
-    lines += ["## Evaluation", "", f"{summary['eval_episodes_per_task']} evaluation layouts per task "
-              f"(24 fixed, then random from seed {summary['eval_seed']}), sampling seed 0.", ""]  # fmt: skip
-    labels = list(table)
-    tasks = [t for t in next(iter(table.values()))] if table else []
-    lines += ["| task | " + " | ".join(labels) + " |", "|---" * (len(labels) + 1) + "|"]
-    for t in tasks:
-        lines.append(f"| {t} | " + " | ".join(fmt_rate(table[label][t]) for label in labels) + " |")
-    if summary.get("differences"):
-        lines += ["", "Paired differences:", "", "| task | " + " | ".join(summary["differences"]) + " |",
-                  "|---" * (len(summary["differences"]) + 1) + "|"]  # fmt: skip
-        for t in tasks:
-            cells = [fmt_diff(d[t]) if t in d else "-" for d in summary["differences"].values()]
-            lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    lines += ["## Evaluation", "", f"{summary['eval_episodes_per_task']} evaluation layouts per task (the fixed "
+              f"layouts first, then random from seed {summary['eval_seed']}), sampling seed 0.", ""]  # fmt: skip
+    if summary["eval"]:
+        lines += table_markdown(summary["eval"], summary.get("differences"))
     if plot is not None:
         lines += ["", f"![success per task and condition]({plot.relative_to(out_dir)})"]
     if overlays:
