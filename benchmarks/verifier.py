@@ -7,7 +7,9 @@ values and verifiers are interleaved round by round so machine noise hits them a
 
 from __future__ import annotations
 
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -22,6 +24,28 @@ def _timed(fn, *args) -> float:
     start = time.perf_counter()
     fn(*args)
     return time.perf_counter() - start
+
+
+LEARNED = ("vgps", "robomonkey")  # they need a model file: networks of the default size, barely trained
+
+
+def _learned(name: str, camera, folder: Path):
+    """A learned verifier at its default network size (training does not change the scoring cost)."""
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.learned import IQLSettings, ScorerSettings, save_learned, train_action_scorer, train_iql
+    from veritas_core.verifiers import make_verifier
+
+    encoder = FeatureEncoder(camera=camera)
+    rng = np.random.default_rng(0)
+    s, a = rng.normal(size=(64, 7 + encoder.dim)), rng.normal(size=(64, 7))
+    if name == "vgps":
+        model, _ = train_iql(s, a, np.zeros(64), s, np.ones(64), IQLSettings(steps=1))
+        payload = {"model": model.state_dict()}
+    else:
+        scorer, _ = train_action_scorer(s, a, ScorerSettings(steps=1))
+        payload = {"scorer": scorer.state_dict()}
+    path = save_learned(folder / f"{name}.pt", payload, encoder, {"bench": True})
+    return make_verifier(name, model=str(path))
 
 
 def run(rounds: int = 50, task: str = "carrot_on_plate") -> dict:
@@ -55,8 +79,9 @@ def run(rounds: int = 50, task: str = "carrot_on_plate") -> dict:
     veritas.reset(env.instruction, obs.rgb, plan10, env.camera, obs.state)
     batches = {n: chunks(n) for n in VERITAS_N}
     others = {}
+    scratch = tempfile.TemporaryDirectory()
     for name in sorted(VERIFIER_REGISTRY):
-        v = make_verifier(name)
+        v = _learned(name, env.camera, Path(scratch.name)) if name in LEARNED else make_verifier(name)
         v.reset(env.instruction, obs.rgb, plan10, env.camera, obs.state)
         others[name] = v
     batch8 = chunks(8)
@@ -70,6 +95,7 @@ def run(rounds: int = 50, task: str = "carrot_on_plate") -> dict:
         for name, v in others.items():
             others_s[name].append(_timed(v.score, context, batch8))
     env.close()
+    scratch.cleanup()
     veritas_latency = {f"n_{n}": summarize_seconds(s) for n, s in veritas_s.items()}
     return {
         "benchmark": "verifier",

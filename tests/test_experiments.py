@@ -72,7 +72,7 @@ def test_rounds_experiment_and_the_generated_results_section(harness, smoke, tmp
     replace_results_section(readme, section)
     text = readme.read_text()
     assert "old" not in text and text.endswith("after\n")
-    for heading in ("### flywheel round 2 (smoke)", "### verifiers (smoke)", "### n-sweep (smoke)", "### rounds"):
+    for heading in ("### flywheel round 2 (smoke)", "### rounds (smoke)"):  # this test's own experiments
         assert heading in text
     assert re.search(r"\d\.\d\d \[\d\.\d\d, \d\.\d\d\] \(\d+/\d+\)", section)  # every rate with its interval
     bare = tmp_path / "bare.md"

@@ -88,8 +88,11 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     mixed = json.loads((Path(chain[0]["dataset"]) / "veritas_export.json").read_text())["mix"]
     assert mixed["pretraining_episodes"] >= 1  # finetune.mix_pretrain_fraction reached the training data
     episodes = EpisodeStore(Path(config["runtime"]["data_root"]) / "store").episodes().to_pylist()
-    train = [e for e in episodes if e["split"] == "train" and e["config_hash"] == episodes[-1]["config_hash"]]
-    assert len(train) == 2 * 2 * 2  # 2 rounds x 2 tasks x 2 episodes
+    # Batches are content-addressed (another test's identical batch is the same episodes), so count by batch id.
+    summaries = [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in result["rounds"]]
+    collected = {b["batch_id"] for s in summaries for b in s["collect"]}
+    train = [(e["batch_id"], e["label"], e["sample_seed"]) for e in episodes if e["batch_id"] in collected]
+    assert len(collected) == 2 * 2 and len(train) == len(set(train)) == 2 * 2 * 2  # 2 rounds x 2 tasks x 2 episodes
     count = len(episodes)
 
     start = time.perf_counter()

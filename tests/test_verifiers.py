@@ -322,4 +322,12 @@ def test_bench_verifier_reports_every_verifier():
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     assert set(report["veritas"]) == {"n_5", "n_64", "n_1024"} and report["waypoints"] == 10
-    assert set(report["all_at_n8"]) >= {"veritas", "vlm_constraints", "heuristic", "first_sample", "random"}
+    assert set(report["all_at_n8"]) >= {
+        "veritas",
+        "vlm_constraints",
+        "heuristic",
+        "first_sample",
+        "random",
+        "vgps",
+        "robomonkey",
+    }

@@ -156,7 +156,6 @@ def store_transitions(store, episode_ids: list[str], encoder, version: int | Non
 def fit_from_store(store, episode_ids: list[str], encoder, root: Path, settings: IQLSettings = IQLSettings(),
                    version: int | None = None) -> Path:  # fmt: skip
     """Train on the given store episodes and write `<root>/learned/vgps-<id>.pt` (reused when it exists)."""
-    import torch
 
     from veritas_core.hashing import source_hash
 
@@ -171,12 +170,19 @@ def fit_from_store(store, episode_ids: list[str], encoder, root: Path, settings:
     model, losses = train_iql(s, a, r, s2, d, settings)
     meta = {"model_id": model_id, "episodes": len(ids), "successes": successes, "transitions": len(s),
             "store": str(store.root), "store_version": version, "iql": asdict(settings), "losses": losses}  # fmt: skip
+    return save_learned(path, {"model": model.state_dict()}, encoder, meta)
+
+
+def save_learned(path: Path, payload: dict, encoder, meta: dict) -> Path:
+    """A learned verifier's file (atomic), with its encoder and a JSON sidecar of `meta`."""
     import io
 
+    import torch
+
     buffer = io.BytesIO()
-    torch.save({"model": model.state_dict(), "encoder": encoder.to_dict(), "meta": meta}, buffer)
+    torch.save({**payload, "encoder": encoder.to_dict(), "meta": meta}, buffer)
     atomic_write_bytes(path, buffer.getvalue())
-    atomic_write_bytes(path.with_suffix(".json"), json.dumps(meta, indent=2).encode())
+    atomic_write_bytes(path.with_suffix(".json"), json.dumps(meta, indent=2, default=str).encode())
     return path
 
 
@@ -265,9 +271,6 @@ def train_action_scorer(s, a, settings: ScorerSettings = ScorerSettings()) -> tu
 def fit_scorer_from_dataset(dataset: Path, encoder, root: Path, settings: ScorerSettings = ScorerSettings()) -> Path:
     """Train on a LeRobot dataset's (state + environment state, action) frames; `<root>/learned/robomonkey-<id>.pt`.
     `encoder` is the one that computed the dataset's environment states, saved so the verifier computes the same."""
-    import io
-
-    import torch
 
     from veritas_core.export import read_episodes
     from veritas_core.hashing import source_hash
@@ -284,11 +287,7 @@ def fit_scorer_from_dataset(dataset: Path, encoder, root: Path, settings: Scorer
     scorer, losses = train_action_scorer(s, a, settings)
     meta = {"model_id": model_id, "dataset": str(dataset), "frames": len(s), "episodes": len(episodes),
             "settings": asdict(settings), "losses": losses}  # fmt: skip
-    buffer = io.BytesIO()
-    torch.save({"scorer": scorer.state_dict(), "encoder": encoder.to_dict(), "meta": meta}, buffer)
-    atomic_write_bytes(path, buffer.getvalue())
-    atomic_write_bytes(path.with_suffix(".json"), json.dumps(meta, indent=2).encode())
-    return path
+    return save_learned(path, {"scorer": scorer.state_dict()}, encoder, meta)
 
 
 def load_scorer(path: str | Path):
