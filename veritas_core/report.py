@@ -239,6 +239,8 @@ def render_results_section(experiments_root: Path, config_name: str | None = Non
                   f"{results['episodes_per_task']} evaluation layouts per task, sampling seed 0, checkpoint "
                   f"`{Path(results['checkpoint']).parent.name}`; planner: {results['planner']}.", ""]  # fmt: skip
         lines += table_markdown(results["table"], results.get("differences"))
+        if results.get("calibration"):
+            lines.append("")
         for label, c in (results.get("calibration") or {}).items():
             a = c["auroc"]
             if a:
