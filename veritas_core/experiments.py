@@ -135,10 +135,10 @@ def summarise_conditions(store_root: str, evaluated: list[dict], *, calibrate: b
     ids = defaultdict(list)
     for b in evaluated:
         ids[b["label"]].append(b["batch_id"])
-    differences = {}
-    if "base" in ids:
-        differences = {f"{label} - base": paired_differences(store_root, ids["base"], ids[label])
-                       for label in ids if label != "base"}  # fmt: skip
+    # Against the plain policy, or (the rounds experiment) the first condition, which is round 1's base.
+    reference = "base" if "base" in ids else next(iter(ids), None)
+    differences = {f"{label} - {reference}": paired_differences(store_root, ids[reference], ids[label])
+                   for label in ids if label != reference}  # fmt: skip
     result = {"table": table, "differences": differences, "calibration": {}}
     if calibrate:
         store = EpisodeStore(store_root)
