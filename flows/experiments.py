@@ -113,26 +113,31 @@ def verifier_comparison(config: dict, checkpoint: str | None = None, command: st
     return report_experiment(config, "verifiers", checkpoint, evaluated, description, command, calibrate=True)
 
 
+def _sweep(config: dict, checkpoint: str | None, command: str, name: str, conditions: list[str],
+           description: str) -> dict:  # fmt: skip
+    """Evaluate `conditions` of the base (or given) checkpoint and report them: what both sweeps do."""
+    checkpoint = _base_checkpoint(config, checkpoint)
+    evaluated = evaluate_conditions(config, checkpoint, conditions)
+    return report_experiment(config, name, checkpoint, evaluated, description, command)
+
+
 @flow(name="experiment-n-sweep")
 def n_sweep(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     experiment = ExperimentConfig.model_validate(config)
-    checkpoint = _base_checkpoint(config, checkpoint)
-    conditions = ["base" if n == 1 else f"steered:n={n}" for n in experiment.experiments.n_values]
-    evaluated = evaluate_conditions(config, checkpoint, conditions)
-    values = ", ".join(map(str, experiment.experiments.n_values))
-    description = f"{experiment.verifier.name} at N = {values} (N = 1 is the plain policy)."
-    return report_experiment(config, "n-sweep", checkpoint, evaluated, description, command)
+    values = experiment.experiments.n_values
+    conditions = ["base" if n == 1 else f"steered:n={n}" for n in values]
+    description = f"{experiment.verifier.name} at N = {', '.join(map(str, values))} (N = 1 is the plain policy)."
+    return _sweep(config, checkpoint, command, "n-sweep", conditions, description)
 
 
 @flow(name="experiment-horizon-sweep")
 def horizon_sweep(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     experiment = ExperimentConfig.model_validate(config)
-    checkpoint = _base_checkpoint(config, checkpoint)
-    conditions = ["base"] + [f"steered:h={h}" for h in experiment.experiments.horizons]
-    evaluated = evaluate_conditions(config, checkpoint, conditions)
-    values = ", ".join(map(str, experiment.experiments.horizons))
-    description = f"{experiment.verifier.name} at N = {experiment.steer.n} with execution horizons {values}."
-    return report_experiment(config, "horizon-sweep", checkpoint, evaluated, description, command)
+    values = experiment.experiments.horizons
+    conditions = ["base"] + [f"steered:h={h}" for h in values]
+    description = (f"{experiment.verifier.name} at N = {experiment.steer.n} with execution horizons "
+                   f"{', '.join(map(str, values))}.")  # fmt: skip
+    return _sweep(config, checkpoint, command, "horizon-sweep", conditions, description)
 
 
 @flow(name="experiment-rounds")
