@@ -229,6 +229,33 @@ def bench_steer(
     console.print(table)
 
 
+@bench_app.command("store")
+def bench_store(
+    commits: Annotated[int, typer.Option(help="store commits of the synthetic store")] = 100,
+    frame_kb: Annotated[int, typer.Option(help="bytes per camera frame, KiB")] = 20,
+    wanted: Annotated[int, typer.Option(help="episodes whose steps are read")] = 30,
+    rounds: Annotated[int, typer.Option(help="alternating rounds of the two reads")] = 3,
+    json_out: JsonFlag = False,
+) -> None:
+    """Peak memory and time to read a few episodes' steps: filtered scan against the whole table, side by side."""
+    from benchmarks import store
+
+    result = store.run(commits=commits, frame_kb=frame_kb, wanted=wanted, rounds=rounds)
+    if json_out:
+        _print_json(result)
+        return
+    table = Table(title=f"steps of {result['wanted_episodes']} of {result['store_episodes']} episodes "
+                        f"({result['frames_mb']:.0f} MB of frames)")  # fmt: skip
+    for column in ("read", "median ms", "q1-q3 ms", "peak RSS MB"):
+        table.add_column(column)
+    for name in ("filtered_scan", "whole_table"):
+        r = result[name]
+        table.add_row(name, f"{r['median_ms']:.0f}", f"{r['q1_ms']:.0f}-{r['q3_ms']:.0f}", f"{r['peak_rss_mb']:.0f}")
+    console.print(table)
+    ratios = f"memory {result['memory_ratio']:.1f}x, time {result['time_ratio']:.1f}x"
+    console.print(f"whole table / filtered scan: {ratios}")
+
+
 @sim_app.command("expert")
 def sim_expert(
     seeds: Annotated[int, typer.Option(help="random layouts per task, besides the fixed ones")] = 100,

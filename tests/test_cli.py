@@ -85,6 +85,18 @@ def test_bench_sim_json_reports_throughput_for_1_and_2_workers_and_the_scaling_r
         assert report[key]["workers_2"]["block"]["n"] == 4  # 2 workers x 2 blocks
 
 
+def test_bench_store_reads_the_same_rows_both_ways_and_reports_peak_memory():
+    args = ["bench", "store", "--json", "--commits", "4", "--frame-kb", "1", "--wanted", "3", "--rounds", "1"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["store_episodes"] == 24 and report["rows"] == 3 * 30  # 3 episodes of 30 steps, either read
+    assert report["filtered_scan"]["peak_rss_mb"] > 0 and report["whole_table"]["peak_rss_mb"] > 0
+    assert report["memory_ratio"] == pytest.approx(
+        report["whole_table"]["peak_rss_mb"] / report["filtered_scan"]["peak_rss_mb"]
+    )
+
+
 def test_sim_contact_sheet_writes_one_png_per_task(tmp_path):
     result = runner.invoke(app, ["sim", "contact-sheet", "--out", str(tmp_path), "--size", "64", "--json"])
     assert result.exit_code == 0, result.output

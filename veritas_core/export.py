@@ -107,7 +107,7 @@ def export_lerobot(store, selection, encoder: FeatureEncoder, root: Path, *, rep
     repo_id = f"{repo_prefix}/{name}"
     if reuse_or_clear(final):
         return final
-    episodes = {r["episode_id"]: r for r in store.episodes(selection.store_version).to_pylist()}
+    episodes = {r["episode_id"]: r for r in store.episodes(selection.store_version, frames=False).to_pylist()}
     steps = store.steps(list(selection.episode_ids), selection.store_version).to_pylist()
     by_episode: dict[str, list[dict]] = {}
     for row in steps:

@@ -41,7 +41,7 @@ def auto_subsets(config: ExperimentConfig, selection_path: str, checkpoint: str,
 
     selection, store_root = load_selection(selection_path)
     store = EpisodeStore(store_root)
-    rows = [r for r in store.episodes(selection.store_version).drop_columns(["final_frame_png"]).to_pylist()
+    rows = [r for r in store.episodes(selection.store_version, frames=False).to_pylist()
             if r["episode_id"] in set(selection.episode_ids)]  # fmt: skip
     encoder = FeatureEncoder.load(checkpoint)
     out = {}

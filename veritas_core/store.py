@@ -83,33 +83,40 @@ class EpisodeStore:
         write_deltalake(str(self.episodes_path), pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA), mode="append")
         return DeltaTable(str(self.episodes_path)).version()
 
-    def episodes(self, version: int | None = None) -> pa.Table:
+    def episodes(self, version: int | None = None, *, frames: bool = True) -> pa.Table:
+        """Episode rows at `version` (default: the latest); frames=False leaves out the final camera frames,
+        most of the table's bytes, for callers that need only the metadata."""
         from deltalake import DeltaTable
 
         if not self.exists():
             raise StoreError(f"no episode store at {self.root}")
-        return _as_schema(DeltaTable(str(self.episodes_path), version=version).to_pyarrow_table(engine="datafusion"),
-                          EPISODE_SCHEMA)  # fmt: skip
+        schema = EPISODE_SCHEMA if frames else pa.schema([f for f in EPISODE_SCHEMA if f.name != "final_frame_png"])
+        table = DeltaTable(str(self.episodes_path), version=version).to_pyarrow_table(
+            columns=schema.names, engine="datafusion"
+        )
+        return _as_schema(table, schema)
 
     def steps(self, episode_ids: list[str] | None = None, version: int | None = None,
               columns: list[str] | None = None) -> pa.Table:  # fmt: skip
         """Step rows of the given episodes (default: all episodes at `version`), in (episode, t) order; only
         `columns` (plus episode_id and t) when given: the frames are most of the bytes."""
-        import pyarrow.compute as pc
         from deltalake import DeltaTable
 
-        episodes = self.episodes(version)
+        episodes = self.episodes(version, frames=False)
         wanted = episode_ids if episode_ids is not None else episodes.column("episode_id").to_pylist()
         steps_version = max(episodes.column("steps_version").to_pylist(), default=None)
         schema = STEP_SCHEMA
         if columns is not None:
             schema = pa.schema([f for f in STEP_SCHEMA if f.name in {"episode_id", "t", *columns}])
+        if not wanted:
+            return schema.empty_table()
+        # Filter in the reader, never after: the steps table holds every camera frame of every episode (GBs once
+        # a store has served a few experiments), and reading it whole to keep a few hundred episodes made an
+        # export peak at 16 GB. Delta's file statistics let the reader skip the files that hold none of them.
         table = DeltaTable(str(self.steps_path), version=steps_version).to_pyarrow_table(
-            columns=schema.names, engine="datafusion"
+            columns=schema.names, filters=[("episode_id", "in", sorted(set(wanted)))], engine="datafusion"
         )
-        table = _as_schema(table, schema)
-        table = table.filter(pc.is_in(table.column("episode_id"), value_set=pa.array(wanted, pa.string())))
-        return table.sort_by([("episode_id", "ascending"), ("t", "ascending")])
+        return _as_schema(table, schema).sort_by([("episode_id", "ascending"), ("t", "ascending")])
 
     def parquet_files(self, table: str = "episodes", version: int | None = None) -> list[str]:
         from deltalake import DeltaTable
