@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import signal
@@ -152,6 +153,18 @@ def test_selection_rules_and_ids(env, tmp_path):
     assert select_episodes(store, rule="sim_success", rounds=[1]).episode_ids == ()
     with pytest.raises(ValueError, match="unknown selection rule"):
         select_episodes(store, rule="vibes")
+    # Another experiment appends to the store: the same episodes selected again are the same selection.
+    other = copy.deepcopy(bad)
+    other.episode["episode_id"] = "another-experiment"
+    for step in other.steps:
+        step["episode_id"] = "another-experiment"
+    store.append([other], round=1, split="train")
+    later = select_episodes(store, rule="sim_success", rounds=[0])
+    assert later.store_version > sim.store_version and later.episode_ids == sim.episode_ids
+    assert (
+        later.selection_id
+        == select_episodes(store, rule="sim_success", rounds=[0], version=sim.store_version).selection_id
+    )
 
 
 def tiny_settings(tiny_pretrain, tmp_path, verifier="veritas"):

@@ -132,7 +132,8 @@ def store_transitions(store, episode_ids: list[str], encoder, version: int | Non
     """(s, a, r, s', done, successes) from whole store episodes: reward 1 on a success's last step."""
     from veritas_core.images import decode_png
 
-    episodes = {r["episode_id"]: r for r in store.episodes(version).to_pylist() if r["episode_id"] in episode_ids}
+    rows = store.episodes(version, frames=False).to_pylist()
+    episodes = {r["episode_id"]: r for r in rows if r["episode_id"] in episode_ids}
     steps = store.steps(list(episode_ids), version, columns=["state", "action", "frame_png"]).to_pylist()
     by_episode: dict[str, list[dict]] = {}
     for row in steps:
@@ -160,7 +161,8 @@ def fit_from_store(store, episode_ids: list[str], encoder, root: Path, settings:
     from veritas_core.hashing import source_hash
 
     ids = sorted(episode_ids)
-    model_id = content_hash({"store": str(store.root), "version": version, "episodes": ids,
+    # Not the store version: episodes are immutable, so the same ids are the same data at any later version.
+    model_id = content_hash({"store": str(store.root), "episodes": ids,
                              "iql": asdict(settings), "encoder": encoder.to_dict(),
                              "code": source_hash("learned.py", "perception")})  # fmt: skip
     path = Path(root) / "learned" / f"vgps-{model_id}.pt"

@@ -1,7 +1,8 @@
 """Success filtering: which episodes become training data, as a selection named by a content hash.
 
-A selection is (store version, filters: rounds / tasks / split, rule) -> episode ids; its id hashes all of that
-and the ids, so a dataset built from it can be cached on the id. Rules:
+A selection is (store version, filters: rounds / tasks / split, rule) -> episode ids; its id hashes the rule,
+the filters and the ids (not the version: the same episodes read at a later version are the same selection), so a
+dataset built from it can be cached on the id. Rules:
 - `sim_success`: the simulator's ground truth at the final step (the embedded suite's default);
 - `verifier_complete`: the verifier's trace was finished (no ground truth needed);
 - `all`: no filtering, every episode (the unverified baseline: what fine-tuning on unfiltered data does);
@@ -84,7 +85,7 @@ def select_episodes(
 ) -> Selection:
     if rule not in RULES:
         raise ValueError(f"unknown selection rule {rule!r}; rules: {', '.join(RULES)}")
-    table = store.episodes(version)
+    table = store.episodes(version, frames=rule == "vlm_judge")  # only the judge looks at the final frame
     pinned = store.version() if version is None else version
     rows = table.to_pylist()
     if rounds is not None:
@@ -114,5 +115,8 @@ def select_episodes(
                "judge": None if judge is None else type(judge).__name__}  # fmt: skip
     if batches is not None:
         filters["batches"] = sorted(batches)
-    selection_id = content_hash({"version": pinned, "rule": rule, "filters": filters, "ids": ids})
+    # Named by what it holds, not by the store version it was read at: episodes never change once written, so
+    # the same episodes selected after another experiment appended to the store are the same selection (and
+    # everything downstream of it stays cached). The version is still pinned in the Selection for reading.
+    selection_id = content_hash({"rule": rule, "filters": filters, "ids": ids})
     return Selection(selection_id, pinned, rule, filters, ids, judged)
