@@ -28,3 +28,4 @@ experiments:
   n_values: [1, 2, 4, 8, 16, 32]
   horizons: [1, 2, 4, 8]
   data_sizes: [20, 30, 50, 100]   # trajectories per task; auto needs that many verified successes per task
+  scaling_collect_per_task: 250   # steered episodes per task for the auto data (stack_cube succeeds ~1 in 4-5)

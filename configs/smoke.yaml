@@ -34,5 +34,6 @@ experiments:
   robomonkey_steps: 100
   robomonkey_k: 4
   data_sizes: [1, 2]
+  scaling_collect_per_task: 3
 runtime:
   task_runner: thread

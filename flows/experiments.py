@@ -54,7 +54,7 @@ def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str],
 
 
 def report_experiment(config: dict, name: str, checkpoint: str, evaluated: list[dict], description: str,
-                      command: str, calibrate: bool = False) -> dict:  # fmt: skip
+                      command: str, calibrate: bool = False, pairs: list[list[str]] | None = None) -> dict:  # fmt: skip
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     meta = {"config_name": experiment.name, "config_hash": config_hash(experiment), "code_version": lib.code_version(),
@@ -62,6 +62,8 @@ def report_experiment(config: dict, name: str, checkpoint: str, evaluated: list[
             "eval_seed": experiment.evaluate.seed, "description": description, "calibrate": calibrate,
             "planner": experiment.planner.kind + (" (VLM stand-in)" if experiment.planner.kind == "offline" else ""),
             "command": command or f"veritas experiment run {name} -c CONFIG (config {experiment.name})"}  # fmt: skip
+    if pairs:  # extra paired differences (a - b) besides each condition against the reference
+        meta["pairs"] = [list(p) for p in pairs]
     written = with_results(experiment_report_task, root)(config, name, evaluated, meta)
     results = json.loads(Path(written["results"]).read_text())
     latest = root / "experiments" / name / f"latest-{experiment.name}.json"
@@ -114,11 +116,11 @@ def verifier_comparison(config: dict, checkpoint: str | None = None, command: st
 
 
 def _sweep(config: dict, checkpoint: str | None, command: str, name: str, conditions: list[str],
-           description: str) -> dict:  # fmt: skip
+           description: str, pairs: list[list[str]] | None = None) -> dict:  # fmt: skip
     """Evaluate `conditions` of the base (or given) checkpoint and report them: what both sweeps do."""
     checkpoint = _base_checkpoint(config, checkpoint)
     evaluated = evaluate_conditions(config, checkpoint, conditions)
-    return report_experiment(config, name, checkpoint, evaluated, description, command)
+    return report_experiment(config, name, checkpoint, evaluated, description, command, pairs=pairs)
 
 
 @flow(name="experiment-n-sweep")
@@ -134,10 +136,15 @@ def n_sweep(config: dict, checkpoint: str | None = None, command: str = "") -> d
 def horizon_sweep(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     experiment = ExperimentConfig.model_validate(config)
     values = experiment.experiments.horizons
-    conditions = ["base"] + [f"steered:h={h}" for h in values]
+    # The horizon changes the plain policy too (open-loop for longer), so each steered:h=H is paired with the
+    # plain policy at H ("base" is the plain policy at the config's horizon).
+    plain = {h: "base" if h == experiment.steer.exec_horizon else f"base:h={h}" for h in values}
+    conditions = list(dict.fromkeys(["base"] + [c for h in values for c in (plain[h], f"steered:h={h}")]))
+    pairs = [[f"steered:h={h}", plain[h]] for h in values]
     description = (f"{experiment.verifier.name} at N = {experiment.steer.n} with execution horizons "
-                   f"{', '.join(map(str, values))}.")  # fmt: skip
-    return _sweep(config, checkpoint, command, "horizon-sweep", conditions, description)
+                   f"{', '.join(map(str, values))}, each beside the plain policy at that horizon ('base' executes "
+                   f"{experiment.steer.exec_horizon} steps per chunk).")  # fmt: skip
+    return _sweep(config, checkpoint, command, "horizon-sweep", conditions, description, pairs)
 
 
 @flow(name="experiment-rounds")
@@ -163,9 +170,13 @@ def data_scaling(config: dict, checkpoint: str | None = None, command: str = "")
     checkpoint = _base_checkpoint(config, checkpoint)
     rollouts, select, finetune = (with_results(t, root) for t in (rollouts_task, select_task, finetune_task))
     workers, sizes = rollout_workers(experiment), list(experiment.experiments.data_sizes)
-    collected = [f.result() for f in [rollouts.submit(config, checkpoint, t, "collect", "steered", 0, workers)
+    # A larger K needs more verified successes than one flywheel round collects: collect more episodes of the
+    # same kind (same layouts first, so the round's batch is a prefix of this one's layouts).
+    per_task = experiment.experiments.scaling_collect_per_task or experiment.rollout.episodes_per_task
+    collect = {**config, "rollout": {**config.get("rollout", {}), "episodes_per_task": per_task}}
+    collected = [f.result() for f in [rollouts.submit(collect, checkpoint, t, "collect", "steered", 0, workers)
                                       for t in experiment.sim.tasks]]  # fmt: skip
-    selection = select(config, collected[0]["store"], max(b["store_version"] for b in collected),
+    selection = select(collect, collected[0]["store"], max(b["store_version"] for b in collected),
                        [b["batch_id"] for b in collected])  # fmt: skip
     auto = with_results(auto_subsets_task, root)(config, selection["path"], selection["selection_id"], checkpoint,
                                                  sizes)  # fmt: skip
@@ -182,8 +193,9 @@ def data_scaling(config: dict, checkpoint: str | None = None, command: str = "")
     for label, ckpt in tuned.items():
         evaluated += [b | {"label": label} for b in evaluate_conditions(config, ckpt, ["base"])]
     description = (f"Fine-tuned on K trajectories per task (K = {', '.join(map(str, sizes))}): autonomous "
-                   f"verified successes ({selection['episodes']} collected with {experiment.verifier.name}, "
-                   f"N = {experiment.steer.n}) versus scripted-expert demonstrations; each evaluated unsteered. "
+                   f"verified successes ({selection['episodes']} kept of {per_task} steered episodes on each of "
+                   f"{len(experiment.sim.tasks)} tasks, {experiment.verifier.name}, N = {experiment.steer.n}) versus "
+                   "scripted-expert demonstrations; each evaluated unsteered. "
                    f"Pretraining mix {experiment.finetune.mix_pretrain_fraction}.")  # fmt: skip
     return report_experiment(config, "data-scaling", checkpoint, evaluated, description, command)
 

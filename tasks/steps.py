@@ -130,7 +130,8 @@ def experiment_report_task(config: dict, experiment: str, evaluated: list[dict],
     parsed = _config(config)
     store = evaluated[0]["store"]
     numbers = summarise_conditions(store, evaluated, calibrate=meta.get("calibrate", False),
-                                   bins=parsed.experiments.calibration_bins)  # fmt: skip
+                                   bins=parsed.experiments.calibration_bins,
+                                   pairs=tuple(tuple(p) for p in meta.get("pairs", ())))  # fmt: skip
     summary = {**meta, **numbers, "experiment": experiment, "store": store, "batches": evaluated}
     out = data_root_of(config) / "experiments" / experiment / f"{parsed.name}-{content_hash(summary)}"
     return write_experiment_report(summary, out)

@@ -42,8 +42,23 @@ def test_verifier_comparison_reports_success_differences_and_calibration(harness
     metas = [json.loads(p.read_text()) for p in (Path(smoke["runtime"]["data_root"]) / "learned").glob("vgps-*.json")]
     assert any(m["episodes"] == 2 * 2 and m["iql"]["steps"] == 100 for m in metas)  # trained on collection episodes
     assert all(c["episodes"] == 4 for c in results["calibration"].values())
+    assert all(c["matched"]["decisions"] >= 1 for c in results["calibration"].values())
     assert Path(result["reliability"]).stat().st_size > 1000 and Path(result["plot"]).stat().st_size > 1000
     assert "## Calibration" in Path(result["report"]).read_text()
+
+
+def test_length_matched_calibration_sees_no_signal_in_scores_that_ignore_the_chunks():
+    from veritas_core.experiments import calibration
+
+    # A verifier whose per-decision scores repeat the same draws in every episode (chance, ignoring what it scores):
+    # successes end after 6 decisions, failures run 15. The all-decision mean differs by length alone.
+    draws = [0.9, 0.95, 0.8, 0.99, 0.85, 0.97, 0.2, 0.3, 0.1, 0.25, 0.15, 0.3, 0.2, 0.1, 0.3]
+    rows = [{"episode_id": f"e{i}", "success": i % 2 == 0} for i in range(40)]
+    scores = {r["episode_id"]: draws[: 6 if r["success"] else 15] for r in rows}
+    result = calibration(rows, scores, bins=4)
+    assert result["auroc"]["auroc"] == 1.0  # all decisions: perfectly "predictive", by length
+    assert result["matched"]["decisions"] == 6 and result["matched"]["auroc"]["auroc"] == 0.5
+    assert sum(b["episodes"] for b in result["bins"]) == 40
 
 
 def test_n_and_horizon_sweeps_run_as_conditions(harness, smoke):
@@ -53,7 +68,9 @@ def test_n_and_horizon_sweeps_run_as_conditions(harness, smoke):
     n = n_sweep(smoke)
     assert list(n["table"]) == ["base", "steered:n=2", "steered:n=4"]
     h = horizon_sweep(smoke)
-    assert list(h["table"]) == ["base", "steered:h=2", "steered:h=4"]
+    assert list(h["table"]) == ["base", "base:h=2", "steered:h=2", "steered:h=4"]  # each horizon's plain control
+    differences = json.loads(Path(h["results"]).read_text())["differences"]
+    assert {"steered:h=2 - base:h=2", "steered:h=4 - base", "base:h=2 - base"} <= set(differences)
     rows = EpisodeStore(Path(smoke["runtime"]["data_root"]) / "store").episodes().to_pylist()
     assert {r["n"] for r in rows if r["split"] == "eval"} >= {1, 2, 4}
     assert {r["exec_horizon"] for r in rows if r["split"] == "eval"} >= {2, 4}
@@ -92,6 +109,10 @@ def test_a_bad_condition_is_refused_before_anything_runs(smoke):
         steer_settings(config, "ckpt", "steered:h=9", None, {})
     settings = steer_settings(config, "ckpt", "veritas:n=16,depth_aware=true", None, {})
     assert settings.n == 16 and settings.verifier_params["depth_aware"] is True and "alpha" in settings.verifier_params
+    with pytest.raises(ValueError, match="the plain policy takes only h=H"):
+        steer_settings(config, "ckpt", "base:n=4", None, {})
+    plain = steer_settings(config, "ckpt", "base:h=8", None, {})
+    assert (plain.n, plain.exec_horizon, plain.verifier) == (1, 8, "first_sample")
 
 
 def test_data_scaling_fine_tunes_on_auto_and_expert_data_of_equal_size(harness, smoke):

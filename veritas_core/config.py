@@ -189,6 +189,9 @@ class ExperimentsConfig(Section):
     robomonkey_k: int = Field(16, ge=1, description="candidates drawn around the N samples")
     robomonkey_steps: int = Field(3000, ge=1, description="action-scorer gradient steps")
     data_sizes: tuple[int, ...] = Field((20, 30, 50, 100), description="trajectories per task, auto vs expert")
+    scaling_collect_per_task: int | None = Field(
+        None, ge=1, description="steered episodes per task collected for the auto data (None = rollout."
+        "episodes_per_task); the largest K needs that many verified successes per task")  # fmt: skip
 
 
 class RuntimeConfig(Section):

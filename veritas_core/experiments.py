@@ -88,31 +88,39 @@ def steering_experiment(
     return report
 
 
-def episode_scores(store: EpisodeStore, episode_ids: list[str]) -> dict[str, float]:
-    """Per episode, the mean over decisions of the executed candidate's score: what the verifier believed about
-    the chunks it chose. The calibration experiment asks how well this predicts success."""
+def episode_scores(store: EpisodeStore, episode_ids: list[str]) -> dict[str, list[float]]:
+    """Per episode, the executed candidate's score at each decision, in decision order: what the verifier believed
+    about the chunks it chose. The calibration experiment asks how well this predicts success."""
     steps = store.steps(episode_ids, columns=["decision", "chosen", "scores"]).to_pylist()
     per_episode: dict[str, dict[int, float]] = defaultdict(dict)
     for row in steps:
         if row["scores"]:
             per_episode[row["episode_id"]].setdefault(row["decision"], row["scores"][row["chosen"]])
-    return {e: sum(d.values()) / len(d) for e, d in per_episode.items() if d}
+    return {e: [d[k] for k in sorted(d)] for e, d in per_episode.items() if d}
 
 
-def calibration(rows: list[dict], scores: dict[str, float], bins: int = 5) -> dict:
-    """AUROC of the episode score for success, and a reliability table: the score rescaled to [0, 1] by its
-    range over these episodes (verifier scores are not probabilities), in equal-width bins, with the success
-    rate and its 95% interval per bin."""
+def calibration(rows: list[dict], scores: dict[str, list[float]], bins: int = 5) -> dict:
+    """How well an episode's verifier scores predict its success.
+
+    Two episode scores: the mean over all its decisions, and the mean over its first k decisions with k the
+    shortest episode's count (length-matched). The first is confounded by length: episodes that succeed early
+    average fewer, differently distributed scores (the max of N draws is skewed), so even a random verifier whose
+    scores ignore the chunks gets an AUROC far from 0.5 by it. The length-matched score averages the same number of
+    decisions for every episode, and it is the one the reliability table bins: rescaled to [0, 1] by its range
+    (verifier scores are not probabilities), equal-width bins, success rate and its 95% interval per bin."""
     import numpy as np
 
     from veritas_core.stats import auroc
 
-    kept = [r for r in rows if r["episode_id"] in scores]
-    s = np.array([scores[r["episode_id"]] for r in kept])
+    kept = [r for r in rows if scores.get(r["episode_id"])]
     y = [bool(r["success"]) for r in kept]
-    result = {"auroc": auroc(list(s), y) if len(kept) else None, "episodes": len(kept), "bins": []}
-    if not len(kept):
+    result = {"auroc": None, "matched": None, "episodes": len(kept), "bins": []}
+    if not kept:
         return result
+    k = min(len(scores[r["episode_id"]]) for r in kept)
+    result["auroc"] = auroc([float(np.mean(scores[r["episode_id"]])) for r in kept], y)
+    s = np.array([np.mean(scores[r["episode_id"]][:k]) for r in kept])
+    result["matched"] = {"decisions": k, "auroc": auroc(list(s), y)}
     span = s.max() - s.min()
     scaled = (s - s.min()) / span if span > 0 else np.zeros_like(s)
     which = np.minimum((scaled * bins).astype(int), bins - 1)
@@ -125,10 +133,11 @@ def calibration(rows: list[dict], scores: dict[str, float], bins: int = 5) -> di
     return result
 
 
-def summarise_conditions(store_root: str, evaluated: list[dict], *, calibrate: bool, bins: int = 5) -> dict:
+def summarise_conditions(store_root: str, evaluated: list[dict], *, calibrate: bool, bins: int = 5,
+                         pairs: tuple[tuple[str, str], ...] = ()) -> dict:  # fmt: skip
     """From evaluation batch summaries (each with its condition `label`): success per task and condition,
-    paired differences against "base" (when it was run), and per steered condition the calibration of its
-    episode scores."""
+    paired differences against "base" (when it was run) and for each (a, b) of `pairs`, and per steered condition
+    the calibration of its episode scores."""
     from veritas_core.flywheel import batch_rows, paired_differences, success_table
 
     table = success_table(evaluated)
@@ -139,6 +148,8 @@ def summarise_conditions(store_root: str, evaluated: list[dict], *, calibrate: b
     reference = "base" if "base" in ids else next(iter(ids), None)
     differences = {f"{label} - {reference}": paired_differences(store_root, ids[reference], ids[label])
                    for label in ids if label != reference}  # fmt: skip
+    differences |= {f"{a} - {b}": paired_differences(store_root, ids[b], ids[a]) for a, b in pairs
+                    if a in ids and b in ids and b != reference}  # fmt: skip
     result = {"table": table, "differences": differences, "calibration": {}}
     if calibrate:
         store = EpisodeStore(store_root)

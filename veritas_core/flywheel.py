@@ -81,18 +81,21 @@ def parse_condition(condition: str) -> tuple[str, dict]:
 
 
 def steer_settings(config: ExperimentConfig, checkpoint: str, condition: str, mcap_dir: str | None, meta: dict):
-    """How a condition runs: "base" = the plain policy (one sample, no plan, executed as drawn); "steered" = the
+    """How a condition runs: "base" = the plain policy (one sample, no plan, executed as drawn; "base:h=H" at
+    execution horizon H, the unsteered control of a horizon sweep); "steered" = the
     config's verifier, N and horizon; "NAME[:k=v,...]" = verifier NAME (its parameters from the config when it is
     the config's verifier, then k=v), with n=N and h=H overriding N and the horizon (e.g. "random:n=8",
     "veritas:n=16", "steered:h=2")."""
     from veritas_core.batch import SteerSettings
 
     settings = SteerSettings.from_config(config, checkpoint, mcap_dir, meta)
-    if condition == "base":
-        return replace(settings, n=1, verifier="first_sample", verifier_params={})
     name, overrides = parse_condition(condition)
+    if name == "base":
+        if set(overrides) - {"h"}:
+            raise ValueError(f"condition {condition!r}: the plain policy takes only h=H")
+        settings = replace(settings, n=1, verifier="first_sample", verifier_params={})
     n, h = overrides.pop("n", settings.n), overrides.pop("h", settings.exec_horizon)
-    if name != "steered":
+    if name not in ("steered", "base"):
         from veritas_core import verifiers  # noqa: F401 - registers the built-in verifiers
         from veritas_core.verifiers.base import VERIFIER_REGISTRY
 
@@ -174,9 +177,8 @@ def batch_rows(store, batch_ids: list[str], version: int | None = None) -> list[
 
     if not store.exists():
         return []
-    table = store.episodes(version)
-    table = table.filter(pc.is_in(table.column("batch_id"), value_set=pa.array(batch_ids, pa.string())))
-    return table.drop_columns(["final_frame_png"]).to_pylist()
+    table = store.episodes(version, frames=False)
+    return table.filter(pc.is_in(table.column("batch_id"), value_set=pa.array(batch_ids, pa.string()))).to_pylist()
 
 
 def select(store_root: str, store_version: int, batch_ids: list[str], rule: str, root: Path) -> dict:

@@ -20,6 +20,10 @@ def fmt_diff(d: dict) -> str:
     return f"{d['mean']:+.2f} [{d['ci95_low']:+.2f}, {d['ci95_high']:+.2f}]"
 
 
+def fmt_auroc(a: dict | None) -> str:
+    return f"{a['auroc']:.2f} [{a['ci95_low']:.2f}, {a['ci95_high']:.2f}]" if a else "- (one class only)"
+
+
 def plot_success(table: dict[str, dict[str, dict]], path: Path, title: str) -> Path:
     """Grouped bars: one group per task (and overall), one bar per condition, Clopper-Pearson error bars."""
     import matplotlib
@@ -142,12 +146,13 @@ def plot_reliability(calibrations: dict[str, dict], path: Path, title: str) -> P
         x = np.array([(b["score_low"] + b["score_high"]) / 2 for b in bins])
         rate = np.array([b["rate"] for b in bins])
         err = [rate - np.array([b["ci95_low"] for b in bins]), np.array([b["ci95_high"] for b in bins]) - rate]
-        auc = c["auroc"]["auroc"] if c["auroc"] else float("nan")
+        matched = (c.get("matched") or {}).get("auroc")
+        auc = matched["auroc"] if matched else float("nan")
         ax.errorbar(x, rate, yerr=err, marker="o", capsize=3, label=f"{label} (AUROC {auc:.2f})")
     ax.plot([0, 1], [0, 1], color="grey", linestyle=":", linewidth=1)
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1.05)
-    ax.set_xlabel("episode score (rescaled to its range)")
+    ax.set_xlabel("length-matched episode score (rescaled to its range)")
     ax.set_ylabel("success rate")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
@@ -190,13 +195,18 @@ def write_experiment_report(summary: dict, out_dir: Path) -> dict:
     reliability = None
     if summary.get("calibration"):
         lines += ["", "## Calibration: does the verifier's score predict success?", "",
-                  "Episode score = mean over decisions of the executed candidate's score. AUROC for success with a "
-                  "95% bootstrap interval; reliability = success rate per score bin (score rescaled to its range).",
-                  "", "| verifier | AUROC [95% CI] | episodes | successes |", "|---|---|---|---|"]  # fmt: skip
+                  "Per episode, the executed candidate's score at each decision, averaged over the first k decisions "
+                  "(k = the shortest episode's count: length-matched) and over all of them (confounded by episode "
+                  "length: a random verifier's all-decision AUROC is not 0.5). AUROC for success with a 95% "
+                  "bootstrap interval; reliability = success rate per bin of the length-matched score (rescaled to "
+                  "its range).", "",
+                  "| verifier | AUROC, first k decisions [95% CI] | k | AUROC, all decisions [95% CI] | episodes | "
+                  "successes |", "|---|---|---|---|---|---|"]  # fmt: skip
         for label, c in summary["calibration"].items():
+            matched = c.get("matched") or {}
             a = c["auroc"]
-            cell = f"{a['auroc']:.2f} [{a['ci95_low']:.2f}, {a['ci95_high']:.2f}]" if a else "- (one class only)"
-            lines.append(f"| {label} | {cell} | {c['episodes']} | {a['successes'] if a else '-'} |")
+            lines.append(f"| {label} | {fmt_auroc(matched.get('auroc'))} | {matched.get('decisions', '-')} | "
+                         f"{fmt_auroc(a)} | {c['episodes']} | {a['successes'] if a else '-'} |")  # fmt: skip
         reliability = plot_reliability(summary["calibration"], out_dir / "reliability.png", "verifier calibration")
         lines += ["", f"![reliability]({reliability.name})"]
     lines += ["", f"Command: `{summary['command']}`. Episode store: `{summary['store']}`."]
@@ -208,7 +218,7 @@ def write_experiment_report(summary: dict, out_dir: Path) -> dict:
 
 
 RESULTS_BEGIN, RESULTS_END = "<!-- results:begin (veritas experiment results) -->", "<!-- results:end -->"
-EXPERIMENT_ORDER = ("flywheel", "verifiers", "n-sweep", "horizon-sweep", "rounds")
+EXPERIMENT_ORDER = ("flywheel", "verifiers", "n-sweep", "horizon-sweep", "rounds", "data-scaling")
 
 
 def render_results_section(experiments_root: Path, config_name: str | None = None) -> str:
@@ -242,11 +252,12 @@ def render_results_section(experiments_root: Path, config_name: str | None = Non
         if results.get("calibration"):
             lines.append("")
         for label, c in (results.get("calibration") or {}).items():
-            a = c["auroc"]
+            a, matched = c["auroc"], c.get("matched") or {}
             if a:
-                interval = f"[{a['ci95_low']:.2f}, {a['ci95_high']:.2f}]"
-                lines.append(f"- calibration, {label}: AUROC {a['auroc']:.2f} {interval} over {a['episodes']} "
-                             f"episodes ({a['successes']} successes)")  # fmt: skip
+                first_k = (f"AUROC {fmt_auroc(matched['auroc'])} over the first {matched['decisions']} decisions "
+                           "(length-matched), " if matched.get("auroc") else "")  # fmt: skip
+                lines.append(f"- calibration, {label}: {first_k}AUROC {fmt_auroc(a)} over all decisions; "
+                             f"{a['episodes']} episodes ({a['successes']} successes)")  # fmt: skip
         lines += ["", f"Command: `{results['command']}`.", ""]
     if not pointers:
         lines.append("No experiment outputs yet: run `veritas experiment run NAME -c CONFIG`.")
