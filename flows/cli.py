@@ -45,6 +45,20 @@ SetOption = Annotated[
 STATUS_STYLE = {"ok": "[green]ok[/green]", "warn": "[yellow]warn[/yellow]", "fail": "[red]FAIL[/red]"}
 
 
+def _print_table(title: str, columns: tuple[str, ...], rows: list[tuple[str, ...]]) -> None:
+    table = Table(title=title)
+    for column in columns:
+        table.add_column(column)
+    for row in rows:
+        table.add_row(*row)
+    console.print(table)
+
+
+def _timing_cells(s: dict, digits: int) -> tuple[str, str]:
+    """(median, q1-q3) in ms of a `benchmarks.stats.summarize_seconds` summary."""
+    return f"{s['median_ms']:.{digits}f}", f"{s['q1_ms']:.{digits}f}-{s['q3_ms']:.{digits}f}"
+
+
 def _print_json(payload: object) -> None:
     sys.stdout.write(json.dumps(payload, indent=2, default=str) + "\n")
 
@@ -109,13 +123,9 @@ def bench_render(
     if json_out:
         _print_json(result)
         return
-    table = Table(title=f"MuJoCo offscreen render, {size}x{size}, MUJOCO_GL={result['backend']}")
-    for column in ("condition", "median ms", "q1-q3 ms", "frames"):
-        table.add_column(column)
-    for name in ("no_shadows", "shadows"):
-        s = result[name]
-        table.add_row(name, f"{s['median_ms']:.2f}", f"{s['q1_ms']:.2f}-{s['q3_ms']:.2f}", str(s["n"]))
-    console.print(table)
+    rows = [(name, *_timing_cells(result[name], 2), str(result[name]["n"])) for name in ("no_shadows", "shadows")]
+    _print_table(f"MuJoCo offscreen render, {size}x{size}, MUJOCO_GL={result['backend']}",
+                 ("condition", "median ms", "q1-q3 ms", "frames"), rows)  # fmt: skip
     console.print(f"shadows cost {result['shadow_cost_ratio']:.1f}x per frame")
 
 
@@ -134,18 +144,10 @@ def bench_sim(
     if json_out:
         _print_json(result)
         return
-    table = Table(title=f"tabletop sim, {task}, expert actions")
-    for column in ("rendering", "1 worker steps/s", "2 workers steps/s", "scaling 2/1"):
-        table.add_column(column)
-    for key in ("no_render", "render"):
-        r = result[key]
-        table.add_row(
-            key,
-            f"{r['workers_1']['steps_per_s']:.0f}",
-            f"{r['workers_2']['steps_per_s']:.0f}",
-            f"{r['scaling_2_over_1']:.2f}",
-        )
-    console.print(table)
+    rows = [(key, f"{result[key]['workers_1']['steps_per_s']:.0f}", f"{result[key]['workers_2']['steps_per_s']:.0f}",
+             f"{result[key]['scaling_2_over_1']:.2f}") for key in ("no_render", "render")]  # fmt: skip
+    _print_table(f"tabletop sim, {task}, expert actions",
+                 ("rendering", "1 worker steps/s", "2 workers steps/s", "scaling 2/1"), rows)  # fmt: skip
 
 
 @bench_app.command("generator")
@@ -168,12 +170,9 @@ def bench_generator(
     if json_out:
         _print_json(result)
         return
-    table = Table(title=f"generator sampling, {result['parameters'] / 1e6:.2f} M params, H={result['chunk_length']}")
-    for column in ("N", "median ms", "q1-q3 ms"):
-        table.add_column(column)
-    for key, s in result["latency"].items():
-        table.add_row(key.removeprefix("n_"), f"{s['median_ms']:.1f}", f"{s['q1_ms']:.1f}-{s['q3_ms']:.1f}")
-    console.print(table)
+    rows = [(key.removeprefix("n_"), *_timing_cells(s, 1)) for key, s in result["latency"].items()]
+    _print_table(f"generator sampling, {result['parameters'] / 1e6:.2f} M params, H={result['chunk_length']}",
+                 ("N", "median ms", "q1-q3 ms"), rows)  # fmt: skip
     typer.echo(f"N=8 / N=1: {result['ratio_n8_over_n1']:.2f}x   N=32 / N=1: {result['ratio_n32_over_n1']:.2f}x")
 
 
@@ -189,14 +188,10 @@ def bench_verifier(
     if json_out:
         _print_json(result)
         return
-    table = Table(title=f"verifier scoring, H={result['horizon']}, {result['waypoints']} waypoints")
-    for column in ("verifier", "N", "median ms", "q1-q3 ms"):
-        table.add_column(column)
-    for key, s in result["veritas"].items():
-        table.add_row("veritas", key.removeprefix("n_"), f"{s['median_ms']:.3f}", f"{s['q1_ms']:.3f}-{s['q3_ms']:.3f}")
-    for name, s in result["all_at_n8"].items():
-        table.add_row(name, "8", f"{s['median_ms']:.3f}", f"{s['q1_ms']:.3f}-{s['q3_ms']:.3f}")
-    console.print(table)
+    rows = [("veritas", key.removeprefix("n_"), *_timing_cells(s, 3)) for key, s in result["veritas"].items()]
+    rows += [(name, "8", *_timing_cells(s, 3)) for name, s in result["all_at_n8"].items()]
+    _print_table(f"verifier scoring, H={result['horizon']}, {result['waypoints']} waypoints",
+                 ("verifier", "N", "median ms", "q1-q3 ms"), rows)  # fmt: skip
     verdict = "meets" if result["veritas_n1024_meets_goal"] else "misses"
     typer.echo(f"VERITAS at N=1024 {verdict} the 0.5 ms goal")
 
@@ -219,14 +214,12 @@ def bench_steer(
     if json_out:
         _print_json(result)
         return
-    table = Table(title="steered rollouts, effective control rate")
-    for column in ("N", "workers", "episodes", "env steps/s (wall, start-up included)", "in-episode steps/s/worker"):
-        table.add_column(column)
-    for key, r in result["results"].items():
-        if "ratio" not in key:
-            table.add_row(str(r["n"]), str(r["workers"]), str(r["episodes"]), f"{r['steps_per_s']:.1f}",
-                          f"{r['in_episode_steps_per_s_per_worker']:.1f}")  # fmt: skip
-    console.print(table)
+    rows = [(str(r["n"]), str(r["workers"]), str(r["episodes"]), f"{r['steps_per_s']:.1f}",
+             f"{r['in_episode_steps_per_s_per_worker']:.1f}") for key, r in result["results"].items()
+            if "ratio" not in key]  # fmt: skip
+    _print_table("steered rollouts, effective control rate",
+                 ("N", "workers", "episodes", "env steps/s (wall, start-up included)", "in-episode steps/s/worker"),
+                 rows)  # fmt: skip
 
 
 @bench_app.command("store")
@@ -244,14 +237,14 @@ def bench_store(
     if json_out:
         _print_json(result)
         return
-    table = Table(title=f"steps of {result['wanted_episodes']} of {result['store_episodes']} episodes "
-                        f"({result['frames_mb']:.0f} MB of frames)")  # fmt: skip
-    for column in ("read", "median ms", "q1-q3 ms", "peak RSS MB"):
-        table.add_column(column)
-    for name in ("filtered_scan", "whole_table"):
-        r = result[name]
-        table.add_row(name, f"{r['median_ms']:.0f}", f"{r['q1_ms']:.0f}-{r['q3_ms']:.0f}", f"{r['peak_rss_mb']:.0f}")
-    console.print(table)
+    rows = [(name, *_timing_cells(result[name], 0), f"{result[name]['peak_rss_mb']:.0f}")
+            for name in ("filtered_scan", "whole_table")]  # fmt: skip
+    _print_table(
+        f"steps of {result['wanted_episodes']} of {result['store_episodes']} episodes "
+        f"({result['frames_mb']:.0f} MB of frames)",
+        ("read", "median ms", "q1-q3 ms", "peak RSS MB"),
+        rows,
+    )
     ratios = f"memory {result['memory_ratio']:.1f}x, time {result['time_ratio']:.1f}x"
     console.print(f"whole table / filtered scan: {ratios}")
 
