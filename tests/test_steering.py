@@ -113,6 +113,21 @@ def test_store_round_trip_versions_and_readers(env, tmp_path):
     assert Dataset.from_parquet(store.parquet_files("episodes")).num_rows == 2
 
 
+def test_a_store_whose_first_commit_is_still_being_written_does_not_exist_yet(env, tmp_path):
+    from veritas_core.store import EpisodeStore, StoreError
+
+    store = EpisodeStore(tmp_path / "store")
+    log = store.episodes_path / "_delta_log"
+    log.mkdir(parents=True)
+    (log / "_commit_3f2a.json.tmp").write_text("{}")  # what delta-rs leaves there before its rename
+    assert not store.exists() and store.version() is None
+    with pytest.raises(StoreError, match="no episode store"):
+        store.episodes()
+    (log / "_commit_3f2a.json.tmp").unlink()
+    store.append([run(env, "first_sample", 0)], round=0, split="train", config_hash="cfg", checkpoint_id="ck")
+    assert store.exists() and store.version() == 0 and store.episodes().num_rows == 1
+
+
 def test_mcap_file_reads_back_with_schemas_and_counts(env, tmp_path):
     from mcap.reader import make_reader
 

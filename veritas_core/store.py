@@ -47,6 +47,12 @@ def _as_schema(table: pa.Table, schema: pa.Schema) -> pa.Table:
     return pa.Table.from_arrays([table.column(f.name).cast(f.type) for f in schema], schema=schema)
 
 
+def _is_commit(name: str) -> bool:
+    """A Delta log entry that makes a version readable: `<version>.json` or a `<version>.checkpoint...parquet`
+    (after log cleanup only checkpoints may be left); not delta-rs's `_commit_<uuid>.json.tmp`."""
+    return name[:1].isdigit() and (name.endswith(".json") or name.endswith(".parquet"))
+
+
 class EpisodeStore:
     """Protocol-sized: `append(records, **columns) -> version`, `episodes(version)`, `steps(ids, version)`."""
 
@@ -56,7 +62,11 @@ class EpisodeStore:
         self.steps_path = self.root / "steps"
 
     def exists(self) -> bool:
-        return (self.episodes_path / "_delta_log").is_dir()
+        """True once the first commit is in the log. delta-rs creates `_delta_log/` and writes the first commit
+        as a temporary file before renaming it into place: a reader that took the folder alone for a table
+        could open it in between and fail (a flywheel polled while it writes its first batch)."""
+        log = self.episodes_path / "_delta_log"
+        return log.is_dir() and any(_is_commit(p.name) for p in log.iterdir())
 
     def version(self) -> int | None:
         from deltalake import DeltaTable
