@@ -228,18 +228,20 @@ def test_a_killed_worker_leaves_no_partial_episode_and_the_next_batch_commits(ti
 
     store = EpisodeStore(tmp_path / "store")
     settings = tiny_settings(tiny_pretrain, tmp_path, verifier="first_sample")
-    specs = collection_episodes("stack_cube", 6, 500_000)
+    # Two jobs, one episode and five: the short one commits while the long one is surely mid-way. (Six jobs of
+    # one episode raced: under load all of them could finish while the first commit was being written.)
+    specs = collection_episodes("stack_cube", 1, 500_000) + collection_episodes("carrot_on_plate", 5, 500_000)
     killed = []
 
-    def kill_one(done, total):  # after the first commit, kill a worker that is mid-episode
+    def kill_one(done, total):  # after the first commit, kill a worker: the pool breaks, the long job is lost
         if not killed:
             victim = multiprocessing.active_children()[0]
             os.kill(victim.pid, signal.SIGKILL)
             killed.append(victim.pid)
 
     with pytest.raises(BatchError, match="did not finish") as err:
-        run_batch(settings, specs, store, workers=2, per_job=1, on_progress=kill_one)
-    assert killed and err.value.committed >= 1
+        run_batch(settings, specs, store, workers=2, per_job=5, on_progress=kill_one)
+    assert killed and err.value.committed == 1 and "1 of 2 jobs" in str(err.value)
     assert store.episodes().num_rows == err.value.committed and whole_episodes_only(store)
     before = store.version()
     version, _ = run_batch(settings, collection_episodes("stack_cube", 1, 600_000), store, workers=0)
