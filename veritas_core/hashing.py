@@ -16,14 +16,19 @@ def content_hash(payload: Any, length: int = 16) -> str:
     return hashlib.sha256(canonical.encode()).hexdigest()[:length]
 
 
-def source_hash(*subpackages: str) -> str:
+def source_hash(*subpackages: str, exclude: tuple[str, ...] = ()) -> str:
     """Hash of the Python sources of `veritas_core` subpackages or files (e.g. "envs", "generators/demos.py"):
-    the code version of an artefact.
+    the code version of an artefact. Files in `exclude` are left out of a subpackage (not when named themselves).
     Changing how demonstrations are made must not silently reuse a checkpoint trained on the old ones."""
     digest = hashlib.sha256()
-    for sub in sorted(subpackages):
+    for sub in sorted(set(subpackages)):
         target = PACKAGE_ROOT / sub
-        for path in [target] if target.is_file() else sorted(target.rglob("*.py")):
+        paths = (
+            [target]
+            if target.is_file()
+            else [p for p in sorted(target.rglob("*.py")) if str(p.relative_to(PACKAGE_ROOT)) not in exclude]
+        )
+        for path in paths:
             digest.update(str(path.relative_to(PACKAGE_ROOT)).encode())
             digest.update(path.read_bytes())
     return digest.hexdigest()[:16]

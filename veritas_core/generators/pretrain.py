@@ -37,13 +37,25 @@ class PretrainResult:
     seconds: float
 
 
+# The sources that make demonstrations and the policy's features: what a pretrained checkpoint depends on. Listed
+# file by file so that code the checkpoint never ran (the privileged oracle references, the verifiers' detector
+# interface) can change without retraining the base policy.
+DEMO_SOURCES = (
+    "envs/__init__.py", "envs/base.py", "envs/camera.py", "envs/expert_episodes.py", "envs/registry.py",
+    "envs/workers.py",
+    "envs/tabletop/__init__.py", "envs/tabletop/env.py", "envs/tabletop/expert.py", "envs/tabletop/scene.py",
+    "envs/tabletop/success.py", "envs/tabletop/tasks.py",
+    "perception/__init__.py", "perception/color_detector.py", "perception/grounding.py",
+)  # fmt: skip
+
+
 def demo_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
     """What determines the demonstration dataset: a training-only change (steps, lr) reuses the same demos."""
     p = config.pretrain
     return {
         "demos_per_task": p.demos_per_task, "demo_noise": p.demo_noise, "demo_seed": p.demo_seed,
         "tasks": list(config.sim.tasks), "image_size": config.sim.image_size, "encoder": encoder.to_dict(),
-        "code": source_hash("envs", "perception", "generators/demos.py", "generators/features.py"),
+        "code": source_hash(*DEMO_SOURCES, "generators/demos.py", "generators/features.py"),
     }  # fmt: skip
 
 
@@ -55,7 +67,7 @@ def pretrain_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
         "chunk_length": config.generator.chunk_length,
         "seed": config.seed,
         "encoder": encoder.to_dict(),
-        "code": source_hash("envs", "generators", "perception"),
+        "code": source_hash(*DEMO_SOURCES, "generators"),
     }
 
 

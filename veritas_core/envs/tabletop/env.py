@@ -8,7 +8,9 @@ finger position actuators are commanded to the gripper value. The episode always
 
 from __future__ import annotations
 
+import copy
 import time
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -43,6 +45,23 @@ SETTLE_STEPS = 100  # physics steps at reset so objects come to rest before t = 
 MAX_LINEAR_SPEED = 10.0  # m/s
 MAX_ANGULAR_SPEED = 200.0  # rad/s
 LOST_BELOW_Z = -0.05  # an object this far below the table top has fallen off (or was flung)
+
+
+@dataclass(frozen=True)
+class SimSnapshot:
+    """Everything that decides what the next steps do: MuJoCo's integration state (qpos, qvel, actuator and
+    warm-start state, controls, mocap targets) and the env's own bookkeeping (the commanded target pose, the step
+    counter, the success tracker's history). Privileged: for the oracle references (lookahead, expert trace)
+    that replay candidates in a shadow copy of the same task; a policy or a deployable verifier never sees it."""
+
+    task: str
+    physics: np.ndarray
+    target_pos: np.ndarray
+    target_rpy: np.ndarray
+    t: int
+    done: bool
+    layout: object
+    tracker: dict
 
 
 def quat_from_rpy(rpy: np.ndarray) -> np.ndarray:
@@ -207,6 +226,32 @@ class TabletopEnv:
         self._done = terminated or truncated
         return StepResult(observation, terminated, truncated, info)
 
+    # --- privileged snapshots (oracle references only) -----------------------------------------------------------
+
+    def snapshot(self) -> SimSnapshot:
+        """The complete simulator state now (see SimSnapshot): `restore` on any env of the same task continues
+        exactly as this one would."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, physics, spec)
+        tracker = {k: copy.deepcopy(v) for k, v in vars(self.success).items() if k not in SuccessTracker.STATIC}
+        return SimSnapshot(self.task.name, physics, self._target_pos.copy(), self._target_rpy.copy(), self._t,
+                           self._done, self.layout, tracker)  # fmt: skip
+
+    def restore(self, snapshot: SimSnapshot) -> None:
+        """Continue from `snapshot` (taken on an env of the same task, possibly another instance)."""
+        if snapshot.task != self.task.name:
+            raise ValueError(f"a {snapshot.task} snapshot cannot be restored into a {self.task.name} env")
+        if self.success is None:
+            self.success = SuccessTracker(self)
+        mujoco.mj_setState(self.model, self.data, snapshot.physics, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.model, self.data)
+        self._target_pos, self._target_rpy = snapshot.target_pos.copy(), snapshot.target_rpy.copy()
+        self._t, self._done, self.layout = snapshot.t, snapshot.done, snapshot.layout
+        for key, value in snapshot.tracker.items():
+            setattr(self.success, key, copy.deepcopy(value))
+        self._warnings = self._warning_counts()  # only warnings raised after the restore end an episode
+
     def close(self) -> None:
         for renderer in (self._renderer, self._depth_renderer):
             if renderer is not None:
@@ -218,15 +263,20 @@ class TabletopEnv:
     def observe(self) -> Observation:
         """The current observation, without stepping."""
         d = self.data
-        rpy = rpy_from_matrix(d.xmat[self._gripper_body].reshape(3, 3))
-        opening = float(np.mean([d.qpos[q] for q in self._finger_qpos]) / FINGER_MAX)
-        state = np.concatenate([d.site_xpos[self._tcp], rpy, [opening]])
+        state = self.observe_state()
         poses = {name: np.concatenate([d.xpos[b], d.xquat[b]]) for name, b in self._object_body.items()}
         start = time.perf_counter()
         rgb = self.render() if self.render_rgb else None
         depth = self.render_depth_map() if self.render_depth else None
         self.last_render_seconds = time.perf_counter() - start  # the steering loop reports render time apart
         return Observation(t=self._t, state=state, object_poses=poses, rgb=rgb, depth=depth)
+
+    def observe_state(self) -> np.ndarray:
+        """(7,) proprioception now (see envs.base.STATE_NAMES), without rendering."""
+        d = self.data
+        rpy = rpy_from_matrix(d.xmat[self._gripper_body].reshape(3, 3))
+        opening = float(np.mean([d.qpos[q] for q in self._finger_qpos]) / FINGER_MAX)
+        return np.concatenate([d.site_xpos[self._tcp], rpy, [opening]])
 
     def render(self, scene_option: mujoco.MjvOption | None = None) -> np.ndarray:
         if self._renderer is None:

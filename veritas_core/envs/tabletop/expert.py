@@ -41,6 +41,18 @@ def nearest_equivalent_yaw(target: float, current: float, symmetry: float) -> fl
     return current + ((target - current + symmetry / 2) % symmetry - symmetry / 2)
 
 
+def grasp_pose(source: str, pose: np.ndarray, offset=(0.0, 0.0), yaw_error: float = 0.0) -> tuple[np.ndarray, float]:
+    """(TCP position, jaw yaw) of the expert's grasp of `source` at `pose` (xyz + quaternion wxyz): the spoon
+    by its handle, the others near their centre; `offset` and `yaw_error` are the noise draws."""
+    yaw = yaw_of(pose[3:])
+    local = np.array(GRASP_OFFSET.get(source, (0.0, 0.0))) + np.asarray(offset)
+    c, s = np.cos(yaw), np.sin(yaw)
+    xy = pose[:2] + np.array([c * local[0] - s * local[1], s * local[0] + c * local[1]])
+    grasp_z = max(pose[2] - 0.004, TCP_BOUNDS[0, 2])
+    symmetry = YAW_SYMMETRY.get(source, np.pi)
+    return np.array([xy[0], xy[1], grasp_z]), nearest_equivalent_yaw(yaw + yaw_error, 0.0, symmetry)
+
+
 @dataclass
 class ExpertNoise:
     """Per-episode draws of the variability knobs, all zero when scale = 0."""
@@ -82,15 +94,8 @@ class ScriptedExpert:
         self._hold_offset = 0.0  # source centre height above the TCP once grasped
 
     def _grasp_pose(self, obs: Observation) -> tuple[np.ndarray, float]:
-        pose = obs.object_poses[self.task.source]
-        yaw = yaw_of(pose[3:])
-        local = np.array(GRASP_OFFSET.get(self.task.source, (0.0, 0.0))) + self.noise.grasp_offset
-        c, s = np.cos(yaw), np.sin(yaw)
-        xy = pose[:2] + np.array([c * local[0] - s * local[1], s * local[0] + c * local[1]])
-        grasp_z = max(pose[2] - 0.004, TCP_BOUNDS[0, 2])
-        symmetry = YAW_SYMMETRY.get(self.task.source, np.pi)
-        yaw = nearest_equivalent_yaw(yaw + self.noise.grasp_yaw, 0.0, symmetry)
-        return np.array([xy[0], xy[1], grasp_z]), yaw
+        return grasp_pose(self.task.source, obs.object_poses[self.task.source], self.noise.grasp_offset,
+                          self.noise.grasp_yaw)  # fmt: skip
 
     def _place_point(self, obs: Observation) -> np.ndarray:
         target = obs.object_poses[self.task.target]

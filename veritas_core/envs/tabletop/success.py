@@ -26,6 +26,10 @@ REST_SPEED = 0.1  # m/s: faster than this, the source is still falling or slidin
 
 
 class SuccessTracker:
+    # Set once from the model; everything else is episode history that an env snapshot must carry.
+    STATIC = frozenset({"_data", "task", "_source_body", "_target_body", "_geom_body", "_allowed_touch", "_pads",
+                        "_source_dof", "_object_bodies", "_source_spec", "_target_spec"})  # fmt: skip
+
     def __init__(self, env: TabletopEnv) -> None:
         m, d = env.model, env.data
         self._data = d
@@ -61,15 +65,13 @@ class SuccessTracker:
                     pads.add(int(other_geom))
         return bodies, pads
 
-    def update(self, observation: Observation) -> dict:
+    def measure(self) -> dict:
+        """The success rule's quantities now, without touching the episode history (the oracle potential
+        reads them on candidate futures)."""
         d = self._data
         src, tgt = d.xpos[self._source_body], d.xpos[self._target_body]
         touching, pads = self._source_contacts()
         grasped = len(pads) == 2
-        self.grasp_run = self.grasp_run + 1 if grasped else 0
-        self.ever_grasped |= grasped
-        self.ever_consecutive_grasp |= self.grasp_run >= CONSECUTIVE_GRASP_STEPS
-
         xy_distance = float(np.linalg.norm(src[:2] - tgt[:2]))
         xy_ok = xy_distance <= self._target_spec.half_diagonal_xy + XY_MARGIN
         z_gap = float((src[2] - self._source_spec.rest_z) - (tgt[2] + self.task.support_z))
@@ -79,14 +81,34 @@ class SuccessTracker:
         contact_ok = (not self.task.require_contact) or (
             self._target_body in touching and touching <= self._allowed_touch
         )
-        success = bool(xy_ok and z_ok and not grasped and resting and contact_ok)
-        if success and self.first_success_step is None:
-            self.first_success_step = observation.t
-
         moves = {
             name: float(np.linalg.norm(d.xpos[b][:2] - self._start_xy[name])) for name, b in self._object_bodies.items()
         }
         source_move = moves.pop(self.task.source)
+        return {
+            "success": bool(xy_ok and z_ok and not grasped and resting and contact_ok),
+            "grasped": grasped,
+            "pads_touching": len(pads),
+            "xy_distance": xy_distance,
+            "xy_ok": xy_ok,
+            "z_gap": z_gap,
+            "z_ok": z_ok,
+            "resting": resting,
+            "contact_ok": contact_ok,
+            "source_move": source_move,
+            "moves": moves,
+        }
+
+    def update(self, observation: Observation) -> dict:
+        m = self.measure()
+        grasped = m["grasped"]
+        self.grasp_run = self.grasp_run + 1 if grasped else 0
+        self.ever_grasped |= grasped
+        self.ever_consecutive_grasp |= self.grasp_run >= CONSECUTIVE_GRASP_STEPS
+        success = m["success"]
+        if success and self.first_success_step is None:
+            self.first_success_step = observation.t
+        moves, source_move = m["moves"], m["source_move"]
         return {
             "success": success,
             "first_success_step": self.first_success_step,
@@ -95,6 +117,6 @@ class SuccessTracker:
             "consecutive_grasp": self.ever_consecutive_grasp,
             "moved_correct_obj": source_move > MOVED and all(v < source_move for v in moves.values()),
             "moved_wrong_obj": any(v > MOVED for v in moves.values()) and any(v > source_move for v in moves.values()),
-            "source_target_xy": xy_distance,
-            "source_z_gap": z_gap,
+            "source_target_xy": m["xy_distance"],
+            "source_z_gap": m["z_gap"],
         }
