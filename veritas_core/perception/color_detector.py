@@ -26,6 +26,21 @@ HSV_WINDOWS: dict[str, tuple[int, int, int, int, int, int]] = {
     "plate": (0, 179, 0, 35, 185, 255),
 }
 MIN_AREA_PX = 3.0
+ELONGATED = 0.5  # elongation above which a mask has a principal axis worth orienting
+
+
+def _thin_end(mask: np.ndarray, u: float, v: float, angle: float) -> tuple[float, float] | None:
+    """The axis direction (unit, pixels) toward the side where the mask's mass trails off in a long thin tail (a
+    spoon's handle, away from its wide bowl): the sign of the third moment along the principal axis (positive
+    skew = the tail lies on the positive side)."""
+    vs, us = np.nonzero(mask)
+    axis = np.array([np.cos(angle), np.sin(angle)])
+    along = (us - u) * axis[0] + (vs - v) * axis[1]
+    third = float(np.mean(along**3))
+    if abs(third) < 1e-6:
+        return None
+    direction = axis if third > 0 else -axis
+    return (float(direction[0]), float(direction[1]))
 
 
 @dataclass(frozen=True)
@@ -37,6 +52,9 @@ class Detection:
     axis_angle: float  # principal axis angle in the image, radians in (-pi/2, pi/2]; 0 when not visible
     elongation: float  # 1 - minor/major eigenvalue ratio: 0 for a disc, -> 1 for a stick
     box: tuple[float, float, float, float] = (np.nan, np.nan, np.nan, np.nan)  # u0, v0, u1, v1 pixels
+    # Unit pixel direction along the principal axis toward the mask's long thin tail (a spoon's handle, away from
+    # its bowl): the sign of the third moment along the axis. None when the mask is not elongated.
+    thin_end: tuple[float, float] | None = None
 
 
 def detect_objects(rgb: np.ndarray, names: tuple[str, ...] | None = None) -> dict[str, Detection]:
@@ -59,6 +77,13 @@ def detect_objects(rgb: np.ndarray, names: tuple[str, ...] | None = None) -> dic
         x, y, w, h = cv2.boundingRect(mask)
         box = (float(x), float(y), float(x + w - 1), float(y + h - 1))
         detections[name] = Detection(
-            name, True, np.array([u, v]), float(m["m00"]), float(angle), float(elongation), box
+            name,
+            True,
+            np.array([u, v]),
+            float(m["m00"]),
+            float(angle),
+            float(elongation),
+            box,
+            _thin_end(mask, u, v, angle) if elongation > ELONGATED else None,
         )
     return detections

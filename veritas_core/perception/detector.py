@@ -23,6 +23,9 @@ class ObjectDetection:
     box: tuple[float, float, float, float]  # u0, v0, u1, v1 pixels
     center: tuple[float, float]  # pixels
     area_px: float
+    thin_end: tuple[float, float] | None = None  # unit pixel direction toward an elongated mask's thin tail
+    axis_angle: float = 0.0  # principal axis angle in the image, radians (0 when unknown)
+    elongation: float = 0.0  # 0 for a disc, toward 1 for a stick
 
     @property
     def scale_px(self) -> float:
@@ -54,7 +57,8 @@ class ColorDetector:
         out = {}
         for name, d in detect_objects(rgb, tuple(names)).items():
             center = (float(d.centroid[0]), float(d.centroid[1])) if d.visible else (np.nan, np.nan)
-            out[name] = ObjectDetection(name, d.visible, tuple(float(b) for b in d.box), center, d.area_px)
+            out[name] = ObjectDetection(name, d.visible, tuple(float(b) for b in d.box), center, d.area_px,
+                                        d.thin_end, d.axis_angle, d.elongation)  # fmt: skip
         return out
 
 

@@ -17,19 +17,21 @@ from veritas_core.perception.detector import ColorDetector, Detector
 from veritas_core.perception.grounding import ground_instruction
 from veritas_core.planning import prompts
 from veritas_core.planning.repair import validate_objects, validate_reference_plan, validate_trace
-from veritas_core.planning.trace import Plan, PlanRejected, SceneObject
+from veritas_core.planning.trace import Plan, PlanRejected, ReferencePlan, SceneObject
 from veritas_core.planning.vlm_client import ChatCompletionsClient, image_sha256
 
 
 @dataclass(frozen=True)
 class PlanningFrame:
     """What a planner may use: the first camera frame, the instruction, the verifier camera's calibration and
-    the robot's own end-effector position (proprioception). Never the simulator's object state."""
+    the robot's own end-effector position (proprioception). Never the simulator's object state, except for a
+    planner marked `privileged` (the oracle reference), which alone is handed the live simulator as `sim`."""
 
     rgb: np.ndarray
     instruction: str
     camera: PinholeCamera | None = None
     ee_position: np.ndarray | None = None
+    sim: object | None = None
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -38,9 +40,13 @@ class PlanningFrame:
 
 class Planner(Protocol):
     name: str
-    stand_in: bool
+    stand_in: bool  # a stand-in for a VLM (the offline planner): said so in every plan and overlay
+    privileged: bool  # reads simulator state (the oracle reference): never a default
 
-    def plan(self, frame: PlanningFrame) -> Plan: ...
+    def plan(self, frame: PlanningFrame, reference: bool = True) -> Plan:
+        """The episode's plan; `reference` asks for the object-centric reference plan too (only the constraints
+        verifier reads it, and a bad one is recorded in the plan's meta, never a reason to reject the trace)."""
+        ...
 
 
 PLANNER_REGISTRY: dict[str, type] = {}
@@ -63,6 +69,11 @@ HOVER_Z, GRASP_Z, CARRY_Z = 0.10, 0.02, 0.13
 PLACE_CLEARANCE = 0.04
 TARGET_TOP_Z = {"basket": 0.05, "yellow_cube": 0.03, "green_cube": 0.03}  # a flat target (plate, towel): 0.01
 OBJECT_PLANE_Z = 0.012
+# Utensils are grasped by the handle: this far (metres) from the mask's centre toward its thin end. A spoon's mask
+# centre sits near the joint of handle and bowl; its handle's middle is about 3.5 cm from there.
+HANDLE_GRASP_M = {"spoon": 0.035}
+# How close the gripper must come, in metres (`tol_m`): tight where it grasps and places, loose in transit.
+TOL_M = {"start": 0.06, "hover": 0.04, "grasp": 0.015, "lift": 0.04, "carry": 0.05, "place": 0.025, "retreat": 0.05}
 
 
 @register_planner("offline")
@@ -75,12 +86,13 @@ class OfflinePlanner:
     """
 
     stand_in = True
+    privileged = False
 
     def __init__(self, detector: Detector | None = None, tol_fraction: float = 0.06) -> None:
         self.detector = detector or ColorDetector()
         self.tol_fraction = tol_fraction
 
-    def _objects(self, frame: PlanningFrame) -> tuple[SceneObject, SceneObject]:
+    def _objects(self, frame: PlanningFrame):
         grounded = ground_instruction(frame.instruction)
         found = self.detector.detect(frame.rgb, (grounded.source, grounded.target))
         out = []
@@ -89,32 +101,48 @@ class OfflinePlanner:
             if not d.visible:
                 raise PlanRejected(f"the {role} ({name}) is not visible in the first frame")
             out.append(SceneObject(name, role, d.box, d.center))
-        return out[0], out[1]
+        return out[0], out[1], found[grounded.source]
 
-    def trace_reply(self, frame: PlanningFrame, source: SceneObject, target: SceneObject) -> str:
+    def grasp_point(self, cam: PinholeCamera, source: SceneObject, detection=None) -> np.ndarray:
+        """Where on the table the gripper closes: the mask's centre, or for a utensil its handle (along the
+        principal axis toward the mask's thin end, which the detector reports)."""
+        centre = cam.backproject_to_plane(np.array(source.center), OBJECT_PLANE_Z)
+        offset = HANDLE_GRASP_M.get(source.name)
+        thin_end = getattr(detection, "thin_end", None)
+        if offset is None or thin_end is None:
+            return centre
+        along = cam.backproject_to_plane(np.array(source.center) + 5.0 * np.asarray(thin_end), OBJECT_PLANE_Z)
+        direction = (along - centre)[:2]
+        norm = np.linalg.norm(direction)
+        if norm < 1e-9:
+            return centre
+        return np.array([*(centre[:2] + offset * direction / norm), centre[2]])
+
+    def trace_reply(self, frame: PlanningFrame, source: SceneObject, target: SceneObject, detection=None) -> str:
         if frame.camera is None or frame.ee_position is None:
             raise PlanRejected("the offline planner needs the camera calibration and the end-effector position")
         cam = frame.camera
-        src = cam.backproject_to_plane(np.array(source.center), OBJECT_PLANE_Z)
+        src = self.grasp_point(cam, source, detection)
         tgt = cam.backproject_to_plane(np.array(target.center), OBJECT_PLANE_Z)
         place_z = TARGET_TOP_Z.get(target.name, 0.01) + PLACE_CLEARANCE
         ee = np.asarray(frame.ee_position, dtype=float)
-        path = [  # (xyz, tolerance factor, min_hold, skippable, gripper event)
-            (ee, 1.5, 1, False, None),
-            ((src[0], src[1], HOVER_Z), 1.0, 1, True, None),
-            ((src[0], src[1], GRASP_Z), 0.8, 2, False, "close"),
-            ((src[0], src[1], CARRY_Z), 1.2, 1, True, None),
-            ((tgt[0], tgt[1], CARRY_Z), 1.2, 1, True, None),
-            ((tgt[0], tgt[1], place_z), 1.0, 1, False, "open"),
-            ((tgt[0], tgt[1], CARRY_Z), 1.5, 1, False, None),
+        path = [  # (xyz, tolerance factor, min_hold, skippable, gripper event, what it is)
+            (ee, 1.5, 1, False, None, "start"),
+            ((src[0], src[1], HOVER_Z), 1.0, 1, True, None, "hover"),
+            ((src[0], src[1], GRASP_Z), 0.8, 2, False, "close", "grasp"),
+            ((src[0], src[1], CARRY_Z), 1.2, 1, True, None, "lift"),
+            ((tgt[0], tgt[1], CARRY_Z), 1.2, 1, True, None, "carry"),
+            ((tgt[0], tgt[1], place_z), 1.0, 1, False, "open", "place"),
+            ((tgt[0], tgt[1], CARRY_Z), 1.5, 1, False, None, "retreat"),
         ]
         points = np.array([p[0] for p in path], dtype=float)
         pixels, _ = cam.project(points)
         tol = self.tol_fraction * max(frame.image_size)
         waypoints = [
             {"uv": [round(float(u), 1), round(float(v), 1)], "tol_px": round(tol * f, 1), "min_hold": hold,
-             "skippable": skip, "weight": 1.0, "gripper": grip, "height_m": round(float(xyz[2]), 3)}
-            for (u, v), (xyz, f, hold, skip, grip) in zip(pixels, path, strict=True)
+             "skippable": skip, "weight": 1.0, "gripper": grip, "height_m": round(float(xyz[2]), 3),
+             "tol_m": TOL_M[what]}
+            for (u, v), (xyz, f, hold, skip, grip, what) in zip(pixels, path, strict=True)
         ]  # fmt: skip
         notes = f"offline stand-in for a VLM: {source.name} -> {target.name}"
         return json.dumps({"waypoints": waypoints, "confidence": 1.0, "notes": notes})
@@ -130,12 +158,22 @@ class OfflinePlanner:
         ]
         return json.dumps({"waypoints": waypoints})
 
-    def plan(self, frame: PlanningFrame) -> Plan:
-        source, target = self._objects(frame)
-        trace = validate_trace(self.trace_reply(frame, source, target), frame.image_size)
-        reference = validate_reference_plan(self.reference_reply(), {source.name, target.name})
-        return Plan(frame.instruction, (source, target), trace, reference, self.name, True,
-                    {"image_hash": image_sha256(frame.rgb)})  # fmt: skip
+    def plan(self, frame: PlanningFrame, reference: bool = True) -> Plan:
+        source, target, detection = self._objects(frame)
+        trace = validate_trace(self.trace_reply(frame, source, target, detection), frame.image_size)
+        meta = {"image_hash": image_sha256(frame.rgb)}
+        ref = _reference(lambda: self.reference_reply(), {source.name, target.name}, meta) if reference else None
+        return Plan(frame.instruction, (source, target), trace, ref, self.name, True, meta)
+
+
+def _reference(reply, object_names: set[str], meta: dict) -> ReferencePlan | None:
+    """The reference plan from `reply()`, or None with the reason in `meta["reference_error"]`: a bad reference
+    never rejects a good trace (only the constraints verifier needs it, and it refuses to run without it)."""
+    try:
+        return validate_reference_plan(reply(), object_names)
+    except PlanRejected as exc:
+        meta["reference_error"] = exc.reason
+        return None
 
 
 def box_center(box) -> tuple[float, float]:
@@ -148,6 +186,7 @@ class VLMPlanner:
     for the constraints verifier, the paper's reference-plan prompt."""
 
     stand_in = False
+    privileged = False
 
     def __init__(
         self,
@@ -178,7 +217,7 @@ class VLMPlanner:
             raise PlanRejected(f"no box for {missing}: the VLM gave none and no detector knows them")
         return objects, {"objects_cached": reply.cached, "objects_attempts": reply.attempts}
 
-    def plan(self, frame: PlanningFrame) -> Plan:
+    def plan(self, frame: PlanningFrame, reference: bool = True) -> Plan:
         objects, meta = self._objects(frame)
         scene = tuple(
             SceneObject(o["name"], o["role"], tuple(o["box"]), box_center(o["box"]))
@@ -191,19 +230,26 @@ class VLMPlanner:
                                      instruction=frame.instruction, extra=context)  # fmt: skip
         trace = validate_trace(reply.text, frame.image_size)
         meta |= {"trace_cached": reply.cached, "trace_attempts": reply.attempts, "image_hash": image_sha256(frame.rgb)}
-        reference = None
-        if self.want_reference:
-            ref_reply = self.client.complete(prompts.CONSTRAINTS_PROMPT + context, frame.rgb, call="constraints",
-                                             prompt_version=prompts.CONSTRAINTS_PROMPT_VERSION,
-                                             instruction=frame.instruction, extra=context)  # fmt: skip
-            reference = validate_reference_plan(ref_reply.text, {o.name for o in scene})
-        return Plan(frame.instruction, scene, trace, reference, self.name, False, meta)
+        ref = None
+        if reference and self.want_reference:
+
+            def reply() -> str:
+                return self.client.complete(prompts.CONSTRAINTS_PROMPT + context, frame.rgb, call="constraints",
+                                            prompt_version=prompts.CONSTRAINTS_PROMPT_VERSION,
+                                            instruction=frame.instruction, extra=context).text  # fmt: skip
+
+            ref = _reference(reply, {o.name for o in scene}, meta)
+        return Plan(frame.instruction, scene, trace, ref, self.name, False, meta)
 
 
 def make_planner(config, cache_dir: str | Path | None = None) -> Planner:
     """The planner a `PlannerConfig` names."""
     if config.kind == "offline":
         return OfflinePlanner()
+    if config.kind == "oracle":
+        from veritas_core.planning.oracle import OraclePlanner
+
+        return OraclePlanner()
     if config.kind == "openai":
         client = ChatCompletionsClient(
             config.base_url, config.model, api_key_env=config.api_key_env, timeout_s=config.timeout_s,

@@ -47,12 +47,13 @@ OBJECTS_PROMPT = (
 )
 OBJECTS_PROMPT_VERSION = "veritas-v1"
 
-# Ours: the paper's trace prompt plus the two optional fields the gripper- and depth-aware verifiers read.
+# Ours: the paper's trace prompt plus the optional fields the gripper-, depth- and tolerance-aware options read.
 VERITAS_TRACE_PROMPT_EXTENDED = VERITAS_TRACE_PROMPT + (
-    '\nEach waypoint may also carry "gripper": "open" | "close" (the gripper event expected on reaching it) '
-    'and "height_m": float (end-effector height above the table, metres).'
+    '\nEach waypoint may also carry "gripper": "open" | "close" (the gripper event expected on reaching it), '
+    '"height_m": float (end-effector height above the table, metres) and "tol_m": float (how close, in metres, '
+    "the end effector must come: tight where it grasps or places, loose in transit)."
 )
-VERITAS_TRACE_PROMPT_EXTENDED_VERSION = "veritas-ext-v1"
+VERITAS_TRACE_PROMPT_EXTENDED_VERSION = "veritas-ext-v2"
 
 
 def detections_context(objects: list[dict]) -> str:

@@ -11,6 +11,7 @@ import itertools
 import json
 import math
 import re
+from dataclasses import replace
 from typing import Any
 
 from veritas_core.planning.trace import (
@@ -271,8 +272,12 @@ def _validate_trace(reply: Any, image_size: tuple[int, int]) -> WaypointTrace:
         if height_m is not None and height_m < 0:
             repairs.append(f"waypoint {k}: height_m {height_m:g} -> 0")
             height_m = 0.0
+        tol_m = _number(raw["tol_m"]) if raw.get("tol_m") is not None else None
+        if tol_m is not None and tol_m <= 0:
+            repairs.append(f"waypoint {k}: tol_m {tol_m:g} is not positive: ignored")
+            tol_m = None
         points.append(Waypoint((float(u), float(v)), float(tol), round(hold), skippable, float(weight),
-                               gripper, height_m))  # fmt: skip
+                               gripper, height_m, tol_m))  # fmt: skip
     if len(points) < 2:
         raise PlanRejected(f"only {len(points)} waypoint(s) left inside the image; a trace needs at least 2")
     if len(points) > MAX_WAYPOINTS:
@@ -285,7 +290,7 @@ def _validate_trace(reply: Any, image_size: tuple[int, int]) -> WaypointTrace:
         if points[end].skippable:
             repairs.append(f"waypoint {end} ({'start' if end == 0 else 'end'}) made non-skippable")
             w = points[end]
-            points[end] = Waypoint(w.uv, w.tol_px, w.min_hold, False, w.weight, w.gripper, w.height_m)
+            points[end] = replace(w, skippable=False)
 
     confidence, notes = None, None
     if isinstance(payload, dict):

@@ -3,7 +3,8 @@
 - `WaypointTrace`: the VERITAS verifier's absolute-pixel trace, the paper's JSON schema
   {waypoints: [{uv, tol_px, min_hold, skippable, weight}], confidence, notes}, plus two optional fields per
   waypoint beyond it: `gripper` ("open" / "close", the event expected on reaching the waypoint) and `height_m`
-  (estimated end-effector height above the table), for gripper- and depth-aware scoring.
+  (estimated end-effector height above the table), for gripper- and depth-aware scoring, and `tol_m` (the
+  tolerance in metres, for scoring with metric tolerances).
 - `ReferencePlan`: the VLM-constraints verifier's object-centric plan: waypoints given as references
   (role:source, role:target, object:<name>, midpoint(refA,refB)) with tol_norm and min_hold.
 - `SceneObject`: the objects the task is about, with a role and a detection box.
@@ -39,6 +40,7 @@ class Waypoint:
     weight: float = 1.0
     gripper: GripperEvent | None = None
     height_m: float | None = None
+    tol_m: float | None = None  # tolerance in metres at the waypoint (tight at grasp and place, loose in transit)
 
 
 @dataclass(frozen=True)
