@@ -26,7 +26,7 @@ def _timed(fn, *args) -> float:
     return time.perf_counter() - start
 
 
-LEARNED = ("vgps", "robomonkey")  # they need a model file: networks of the default size, barely trained
+LEARNED = ("vgps", "robomonkey", "foresight")  # they need a model file: networks of the default size, barely trained
 
 
 def _learned(name: str, camera, folder: Path):
@@ -38,6 +38,22 @@ def _learned(name: str, camera, folder: Path):
     encoder = FeatureEncoder(camera=camera)
     rng = np.random.default_rng(0)
     s, a = rng.normal(size=(64, 7 + encoder.dim)), rng.normal(size=(64, 7))
+    if name == "foresight":
+        from veritas_core.verifiers.foresight import (
+            ForesightSettings,
+            Samples,
+            feature_dim,
+            save_learned_file,
+            train_foresight,
+        )
+
+        settings = ForesightSettings(steps=1)
+        samples = Samples(rng.normal(size=(64, feature_dim(settings.k))), rng.random(64) > 0.5,
+                          rng.random(64) > 0.5, rng.normal(size=(64, 2)), np.ones(64))  # fmt: skip
+        model, _ = train_foresight(samples, settings)
+        path = save_learned_file(folder / "foresight.pt", {"model": model.state_dict(), "camera": camera.to_dict(),
+                                                           "k": settings.k}, {"bench": True})  # fmt: skip
+        return make_verifier(name, model=str(path))
     if name == "vgps":
         model, _ = train_iql(s, a, np.zeros(64), s, np.ones(64), IQLSettings(steps=1))
         payload = {"model": model.state_dict()}
@@ -66,7 +82,7 @@ def run(rounds: int = 50, task: str = "carrot_on_plate") -> dict:
     reply = {"waypoints": [{"uv": list(map(float, dense[k])), "tol_px": 8.0, "min_hold": 1} for k in keep],
              "confidence": 1.0}  # fmt: skip
     plan10 = Plan(plan.instruction, plan.objects, validate_trace(reply, (128, 128)), plan.reference, "offline", True)
-    context = VerifierContext(obs.state, obs.rgb)
+    context = VerifierContext(obs.state, obs.rgb, exec_horizon=4)
     rng = np.random.default_rng(0)
 
     def chunks(n: int) -> np.ndarray:
@@ -82,6 +98,8 @@ def run(rounds: int = 50, task: str = "carrot_on_plate") -> dict:
     scratch = tempfile.TemporaryDirectory()
     for name in sorted(VERIFIER_REGISTRY):
         v = _learned(name, env.camera, Path(scratch.name)) if name in LEARNED else make_verifier(name)
+        if v.privileged:  # the oracle reference replays candidates in a shadow copy of this env
+            v.bind(env)
         v.reset(env.instruction, obs.rgb, plan10, env.camera, obs.state)
         others[name] = v
     batch8 = chunks(8)

@@ -322,12 +322,158 @@ def test_bench_verifier_reports_every_verifier():
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     assert set(report["veritas"]) == {"n_5", "n_64", "n_1024"} and report["waypoints"] == 10
-    assert set(report["all_at_n8"]) >= {
-        "veritas",
-        "vlm_constraints",
-        "heuristic",
-        "first_sample",
-        "random",
-        "vgps",
-        "robomonkey",
-    }
+    assert set(report["all_at_n8"]) == set(VERIFIER_REGISTRY)  # every registered verifier, privileged included
+
+
+# --- options that keep the trace informative ----------------------------------------------------------------------
+
+
+def test_monotone_form_never_scores_a_candidate_further_along_lower():
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        v = make_verifier("veritas", monotone=True, tau=float(rng.uniform(3, 30)))
+        v.reset("t", None, plan_from(TRACE, tol=float(rng.uniform(2, 6))), FlatCamera(), STATE0)
+        chunks = np.stack([chunk_along([0, 0], np.cumsum(rng.uniform(-2, 8, (6, 2)), axis=0)) for _ in range(12)])
+        s = v.score(VerifierContext(STATE0), chunks)
+        order = np.argsort(s.details["index_end"])
+        index, score = s.details["index_end"][order], s.scores[order]
+        for i in range(len(index)):
+            for j in range(len(index)):
+                if index[j] > index[i]:
+                    assert score[j] >= score[i]
+    paper = veritas(alpha=0.5, tau=20.0)  # the paper's sum can put proximity before a waypoint of progress
+    behind = chunk_along([0, 0], [(2, 0), (9.5, 0), (14, 0), (16, 0), (18, 0)])  # ends on waypoint 2
+    ahead = chunk_along([0, 0], [(2, 0), (9.5, 0), (19, 0), (29, 0), (35, 20)])  # reaches 3, then veers off
+    s = paper.score(VerifierContext(STATE0), np.stack([behind, ahead]))
+    assert s.details["index_end"][1] > s.details["index_end"][0] and s.scores[1] < s.scores[0]
+    mono = make_verifier("veritas", monotone=True)
+    mono.reset("t", None, plan_from(TRACE), FlatCamera(), STATE0)
+    assert mono.score(VerifierContext(STATE0), np.stack([behind, ahead])).best == 1
+
+
+def test_prefix_option_scores_only_what_will_be_executed():
+    v = make_verifier("veritas", prefix=True)
+    v.reset("t", None, plan_from(TRACE), FlatCamera(), STATE0)
+    good_start = chunk_along([0, 0], [(5, 0), (10, 0), (60, 60), (60, 60)])  # right now, wild later
+    bad_start = chunk_along([0, 0], [(0, 30), (5, 30), (10, 0), (20, 0)])  # wrong now, right later
+    context = VerifierContext(STATE0, exec_horizon=2)
+    assert v.score(context, np.stack([bad_start, good_start])).best == 1
+    assert veritas().score(context, np.stack([bad_start, good_start])).best == 0  # the whole forecast: the other
+
+
+def test_gripper_gate_only_counts_a_grasp_waypoint_reached_with_the_jaws_closing():
+    plan = plan_from(TRACE, gripper=[None, "close", None, "open", None])
+    gated = make_verifier("veritas", gripper_gate=True)
+    gated.reset("t", None, plan, FlatCamera(), STATE0)
+    over_open = chunk_along([0, 0], [(0, 0), (10, 0), (20, 0), (30, 0)], gripper=1.0)  # sweeps past, jaws open
+    s = gated.score(VerifierContext(STATE0), over_open[None])
+    assert s.details["index_end"][0] == 1  # stuck at the grasp waypoint: it never closed there
+    closing = over_open.copy()
+    closing[1:3, 6] = 0.0  # closes at the grasp waypoint (and opens again by the place waypoint)
+    assert gated.score(VerifierContext(STATE0), closing[None]).details["index_end"][0] > 1
+
+
+def test_hold_check_sends_the_index_back_when_the_jaws_closed_on_nothing():
+    plan = plan_from(TRACE, gripper=[None, "close", None, "open", None])
+    v = make_verifier("veritas", hold_check=True)
+    v.reset("t", None, plan, FlatCamera(), STATE0)
+    closed = np.zeros(7)  # gripper command 0: close
+    for x in (0, 10, 10, 20):  # reach waypoint 0, the grasp waypoint, then waypoint 2
+        state = np.r_[ORIGIN + np.array([x, 0]) / PX, 0.1, 0, 0, 0, 0.3]  # opening 0.3: something between jaws
+        v.observe(ExecutedStep(closed, state))
+    assert v.index == 3
+    for _ in range(2):  # the jaws close to nothing: the object slipped out
+        v.observe(ExecutedStep(closed, np.r_[ORIGIN + np.array([25, 0]) / PX, 0.1, 0, 0, 0, 0.0]))
+    assert v.index == 1  # back to the grasp waypoint
+
+
+def test_no_saturation_keeps_judging_after_the_last_waypoint():
+    plan = plan_from(TRACE, gripper=[None, "close", None, "open", None])
+    for saturating in (True, False):
+        v = make_verifier("veritas", no_saturation=not saturating)
+        v.reset("t", None, plan, FlatCamera(), STATE0)
+        for x in (0, 10, 20, 30, 40):
+            v.observe(ExecutedStep(np.r_[np.zeros(6), 1.0], np.r_[ORIGIN + np.array([x, 0]) / PX, 0.1, 0, 0, 0, 1]))
+        assert v.trace_complete
+        at_end = np.r_[ORIGIN + np.array([40, 0]) / PX, 0.1, 0, 0, 0, 1]
+        stays = chunk_along([40, 0], [(40, 0), (40, 0)], gripper=1.0)
+        dives = chunk_along([40, 0], [(20, 0), (10, 0)], gripper=0.0)  # back to re-grasp the placed object
+        s = v.score(VerifierContext(at_end), np.stack([dives, stays])).scores
+        assert (s[0] == s[1]) if saturating else (s[1] > s[0])
+
+
+def test_segment_tie_break_orders_candidates_that_tie_on_the_index_rule():
+    at_end = np.r_[ORIGIN + np.array([40, 0]) / PX, 0.1, 0, 0, 0, 1]
+    far = chunk_along([40, 0], [(40, 20), (40, 30)])
+    near = chunk_along([40, 0], [(40, 1), (40, 2)])
+    for tie_break, best in (("segment", 1), ("index", 0)):  # the paper's rule: every candidate 1, the tie to row 0
+        v = make_verifier("veritas", tie_break=tie_break)
+        v.reset("t", None, plan_from(TRACE), FlatCamera(), STATE0)
+        for x in (0, 10, 20, 30, 40):
+            v.observe(ExecutedStep(np.zeros(7), np.r_[ORIGIN + np.array([x, 0]) / PX, 0.1, 0, 0, 0, 1]))
+        assert v.score(VerifierContext(at_end), np.stack([far, near])).best == best
+
+
+def test_metric_tolerances_and_the_informative_preset():
+    class RayCamera(FlatCamera):
+        def backproject_to_plane(self, pixels, plane_z):
+            return np.r_[np.asarray(pixels) / PX + ORIGIN, plane_z]
+
+    trace = WaypointTrace(tuple(Waypoint((10.0 * k, 0.0), 3.0, 1, False, 1.0, None, 0.1, 0.008) for k in range(5)))
+    v = make_verifier("veritas", metric_tol=True)
+    v.reset("t", None, Plan("t", (), trace), RayCamera(), STATE0)
+    assert np.allclose(v.tol, 8.0)  # 8 mm at 1 px per mm
+    preset = make_verifier("veritas", preset="informative", prefix=False)
+    assert preset.monotone and preset.gripper_gate and preset.depth_aware and not preset.prefix
+    with pytest.raises(ValueError, match="preset"):
+        make_verifier("veritas", preset="nope")
+
+
+# --- the contract every registered verifier keeps -----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from veritas_core.envs.tabletop.env import TabletopEnv
+    from veritas_core.planning.planners import OfflinePlanner, PlanningFrame
+
+    env = TabletopEnv("carrot_on_plate", image_size=128)
+    obs = env.reset(layout=0)
+    plan = OfflinePlanner().plan(PlanningFrame(obs.rgb, env.instruction, env.camera, obs.ee_pos))
+    yield env, obs, plan
+    env.close()
+
+
+def build(name: str, env, folder):
+    """Any registered verifier with defaults; a learned one with a small model of its default size."""
+    from benchmarks.verifier import LEARNED, _learned
+
+    return _learned(name, env.camera, folder) if name in LEARNED else make_verifier(name)
+
+
+@pytest.mark.parametrize("name", sorted(VERIFIER_REGISTRY))
+def test_every_registered_verifier_keeps_the_contract(name, scene, tmp_path):
+    from veritas_core.verifiers.base import VerifierBase
+
+    env, obs, plan = scene
+    cls = VERIFIER_REGISTRY[name]
+    assert issubclass(cls, VerifierBase) and cls.name == name
+    v = build(name, env, tmp_path)
+    if cls.privileged:
+        v.bind(env)
+    if cls.needs_plan:
+        with pytest.raises(ValueError):  # says it needs a plan instead of failing later
+            build(name, env, tmp_path).reset(env.instruction, obs.rgb, None, env.camera, obs.state)
+    v.reset(env.instruction, obs.rgb, plan, env.camera, obs.state)
+    rng = np.random.default_rng(0)
+    chunks = np.zeros((6, 8, 7))
+    chunks[..., :3] = rng.normal(0, 0.01, (6, 8, 3))
+    chunks[..., 6] = 1.0
+    context = VerifierContext(obs.state, obs.rgb, 0, 4)
+    candidates = v.propose(context, chunks) if cls.proposes else chunks
+    assert candidates.shape[0] >= 6 and candidates.shape[1:] == (8, 7)
+    scored = v.score(context, candidates)
+    assert scored.scores.shape == (len(candidates),) and np.isfinite(scored.scores).all()
+    v.observe(ExecutedStep(chunks[0, 0], obs.state, obs.rgb, 1))
+    assert v.trace_complete in (None, True, False)
+    assert env.observe().t == 0  # scoring never moved the live episode

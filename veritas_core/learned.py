@@ -177,12 +177,17 @@ def fit_from_store(store, episode_ids: list[str], encoder, root: Path, settings:
 
 def save_learned(path: Path, payload: dict, encoder, meta: dict) -> Path:
     """A learned verifier's file (atomic), with its encoder and a JSON sidecar of `meta`."""
+    return save_learned_file(path, {**payload, "encoder": encoder.to_dict()}, meta)
+
+
+def save_learned_file(path: Path, payload: dict, meta: dict) -> Path:
+    """`payload` plus `meta` as one torch file (atomic), and `meta` as a JSON sidecar beside it."""
     import io
 
     import torch
 
     buffer = io.BytesIO()
-    torch.save({**payload, "encoder": encoder.to_dict(), "meta": meta}, buffer)
+    torch.save({**payload, "meta": meta}, buffer)
     atomic_write_bytes(path, buffer.getvalue())
     atomic_write_bytes(path.with_suffix(".json"), json.dumps(meta, indent=2, default=str).encode())
     return path

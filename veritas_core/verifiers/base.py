@@ -1,9 +1,20 @@
 """The Verifier interface (the paper's Eq. 3, V(o_t, a_{t:t+H}, l) -> R), the chunk forecast, and the registry.
 
-Per episode: `reset(instruction, first_frame, plan, camera)` once; then at every decision `score(context,
+Per episode: `reset(instruction, first_frame, plan, camera, state)` once; then at every decision `score(context,
 chunks)` -> N scores (higher is better) and per-candidate details for the logs; and after every executed control
 step `observe(step)`, so verifiers with state (a waypoint index, an FSM stage) advance on what actually happened,
 never on a candidate that was not run.
+
+What steering needs to know about a verifier is declared on its class, never probed (`VerifierBase` holds the
+defaults):
+- `needs_plan`: reset() needs a Plan (a waypoint trace); the planner is only asked for verifiers that need one.
+- `needs_reference`: it also needs the plan's object-centric reference waypoints (the constraints verifier).
+- `proposes`: it may add candidates of its own (`propose(context, chunks) -> (N + K, H, 7)`) before scoring.
+- `privileged`: it reads simulator state (`bind(env)` before reset): a reference that measures headroom in
+  simulation, never a default, and refused as a rule that selects training data unless a config asks for it.
+- `learned`: it is trained on the episode store first (`fit(store, episode_ids, root, ...) -> model file`), and
+  built with `model=<that file>`; the flywheel retrains it every round on the grown store.
+- `trace_complete`: after an episode, whether its plan was followed to the end (None: it keeps no trace).
 """
 
 from __future__ import annotations
@@ -20,11 +31,13 @@ from veritas_core.planning.trace import Plan
 
 @dataclass(frozen=True)
 class VerifierContext:
-    """What a verifier may read at a decision: proprioception and the verifier camera's frame."""
+    """What a verifier may read at a decision: proprioception, the verifier camera's frame, and how many of the
+    chunk's actions will be executed before the next decision (None: all of them)."""
 
     state: np.ndarray  # (7,) [x, y, z, roll, pitch, yaw, gripper_opening]
     rgb: np.ndarray | None = None
     t: int = 0
+    exec_horizon: int | None = None
 
     @property
     def ee_pos(self) -> np.ndarray:
@@ -53,6 +66,11 @@ class Scores:
 
 class Verifier(Protocol):
     name: str
+    needs_plan: bool
+    needs_reference: bool
+    proposes: bool
+    privileged: bool
+    learned: bool
 
     def reset(self, instruction: str, first_frame: np.ndarray | None, plan: Plan | None,
               camera: PinholeCamera | None, state: np.ndarray) -> None: ...  # fmt: skip
@@ -60,6 +78,48 @@ class Verifier(Protocol):
     def score(self, context: VerifierContext, chunks: np.ndarray) -> Scores: ...
 
     def observe(self, step: ExecutedStep) -> None: ...
+
+    @property
+    def trace_complete(self) -> bool | None: ...
+
+
+class VerifierBase:
+    """Defaults for the capability flags and the optional members: a verifier that keeps no state between steps
+    and needs no plan only writes `score`."""
+
+    name = "verifier"
+    needs_plan = False
+    needs_reference = False
+    proposes = False
+    privileged = False
+    learned = False
+    # library sources (relative to veritas_core/) besides its own module that decide how it scores: part of the
+    # code version of the episodes it steers (veritas_core.flywheel.rollout_code)
+    sources: tuple[str, ...] = ()
+
+    @classmethod
+    def fit(cls, store, episode_ids: list[str], root, *, camera, k: int, steps: int, seed: int = 0):
+        """Train on store episodes and return the model file (learned verifiers only)."""
+        raise NotImplementedError(f"verifier {cls.name!r} is not trained on the episode store")
+
+    def reset(self, instruction, first_frame, plan, camera, state) -> None:
+        pass
+
+    def score(self, context: VerifierContext, chunks: np.ndarray) -> Scores:
+        raise NotImplementedError
+
+    def observe(self, step: ExecutedStep) -> None:
+        pass
+
+    def propose(self, context: VerifierContext, chunks: np.ndarray) -> np.ndarray:
+        return chunks
+
+    def bind(self, env) -> None:
+        """Privileged verifiers receive the live simulator here, before reset."""
+
+    @property
+    def trace_complete(self) -> bool | None:
+        return None
 
 
 VERIFIER_REGISTRY: dict[str, Callable[..., Verifier]] = {}
@@ -74,6 +134,15 @@ def register_verifier(name: str):
         return cls
 
     return decorator
+
+
+def verifier_class(name: str) -> type:
+    """The class registered as `name` (its capability flags, without building it)."""
+    from veritas_core import verifiers  # noqa: F401 - registers the built-in verifiers
+
+    if name not in VERIFIER_REGISTRY:
+        raise ValueError(f"unknown verifier {name!r}; registered: {', '.join(sorted(VERIFIER_REGISTRY))}")
+    return VERIFIER_REGISTRY[name]
 
 
 def make_verifier(name: str, **params: Any) -> Verifier:

@@ -5,34 +5,22 @@ from __future__ import annotations
 
 import numpy as np
 
-from veritas_core.verifiers.base import ExecutedStep, Scores, VerifierContext, register_verifier
+from veritas_core.verifiers.base import Scores, VerifierBase, VerifierContext, register_verifier
 
 
 @register_verifier("first_sample")
-class FirstSampleVerifier:
-    def reset(self, instruction, first_frame, plan, camera, state) -> None:
-        pass
-
+class FirstSampleVerifier(VerifierBase):
     def score(self, context: VerifierContext, chunks: np.ndarray) -> Scores:
         scores = np.zeros(len(chunks))
         scores[0] = 1.0
         return Scores(scores, {})
 
-    def observe(self, step: ExecutedStep) -> None:
-        pass
-
 
 @register_verifier("random")
-class RandomVerifier:
+class RandomVerifier(VerifierBase):
     def __init__(self, seed: int = 0) -> None:
         self.seed = seed
         self.rng = np.random.default_rng(seed)
 
-    def reset(self, instruction, first_frame, plan, camera, state) -> None:
-        pass
-
     def score(self, context: VerifierContext, chunks: np.ndarray) -> Scores:
         return Scores(self.rng.random(len(chunks)), {})
-
-    def observe(self, step: ExecutedStep) -> None:
-        pass

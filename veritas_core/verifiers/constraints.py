@@ -19,7 +19,14 @@ import numpy as np
 from veritas_core.envs.camera import PinholeCamera
 from veritas_core.perception.detector import ObjectDetection, PerFrameTracker, Tracker
 from veritas_core.planning.trace import Plan
-from veritas_core.verifiers.base import ExecutedStep, Scores, VerifierContext, forecast_pixels, register_verifier
+from veritas_core.verifiers.base import (
+    ExecutedStep,
+    Scores,
+    VerifierBase,
+    VerifierContext,
+    forecast_pixels,
+    register_verifier,
+)
 
 _MIDPOINT = re.compile(r"^midpoint\((.*)\)$")
 
@@ -57,7 +64,10 @@ def resolve_reference(ref: str, plan: Plan, tracked: dict[str, ObjectDetection])
 
 
 @register_verifier("vlm_constraints")
-class ConstraintsVerifier:
+class ConstraintsVerifier(VerifierBase):
+    needs_plan = True
+    needs_reference = True
+
     def __init__(self, alpha: float = 0.5, tau: float = 1.0, hysteresis: float = 0.2, stall_steps: int = 8,
                  tracker: Tracker | None = None) -> None:  # fmt: skip
         if not 0 <= alpha <= 1 or tau <= 0 or hysteresis < 0 or stall_steps < 1:
@@ -106,6 +116,10 @@ class ConstraintsVerifier:
         if (self.since_advance >= self.stall_steps and self.index < self.K - 1
                 and self.waypoints[self.index].skippable):  # fmt: skip
             self.index, self.hold, self.inside, self.since_advance = self.index + 1, 0, False, 0
+
+    @property
+    def trace_complete(self) -> bool:
+        return self.index >= self.K
 
     def score(self, context: VerifierContext, chunks: np.ndarray) -> Scores:
         goals, scales = self._goals()

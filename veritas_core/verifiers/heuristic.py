@@ -21,7 +21,14 @@ import numpy as np
 from veritas_core.envs.camera import PinholeCamera
 from veritas_core.perception.detector import PerFrameTracker, Tracker
 from veritas_core.planning.trace import Plan
-from veritas_core.verifiers.base import ExecutedStep, Scores, VerifierContext, forecast_pixels, register_verifier
+from veritas_core.verifiers.base import (
+    ExecutedStep,
+    Scores,
+    VerifierBase,
+    VerifierContext,
+    forecast_pixels,
+    register_verifier,
+)
 
 STAGES = ("APPROACH", "ALIGN", "ENGAGE", "MANIPULATE", "RELEASE", "SETTLE", "DONE")
 RANK = {s: i for i, s in enumerate(STAGES)}
@@ -70,7 +77,9 @@ class HeuristicState:
 
 
 @register_verifier("heuristic")
-class HeuristicVerifier:
+class HeuristicVerifier(VerifierBase):
+    needs_plan = True  # the plan's objects: which to track as source and target
+
     def __init__(
         self,
         engage_tol: float = 1.5,
@@ -159,6 +168,10 @@ class HeuristicVerifier:
             self.since_gain += 1
         if self.since_gain == self.stall_steps and self.diagnose is not None:
             self.diagnoses.append(self.diagnose(self.instruction, list(self.frames)))
+
+    @property
+    def trace_complete(self) -> bool:
+        return self.state.stage == "DONE"
 
     @property
     def stalled(self) -> bool:

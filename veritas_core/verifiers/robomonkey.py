@@ -14,13 +14,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from veritas_core.verifiers.base import ExecutedStep, Scores, VerifierContext, register_verifier
+from veritas_core.verifiers.base import Scores, VerifierBase, VerifierContext, register_verifier
 
 CONTINUOUS = slice(0, 6)  # dx, dy, dz, droll, dpitch, dyaw; index 6 is the gripper command
 
 
 @register_verifier("robomonkey")
-class RoboMonkeyVerifier:
+class RoboMonkeyVerifier(VerifierBase):
+    sources = ("learned.py",)
+    proposes = True
+
     def __init__(self, model: str | None = None, k: int = 16, seed: int = 0, min_std: float = 1e-3) -> None:
         from veritas_core.learned import load_scorer
 
@@ -41,8 +44,9 @@ class RoboMonkeyVerifier:
         if self.k == 0 or len(chunks) < 2:
             return chunks
         first = chunks[:, 0, :]
-        gripper = 1.0 if (first[:, 6] > 0).mean() >= 0.5 else -1.0  # majority vote, as RoboMonkey does
-        agreeing = np.flatnonzero(np.sign(first[:, 6]) == np.sign(gripper))
+        # The gripper by majority vote, as RoboMonkey does (the command is absolute in [0, 1], 1 = open)
+        closed = first[:, 6] < 0.5
+        agreeing = np.flatnonzero(closed == (closed.mean() > 0.5))
         pool = agreeing if len(agreeing) else np.arange(len(chunks))
         mean = first[pool, CONTINUOUS].mean(axis=0)
         std = np.maximum(first[pool, CONTINUOUS].std(axis=0), self.min_std)
@@ -58,6 +62,3 @@ class RoboMonkeyVerifier:
         s = np.repeat(np.concatenate([context.state, env])[None], len(chunks), axis=0)
         r = self.scorer.score(s, np.asarray(chunks)[:, 0, :])
         return Scores(np.asarray(r, dtype=float), {"reward": np.round(r, 5).tolist()})
-
-    def observe(self, step: ExecutedStep) -> None:
-        pass

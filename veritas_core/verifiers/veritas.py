@@ -7,13 +7,31 @@ s = alpha * i / K + (1 - alpha) * exp(-d / tau), with d the distance at that ste
 and s = 1 once every waypoint is reached. The paper's Section 4.1 form (score = minus the mean distance of the
 path to the nearest trace segment) is `form="segment"`.
 
-Options beyond the paper, all off by default (the defaults stay the paper's until measurements say otherwise):
+Options beyond the paper, all off by default (the defaults stay the paper's; each is measured side by side with
+it in the verifier comparison). What they answer (measured on the paper form: the trace completes in 96% of
+episodes, failures included, and from then on every candidate ties at 1; a candidate one waypoint further along
+can score lower; only the first exec_horizon forecast steps are ever executed):
 - `skip_ahead`: a skippable waypoint is passed when the path already meets the next waypoint's tolerance.
 - `gripper_weight` (beta): traces with gripper events (open / close at a waypoint) penalise candidates whose
   gripper commands contradict the state expected from the events passed so far: s -= beta * mismatch share.
 - `depth_aware`: waypoints with an estimated height are lifted to 3D on the calibrated camera's ray; distances are
   measured in 3D and expressed in pixels at the waypoint's depth, so tol_px and tau keep their meaning but motion
   along the viewing ray is no longer free.
+- `prefix`: score only the actions that will be executed before the next decision (context.exec_horizon).
+- `monotone`: s = (i + exp(-d / tau)) / K: progress dominates distance, so a candidate further along never scores
+  lower (the paper's alpha-weighted sum lets proximity outweigh a waypoint).
+- `gripper_gate`: a waypoint with a gripper event is only reached with the gripper commanded that way there (the
+  grasp waypoint with the jaws closing, the place waypoint with them opening), so passing over the target while
+  still carrying no longer completes the trace.
+- `hold_check`: between the grasp and the place waypoints, proprioception that says the jaws closed on nothing
+  (opening under `empty_opening` while commanded closed, for 2 steps) sends the index back to the grasp waypoint.
+- `no_saturation`: once every waypoint is reached the score keeps measuring: closeness to the last waypoint
+  (the retreat) times the share of the chunk's gripper commands that agree with the last event (open).
+- `tie_break="segment"`: equal scores are ordered by the segment form (closeness of the path to the remaining
+  trace) instead of by candidate index.
+- `metric_tol`: waypoints with a metric tolerance (`tol_m`) use it, converted to pixels at the waypoint's depth.
+`preset="informative"` turns on prefix, monotone, gripper_gate, hold_check, no_saturation, segment tie-breaks,
+metric_tol and depth_aware (each can still be set on its own).
 """
 
 from __future__ import annotations
@@ -24,7 +42,20 @@ import numpy as np
 
 from veritas_core.envs.camera import PinholeCamera
 from veritas_core.planning.trace import Plan
-from veritas_core.verifiers.base import ExecutedStep, Scores, VerifierContext, forecast_pixels, register_verifier
+from veritas_core.verifiers.base import (
+    ExecutedStep,
+    Scores,
+    VerifierBase,
+    VerifierContext,
+    forecast_pixels,
+    register_verifier,
+)
+
+PRESETS = {
+    "informative": {"prefix": True, "monotone": True, "gripper_gate": True, "hold_check": True,
+                    "no_saturation": True, "tie_break": "segment", "metric_tol": True, "depth_aware": True},
+}  # fmt: skip
+EMPTY_STEPS = 2  # executed steps with the jaws closed on nothing before the grasp counts as missed
 
 
 def segment_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
@@ -38,17 +69,46 @@ def segment_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
     return np.sqrt(((points[..., None, :] - closest) ** 2).sum(-1)).min(-1)
 
 
+def break_ties(scores: np.ndarray, secondary: np.ndarray) -> np.ndarray:
+    """`scores` with exact ties ordered by `secondary` (in [0, 1]), without reordering anything else: the added
+    amount stays below a thousandth of the smallest gap between distinct scores."""
+    distinct = np.unique(scores[np.isfinite(scores)])
+    gap = float(np.diff(distinct).min()) if len(distinct) > 1 else 1.0
+    return scores + 1e-3 * gap * np.clip(secondary, 0.0, 1.0)
+
+
 @register_verifier("veritas")
-class VeritasVerifier:
+class VeritasVerifier(VerifierBase):
+    needs_plan = True
+
     def __init__(self, alpha: float = 0.5, tau: float = 20.0, form: Literal["progress", "segment"] = "progress",
-                 skip_ahead: bool = False, gripper_weight: float = 0.0, depth_aware: bool = False) -> None:  # fmt: skip
+                 skip_ahead: bool = False, gripper_weight: float = 0.0, depth_aware: bool | None = None,
+                 prefix: bool | None = None, monotone: bool | None = None, gripper_gate: bool | None = None,
+                 hold_check: bool | None = None, no_saturation: bool | None = None,
+                 tie_break: Literal["index", "segment"] | None = None, metric_tol: bool | None = None,
+                 empty_opening: float = 0.06, preset: str | None = None) -> None:  # fmt: skip
         if not 0 <= alpha <= 1 or tau <= 0:
             raise ValueError(f"veritas verifier needs 0 <= alpha <= 1 and tau > 0, got alpha={alpha}, tau={tau}")
         if form not in ("progress", "segment"):
             raise ValueError(f"veritas verifier form must be 'progress' or 'segment', got {form!r}")
+        if preset is not None and preset not in PRESETS:
+            raise ValueError(f"veritas verifier preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        chosen = {"depth_aware": depth_aware, "prefix": prefix, "monotone": monotone, "gripper_gate": gripper_gate,
+                  "hold_check": hold_check, "no_saturation": no_saturation, "tie_break": tie_break,
+                  "metric_tol": metric_tol}  # fmt: skip
+        defaults = PRESETS.get(preset, {})
+        options = {k: v if v is not None else defaults.get(k, "index" if k == "tie_break" else False)
+                   for k, v in chosen.items()}  # fmt: skip
+        if options["tie_break"] not in ("index", "segment"):
+            raise ValueError(f"veritas verifier tie_break must be 'index' or 'segment', got {tie_break!r}")
         self.alpha, self.tau, self.form = alpha, tau, form
-        self.skip_ahead, self.gripper_weight, self.depth_aware = skip_ahead, gripper_weight, depth_aware
-        self.index, self.hold = 0, 0
+        self.skip_ahead, self.gripper_weight = skip_ahead, gripper_weight
+        self.depth_aware, self.prefix, self.monotone = options["depth_aware"], options["prefix"], options["monotone"]
+        self.gripper_gate, self.hold_check = options["gripper_gate"], options["hold_check"]
+        self.no_saturation, self.tie_break, self.metric_tol = (options["no_saturation"], options["tie_break"],
+                                                               options["metric_tol"])  # fmt: skip
+        self.empty_opening = empty_opening
+        self.index, self.hold, self.empty_steps = 0, 0, 0
 
     def reset(self, instruction: str, first_frame, plan: Plan | None, camera: PinholeCamera | None,
               state: np.ndarray) -> None:  # fmt: skip
@@ -56,30 +116,49 @@ class VeritasVerifier:
             raise ValueError("the veritas verifier needs a plan (a waypoint trace) and the verifier camera")
         self.camera, self.plan = camera, plan
         trace = plan.trace
+        waypoints = trace.waypoints
         self.uv, self.tol = trace.uv, trace.tol_px
-        self.min_hold = np.array([w.min_hold for w in trace.waypoints])
-        self.skippable = np.array([w.skippable for w in trace.waypoints])
-        self.K = len(trace.waypoints)
+        self.min_hold = np.array([w.min_hold for w in waypoints])
+        self.skippable = np.array([w.skippable for w in waypoints])
+        self.K = len(waypoints)
+        heights = [w.height_m for w in waypoints]
+        self.goals_3d = None
+        depth = None
+        if (self.depth_aware or self.metric_tol) and all(h is not None for h in heights):
+            goals = np.stack([camera.backproject_to_plane(np.array(w.uv), h)
+                              for w, h in zip(waypoints, heights, strict=True)])  # fmt: skip
+            _, depth = camera.project(goals)
+            self.px_per_m = camera.focal_px / np.maximum(depth, 1e-3)  # (K,)
+            if self.depth_aware:
+                self.goals_3d = goals
+        if self.metric_tol and depth is not None:
+            self.tol = np.array([w.tol_m * p if w.tol_m is not None else t
+                                 for w, p, t in zip(waypoints, self.px_per_m, self.tol, strict=True)])  # fmt: skip
         self.tol_padded = np.append(self.tol, -1.0)
         self.hold_padded = np.append(self.min_hold, 1 << 30)
         # expected gripper state after passing waypoint k: the last event at or before k (None: no event yet)
-        events = [w.gripper for w in trace.waypoints]
+        events = [w.gripper for w in waypoints]
         self.has_events = any(e is not None for e in events)
         self.has_event = np.array([e is not None for e in events])
+        self.event_open = np.array([1.0 if e == "open" else 0.0 for e in events])
         self.expected_open_after = np.empty(self.K + 1)  # index i -> expected "open" while heading to waypoint i
         state_open = float(state[6] > 0.5)
         self.expected_open_after[0] = state_open
         for k, e in enumerate(events):
             state_open = 1.0 if e == "open" else 0.0 if e == "close" else state_open
             self.expected_open_after[k + 1] = state_open
-        heights = [w.height_m for w in trace.waypoints]
-        self.goals_3d = None
-        if self.depth_aware and all(h is not None for h in heights):
-            self.goals_3d = np.stack([camera.backproject_to_plane(np.array(w.uv), h)
-                                      for w, h in zip(trace.waypoints, heights, strict=True)])  # fmt: skip
-            _, depth = camera.project(self.goals_3d)
-            self.px_per_m = camera.focal_px / np.maximum(depth, 1e-3)  # (K,)
-        self.index, self.hold = 0, 0
+        self.close_k = next((k for k, e in enumerate(events) if e == "close"), None)
+        self.open_k = next((k for k, e in enumerate(events) if e == "open" and k > (self.close_k or -1)), None)
+        self.index, self.hold, self.empty_steps = 0, 0, 0
+
+    @property
+    def trace_complete(self) -> bool:
+        return self.index >= self.K
+
+    @property
+    def _plain(self) -> bool:
+        """The paper's index rule (no option changes when a waypoint counts as reached): the padded-table path."""
+        return not (self.skip_ahead or self.gripper_gate)
 
     # -- the index rule, shared by observe (one executed point) and score (N forecast paths) -----------------------
 
@@ -91,9 +170,10 @@ class VeritasVerifier:
         du, dv = pixels[:, 0] - goal[:, 0], pixels[:, 1] - goal[:, 1]
         return np.sqrt(du * du + dv * dv)
 
-    def _advance(self, pixels, positions, index, hold):
-        """One step of the rule for a batch: returns (d before advancing, new index, new hold)."""
-        if not self.skip_ahead:
+    def _advance(self, pixels, positions, index, hold, commanded_open=None):
+        """One step of the rule for a batch: returns (d before advancing, new index, new hold). `commanded_open`
+        (N,) is the gripper command at this step, for the gripper gate."""
+        if self._plain:
             # The paper's rule, with per-waypoint tables padded by one "done" entry (tolerance -1: never inside)
             # so no index clamping is needed: the hot path at N = 1024.
             d = self._distance(pixels, positions, index)
@@ -113,22 +193,32 @@ class VeritasVerifier:
             d = np.where(skip, d_next, d)
             k = np.minimum(index, self.K - 1)
         inside = active & (d < self.tol[k])
+        if self.gripper_gate and commanded_open is not None:
+            inside &= ~self.has_event[k] | (commanded_open == self.event_open[k])
         hold = np.where(inside, hold + 1, 0)
         advance = inside & (hold >= self.min_hold[k])
         return d, np.where(advance, index + 1, index), np.where(advance, 0, hold)
 
     def observe(self, step: ExecutedStep) -> None:
         pixel, _ = self.camera.project(step.state[:3])
+        commanded_open = np.array([float(step.action[6] > 0.5)])
         _, index, hold = self._advance(pixel[None], step.state[None, :3], np.array([self.index]),
-                                       np.array([self.hold]))  # fmt: skip
+                                       np.array([self.hold]), commanded_open)  # fmt: skip
         self.index, self.hold = int(index[0]), int(hold[0])
+        if self.hold_check and self.close_k is not None:
+            carrying = self.close_k < self.index <= (self.open_k if self.open_k is not None else self.K)
+            empty = step.state[6] < self.empty_opening and step.action[6] < 0.5
+            self.empty_steps = self.empty_steps + 1 if carrying and empty else 0
+            if self.empty_steps >= EMPTY_STEPS:  # the jaws closed on nothing: the grasp is still to be made
+                self.index, self.hold, self.empty_steps = self.close_k, 0, 0
 
     def score(self, context: VerifierContext, chunks: np.ndarray) -> Scores:
+        if self.prefix and context.exec_horizon:
+            chunks = chunks[:, : context.exec_horizon]
         pixels, positions = forecast_pixels(self.camera, context.ee_pos, chunks)  # (N, H, 2), (N, H, 3)
         n, h = pixels.shape[:2]
         if self.form == "segment":
-            remaining = self.uv[min(self.index, self.K - 1) :] if self.index < self.K - 1 else self.uv[-2:]
-            d = segment_distance(pixels, remaining)  # (N, H)
+            d = self._segment_distance(pixels)  # (N, H)
             scores = -d.mean(axis=1)
             return Scores(scores, {"mean_segment_distance_px": d.mean(axis=1), "index": self.index,
                                    "forecast_px_end": pixels[:, -1]})  # fmt: skip
@@ -136,10 +226,11 @@ class VeritasVerifier:
         hold = np.full(n, self.hold)
         mismatch = np.zeros(n)
         d = np.zeros(n)
-        fast = not self.skip_ahead and self.goals_3d is None
+        fast = self._plain and self.goals_3d is None and not (self.gripper_weight and self.has_events)
         if fast:  # the paper's rule in pixels, on per-step contiguous columns (the N = 1024 hot path)
             us, vs = np.ascontiguousarray(pixels[..., 0].T), np.ascontiguousarray(pixels[..., 1].T)
             goal_u, goal_v = np.append(self.uv[:, 0], self.uv[-1, 0]), np.append(self.uv[:, 1], self.uv[-1, 1])
+        commanded = (chunks[:, :, 6] > 0.5).astype(float)  # (N, H) gripper commanded open
         for step in range(h):
             if fast:
                 du, dv = us[step] - goal_u[index], vs[step] - goal_v[index]
@@ -147,21 +238,40 @@ class VeritasVerifier:
                 hold = (hold + 1) * (d < self.tol_padded[index])
                 advance = hold >= self.hold_padded[index]
                 index, hold = index + advance, hold * ~advance
-            else:
-                d, index, hold = self._advance(pixels[:, step], positions[:, step], index, hold)
+                continue
+            d, index, hold = self._advance(pixels[:, step], positions[:, step], index, hold, commanded[:, step])
             if self.gripper_weight and self.has_events:
                 expected_open = self.expected_open_after[np.minimum(index, self.K)]
-                commanded_open = (chunks[:, step, 6] > 0.5).astype(float)
                 # Near a pending event waypoint (within twice its tolerance) either command is fine: the event
                 # is due there, and the index only advances after min_hold frames inside the tolerance.
                 k = np.minimum(index, self.K - 1)
                 due = (index < self.K) & self.has_event[k] & (d < 2 * self.tol[k])
-                mismatch += np.where(due, 0.0, np.abs(commanded_open - expected_open)) / h
+                mismatch += np.where(due, 0.0, np.abs(commanded[:, step] - expected_open)) / h
+        done = index >= self.K
+        if self.no_saturation or self.monotone:
+            # distance at the last step to the waypoint in play (the last one once all are reached)
+            d = self._distance(pixels[:, -1], positions[:, -1], index)
+        proximity = np.exp(-d / self.tau)
+        if self.no_saturation and self.has_events:
+            agree = 1.0 - np.abs(commanded - self.expected_open_after[self.K]).mean(axis=1)
+            proximity = np.where(done, proximity * agree, proximity)
         progress = index / self.K
-        scores = self.alpha * progress + (1 - self.alpha) * np.exp(-d / self.tau)
-        scores = np.where(index >= self.K, 1.0, scores)
+        if self.monotone:
+            scores = (np.minimum(index, self.K) + proximity) / self.K
+            if not self.no_saturation:
+                scores = np.where(done, 1.0 + 1.0 / self.K, scores)
+        else:
+            scores = self.alpha * progress + (1 - self.alpha) * proximity
+            if not self.no_saturation:
+                scores = np.where(done, 1.0, scores)
         if self.gripper_weight and self.has_events:
             scores = scores - self.gripper_weight * mismatch
+        if self.tie_break == "segment":
+            scores = break_ties(scores, np.exp(-self._segment_distance(pixels).mean(axis=1) / self.tau))
         details = {"index_end": index, "progress": progress, "distance_px": d, "gripper_mismatch": mismatch,
                    "index": self.index, "forecast_px_end": pixels[:, -1]}  # fmt: skip
         return Scores(scores, details)
+
+    def _segment_distance(self, pixels: np.ndarray) -> np.ndarray:
+        remaining = self.uv[min(self.index, self.K - 1) :] if self.index < self.K - 1 else self.uv[-2:]
+        return segment_distance(pixels, remaining)

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from veritas_core.verifiers.base import ExecutedStep, Scores, VerifierContext, register_verifier
+from veritas_core.verifiers.base import Scores, VerifierBase, VerifierContext, register_verifier
 
 
 @register_verifier("vgps")
-class VGPSVerifier:
+class VGPSVerifier(VerifierBase):
+    sources = ("learned.py",)
+
     def __init__(self, model: str | None = None, beta: float = 0.0, seed: int = 0) -> None:
         from veritas_core.learned import load_model
 
@@ -34,6 +36,3 @@ class VGPSVerifier:
         q = self.q.q(np.repeat(s[None], len(chunks), axis=0), np.asarray(chunks)[:, 0, :])
         scores = q if self.beta == 0 else q / self.beta + self.rng.gumbel(size=len(q))
         return Scores(np.asarray(scores, dtype=float), {"q": q.round(5).tolist()})
-
-    def observe(self, step: ExecutedStep) -> None:
-        pass
