@@ -24,7 +24,12 @@ evaluate:
 flywheel:
   rounds: 3
 experiments:
-  verifiers: [base, veritas, "veritas:depth_aware=true", vlm_constraints, heuristic, random]
+  # veritas:preset=informative is the paper form with every measured fix on (veritas_core/verifiers/veritas.py);
+  # veritas:planner=oracle and oracle_lookahead are PRIVILEGED references (simulator state): the trace and the
+  # verifier at their best, to tell which link of the chain holds steering back. foresight, vgps and robomonkey
+  # are added by the flags below (they are trained first).
+  verifiers: [base, veritas, "veritas:preset=informative", "veritas:planner=oracle", vlm_constraints, heuristic,
+              random, oracle_lookahead]
   n_values: [1, 2, 4, 8, 16, 32]
   horizons: [1, 2, 4, 8]
   data_sizes: [20, 30, 50, 100]   # trajectories per task; auto needs that many verified successes per task

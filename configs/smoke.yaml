@@ -27,11 +27,12 @@ flywheel:
   selection_rule: all    # a 4-step policy succeeds at nothing; `all` keeps the pipeline's every step running
   report_overlays: 1
 experiments:
-  verifiers: [base, veritas, vlm_constraints, heuristic, random]
+  verifiers: [base, veritas, "veritas:preset=informative", vlm_constraints, heuristic, random, oracle_lookahead]
   n_values: [1, 2, 4]
   horizons: [2, 4]
   vgps_steps: 100
   robomonkey_steps: 100
+  foresight_steps: 50
   robomonkey_k: 4
   data_sizes: [1, 2]
   scaling_collect_per_task: 3

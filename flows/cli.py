@@ -12,6 +12,7 @@ apply_project_env()
 
 import json  # noqa: E402 - the environment above must be in place before any further import
 import sys  # noqa: E402
+from enum import Enum  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Annotated  # noqa: E402
 
@@ -651,6 +652,12 @@ experiment_app = typer.Typer(help="Experiments behind the README's figures (slow
 app.add_typer(experiment_app, name="experiment")
 
 
+# The paper's experiments (flows/experiments.py EXPERIMENTS has one flow each): a choice, so --help and a typo's
+# error list them all.
+EXPERIMENT_NAMES = ("verifiers", "n-sweep", "horizon-sweep", "rounds", "data-scaling")
+ExperimentName = Enum("ExperimentName", {n.replace("-", "_"): n for n in EXPERIMENT_NAMES}, type=str)
+
+
 @experiment_app.command("steering")
 def experiment_steering(
     config: ConfigPath,
@@ -712,7 +719,7 @@ def experiment_steering(
 
 @experiment_app.command("run")
 def experiment_run(
-    name: Annotated[str, typer.Argument(help="verifiers, n-sweep, horizon-sweep or rounds")],
+    name: Annotated[ExperimentName, typer.Argument(help="which of the paper's experiments")],
     config: ConfigPath,
     set_: SetOption = None,
     checkpoint: Annotated[Path | None, typer.Option(help="checkpoint to evaluate (default: the config's base)")] = None,
@@ -726,9 +733,7 @@ def experiment_run(
     from flows.experiments import EXPERIMENTS, command_line
     from flows.flywheel import task_runner
 
-    if name not in EXPERIMENTS:
-        typer.echo(f"error: unknown experiment {name!r}; experiments: {', '.join(EXPERIMENTS)}", err=True)
-        raise typer.Exit(2)
+    name = name.value
     command = command_line(name, str(config), list(set_ or []))
     try:
         run = EXPERIMENTS[name].with_options(task_runner=task_runner(experiment))
@@ -749,20 +754,30 @@ def experiment_results(
     readme: Annotated[Path, typer.Option(help="Markdown file whose results section is regenerated")] = Path(
         "README.md"
     ),
+    results: Annotated[Path, typer.Option(help="folder of the committed result summaries")] = Path("results"),
+    collect: Annotated[
+        bool, typer.Option(help="first refresh results/ from the latest experiment outputs under the data root")
+    ] = True,
     config_name: Annotated[str | None, typer.Option("--config-name", help="only this config's results")] = None,
 ) -> None:
-    """Regenerate the README's results section (between its results markers) from the latest experiment
-    outputs under <data root>/experiments/: nothing in it is typed by hand."""
-    from veritas_core.report import render_results_section, replace_results_section
+    """Refresh results/ (one small JSON summary per experiment, no absolute paths) from the latest outputs under
+    <data root>/experiments/, derive results/headline.json, and regenerate the README's results section from
+    results/ alone: nothing in it is typed by hand, and the repository can check it."""
+    from veritas_core.report import replace_results_section
+    from veritas_core.results import collect as collect_results
+    from veritas_core.results import render_section, write_headline
     from veritas_core.runtime_env import data_root
 
-    section = render_results_section(data_root() / "experiments", config_name)
+    written = collect_results(data_root() / "experiments", results, config_name) if collect else []
+    headline = write_headline(results)
+    section = render_section(results)
     try:
         replace_results_section(readme, section)
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    typer.echo(f"{readme}: results section regenerated ({section.count('### ')} experiments)")
+    typer.echo(f"{results}: {len(written)} summaries refreshed, {headline}; {readme}: results section regenerated "
+               f"({section.count('### ')} experiments)")  # fmt: skip
 
 
 UI_HOST, UI_PORT = "127.0.0.1", 4200

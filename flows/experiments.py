@@ -30,6 +30,7 @@ from tasks.steps import (
     rollouts_task,
     select_task,
     train_robomonkey_task,
+    train_verifier_task,
     train_vgps_task,
     with_results,
 )
@@ -80,38 +81,60 @@ def _base_checkpoint(config: dict, checkpoint: str | None) -> str:
     return checkpoint or with_results(pretrain_task, data_root_of(config))(config)
 
 
-def train_value_baseline(config: dict, checkpoint: str) -> dict:
-    """V-GPS's offline data: the plain policy on the collection layouts (rollout.episodes_per_task per task,
-    disjoint from the evaluation layouts), with their success labels."""
+def collection_batches(config: dict, checkpoint: str) -> list[dict]:
+    """The offline data of the learned verifiers: the plain policy on the collection layouts
+    (rollout.episodes_per_task per task, disjoint from the evaluation layouts), with their success labels."""
     experiment = ExperimentConfig.model_validate(config)
-    root = data_root_of(config)
-    rollouts = with_results(rollouts_task, root)
+    rollouts = with_results(rollouts_task, data_root_of(config))
     workers = rollout_workers(experiment)
     futures = [rollouts.submit(config, checkpoint, t, "collect", "base", 0, workers) for t in experiment.sim.tasks]
-    batches = [f.result() for f in futures]
-    return with_results(train_vgps_task, root)(config, checkpoint, batches[0]["store"],
-                                               max(b["store_version"] for b in batches),
-                                               [b["batch_id"] for b in batches])  # fmt: skip
+    return [f.result() for f in futures]
+
+
+def relative_to_root(path: str, config: dict) -> str:
+    """A model file as conditions name it: relative to the data root (batch ids and reports stay the same
+    wherever the data root is)."""
+    root = data_root_of(config).resolve()
+    resolved = Path(path).resolve()
+    return str(resolved.relative_to(root)) if resolved.is_relative_to(root) else str(resolved)
+
+
+def audited(config: dict) -> dict:
+    """The config with verifier.audit on: every steered condition logs the privileged lookahead's potentials."""
+    return {**config, "verifier": {**config.get("verifier", {}), "audit": True}}
 
 
 @flow(name="experiment-verifiers")
 def verifier_comparison(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     experiment = ExperimentConfig.model_validate(config)
+    root = data_root_of(config)
     checkpoint = _base_checkpoint(config, checkpoint)
+    if experiment.experiments.audit:
+        config = audited(config)
     conditions, labels = list(experiment.experiments.verifiers), {}
-    if experiment.experiments.vgps:  # the learned baseline, trained on the base policy's collection episodes
-        vgps = train_value_baseline(config, checkpoint)
-        condition = f"vgps:model={vgps['model']},beta={experiment.experiments.vgps_beta}"
+    extra = experiment.experiments
+    batches = collection_batches(config, checkpoint) if extra.vgps or extra.foresight else []
+    if batches:
+        store, version = batches[0]["store"], max(b["store_version"] for b in batches)
+        ids = [b["batch_id"] for b in batches]
+    if extra.foresight:  # the learned object-centric forecast, trained on the plain policy's collection episodes
+        model = with_results(train_verifier_task, root)(config, "foresight", store, version, ids)["model"]
+        condition = f"foresight:model={model}"
+        conditions.append(condition)
+        labels[condition] = "foresight"
+    if extra.vgps:  # the learned V-GPS baseline, on the same episodes
+        vgps = with_results(train_vgps_task, root)(config, checkpoint, store, version, ids)
+        condition = f"vgps:model={relative_to_root(vgps['model'], config)},beta={extra.vgps_beta}"
         conditions.append(condition)
         labels[condition] = "vgps"
-    if experiment.experiments.robomonkey:  # proposals around the samples, ranked by a scorer fit to the demos
-        scorer = with_results(train_robomonkey_task, data_root_of(config))(config, checkpoint)
-        condition = f"robomonkey:model={scorer['model']},k={experiment.experiments.robomonkey_k}"
+    if extra.robomonkey:  # proposals around the samples, ranked by a scorer fit to the demos
+        scorer = with_results(train_robomonkey_task, root)(config, checkpoint)
+        condition = f"robomonkey:model={relative_to_root(scorer['model'], config)},k={extra.robomonkey_k}"
         conditions.append(condition)
         labels[condition] = "robomonkey"
     evaluated = evaluate_conditions(config, checkpoint, conditions, labels)
     description = (f"Verifier comparison at N = {experiment.steer.n}, H_exec = {experiment.steer.exec_horizon}: "
-                   f"{', '.join(conditions)}.")  # fmt: skip
+                   f"{', '.join(labels.get(c, c) for c in conditions)}.")  # fmt: skip
     return report_experiment(config, "verifiers", checkpoint, evaluated, description, command, calibrate=True)
 
 

@@ -30,12 +30,15 @@ from tasks.steps import (
     report_task,
     rollouts_task,
     select_task,
+    train_verifier_task,
     with_results,
 )
 from veritas_core import flywheel as lib
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.hashing import content_hash
+from veritas_core.store import EpisodeStore
+from veritas_core.verifiers.base import verifier_class
 
 
 def task_runner(experiment: ExperimentConfig):
@@ -68,7 +71,10 @@ def artifact_key(*parts: object) -> str:
 
 
 @flow(name="flywheel-round", flow_run_name="round-{round_k}")
-def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "") -> dict:
+def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "",
+                   history: list[str] | None = None) -> dict:  # fmt: skip
+    """One round. `history`: the collection batches of the rounds before, the data a learned verifier is
+    retrained on (with a plain-policy bootstrap batch in round 1)."""
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     rollouts, select, materialise, finetune, report = (
@@ -79,8 +85,20 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     def batches(ckpt: str, purpose: str, condition: str, k: int) -> list:
         return [rollouts.submit(config, ckpt, t, purpose, condition, k, workers) for t in tasks]
 
+    # A learned verifier (foresight) is retrained every round on every collection episode so far: the flywheel
+    # improves the verifier as well as the policy. Round 1 has only the plain policy's own episodes to learn from.
+    steered, learned = "steered", None
+    history = list(history or [])
+    if verifier_class(experiment.verifier.name).learned:
+        if not history:
+            history = [b["batch_id"] for b in (f.result() for f in batches(checkpoint, "collect", "base", round_k))]
+        store_root = str(root / "store")
+        learned = with_results(train_verifier_task, root)(config, experiment.verifier.name, store_root,
+                                                           EpisodeStore(store_root).version(), history)  # fmt: skip
+        steered = f"steered:model={learned['model']}"
+
     # Phase 1: steered rollouts with the current generator, then success filtering into D_auto
-    collected = [f.result() for f in batches(checkpoint, "collect", "steered", round_k)]
+    collected = [f.result() for f in batches(checkpoint, "collect", steered, round_k)]
     store = collected[0]["store"]
     selection = select(config, store, max(b["store_version"] for b in collected), [b["batch_id"] for b in collected])
     dataset, tuned = None, checkpoint
@@ -90,9 +108,9 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         tuned = finetune(config, checkpoint, dataset["dataset"])["checkpoint"]
 
     # Evaluation: before and after, unsteered and steered, on the same layouts and sampling seeds
-    conditions = ["base"] + (["steered"] if experiment.flywheel.evaluate_steered else [])
-    labels = {(checkpoint, "base"): "base", (checkpoint, "steered"): "steered",
-              (tuned, "base"): "fine-tuned", (tuned, "steered"): "fine-tuned + steered"}  # fmt: skip
+    conditions = ["base"] + ([steered] if experiment.flywheel.evaluate_steered else [])
+    labels = {(checkpoint, "base"): "base", (checkpoint, steered): "steered",
+              (tuned, "base"): "fine-tuned", (tuned, steered): "fine-tuned + steered"}  # fmt: skip
     futures = {labels[(c, cond)]: batches(c, "eval", cond, 0) for c in dict.fromkeys([checkpoint, tuned])
                for cond in conditions}  # fmt: skip
     evaluated = [b | {"label": label} for label, fs in futures.items() for b in (f.result() for f in fs)]
@@ -118,7 +136,7 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         "checkpoint_in": checkpoint, "checkpoint_out": tuned,
         "dataset": dataset or {"auto": "none (no verified successes: not fine-tuned)", "dataset": "none"},
         "store": store, "store_version": max(b["store_version"] for b in collected + evaluated),
-        "mcap_dir": str(root / "mcap"), "command": command,
+        "mcap_dir": str(root / "mcap"), "command": command, "learned_verifier": learned,
     }  # fmt: skip
     summary["summary_id"] = content_hash(summary)
     written = report(config, summary)
@@ -126,7 +144,8 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     pointer = {"results": str(Path(written["report"]).parent / "summary.json"), "report": written["report"]}
     atomic_write_bytes(root / "experiments" / "flywheel" / f"latest-{experiment.name}.json",
                        json.dumps(pointer).encode())  # fmt: skip
-    return {"round": round_k, "checkpoint": tuned, "report": written["report"], "summary": summary}
+    return {"round": round_k, "checkpoint": tuned, "report": written["report"], "summary": summary,
+            "history": history + [b["batch_id"] for b in collected]}  # fmt: skip
 
 
 def table_rows(table: dict[str, dict[str, dict]]) -> list[dict]:
@@ -167,11 +186,12 @@ def flywheel(config: dict, command: str = "") -> dict:
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     checkpoint = with_results(pretrain_task, root)(config)
-    rounds = []
+    rounds, history = [], []
     for k in range(1, experiment.flywheel.rounds + 1):
-        result = flywheel_round.with_options(task_runner=task_runner(experiment))(config, checkpoint, k, command)
+        result = flywheel_round.with_options(task_runner=task_runner(experiment))(config, checkpoint, k, command,
+                                                                                 history)  # fmt: skip
         rounds.append({key: result[key] for key in ("round", "checkpoint", "report")})
-        checkpoint = result["checkpoint"]
+        checkpoint, history = result["checkpoint"], result["history"]
     return {"checkpoint": checkpoint, "rounds": rounds}
 
 

@@ -25,7 +25,7 @@ from veritas_core.hashing import content_hash
 HOW_NOT_WHAT = ("workers",)
 # Task name -> the library step whose sources version its results (veritas_core.flywheel.STEP_SOURCES).
 TASK_STEP = {"experiment-report": "report", "train-vgps": "learned", "train-robomonkey": "learned",
-             "auto-subsets": "scaling", "expert-subsets": "scaling"}  # fmt: skip
+             "train-verifier": "learned", "auto-subsets": "scaling", "expert-subsets": "scaling"}  # fmt: skip
 
 
 def content_key(context, parameters: dict) -> str:
@@ -85,7 +85,18 @@ def rollout_run_name() -> str:
     return f"{p['purpose']}-{p['condition']}-{p['task']}@{flywheel.checkpoint_id(p['checkpoint'])}"
 
 
-@task(name="rollouts", task_run_name=rollout_run_name, **CACHED)
+def batch_key(context, parameters: dict) -> str:
+    """A rollout task is cached on its batch id (veritas_core.flywheel.rollout_key): everything that decides its
+    episodes, including the code of the verifier that steers them and nothing else."""
+    p = parameters
+    config = _config(p["config"])
+    settings = flywheel.steer_settings(config, p["checkpoint"], p["condition"], None, {})
+    flywheel.refuse_privileged_collection(config, settings, p["purpose"], p["condition"])  # before any cache hit
+    return "rollouts-" + flywheel.rollout_key(config, p["checkpoint"], p["task"], p["purpose"], p["condition"],
+                                              p["round_k"])  # fmt: skip
+
+
+@task(name="rollouts", task_run_name=rollout_run_name, **{**CACHED, "cache_key_fn": batch_key})
 def rollouts_task(config: dict, checkpoint: str, task: str, purpose: str, condition: str, round_k: int,
                   workers: int = 1) -> dict:  # fmt: skip
     """One batch of episodes (one sim task, one condition) into the store: its summary and batch id. At most
@@ -142,6 +153,13 @@ def train_vgps_task(config: dict, checkpoint: str, store: str, store_version: in
     """The learned V-GPS-style baseline (IQL on the batches' episodes): its model path."""
     return flywheel.train_value_baseline(_config(config), checkpoint, store, store_version, sorted(batch_ids),
                                          data_root_of(config))  # fmt: skip
+
+
+@task(name="train-verifier", **CACHED)
+def train_verifier_task(config: dict, verifier: str, store: str, store_version: int, batch_ids: list[str]) -> dict:
+    """A learned verifier (foresight) trained on the batches' episodes: its model path, relative to the data root."""
+    return flywheel.train_learned_verifier(_config(config), verifier, store, store_version, sorted(batch_ids),
+                                           data_root_of(config))  # fmt: skip
 
 
 @task(name="train-robomonkey", **CACHED)

@@ -32,11 +32,20 @@ def test_verifier_comparison_reports_success_differences_and_calibration(harness
 
     result = verifier_comparison(smoke, command="veritas experiment run verifiers -c configs/smoke.yaml")
     table = result["table"]
-    assert list(table) == ["base", "veritas", "vlm_constraints", "heuristic", "random", "vgps", "robomonkey"]
+    steered = ["veritas", "veritas:preset=informative", "vlm_constraints", "heuristic", "random", "oracle_lookahead",
+               "foresight", "vgps", "robomonkey"]  # fmt: skip
+    assert list(table) == ["base", *steered]
     assert all(table[c][t]["trials"] == 2 for c in table for t in ("stack_cube", "carrot_on_plate"))
     results = json.loads(Path(result["results"]).read_text())
     assert set(results["differences"]) == {f"{c} - base" for c in list(table)[1:]}
-    assert set(results["calibration"]) == {"veritas", "vlm_constraints", "heuristic", "random", "vgps", "robomonkey"}
+    assert set(results["calibration"]) == set(steered)
+    # every steered condition was audited against the privileged lookahead, and set against its gain
+    assert set(results["audit"]) == set(steered)
+    assert all(a["overall"]["decisions"] > 0 for a in results["audit"].values())
+    assert set(results["efficiency"]) == set(steered) - {"oracle_lookahead"}
+    foresight = next(b for b in results["batches"] if b["label"] == "foresight")
+    assert foresight["verifier"] == "foresight"
+    assert str(smoke["runtime"]["data_root"]) not in results["description"]  # models named relative to the root
     vgps = next(b for b in results["batches"] if b["label"] == "vgps")
     assert vgps["verifier"] == "vgps"
     metas = [json.loads(p.read_text()) for p in (Path(smoke["runtime"]["data_root"]) / "learned").glob("vgps-*.json")]
@@ -78,14 +87,21 @@ def test_n_and_horizon_sweeps_run_as_conditions(harness, smoke):
 
 def test_rounds_experiment_and_the_generated_results_section(harness, smoke, tmp_path):
     from flows.experiments import rounds_experiment
-    from veritas_core.report import RESULTS_BEGIN, RESULTS_END, render_results_section, replace_results_section
+    from veritas_core.report import RESULTS_BEGIN, RESULTS_END, replace_results_section
+    from veritas_core.results import collect, render_section
 
     result = rounds_experiment(smoke)
     labels = list(result["table"])
     assert labels[:2] == ["round 1: base", "round 1: steered"] and "round 2: fine-tuned + steered" in labels
+    root = Path(smoke["runtime"]["data_root"])
+    results = tmp_path / "results"
+    written = collect(root / "experiments", results, "smoke")
+    assert {p.name for p in written} >= {"flywheel-smoke.json", "rounds-smoke.json"}
+    for path in written:  # small and portable: no absolute path of this machine in a committed summary
+        assert str(root) not in path.read_text() and path.stat().st_size < 200_000
     readme = tmp_path / "README.md"
     readme.write_text(f"# x\n\n{RESULTS_BEGIN}\nold\n{RESULTS_END}\n\nafter\n")
-    section = render_results_section(Path(smoke["runtime"]["data_root"]) / "experiments", "smoke")
+    section = render_section(results)  # from results/ alone
     replace_results_section(readme, section)
     text = readme.read_text()
     assert "old" not in text and text.endswith("after\n")
@@ -152,3 +168,46 @@ def test_two_names_for_the_same_steering_run_its_episodes_once(harness, smoke):
     rows = EpisodeStore(Path(smoke["runtime"]["data_root"]) / "store").episodes().to_pylist()
     keys = [(r["batch_id"], r["label"], r["sample_seed"]) for r in rows if r["batch_id"] in by_label["steered"]]
     assert len(keys) == len(set(keys)) == 2 * 2  # 2 tasks x 2 layouts, once
+
+
+def test_the_headline_figures_come_from_the_n8_verifier_comparison(tmp_path):
+    from veritas_core.results import best_verifier, headline, render_section
+
+    def rate(k, n):
+        return {"successes": k, "trials": n, "rate": k / n, "ci95_low": 0.0, "ci95_high": 1.0}
+
+    def diff(mean):
+        return {"overall": {"mean": mean, "ci95_low": mean - 0.05, "ci95_high": mean + 0.05, "pairs": 200}}
+
+    summary = {
+        "experiment": "verifiers", "config": "paper-n8", "config_hash": "h", "code_version": "c",
+        "command": "veritas experiment run verifiers -c configs/paper.yaml --set steer.n=8", "description": "d",
+        "checkpoint": "pretrain-x", "planner": "offline (VLM stand-in)", "episodes_per_task": 50, "eval_seed": 1,
+        "sampling_seed": 0, "conditions": ["base", "veritas", "foresight", "oracle_lookahead"],
+        "condition_settings": {}, "privileged": ["oracle_lookahead"],
+        "table": {c: {"overall": rate(k, 200)} for c, k in (("base", 90), ("veritas", 92), ("foresight", 110),
+                                                            ("oracle_lookahead", 130))},
+        "differences": {"veritas - base": diff(0.01), "foresight - base": diff(0.10),
+                        "oracle_lookahead - base": diff(0.20)},
+        "calibration": {"foresight": {"matched": {"decisions": 5, "auroc": {"auroc": 0.7, "ci95_low": 0.6,
+                                                                            "ci95_high": 0.8, "episodes": 200}},
+                                      "all_decisions": None, "episodes": 200}},
+        "audit": {"foresight": {"overall": {"kendall_tau": 0.35, "kendall_tau_ci95": [0.3, 0.4], "decisions": 4000,
+                                            "argmax_agreement": 0.6, "argmax_agreement_random": 0.4,
+                                            "stage_pick_rate": 0.6, "stage_pick_rate_random": 0.5,
+                                            "stage_deciding_decisions": 300, "tied_decisions": 0.1,
+                                            "trace_complete_among_failures": None}}},
+        "efficiency": {"foresight": {"overall": {"efficiency": 0.5, "ci95_low": 0.3, "ci95_high": 0.7,
+                                                 "triples": 200}}},
+    }  # fmt: skip
+    (tmp_path / "verifiers-paper-n8.json").write_text(json.dumps(summary))
+    assert best_verifier(summary) == "foresight"  # never the privileged oracle
+    figures = {f["figure"]: f for f in headline(tmp_path)}
+    assert figures["base_success"]["value"] == 0.45 and figures["steering_gain.veritas.n8"]["value"] == 0.01
+    assert figures["steering_gain.best.n8"]["verifier"] == "foresight"
+    assert figures["steering_gain.oracle_lookahead.n8"]["value"] == 0.2
+    assert figures["efficiency.best.n8"]["value"] == 0.5 and figures["kendall_tau.best.n8"]["value"] == 0.35
+    assert figures["auroc.best.n8"]["value"] == 0.7
+    assert all(set(f) >= {"figure", "value", "ci_low", "ci_high", "episodes", "command"} for f in figures.values())
+    section = render_section(tmp_path)
+    assert "oracle_lookahead (privileged)" in section and "| foresight | 0.35 |" in section

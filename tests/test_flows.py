@@ -107,6 +107,21 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert seconds < 60
 
 
+def test_a_learned_verifier_is_retrained_every_round_on_the_grown_store(harness, tiny_pretrain):
+    from flows.flywheel import flywheel
+
+    config = tiny_flywheel(tiny_pretrain[1], verifier={"name": "foresight"},
+                           experiments={"foresight_steps": 20}, flywheel={"evaluate_steered": False})  # fmt: skip
+    result = flywheel(config)
+    summaries = [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in result["rounds"]]
+    models = [s["learned_verifier"] for s in summaries]
+    assert all(m["verifier"] == "foresight" and m["model"].startswith("learned/foresight-") for m in models)
+    # round 1 learns from the plain policy's bootstrap episodes; round 2 also from round 1's steered ones
+    assert models[0]["episodes"] == 2 * 2 and models[1]["episodes"] == 2 * 2 * 2
+    assert models[0]["model"] != models[1]["model"]
+    assert all(b["verifier"] == "foresight" for s in summaries for b in s["collect"])
+
+
 KILL_DURING_ROLLOUTS = """
 import json, sys
 from veritas_core.runtime_env import apply_project_env

@@ -9,37 +9,9 @@ import signal
 
 import numpy as np
 import pytest
+from decoys import ExpertAmongDecoys
 
-from veritas_core.generators.base import ChunkBatch
 from veritas_core.steering import EpisodeSpec, run_steered_episode, select_best
-
-
-class ExpertAmongDecoys:
-    """A constructed generator: one candidate (never row 0) is the scripted expert's next action, held over the
-    chunk; the others are that action with its horizontal motion turned by 60-180 degrees (going somewhere
-    else at the same speed). The expert reads privileged state: tests only."""
-
-    def __init__(self, env) -> None:
-        from veritas_core.envs.tabletop.expert import ScriptedExpert
-
-        self.env, self.expert_cls, self.expert = env, ScriptedExpert, None
-
-    def reset(self) -> None:
-        self.expert = None
-
-    def sample(self, observation, instruction, n, seed=None) -> ChunkBatch:
-        if self.expert is None:
-            self.expert = self.expert_cls(self.env.task)
-        rng = np.random.default_rng(seed)
-        action = self.expert.act(observation)
-        chunks = np.repeat(action[None, None], n, axis=0).repeat(2, axis=1)
-        angles = rng.uniform(np.pi / 3, np.pi, n) * rng.choice([-1, 1], n)
-        c, s = np.cos(angles), np.sin(angles)
-        dx, dy = action[0], action[1]
-        chunks[:, :, 0] = (c * dx - s * dy)[:, None]
-        chunks[:, :, 1] = (s * dx + c * dy)[:, None]
-        chunks[1 + (seed or 0) % (n - 1)] = action
-        return ChunkBatch(chunks, 0.0)
 
 
 @pytest.fixture(scope="module")
@@ -111,6 +83,28 @@ def test_store_round_trip_versions_and_readers(env, tmp_path):
     assert pl.read_delta(path).height == 2
     assert pl.read_delta(path, version=v0).height == 1
     assert Dataset.from_parquet(store.parquet_files("episodes")).num_rows == 2
+
+
+def test_a_store_written_before_columns_were_added_still_reads_and_takes_new_episodes(env, tmp_path):
+    import pyarrow as pa
+    from deltalake import write_deltalake
+
+    from veritas_core.store import EPISODE_SCHEMA, STEP_SCHEMA, EpisodeStore
+
+    store = EpisodeStore(tmp_path / "store")
+    old = run(env, "first_sample", 0)
+    new_steps = {"candidates", "oracle"}
+    old_steps = pa.schema([f for f in STEP_SCHEMA if f.name not in new_steps])
+    old_episodes = pa.schema([f for f in EPISODE_SCHEMA if f.name != "audit_s"])
+    write_deltalake(str(store.steps_path), pa.Table.from_pylist(old.steps, schema=old_steps))  # an older layout
+    row = {**old.episode, "steps_version": 0, "plan_json": None, "batch_id": "b0", "split": "train", "round": 0}
+    write_deltalake(str(store.episodes_path), pa.Table.from_pylist([row], schema=old_episodes))
+    assert store.steps().column("oracle").null_count == old.episode["length"]  # read as nulls
+    store.append([run(env, "first_sample", 3)], round=0, split="train")  # the new columns join the table
+    rows = store.episodes().to_pylist()
+    assert (len(rows) == 2 and rows[0]["audit_s"] is None) or rows[1]["audit_s"] is None
+    firsts = [s for s in store.steps().to_pylist() if s["candidates"] is not None]
+    assert len(firsts) == rows[-1]["decisions"] or len(firsts) == rows[0]["decisions"]
 
 
 def test_a_store_whose_first_commit_is_still_being_written_does_not_exist_yet(env, tmp_path):

@@ -37,6 +37,17 @@ class SteerSettings:
     image_size: int = 128
     mcap_dir: str | None = None
     meta: dict | None = None  # columns for every episode row: config_hash, checkpoint_id, round, split, ...
+    audit: bool = False  # log the privileged lookahead's potential of every candidate (sim only)
+    data_root: str | None = None  # where a learned verifier's relative `model=` path lives (not part of any key)
+
+    @property
+    def privileged(self) -> bool:
+        """Whether the verifier or the planner reads simulator state (a reference, never a data-selection rule
+        unless a config allows it)."""
+        from veritas_core.verifiers.base import verifier_class
+
+        cls = verifier_class(self.verifier)
+        return cls.privileged or (cls.needs_plan and self.planner.get("kind") == "oracle")
 
     @classmethod
     def from_config(cls, experiment, checkpoint: str, mcap_dir: str | None, meta: dict) -> SteerSettings:
@@ -48,7 +59,7 @@ class SteerSettings:
         )
         return cls(str(checkpoint), experiment.steer.n, experiment.steer.exec_horizon, v.name, params,
                    experiment.planner.model_dump(mode="json"), experiment.generator.noise_scale,
-                   experiment.sim.image_size, mcap_dir, meta)  # fmt: skip
+                   experiment.sim.image_size, mcap_dir, meta, v.audit)  # fmt: skip
 
 
 def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
@@ -63,19 +74,23 @@ def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
     from veritas_core.runtime_env import data_root
     from veritas_core.steering import run_steered_episode
     from veritas_core.verifiers import make_verifier
+    from veritas_core.verifiers.base import verifier_class
 
     torch.set_num_threads(1)
     generator = LeRobotGenerator(settings.checkpoint, noise_scale=settings.noise_scale)
     env = make_env(specs[0].task, image_size=settings.image_size)
     planner_config = PlannerConfig(**settings.planner)
-    needs_plan = settings.verifier not in ("first_sample", "random", "vgps", "robomonkey")
+    needs_plan = verifier_class(settings.verifier).needs_plan
     planner = make_planner(planner_config, cache_dir=data_root() / "vlm_cache") if needs_plan else None
+    params = resolve_model_path(
+        settings.verifier_params, Path(settings.data_root) if settings.data_root else data_root()
+    )
     records = []
     for spec in specs:
-        verifier = make_verifier(settings.verifier, **settings.verifier_params)
+        verifier = make_verifier(settings.verifier, **params)
         record = run_steered_episode(
             env, generator, verifier, planner, spec, n=settings.n, exec_horizon=settings.exec_horizon,
-            meta=settings.meta, keep_frames=False,
+            meta=settings.meta, keep_frames=False, audit=settings.audit,
         )  # fmt: skip
         record.episode["verifier_params"] = json.dumps(settings.verifier_params, sort_keys=True)
         record.episode["planner"] = planner_config.kind if needs_plan else None
@@ -87,6 +102,15 @@ def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
         records.append(record)
     env.close()
     return records
+
+
+def resolve_model_path(params: dict, root: Path) -> dict:
+    """A learned verifier's `model=` given relative to the data root (as conditions name it, so that batch ids and
+    reports do not depend on where the data root is) resolved against `root`."""
+    model = params.get("model")
+    if isinstance(model, str) and model and not Path(model).is_absolute():
+        return {**params, "model": str(Path(root) / model)}
+    return params
 
 
 def split_jobs(specs: list[EpisodeSpec], per_job: int) -> list[list[EpisodeSpec]]:

@@ -95,7 +95,9 @@ class GeneratorConfig(Section):
 class PlannerConfig(Section):
     """Who draws the waypoint trace: the offline stand-in or an OpenAI-compatible VLM endpoint."""
 
-    kind: Literal["offline", "openai"] = "offline"
+    # offline: the stand-in for a VLM (the default); openai: a real VLM endpoint; oracle: PRIVILEGED, the scripted
+    # expert's own path on the layout (a reference that measures what a perfect trace is worth; sim only)
+    kind: Literal["offline", "openai", "oracle"] = "offline"
     base_url: str | None = None
     model: str | None = None
     # The key itself never lives in a config file: only the name of the variable that holds it.
@@ -120,6 +122,8 @@ class VerifierConfig(Section):
     alpha: float = Field(0.5, ge=0, le=1, description="weight of progress i/K against proximity exp(-d/tau)")
     tau: float = Field(20.0, gt=0, description="proximity length scale, pixels")
     params: dict[str, float | int | str | bool] = Field(default_factory=dict)
+    audit: bool = Field(False, description="sim only: log the privileged lookahead's potential of every "
+                        "candidate beside the verifier's choice (which it leaves unchanged)")  # fmt: skip
 
 
 class SteerConfig(Section):
@@ -170,6 +174,8 @@ class FlywheelConfig(Section):
         "none", description="camera frames in the exported datasets (the embedded policy reads none)"
     )
     evaluate_steered: bool = Field(True, description="also evaluate each checkpoint with steering")
+    allow_privileged: bool = Field(False, description="let a privileged verifier or planner (oracle_lookahead, "
+                                   "planner.kind oracle: simulator state) collect training data")  # fmt: skip
     report_overlays: int = Field(4, ge=0, description="trace-overlay images per round report")
 
 
@@ -185,6 +191,11 @@ class ExperimentsConfig(Section):
     vgps: bool = Field(True, description="add the learned V-GPS-style baseline to the verifier comparison")
     vgps_steps: int = Field(3000, ge=1, description="IQL gradient steps")
     vgps_beta: float = Field(0.0, ge=0, description="0 = argmax Q; > 0 = sample from softmax(Q / beta)")
+    foresight: bool = Field(True, description="add the learned foresight verifier to the verifier comparison, "
+                            "trained on the plain policy's collection episodes")  # fmt: skip
+    foresight_steps: int = Field(3000, ge=1, description="foresight model gradient steps")
+    audit: bool = Field(True, description="audit every steered condition of the verifier comparison against the "
+                        "privileged lookahead (rank agreement, efficiency); sim only")  # fmt: skip
     robomonkey: bool = Field(True, description="add the RoboMonkey-style baseline to the verifier comparison")
     robomonkey_k: int = Field(16, ge=1, description="candidates drawn around the N samples")
     robomonkey_steps: int = Field(3000, ge=1, description="action-scorer gradient steps")

@@ -150,13 +150,59 @@ def summarise_conditions(store_root: str, evaluated: list[dict], *, calibrate: b
                    for label in ids if label != reference}  # fmt: skip
     differences |= {f"{a} - {b}": paired_differences(store_root, ids[b], ids[a]) for a, b in pairs
                     if a in ids and b in ids and b != reference}  # fmt: skip
-    result = {"table": table, "differences": differences, "calibration": {}}
+    result = {"table": table, "differences": differences, "calibration": {}, "audit": {}, "efficiency": {}}
+    store = EpisodeStore(store_root)
+    rows_of = {label: batch_rows(store, batch_ids) for label, batch_ids in ids.items()}
     if calibrate:
-        store = EpisodeStore(store_root)
-        for label, batch_ids in ids.items():
-            rows = batch_rows(store, batch_ids)
+        for label, rows in rows_of.items():
             if label == "base" or not rows or rows[0]["verifier"] in ("first_sample",):
                 continue
             result["calibration"][label] = calibration(rows, episode_scores(store, [r["episode_id"] for r in rows]),
                                                        bins)  # fmt: skip
+    result["audit"] = audit_conditions(store, rows_of)
+    result["efficiency"] = efficiencies(rows_of, reference)
     return result
+
+
+def audit_conditions(store: EpisodeStore, rows_of: dict[str, list[dict]]) -> dict[str, dict]:
+    """Per audited condition (its steps carry the privileged lookahead's potentials): veritas_core.audit's
+    metrics per task and overall."""
+    from veritas_core.audit import audit_by_task
+
+    out = {}
+    for label, rows in rows_of.items():
+        if not rows or rows[0]["n"] < 2:
+            continue
+        steps = store.steps([r["episode_id"] for r in rows], columns=["decision", "chosen", "scores", "oracle"])
+        steps = steps.to_pylist()
+        if any(s["oracle"] for s in steps):
+            out[label] = audit_by_task(steps, rows)
+    return out
+
+
+def efficiencies(rows_of: dict[str, list[dict]], reference: str | None) -> dict[str, dict]:
+    """Per condition, the share of the privileged oracle's steering gain it gets, (verifier - base) / (oracle -
+    base), per task and overall, paired on episode specs; empty without an oracle_lookahead condition."""
+    from veritas_core.stats import paired_efficiency
+
+    oracle = next((label for label, rows in rows_of.items() if rows and rows[0]["verifier"] == "oracle_lookahead"),
+                  None)  # fmt: skip
+    if oracle is None or reference not in rows_of:
+        return {}
+
+    def by_key(rows: list[dict]) -> dict:
+        return {(r["task"], r["label"], r["sample_seed"]): bool(r["success"]) for r in rows}
+
+    base, best = by_key(rows_of[reference]), by_key(rows_of[oracle])
+    out = {}
+    for label, rows in rows_of.items():
+        if label in (reference, oracle):
+            continue
+        mine = by_key(rows)
+        keys = [k for k in mine if k in base and k in best]
+        per_task = {}
+        for task in [*sorted({k[0] for k in keys}), "overall"]:
+            triples = [(base[k], mine[k], best[k]) for k in keys if task == "overall" or k[0] == task]
+            per_task[task] = paired_efficiency(triples)
+        out[label] = per_task
+    return out

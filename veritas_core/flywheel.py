@@ -23,6 +23,7 @@ from pathlib import Path
 
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
+from veritas_core.generators.pretrain import DEMO_SOURCES
 from veritas_core.hashing import content_hash, source_hash
 from veritas_core.stats import rate_with_interval
 
@@ -34,13 +35,16 @@ _THREAD_LOCKS_GUARD = threading.Lock()
 # The sources each step's result depends on: results computed by other code are not reused, while an edit to,
 # say, the report leaves the rollouts (the expensive part) cached.
 STEP_SOURCES = {
-    "pretrain": ("envs", "generators", "perception"),
-    "rollouts": ("envs", "generators", "perception", "planning", "verifiers", "steering.py", "batch.py",
-                 "rollout.py", "mcap_log.py", "images.py"),
+    "pretrain": (*DEMO_SOURCES, "generators"),
+    # plus the planning package when the verifier reads a plan, and the verifier's own module (rollout_code):
+    # an edit to one verifier re-runs its batches only
+    # (the privileged potential, envs/tabletop/potential.py, only for batches that use it: see rollout_code)
+    "rollouts": ("envs", "generators", "perception", "verifiers/base.py", "verifiers/baselines.py", "steering.py",
+                 "batch.py", "rollout.py", "mcap_log.py", "images.py"),
     "select": ("selection.py",),
     "materialise": ("export.py", "generators/demos.py", "generators/features.py", "perception"),
     "finetune": ("finetune.py", "generators"),
-    "learned": ("learned.py", "perception", "generators/features.py", "export.py"),
+    "learned": ("learned.py", "perception", "generators/features.py", "export.py", "verifiers/foresight.py"),
     "scaling": ("scaling.py", "export.py", "envs", "generators", "perception"),
     "report": ("report.py", "experiments.py", "stats.py", "flywheel.py", "planning/overlay.py"),
 }  # fmt: skip
@@ -49,6 +53,31 @@ STEP_SOURCES = {
 def code_version(step: str | None = None) -> str:
     """Hash of the sources behind `step` (all of the library when None or not listed)."""
     return source_hash(*STEP_SOURCES[step]) if step in STEP_SOURCES else source_hash(".")
+
+
+POTENTIAL = "envs/tabletop/potential.py"
+
+
+def rollout_code(verifier: str, audit: bool = False) -> str:
+    """The code version of a rollout batch steered by `verifier`: the rollout sources, the planning package if it
+    reads a plan, the verifier's own module with the sources it declares (`VerifierBase.sources`), and the
+    privileged potential when the verifier or the audit reads it."""
+    import hashlib
+    import inspect
+
+    from veritas_core.hashing import PACKAGE_ROOT
+    from veritas_core.verifiers.base import verifier_class
+
+    cls = verifier_class(verifier)
+    module = Path(inspect.getsourcefile(cls)).resolve()
+    planning = ("planning",) if cls.needs_plan else ()
+    potential = (POTENTIAL,) if cls.privileged or audit else ()
+    if module.is_relative_to(PACKAGE_ROOT):
+        own = (str(module.relative_to(PACKAGE_ROOT)),)
+        return source_hash(*STEP_SOURCES["rollouts"], *planning, *potential, *own, *cls.sources, exclude=(POTENTIAL,))
+    # a verifier registered from outside the library: its file's bytes version its batches
+    outside = hashlib.sha256(module.read_bytes()).hexdigest()[:16]
+    return source_hash(*STEP_SOURCES["rollouts"], *planning, *potential, *cls.sources, exclude=(POTENTIAL,)) + outside
 
 
 def checkpoint_id(checkpoint: str | Path) -> str:
@@ -93,7 +122,14 @@ def steer_settings(config: ExperimentConfig, checkpoint: str, condition: str, mc
     if name == "base":
         if set(overrides) - {"h"}:
             raise ValueError(f"condition {condition!r}: the plain policy takes only h=H")
-        settings = replace(settings, n=1, verifier="first_sample", verifier_params={})
+        settings = replace(settings, n=1, verifier="first_sample", verifier_params={}, audit=False)
+    if "audit" in overrides:
+        settings = replace(settings, audit=bool(overrides.pop("audit")))
+    if "planner" in overrides:  # e.g. "veritas:planner=oracle": the same verifier on the privileged expert trace
+        kind = overrides.pop("planner")
+        if kind not in ("offline", "openai", "oracle"):
+            raise ValueError(f"condition {condition!r}: planner must be offline, openai or oracle, got {kind!r}")
+        settings = replace(settings, planner={**settings.planner, "kind": kind})
     n, h = overrides.pop("n", settings.n), overrides.pop("h", settings.exec_horizon)
     if name not in ("steered", "base"):
         from veritas_core import verifiers  # noqa: F401 - registers the built-in verifiers
@@ -111,6 +147,14 @@ def steer_settings(config: ExperimentConfig, checkpoint: str, condition: str, mc
     return replace(settings, n=int(n), exec_horizon=int(h))
 
 
+def refuse_privileged_collection(config: ExperimentConfig, settings, purpose: str, condition: str) -> None:
+    """A privileged reference (simulator state) never collects training data unless the config allows it."""
+    if purpose == "collect" and settings.privileged and not config.flywheel.allow_privileged:
+        raise ValueError(f"condition {condition!r} reads simulator state (verifier {settings.verifier!r}, planner "
+                         f"{settings.planner.get('kind')!r}): a privileged reference never selects training data "
+                         "unless flywheel.allow_privileged is true")  # fmt: skip
+
+
 def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: str, condition: str, round_k: int):
     """The batch id: everything that decides which episodes a batch runs and how, and nothing else. An
     evaluation does not depend on the round that asks for it (a checkpoint evaluated as round k's result is round
@@ -123,7 +167,8 @@ def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: s
                          "round": collect_round, "n": settings.n, "h": settings.exec_horizon,
                          "verifier": settings.verifier, "params": settings.verifier_params,
                          "planner": settings.planner, "noise": settings.noise_scale, "image": settings.image_size,
-                         "specs": specs, "code": code_version("rollouts")})  # fmt: skip
+                         "audit": settings.audit, "specs": specs,
+                         "code": rollout_code(settings.verifier, settings.audit)})  # fmt: skip
 
 
 def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: str, condition: str, round_k: int,
@@ -137,7 +182,9 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
     split = "train" if purpose == "collect" else "eval"
     meta = {"config_hash": config_hash(config), "checkpoint_id": checkpoint_id(checkpoint), "round": round_k,
             "split": split, "batch_id": batch_id}  # fmt: skip
-    settings = steer_settings(config, str(checkpoint), condition, str(Path(root) / "mcap"), meta)
+    settings = replace(steer_settings(config, str(checkpoint), condition, str(Path(root) / "mcap"), meta),
+                       data_root=str(root))  # fmt: skip
+    refuse_privileged_collection(config, settings, purpose, condition)
     specs = batch_specs(config, task, purpose, round_k)
     with batch_lock(Path(root) / "locks" / f"{batch_id}.lock"):  # the same batch asked twice at once runs once
         done = {(r["label"], r["sample_seed"]) for r in batch_rows(store, [batch_id])}
@@ -150,7 +197,8 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
         raise RuntimeError(f"batch {batch_id}: the store holds {len(keys)} episodes for {len(specs)} specs")
     return {"batch_id": batch_id, "task": task, "purpose": purpose, "condition": condition, "round": round_k,
             "checkpoint": str(checkpoint), "store": str(store.root), "store_version": store.version(),
-            "n": settings.n, "verifier": settings.verifier, "resumed": len(done), "ran": len(todo),
+            "n": settings.n, "verifier": settings.verifier, "privileged": settings.privileged,
+            "resumed": len(done), "ran": len(todo),
             **rate_with_interval(sum(r["success"] for r in rows), len(rows))}  # fmt: skip
 
 
@@ -308,3 +356,34 @@ def train_action_scorer(config: ExperimentConfig, checkpoint: str, root: Path) -
     dataset = pretraining_dataset(config, checkpoint)
     settings = ScorerSettings(steps=config.experiments.robomonkey_steps, seed=config.seed)
     return {"model": str(fit_scorer_from_dataset(dataset, encoder, Path(root), settings)), "dataset": str(dataset)}
+
+
+def verifier_camera(config: ExperimentConfig):
+    """The verifier camera of the config's suite (fixed across its tasks)."""
+    from veritas_core.envs.registry import make_env
+
+    env = make_env(config.sim.tasks[0], image_size=config.sim.image_size, render=False)
+    try:
+        return env.camera
+    finally:
+        env.close()
+
+
+def train_learned_verifier(config: ExperimentConfig, name: str, store_root: str, store_version: int,
+                           batch_ids: list[str], root: Path) -> dict:  # fmt: skip
+    """A learned verifier (`learned = True`, e.g. foresight) trained on the given batches' episodes; its model
+    file named relative to the data root, as conditions name it (`foresight:model=learned/...`)."""
+    from veritas_core.store import EpisodeStore
+    from veritas_core.verifiers.base import verifier_class
+
+    cls = verifier_class(name)
+    if not cls.learned:
+        raise ValueError(f"verifier {name!r} is not trained on the episode store")
+    store = EpisodeStore(store_root)
+    rows = batch_rows(store, batch_ids, store_version)
+    if not rows:
+        raise ValueError(f"no episodes to train {name!r} on in batches {batch_ids}")
+    path = cls.fit(store, [r["episode_id"] for r in rows], Path(root), camera=verifier_camera(config),
+                   k=config.steer.exec_horizon, steps=config.experiments.foresight_steps, seed=config.seed)  # fmt: skip
+    return {"model": str(Path(path).resolve().relative_to(Path(root).resolve())), "episodes": len(rows),
+            "successes": sum(r["success"] for r in rows), "verifier": name}  # fmt: skip

@@ -86,3 +86,28 @@ def auroc(scores: list[float], labels: list[bool], resamples: int = 2000, seed: 
     low, high = np.percentile(draws, [2.5, 97.5])
     return {"auroc": area(s, y), "ci95_low": float(low), "ci95_high": float(high), "episodes": len(s),
             "successes": int(y.sum())}  # fmt: skip
+
+
+def paired_efficiency(triples: list[tuple[bool, bool, bool]], resamples: int = 4000, seed: int = 0) -> dict | None:
+    """(verifier - base) / (oracle - base) over triples of outcomes of the same episode spec (layout, sampling
+    seed) under the plain policy, a verifier and the privileged oracle, with a 95% percentile bootstrap interval
+    over the triples; resamples where the oracle gains nothing are left out. None when it never gains."""
+    import numpy as np
+
+    if not triples:
+        return None
+    t = np.array(triples, dtype=float)  # (M, 3): base, verifier, oracle
+
+    def ratio(rows: np.ndarray) -> float | None:
+        gain = rows[:, 2].mean() - rows[:, 0].mean()
+        return None if gain <= 1e-9 else float((rows[:, 1].mean() - rows[:, 0].mean()) / gain)
+
+    value = ratio(t)
+    if value is None:
+        return None
+    rng = np.random.default_rng(seed)
+    draws = [r for r in (ratio(t[rng.integers(0, len(t), len(t))]) for _ in range(resamples)) if r is not None]
+    if not draws:
+        return {"efficiency": value, "ci95_low": None, "ci95_high": None, "triples": len(t)}
+    low, high = np.percentile(draws, [2.5, 97.5])
+    return {"efficiency": value, "ci95_low": float(low), "ci95_high": float(high), "triples": len(t)}

@@ -3,9 +3,15 @@
 Every `exec_horizon` steps: sample N chunks from the generator, score them with the verifier, take the argmax
 (ties go to the lowest index, so N = 1, or the first-sample verifier, is exactly the plain policy), execute it
 open-loop for `exec_horizon` actions (at most the chunk length), feeding each executed step back to the verifier.
-Per decision the time spent sampling, verifying, acting (physics) and rendering is recorded. The planner is
-asked once per episode, on the first frame; a rejected plan is recorded and the episode runs unsteered
-(first-sample) rather than being dropped, so a bad VLM shows up in the numbers instead of vanishing from them.
+Per decision the time spent sampling, verifying, acting (physics) and rendering is recorded, and the candidates
+themselves are stored with the decision's first step, so any verifier can be replayed on them offline. The
+planner is asked once per episode, on the first frame, and only when the verifier needs a plan; a rejected plan is
+recorded and the episode runs unsteered (first-sample) rather than being dropped, so a bad VLM shows up in the
+numbers instead of vanishing from them.
+
+Audit (`audit=True`, simulation only): at every decision the privileged lookahead also scores every candidate
+(envs/tabletop/potential.py) and the potentials are logged beside the verifier's scores, without changing the
+choice: how often a verifier picks what a perfect short-horizon judge would (veritas_core/audit.py).
 """
 
 from __future__ import annotations
@@ -53,61 +59,46 @@ def select_best(scores: np.ndarray) -> int:
     return int(np.argmax(scores))
 
 
-def run_steered_episode(
-    env,
-    generator,
-    verifier: Verifier,
-    planner: Planner | None,
-    spec: EpisodeSpec,
-    *,
-    n: int,
-    exec_horizon: int,
-    meta: dict | None = None,
-    keep_frames: bool = True,
-) -> EpisodeRecord:
-    if exec_horizon < 1:
-        raise ValueError(f"exec_horizon must be >= 1, got {exec_horizon}")
-    episode_id = uuid.uuid4().hex[:16]
-    generator.reset()
-    start = time.perf_counter()
-    obs: Observation = env.reset(layout=spec.layout, seed=spec.seed)
-    reset_s = time.perf_counter() - start
-    plan, plan_error = None, None
-    if planner is not None:
-        try:
-            plan = planner.plan(PlanningFrame(obs.rgb, env.instruction, env.camera, obs.ee_pos))
-        except PlanRejected as exc:
-            plan_error = exc.reason
-    active = verifier
-    try:
-        active.reset(env.instruction, obs.rgb, plan, env.camera, obs.state)
-    except ValueError as exc:  # the verifier cannot work without a plan: run unsteered and say so
-        plan_error = plan_error or str(exc)
-        active = make_verifier("first_sample")
-        active.reset(env.instruction, obs.rgb, None, env.camera, obs.state)
-    steps, decisions, frames = [], [], []
-    timing = {"sample_s": 0.0, "verify_s": 0.0, "act_s": 0.0, "render_s": 0.0}
+def _auditor(env):
+    from veritas_core.envs.tabletop.potential import Lookahead
+
+    return Lookahead(env)
+
+
+def _run_decisions(env, generator, active, auditor, spec, n, exec_horizon, keep_frames, episode_id, obs, steps,
+                   decisions, frames, timing):  # fmt: skip
+    """The decision loop of Algorithm 1 (sample, verify, select, execute and log) until the episode ends; returns
+    (the last step's result, the number of decisions, the last observation)."""
     decision, result = 0, None
     while True:
         batch = generator.sample(obs, env.instruction, n, seed=spec.sample_seed * 100_003 + decision)
         t0 = time.perf_counter()
-        context = VerifierContext(obs.state, obs.rgb, obs.t)
-        candidates = batch.actions
-        if hasattr(active, "propose"):  # a verifier that adds candidates of its own (RoboMonkey-style)
-            candidates = active.propose(context, batch.actions)
+        horizon = min(exec_horizon, batch.actions.shape[1])
+        context = VerifierContext(obs.state, obs.rgb, obs.t, horizon)
+        candidates = active.propose(context, batch.actions) if active.proposes else batch.actions
         scored = active.score(context, candidates)
         verify_s = time.perf_counter() - t0
         chosen = select_best(np.asarray(scored.scores, dtype=float))
+        oracle = None
+        if auditor is not None:  # what a perfect short-horizon judge thinks of the same candidates
+            t_audit = time.perf_counter()
+            # the oracle verifier's own scores are the audit's labels when it judges the same prefix the same way
+            same = active.name == "oracle_lookahead" and not active.stages_only and active.horizon in (0, horizon)
+            oracle = np.asarray(scored.scores) if same else auditor.potentials(candidates, horizon)[0]
+            timing["audit_s"] += time.perf_counter() - t_audit
         decision_t, decision_ee = int(obs.t), obs.ee_pos.copy()
-        chunk = candidates[chosen, : min(exec_horizon, candidates.shape[1])]
+        chunk = candidates[chosen, :horizon]
         act_s = render_s = 0.0
-        for action in chunk:
+        for k, action in enumerate(chunk):
             ee_px, _ = env.camera.project(obs.ee_pos)
             steps.append({
                 "episode_id": episode_id, "t": int(obs.t), "decision": decision, "state": obs.state.tolist(),
                 "action": action.tolist(), "chosen": chosen, "scores": [float(s) for s in scored.scores],
                 "ee_px": [float(ee_px[0]), float(ee_px[1])],
                 "frame_png": encode_png(obs.rgb) if obs.rgb is not None else b"",
+                # the decision's candidates once, on its first step: enough to replay any verifier offline
+                "candidates": np.asarray(candidates).reshape(len(candidates), -1).tolist() if k == 0 else None,
+                "oracle": None if oracle is None else [float(v) for v in oracle],
             })  # fmt: skip
             if keep_frames and obs.rgb is not None:
                 frames.append(obs.rgb)
@@ -125,6 +116,7 @@ def run_steered_episode(
             "decision": decision, "t": decision_t, "chosen": chosen, "scores": [float(s) for s in scored.scores],
             "sample_s": batch.seconds, "verify_s": verify_s, "act_s": act_s, "render_s": render_s,
             "candidates_xyz": forecast_positions(decision_ee, candidates).round(4).tolist(),
+            "oracle": None if oracle is None else [float(v) for v in oracle],
         })  # fmt: skip
         timing["sample_s"] += batch.seconds
         timing["verify_s"] += verify_s
@@ -133,12 +125,61 @@ def run_steered_episode(
         decision += 1
         if result.done:
             break
+    return result, decision, obs
+
+
+def run_steered_episode(
+    env,
+    generator,
+    verifier: Verifier,
+    planner: Planner | None,
+    spec: EpisodeSpec,
+    *,
+    n: int,
+    exec_horizon: int,
+    meta: dict | None = None,
+    keep_frames: bool = True,
+    audit: bool = False,
+) -> EpisodeRecord:
+    if exec_horizon < 1:
+        raise ValueError(f"exec_horizon must be >= 1, got {exec_horizon}")
+    episode_id = uuid.uuid4().hex[:16]
+    generator.reset()
+    start = time.perf_counter()
+    obs: Observation = env.reset(layout=spec.layout, seed=spec.seed)
+    reset_s = time.perf_counter() - start
+    if verifier.privileged:
+        verifier.bind(env)
+    auditor = _auditor(env) if audit else None
+    plan, plan_error = None, None
+    if planner is not None and verifier.needs_plan:
+        sim = env if getattr(planner, "privileged", False) else None
+        try:
+            plan = planner.plan(PlanningFrame(obs.rgb, env.instruction, env.camera, obs.ee_pos, sim=sim),
+                                reference=verifier.needs_reference)  # fmt: skip
+        except PlanRejected as exc:
+            plan_error = exc.reason
+    active = verifier
+    try:
+        active.reset(env.instruction, obs.rgb, plan, env.camera, obs.state)
+    except ValueError as exc:  # the verifier cannot work without a plan: run unsteered and say so
+        plan_error = plan_error or str(exc)
+        active = make_verifier("first_sample")
+        active.reset(env.instruction, obs.rgb, None, env.camera, obs.state)
+    steps, decisions, frames = [], [], []
+    timing = {"sample_s": 0.0, "verify_s": 0.0, "act_s": 0.0, "render_s": 0.0, "audit_s": 0.0}
+    try:
+        result, decision, obs = _run_decisions(env, generator, active, auditor, spec, n, exec_horizon, keep_frames,
+                                               episode_id, obs, steps, decisions, frames, timing)  # fmt: skip
+    finally:
+        if auditor is not None:
+            auditor.close()
     info = result.info
-    complete = bool(getattr(active, "index", 0) >= getattr(active, "K", 1 << 30))
+    complete = bool(active.trace_complete)
     episode = {
         "episode_id": episode_id, "task": spec.task, "instruction": env.instruction, "label": spec.label,
         "layout": spec.layout, "seed": spec.seed, "sample_seed": spec.sample_seed,
-        "verifier": getattr(verifier, "name", type(verifier).__name__), "n": n, "exec_horizon": exec_horizon,
+        "verifier": verifier.name, "n": n, "exec_horizon": exec_horizon,
         "success": bool(info["success"]), "first_success_step": info.get("first_success_step"),
         "grasped": bool(info.get("ever_grasped", False)), "moved_wrong_obj": bool(info.get("moved_wrong_obj", False)),
         "failure_reason": info.get("failure_reason"), "length": int(obs.t), "decisions": decision,

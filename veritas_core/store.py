@@ -29,12 +29,16 @@ EPISODE_SCHEMA = pa.schema([
     ("failure_reason", pa.string()), ("plan_error", pa.string()), ("length", pa.int32()), ("decisions", pa.int32()),
     ("reset_s", pa.float64()), ("sample_s", pa.float64()), ("verify_s", pa.float64()), ("act_s", pa.float64()),
     ("render_s", pa.float64()), ("mcap_path", pa.string()), ("plan_json", pa.string()),
-    ("steps_version", pa.int64()), ("final_frame_png", pa.binary()),
+    ("steps_version", pa.int64()), ("final_frame_png", pa.binary()), ("audit_s", pa.float64()),
 ])  # fmt: skip
 STEP_SCHEMA = pa.schema([
     ("episode_id", pa.string()), ("t", pa.int32()), ("decision", pa.int32()), ("state", pa.list_(pa.float64())),
     ("action", pa.list_(pa.float64())), ("chosen", pa.int32()), ("scores", pa.list_(pa.float64())),
     ("ee_px", pa.list_(pa.float64())), ("frame_png", pa.binary()),
+    # the decision's N candidate chunks, each flattened (H * 7), on its first step only (null on the others)
+    ("candidates", pa.list_(pa.list_(pa.float64()))),
+    # audit only: the privileged lookahead's potential of each candidate (null when not audited)
+    ("oracle", pa.list_(pa.float64())),
 ])  # fmt: skip
 
 
@@ -43,8 +47,17 @@ class StoreError(RuntimeError):
 
 
 def _as_schema(table: pa.Table, schema: pa.Schema) -> pa.Table:
-    """The table in the declared types (Delta's datafusion reader returns string_view / binary_view columns)."""
-    return pa.Table.from_arrays([table.column(f.name).cast(f.type) for f in schema], schema=schema)
+    """The table in the declared types (Delta's datafusion reader returns string_view / binary_view columns);
+    columns added to the schema after a store was written read as nulls in its older rows."""
+    names = set(table.column_names)
+    columns = [table.column(f.name).cast(f.type) if f.name in names else pa.nulls(len(table), f.type) for f in schema]
+    return pa.Table.from_arrays(columns, schema=schema)
+
+
+def _present(delta, names: list[str]) -> list[str]:
+    """The wanted columns that this table version has (a store written before a column was added lacks it)."""
+    have = {f.name for f in delta.schema().fields}
+    return [n for n in names if n in have]
 
 
 def _is_commit(name: str) -> bool:
@@ -81,7 +94,9 @@ class EpisodeStore:
         if not records:
             raise StoreError("nothing to append")
         steps = [row for r in records for row in r.steps]
-        write_deltalake(str(self.steps_path), pa.Table.from_pylist(steps, schema=STEP_SCHEMA), mode="append")
+        # schema_mode="merge": a store written before a column was added takes the new column (older rows: null)
+        write_deltalake(str(self.steps_path), pa.Table.from_pylist(steps, schema=STEP_SCHEMA), mode="append",
+                        schema_mode="merge")  # fmt: skip
         steps_version = DeltaTable(str(self.steps_path)).version()
         rows = []
         for r in records:
@@ -90,7 +105,8 @@ class EpisodeStore:
             if isinstance(row.get("verifier_params"), dict):
                 row["verifier_params"] = json.dumps(row["verifier_params"], sort_keys=True)
             rows.append({name: row.get(name) for name in EPISODE_SCHEMA.names})
-        write_deltalake(str(self.episodes_path), pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA), mode="append")
+        write_deltalake(str(self.episodes_path), pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA), mode="append",
+                        schema_mode="merge")  # fmt: skip
         return DeltaTable(str(self.episodes_path)).version()
 
     def episodes(self, version: int | None = None, *, frames: bool = True) -> pa.Table:
@@ -101,9 +117,8 @@ class EpisodeStore:
         if not self.exists():
             raise StoreError(f"no episode store at {self.root}")
         schema = EPISODE_SCHEMA if frames else pa.schema([f for f in EPISODE_SCHEMA if f.name != "final_frame_png"])
-        table = DeltaTable(str(self.episodes_path), version=version).to_pyarrow_table(
-            columns=schema.names, engine="datafusion"
-        )
+        delta = DeltaTable(str(self.episodes_path), version=version)
+        table = delta.to_pyarrow_table(columns=_present(delta, schema.names), engine="datafusion")
         return _as_schema(table, schema)
 
     def steps(self, episode_ids: list[str] | None = None, version: int | None = None,
@@ -123,9 +138,10 @@ class EpisodeStore:
         # Filter in the reader, never after: the steps table holds every camera frame of every episode (GBs once
         # a store has served a few experiments), and reading it whole to keep a few hundred episodes made an
         # export peak at 16 GB. Delta's file statistics let the reader skip the files that hold none of them.
-        table = DeltaTable(str(self.steps_path), version=steps_version).to_pyarrow_table(
-            columns=schema.names, filters=[("episode_id", "in", sorted(set(wanted)))], engine="datafusion"
-        )
+        delta = DeltaTable(str(self.steps_path), version=steps_version)
+        wanted_filter = [("episode_id", "in", sorted(set(wanted)))]
+        table = delta.to_pyarrow_table(columns=_present(delta, schema.names), filters=wanted_filter,
+                                       engine="datafusion")  # fmt: skip
         return _as_schema(table, schema).sort_by([("episode_id", "ascending"), ("t", "ascending")])
 
     def parquet_files(self, table: str = "episodes", version: int | None = None) -> list[str]:

@@ -1,0 +1,250 @@
+"""Results the repository can show: small summaries of every experiment under `results/`, the headline figures,
+and the README's results section rendered from those files alone.
+
+`collect(experiments_root, results_dir)` turns each experiment's latest output (its full results.json, with
+batches and store paths) into `results/<experiment>-<config>.json`: conditions, per-task successes and episodes
+with 95% Clopper-Pearson intervals, paired differences with 95% bootstrap intervals, calibration, the audit
+against the privileged oracle and the efficiency, the command, config hash and code version, and no absolute
+paths. `headline(results_dir)` derives `results/headline.json` from them, and `render_section(results_dir)` the
+README section: both read `results/` only, so anyone can check the README against the repository.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from veritas_core.atomic_io import atomic_write_bytes
+
+PRIVILEGED = ("oracle_lookahead",)  # verifier names whose conditions read simulator state
+RESULT_KEYS = ("successes", "trials", "rate", "ci95_low", "ci95_high")
+EXPERIMENT_ORDER = ("verifiers", "n-sweep", "flywheel", "horizon-sweep", "rounds", "data-scaling")
+
+
+def _rates(table: dict) -> dict:
+    return {c: {t: {k: r[k] for k in RESULT_KEYS} for t, r in per.items()} for c, per in table.items()}
+
+
+def _checkpoint_name(path: str | None) -> str | None:
+    if not path:
+        return None
+    p = Path(path)
+    return p.parent.name if p.name == "pretrained_model" else p.name
+
+
+def _is_privileged(batch: dict) -> bool:
+    """A condition that reads simulator state: a privileged verifier, or any verifier on the oracle planner."""
+    return (
+        bool(batch.get("privileged"))
+        or batch.get("verifier") in PRIVILEGED
+        or "planner=oracle" in str(batch.get("condition", ""))
+    )
+
+
+def summarise_experiment(results: dict) -> dict:
+    """The small, path-free summary of one experiment's results.json."""
+    conditions = list(results["table"])
+    batches = results.get("batches", [])
+    privileged = sorted({b["label"] for b in batches if _is_privileged(b)})
+    settings = {b["label"]: {"verifier": b.get("verifier"), "n": b.get("n")} for b in batches}
+    calibration = {label: {"matched": c.get("matched"), "all_decisions": c.get("auroc"), "episodes": c["episodes"]}
+                   for label, c in (results.get("calibration") or {}).items()}  # fmt: skip
+    return {
+        "experiment": results["experiment"], "config": results["config_name"], "config_hash": results["config_hash"],
+        "code_version": results["code_version"], "command": results["command"], "description": results["description"],
+        "checkpoint": _checkpoint_name(results.get("checkpoint")), "planner": results["planner"],
+        "episodes_per_task": results["episodes_per_task"], "eval_seed": results["eval_seed"], "sampling_seed": 0,
+        "conditions": conditions, "condition_settings": settings, "privileged": privileged,
+        "table": _rates(results["table"]), "differences": results.get("differences", {}),
+        "calibration": calibration, "audit": results.get("audit", {}), "efficiency": results.get("efficiency", {}),
+    }  # fmt: skip
+
+
+def summarise_round(summary: dict) -> dict:
+    """The small summary of a flywheel round's summary.json."""
+    return {
+        "experiment": "flywheel", "config": summary["config_name"], "config_hash": summary["config_hash"],
+        "code_version": summary["code_version"], "command": summary.get("command") or "veritas flywheel",
+        "round": summary["round"], "planner": summary["planner"], "verifier": summary["verifier"], "n": summary["n"],
+        "exec_horizon": summary["exec_horizon"], "episodes_per_task": summary["eval_episodes_per_task"],
+        "eval_seed": summary["eval_seed"], "sampling_seed": 0,
+        "collected": sum(b["trials"] for b in summary["collect"]), "kept": summary["selection"]["episodes"],
+        "selection_rule": summary["selection"]["rule"], "checkpoint_in": _checkpoint_name(summary["checkpoint_in"]),
+        "checkpoint_out": _checkpoint_name(summary["checkpoint_out"]),
+        "table": _rates(summary["eval"]), "differences": summary.get("differences", {}),
+        "conditions": list(summary["eval"]), "privileged": [],
+    }  # fmt: skip
+
+
+def collect(experiments_root: Path, results_dir: Path, config_name: str | None = None) -> list[Path]:
+    """Write `results/<experiment>-<config>.json` for the latest output of every experiment found."""
+    written = []
+    for pointer in sorted(Path(experiments_root).glob("*/latest-*.json")):
+        config = pointer.stem.removeprefix("latest-")
+        if config_name and config != config_name:
+            continue
+        where = json.loads(pointer.read_text())
+        full = json.loads(Path(where["results"]).read_text())
+        name = pointer.parent.name
+        small = summarise_round(full) if name == "flywheel" else summarise_experiment(full)
+        path = Path(results_dir) / f"{name}-{config}.json"
+        written.append(atomic_write_bytes(path, (json.dumps(small, indent=1, sort_keys=True) + "\n").encode()))
+    return written
+
+
+def load(results_dir: Path) -> list[dict]:
+    """Every summary under `results/` (not the headline), in the README's order."""
+    rank = {name: i for i, name in enumerate(EXPERIMENT_ORDER)}
+    out = [json.loads(p.read_text()) for p in sorted(Path(results_dir).glob("*.json")) if p.name != "headline.json"]
+    return sorted(out, key=lambda r: (rank.get(r["experiment"], 99), r["config"], r.get("round", 0)))
+
+
+# --- headline figures --------------------------------------------------------------------------------------------
+
+
+def _diff(result: dict, label: str, reference: str = "base") -> dict | None:
+    return (result["differences"].get(f"{label} - {reference}") or {}).get("overall")
+
+
+def best_verifier(result: dict) -> str | None:
+    """The non-privileged steered condition with the largest overall paired gain over the plain policy."""
+    candidates = [c for c in result["conditions"] if c != "base" and c not in result["privileged"] and _diff(result, c)]
+    return max(candidates, key=lambda c: _diff(result, c)["mean"], default=None)
+
+
+def headline(results_dir: Path, comparison: str = "verifiers-paper-n8") -> list[dict]:
+    """The headline figures (fractions) from the N = 8 verifier comparison `results/<comparison>.json`."""
+    path = Path(results_dir) / f"{comparison}.json"
+    if not path.is_file():
+        return []
+    r = json.loads(path.read_text())
+    command, figures = r["command"], []
+
+    def add(name: str, value, low=None, high=None, episodes=None, **extra) -> None:
+        if value is not None:
+            figures.append({"figure": name, "value": value, "ci_low": low, "ci_high": high, "episodes": episodes,
+                            "command": command, **extra})  # fmt: skip
+
+    base = r["table"]["base"]["overall"]
+    add("base_success", base["rate"], base["ci95_low"], base["ci95_high"], base["trials"])
+    for label, figure in (("veritas", "steering_gain.veritas.n8"), *((p, f"steering_gain.{p}.n8")
+                                                                    for p in r["privileged"])):  # fmt: skip
+        d = _diff(r, label)
+        if d:
+            add(figure, d["mean"], d["ci95_low"], d["ci95_high"], d["pairs"])
+    best = best_verifier(r)
+    if best:
+        d = _diff(r, best)
+        add("steering_gain.best.n8", d["mean"], d["ci95_low"], d["ci95_high"], d["pairs"], verifier=best)
+        e = (r.get("efficiency", {}).get(best) or {}).get("overall")
+        if e:
+            add("efficiency.best.n8", e["efficiency"], e["ci95_low"], e["ci95_high"], e["triples"], verifier=best)
+        a = (r.get("audit", {}).get(best) or {}).get("overall")
+        if a and a.get("kendall_tau") is not None:
+            low, high = a.get("kendall_tau_ci95") or (None, None)
+            add("kendall_tau.best.n8", a["kendall_tau"], low, high, a["decisions"], verifier=best, unit="decisions")
+        c = (r.get("calibration", {}).get(best) or {}).get("matched") or {}
+        if c.get("auroc"):
+            add("auroc.best.n8", c["auroc"]["auroc"], c["auroc"]["ci95_low"], c["auroc"]["ci95_high"],
+                c["auroc"]["episodes"], verifier=best, decisions=c["decisions"])  # fmt: skip
+    return figures
+
+
+def write_headline(results_dir: Path) -> Path:
+    figures = headline(results_dir)
+    return atomic_write_bytes(Path(results_dir) / "headline.json", (json.dumps(figures, indent=1) + "\n").encode())
+
+
+# --- the README section --------------------------------------------------------------------------------------------
+
+
+def fmt_rate(r: dict) -> str:
+    return f"{r['rate']:.2f} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}] ({r['successes']}/{r['trials']})"
+
+
+def fmt_diff(d: dict | None) -> str:
+    return f"{d['mean']:+.2f} [{d['ci95_low']:+.2f}, {d['ci95_high']:+.2f}]" if d else "-"
+
+
+def _label(result: dict, c: str) -> str:
+    return f"{c} (privileged)" if c in result["privileged"] else c
+
+
+def _table(result: dict) -> list[str]:
+    conditions, table = result["conditions"], result["table"]
+    tasks = list(table[conditions[0]])
+    lines = ["| task | " + " | ".join(_label(result, c) for c in conditions) + " |",
+             "|---" * (len(conditions) + 1) + "|"]  # fmt: skip
+    for t in tasks:
+        lines.append(f"| {t} | " + " | ".join(fmt_rate(table[c][t]) if t in table[c] else "-" for c in conditions)
+                     + " |")  # fmt: skip
+    if result["differences"]:
+        names = list(result["differences"])
+        lines += ["", "Paired differences (same layouts and sampling seeds), 95% bootstrap intervals:", "",
+                  "| task | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]  # fmt: skip
+        for t in tasks:
+            lines.append(f"| {t} | " + " | ".join(fmt_diff(result["differences"][n].get(t)) for n in names) + " |")
+    return lines
+
+
+def _audit_table(result: dict) -> list[str]:
+    audit, efficiency = result.get("audit") or {}, result.get("efficiency") or {}
+    if not audit:
+        return []
+    lines = ["", "Audit against the privileged lookahead (the same candidates, every decision; random choice in "
+             "brackets) and the share of the oracle's gain each verifier gets (efficiency, paired, 95% bootstrap):",
+             "", "| verifier | Kendall tau | argmax = oracle's | best stage at stage-deciding decisions | tied "
+             "decisions | trace complete among failures | efficiency |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for label, per_task in audit.items():
+        a = per_task["overall"]
+        e = (efficiency.get(label) or {}).get("overall")
+        eff = f"{e['efficiency']:+.2f} [{e['ci95_low']:+.2f}, {e['ci95_high']:+.2f}]" if e else "-"
+
+        def num(v, digits=2):
+            return "-" if v is None else f"{v:.{digits}f}"
+
+        complete = a.get("trace_complete_among_failures")
+        lines.append(f"| {_label(result, label)} | {num(a['kendall_tau'])} | {num(a['argmax_agreement'])} "
+                     f"({num(a['argmax_agreement_random'])}) | {num(a['stage_pick_rate'])} "
+                     f"({num(a['stage_pick_rate_random'])}, {a['stage_deciding_decisions']} decisions) | "
+                     f"{num(a['tied_decisions'])} | {num(complete)} | {eff} |")  # fmt: skip
+    return lines
+
+
+def _calibration_lines(result: dict) -> list[str]:
+    lines = []
+    for label, c in (result.get("calibration") or {}).items():
+        matched, every = c.get("matched") or {}, c.get("all_decisions")
+        if matched.get("auroc"):
+            a = matched["auroc"]
+            lines.append(f"- calibration, {label}: AUROC {a['auroc']:.2f} [{a['ci95_low']:.2f}, {a['ci95_high']:.2f}] "
+                         f"over the first {matched['decisions']} decisions (length-matched)"
+                         + (f", {every['auroc']:.2f} over all decisions" if every else "")
+                         + f"; {c['episodes']} episodes")  # fmt: skip
+    return ["", *lines] if lines else []
+
+
+def render_section(results_dir: Path) -> str:
+    """The README's results section, from `results/*.json` only."""
+    results = load(results_dir)
+    lines = ["Generated by `veritas experiment results` from `results/*.json` (the summaries of the latest runs, "
+             "committed); each block names the command that produced it. Success is the simulator's at the final "
+             "step; rates carry 95% Clopper-Pearson intervals, differences paired 95% bootstrap intervals; "
+             "sampling seed 0. Conditions marked (privileged) read simulator state: references, never defaults.",
+             ""]  # fmt: skip
+    for r in results:
+        if r["experiment"] == "flywheel":
+            lines += [f"### flywheel round {r['round']} ({r['config']})", "",
+                      f"Collection: {r['collected']} steered episodes ({r['verifier']}, N = {r['n']}) -> {r['kept']} "
+                      f"kept ({r['selection_rule']}). Evaluation: {r['episodes_per_task']} layouts per task. "
+                      f"Planner: {r['planner']}. Checkpoints `{r['checkpoint_in']}` -> `{r['checkpoint_out']}`.",
+                      ""]  # fmt: skip
+        else:
+            lines += [f"### {r['experiment']} ({r['config']})", "", r["description"],
+                      f"{r['episodes_per_task']} evaluation layouts per task, checkpoint `{r['checkpoint']}`; planner: "
+                      f"{r['planner']}.", ""]  # fmt: skip
+        lines += _table(r) + _audit_table(r) + _calibration_lines(r)
+        lines += ["", f"Command: `{r['command']}` (config hash `{r['config_hash']}`, code `{r['code_version']}`).", ""]
+    if not results:
+        lines.append("No results yet: run `veritas experiment run NAME -c CONFIG`, then `veritas experiment results`.")
+    return "\n".join(lines).rstrip() + "\n"
