@@ -10,7 +10,9 @@ import time
 from pathlib import Path
 
 
-def run(checkpoint: str, episodes: int = 8, task: str = "carrot_on_plate", exec_horizon: int = 4) -> dict:
+def run(checkpoint: str, episodes: int = 8, task: str = "carrot_on_plate", exec_horizon: int = 4,
+        verifier: str = "veritas", params: dict | None = None, data_root: str | None = None) -> dict:  # fmt: skip
+    """`verifier` with `params` steers the N = 8 runs (a learned verifier's model relative to `data_root`)."""
     from veritas_core.batch import SteerSettings, run_batch
     from veritas_core.rollout import collection_episodes
     from veritas_core.store import EpisodeStore
@@ -20,8 +22,9 @@ def run(checkpoint: str, episodes: int = 8, task: str = "carrot_on_plate", exec_
         for n in (1, 8):
             for workers in (1, 2):
                 meta = {"round": 0, "split": "bench"}
-                settings = SteerSettings(checkpoint, n, exec_horizon, "veritas", {}, {"kind": "offline"},
-                                         mcap_dir=str(Path(tmp) / "mcap"), meta=meta)  # fmt: skip
+                name, kwargs = (verifier, params or {}) if n > 1 else ("first_sample", {})
+                settings = SteerSettings(checkpoint, n, exec_horizon, name, kwargs, {"kind": "offline"},
+                                         mcap_dir=str(Path(tmp) / "mcap"), meta=meta, data_root=data_root)  # fmt: skip
                 store = EpisodeStore(Path(tmp) / f"store-{n}-{workers}")
                 specs = collection_episodes(task, episodes, 900_000)
                 start = time.perf_counter()
@@ -38,4 +41,4 @@ def run(checkpoint: str, episodes: int = 8, task: str = "carrot_on_plate", exec_
     for n in (1, 8):
         results[f"n{n}_ratio_2w_over_1w"] = results[f"n{n}_w2"]["steps_per_s"] / results[f"n{n}_w1"]["steps_per_s"]
     return {"benchmark": "steer", "checkpoint": checkpoint, "task": task, "exec_horizon": exec_horizon,
-            "results": results}  # fmt: skip
+            "verifier": verifier, "params": params or {}, "results": results}  # fmt: skip

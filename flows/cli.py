@@ -204,14 +204,23 @@ def bench_steer(
     ),
     checkpoint: Annotated[Path | None, typer.Option(help="a LeRobot pretrained_model folder")] = None,
     episodes: Annotated[int, typer.Option(help="episodes per condition")] = 8,
+    verifier: Annotated[
+        str, typer.Option(help="what steers the N = 8 runs, NAME[:k=v,...] (e.g. foresight:model=learned/X.pt)")
+    ] = "veritas",
     json_out: JsonFlag = False,
 ) -> None:
-    """Effective control rate (env steps/s, everything included) at N = 1 and 8, with 1 and 2 workers."""
+    """Effective control rate (env steps/s, everything included) at N = 1 (the plain policy) and N = 8 (steered
+    by --verifier), with 1 and 2 workers."""
     from benchmarks import steer
+    from veritas_core.flywheel import parse_condition
     from veritas_core.generators import resolve_checkpoint
+    from veritas_core.runtime_env import data_root
 
-    ckpt = checkpoint or resolve_checkpoint(_load_or_exit(config, None))
-    result = steer.run(str(ckpt), episodes=episodes)
+    experiment = _load_or_exit(config, None)
+    ckpt = checkpoint or resolve_checkpoint(experiment)
+    name, params = parse_condition(verifier)
+    root = str(experiment.runtime.data_root or data_root())
+    result = steer.run(str(ckpt), episodes=episodes, verifier=name, params=params, data_root=root)
     if json_out:
         _print_json(result)
         return

@@ -53,7 +53,10 @@ def test_verifier_comparison_reports_success_differences_and_calibration(harness
     assert all(c["episodes"] == 4 for c in results["calibration"].values())
     assert all(c["matched"]["decisions"] >= 1 for c in results["calibration"].values())
     assert Path(result["reliability"]).stat().st_size > 1000 and Path(result["plot"]).stat().st_size > 1000
-    assert "## Calibration" in Path(result["report"]).read_text()
+    report = Path(result["report"]).read_text()
+    assert "## Calibration" in report and "Audit against the privileged lookahead" in report
+    assert set(results["failures"]) == {"base", *steered}
+    assert all(sum(f["overall"].values()) == 4 for f in results["failures"].values())  # 2 tasks x 2 episodes
 
 
 def test_length_matched_calibration_sees_no_signal_in_scores_that_ignore_the_chunks():
@@ -211,3 +214,23 @@ def test_the_headline_figures_come_from_the_n8_verifier_comparison(tmp_path):
     assert all(set(f) >= {"figure", "value", "ci_low", "ci_high", "episodes", "command"} for f in figures.values())
     section = render_section(tmp_path)
     assert "oracle_lookahead (privileged)" in section and "| foresight | 0.35 |" in section
+
+
+def test_every_episode_ends_in_exactly_one_kind():
+    from veritas_core.taxonomy import KINDS, failure_kind, taxonomy
+
+    base = {"task": "t", "success": False, "failure_reason": None, "first_success_step": None,
+            "moved_wrong_obj": False, "grasped": True}  # fmt: skip
+    cases = {
+        "success": {"success": True, "first_success_step": 10},
+        "physics": {"failure_reason": "physics unstable: speeds 12 m/s"},
+        "object_lost": {"failure_reason": "carrot left the table"},
+        "success_lost": {"first_success_step": 30},
+        "wrong_object": {"moved_wrong_obj": True},
+        "missed_grasp": {"grasped": False},
+        "not_placed": {},
+    }
+    rows = [base | change for change in cases.values()]
+    assert [failure_kind(r) for r in rows] == list(cases)
+    counts = taxonomy(rows)
+    assert counts["overall"] == dict.fromkeys(KINDS, 1) and counts["t"] == counts["overall"]

@@ -13,6 +13,7 @@ from veritas_core.batch import SteerSettings, run_batch
 from veritas_core.rollout import evaluation_episodes
 from veritas_core.stats import paired_difference, rate_with_interval
 from veritas_core.store import EpisodeStore
+from veritas_core.taxonomy import taxonomy
 
 
 def steering_experiment(
@@ -161,6 +162,7 @@ def summarise_conditions(store_root: str, evaluated: list[dict], *, calibrate: b
                                                        bins)  # fmt: skip
     result["audit"] = audit_conditions(store, rows_of)
     result["efficiency"] = efficiencies(rows_of, reference)
+    result["failures"] = {label: taxonomy(rows) for label, rows in rows_of.items() if rows}
     return result
 
 

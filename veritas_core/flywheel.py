@@ -46,7 +46,8 @@ STEP_SOURCES = {
     "finetune": ("finetune.py", "generators"),
     "learned": ("learned.py", "perception", "generators/features.py", "export.py", "verifiers/foresight.py"),
     "scaling": ("scaling.py", "export.py", "envs", "generators", "perception"),
-    "report": ("report.py", "experiments.py", "stats.py", "flywheel.py", "planning/overlay.py"),
+    "report": ("report.py", "experiments.py", "stats.py", "flywheel.py", "planning/overlay.py", "audit.py",
+               "taxonomy.py"),
 }  # fmt: skip
 
 

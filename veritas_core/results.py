@@ -57,6 +57,7 @@ def summarise_experiment(results: dict) -> dict:
         "conditions": conditions, "condition_settings": settings, "privileged": privileged,
         "table": _rates(results["table"]), "differences": results.get("differences", {}),
         "calibration": calibration, "audit": results.get("audit", {}), "efficiency": results.get("efficiency", {}),
+        "failures": results.get("failures", {}),
     }  # fmt: skip
 
 
@@ -88,7 +89,7 @@ def collect(experiments_root: Path, results_dir: Path, config_name: str | None =
         name = pointer.parent.name
         small = summarise_round(full) if name == "flywheel" else summarise_experiment(full)
         path = Path(results_dir) / f"{name}-{config}.json"
-        written.append(atomic_write_bytes(path, (json.dumps(small, indent=1, sort_keys=True) + "\n").encode()))
+        written.append(atomic_write_bytes(path, (json.dumps(small, indent=1) + "\n").encode()))
     return written
 
 
@@ -211,6 +212,22 @@ def _audit_table(result: dict) -> list[str]:
     return lines
 
 
+def _failure_table(result: dict) -> list[str]:
+    """Episodes by how they ended, per condition, over all tasks (veritas_core/taxonomy.py)."""
+    from veritas_core.taxonomy import KINDS
+
+    failures = result.get("failures") or {}
+    if not failures:
+        return []
+    lines = ["", "How episodes ended, all tasks (veritas_core/taxonomy.py):", "",
+             "| condition | " + " | ".join(k.replace("_", " ") for k in KINDS) + " |",
+             "|---" * (len(KINDS) + 1) + "|"]  # fmt: skip
+    for label, per_task in failures.items():
+        row = per_task.get("overall", {})
+        lines.append(f"| {_label(result, label)} | " + " | ".join(str(row.get(k, 0)) for k in KINDS) + " |")
+    return lines
+
+
 def _calibration_lines(result: dict) -> list[str]:
     lines = []
     for label, c in (result.get("calibration") or {}).items():
@@ -243,7 +260,7 @@ def render_section(results_dir: Path) -> str:
             lines += [f"### {r['experiment']} ({r['config']})", "", r["description"],
                       f"{r['episodes_per_task']} evaluation layouts per task, checkpoint `{r['checkpoint']}`; planner: "
                       f"{r['planner']}.", ""]  # fmt: skip
-        lines += _table(r) + _audit_table(r) + _calibration_lines(r)
+        lines += _table(r) + _audit_table(r) + _failure_table(r) + _calibration_lines(r)
         lines += ["", f"Command: `{r['command']}` (config hash `{r['config_hash']}`, code `{r['code_version']}`).", ""]
     if not results:
         lines.append("No results yet: run `veritas experiment run NAME -c CONFIG`, then `veritas experiment results`.")
