@@ -212,6 +212,9 @@ def test_the_headline_figures_come_from_the_n8_verifier_comparison(tmp_path):
     assert figures["efficiency.best.n8"]["value"] == 0.5 and figures["kendall_tau.best.n8"]["value"] == 0.35
     assert figures["auroc.best.n8"]["value"] == 0.7
     assert all(set(f) >= {"figure", "value", "ci_low", "ci_high", "episodes", "command"} for f in figures.values())
+    (tmp_path / "verifiers-paper-n5.json").write_text(json.dumps(summary))  # the paper's N = 5: its own figures
+    names = [f["figure"] for f in headline(tmp_path)]
+    assert names.count("base_success") == 1 and {"steering_gain.best.n5", "efficiency.best.n5"} <= set(names)
     section = render_section(tmp_path)
     assert "oracle_lookahead (privileged)" in section and "| foresight | 0.35 |" in section
 

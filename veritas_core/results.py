@@ -113,12 +113,25 @@ def best_verifier(result: dict) -> str | None:
     return max(candidates, key=lambda c: _diff(result, c)["mean"], default=None)
 
 
-def headline(results_dir: Path, comparison: str = "verifiers-paper-n8") -> list[dict]:
-    """The headline figures (fractions) from the N = 8 verifier comparison `results/<comparison>.json`."""
-    path = Path(results_dir) / f"{comparison}.json"
-    if not path.is_file():
-        return []
-    r = json.loads(path.read_text())
+# The verifier comparisons the headline reads, by the suffix their figures carry: N = 8 (the targets') and the
+# paper's N = 5.
+HEADLINE_COMPARISONS = {"n8": "verifiers-paper-n8", "n5": "verifiers-paper-n5"}
+
+
+def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISONS) -> list[dict]:
+    """The headline figures (fractions) from the verifier comparisons `results/<name>.json`: the plain policy's
+    success (from the first comparison present), then per comparison the gains of veritas, of every privileged
+    reference and of the best non-privileged verifier (its name in "verifier"), its efficiency, Kendall tau with
+    the oracle and length-matched AUROC."""
+    figures: list[dict] = []
+    for suffix, comparison in comparisons.items():
+        path = Path(results_dir) / f"{comparison}.json"
+        if path.is_file():
+            figures += _comparison_figures(json.loads(path.read_text()), suffix, with_base=not figures)
+    return figures
+
+
+def _comparison_figures(r: dict, suffix: str, *, with_base: bool) -> list[dict]:
     command, figures = r["command"], []
 
     def add(name: str, value, low=None, high=None, episodes=None, **extra) -> None:
@@ -126,27 +139,29 @@ def headline(results_dir: Path, comparison: str = "verifiers-paper-n8") -> list[
             figures.append({"figure": name, "value": value, "ci_low": low, "ci_high": high, "episodes": episodes,
                             "command": command, **extra})  # fmt: skip
 
-    base = r["table"]["base"]["overall"]
-    add("base_success", base["rate"], base["ci95_low"], base["ci95_high"], base["trials"])
-    for label, figure in (("veritas", "steering_gain.veritas.n8"), *((p, f"steering_gain.{p}.n8")
-                                                                    for p in r["privileged"])):  # fmt: skip
+    if with_base:
+        base = r["table"]["base"]["overall"]
+        add("base_success", base["rate"], base["ci95_low"], base["ci95_high"], base["trials"])
+    for label in ("veritas", *r["privileged"]):
         d = _diff(r, label)
         if d:
-            add(figure, d["mean"], d["ci95_low"], d["ci95_high"], d["pairs"])
+            add(f"steering_gain.{label}.{suffix}", d["mean"], d["ci95_low"], d["ci95_high"], d["pairs"])
     best = best_verifier(r)
     if best:
         d = _diff(r, best)
-        add("steering_gain.best.n8", d["mean"], d["ci95_low"], d["ci95_high"], d["pairs"], verifier=best)
+        add(f"steering_gain.best.{suffix}", d["mean"], d["ci95_low"], d["ci95_high"], d["pairs"], verifier=best)
         e = (r.get("efficiency", {}).get(best) or {}).get("overall")
         if e:
-            add("efficiency.best.n8", e["efficiency"], e["ci95_low"], e["ci95_high"], e["triples"], verifier=best)
+            add(f"efficiency.best.{suffix}", e["efficiency"], e["ci95_low"], e["ci95_high"], e["triples"],
+                verifier=best)  # fmt: skip
         a = (r.get("audit", {}).get(best) or {}).get("overall")
         if a and a.get("kendall_tau") is not None:
             low, high = a.get("kendall_tau_ci95") or (None, None)
-            add("kendall_tau.best.n8", a["kendall_tau"], low, high, a["decisions"], verifier=best, unit="decisions")
+            add(f"kendall_tau.best.{suffix}", a["kendall_tau"], low, high, a["decisions"], verifier=best,
+                unit="decisions")  # fmt: skip
         c = (r.get("calibration", {}).get(best) or {}).get("matched") or {}
         if c.get("auroc"):
-            add("auroc.best.n8", c["auroc"]["auroc"], c["auroc"]["ci95_low"], c["auroc"]["ci95_high"],
+            add(f"auroc.best.{suffix}", c["auroc"]["auroc"], c["auroc"]["ci95_low"], c["auroc"]["ci95_high"],
                 c["auroc"]["episodes"], verifier=best, decisions=c["decisions"])  # fmt: skip
     return figures
 
