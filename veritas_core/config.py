@@ -42,6 +42,39 @@ class SimConfig(Section):
     depth: bool = False
 
 
+class CorpusConfig(Section):
+    """A Bridge-like pretraining corpus (veritas_core/envs/tabletop/corpus.py): which pick-and-place pairs of the
+    scene's objects, how many demonstrations each, and how the SimplerEnv evaluation tasks appear in it."""
+
+    pairs: Literal["all"] | tuple[str, ...] = Field("all", description="corpus pair names, or all 17")
+    demos_per_pair: int = Field(20, ge=1)
+    evaluation_tasks: Literal["held_out", "rare", "full"] = Field(
+        "rare", description="held_out: none of their demos; rare: rare_demos each; full: demos_per_pair each"
+    )
+    rare_demos: int = Field(3, ge=1, description="demonstrations of each evaluation task when evaluation_tasks: rare")
+    styles: bool = Field(True, description="a different operator strategy per demonstration (ExpertStyle)")
+    phrasings: bool = Field(True, description="a different phrasing of the instruction per demonstration")
+
+    @model_validator(mode="after")
+    def _known_pairs(self) -> CorpusConfig:
+        from veritas_core.envs.tabletop.corpus import CORPUS  # lazily: a config loads without the simulator
+
+        unknown = [] if self.pairs == "all" else [p for p in self.pairs if p not in CORPUS]
+        if unknown:
+            raise ValueError(f"unknown corpus pairs {unknown}; known: {', '.join(CORPUS)}")
+        return self
+
+    def demo_counts(self, evaluation: Iterable[str]) -> dict[str, int]:
+        """Demonstrations per task: every selected pair, the evaluation tasks as `evaluation_tasks` says."""
+        from veritas_core.envs.tabletop.corpus import CORPUS
+
+        evaluation = set(evaluation)
+        per_eval = {"held_out": 0, "rare": self.rare_demos, "full": self.demos_per_pair}[self.evaluation_tasks]
+        names = list(CORPUS) if self.pairs == "all" else list(self.pairs)
+        counts = {n: per_eval if n in evaluation else self.demos_per_pair for n in names}
+        return {n: c for n, c in counts.items() if c > 0}
+
+
 class PretrainConfig(Section):
     """Scripted-expert demonstrations -> LeRobot dataset -> lerobot-train. The honest quality knobs live here:
     the number of demonstrations, the demonstration noise and the training steps."""
@@ -52,6 +85,9 @@ class PretrainConfig(Section):
     demos_per_task: int = Field(100, ge=1)
     demo_noise: float = Field(0.5, ge=0, description="scale of the expert's action noise and approach variation")
     demo_seed: int = Field(0, ge=0, description="first random-layout seed for demonstrations")
+    corpus: CorpusConfig | None = Field(
+        None, description="a Bridge-like multi-task corpus (the generalist); none: demos_per_task of each sim.tasks"
+    )
     # lerobot-train's per-sample reads (about 2 ms each here), not the model update, set the pace: steps x
     # batch_size samples are read; veritas_flow draws flow_draws_per_sample (noise, time) pairs per sample read.
     train_steps: int = Field(9000, ge=1)

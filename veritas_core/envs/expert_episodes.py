@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from veritas_core.envs.tabletop.env import TabletopEnv, clip_action
-from veritas_core.envs.tabletop.expert import ScriptedExpert
+from veritas_core.envs.tabletop.expert import ExpertStyle, ScriptedExpert
 from veritas_core.envs.tabletop.tasks import TASKS
 from veritas_core.envs.workers import map_in_workers
 from veritas_core.stats import rate_with_interval
@@ -36,9 +36,14 @@ def run_expert_episode(
     noise: float = 0.0,
     expert_seed: int = 0,
     keep_frames: bool = False,
+    styled: bool = False,
 ) -> ExpertEpisode:
+    """One expert episode; `styled` draws an operator's strategy (ExpertStyle) from `expert_seed`."""
     obs = env.reset(layout=layout, seed=seed)
-    expert = ScriptedExpert(env.task, noise=noise, seed=expert_seed)
+    style = None
+    if styled:
+        style = ExpertStyle.draw(np.random.default_rng([expert_seed, 31]), env.task.source, env.task.target)
+    expert = ScriptedExpert(env.task, noise=noise, seed=expert_seed, style=style)
     states, actions, frames = [obs.state], [], [obs.rgb] if keep_frames else []
     idle_from = None
     while True:

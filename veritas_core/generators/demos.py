@@ -21,6 +21,7 @@ import numpy as np
 
 from veritas_core.envs.base import ACTION_NAMES, STATE_NAMES
 from veritas_core.envs.expert_episodes import run_expert_episode
+from veritas_core.envs.tabletop.corpus import phrasing
 from veritas_core.envs.tabletop.env import TabletopEnv
 from veritas_core.envs.workers import map_in_workers
 from veritas_core.generators.features import FeatureEncoder
@@ -42,12 +43,22 @@ class Demo:
     actions: np.ndarray  # (T, 7) as executed
 
 
-def demo_job(task: str, seeds: list[int], noise: float, encoder: FeatureEncoder, image_size: int) -> list:
-    """Worker job: expert episodes on random layouts `seeds`; returns (seed, Demo or None if it failed)."""
+def demo_job(
+    task: str,
+    seeds: list[int],
+    noise: float,
+    encoder: FeatureEncoder,
+    image_size: int,
+    styled: bool = False,
+    phrased: bool = False,
+) -> list:
+    """Worker job: expert episodes on random layouts `seeds`; returns (seed, Demo or None if it failed).
+    `styled`: an operator strategy per seed; `phrased`: an instruction phrasing per seed (the pretraining corpus)."""
     env = TabletopEnv(task, image_size=image_size)
     results = []
     for seed in seeds:
-        episode = run_expert_episode(env, seed=seed, noise=noise, expert_seed=seed, keep_frames=True)
+        episode = run_expert_episode(env, seed=seed, noise=noise, expert_seed=seed, keep_frames=True, styled=styled)
+        instruction = phrasing(task, seed) if phrased else env.instruction
         if not episode.success:
             results.append((seed, None))
             continue
@@ -55,16 +66,16 @@ def demo_job(task: str, seeds: list[int], noise: float, encoder: FeatureEncoder,
         frames = episode.frames[:end]  # frame t is the observation before action t
         states = episode.states[:end]
         env_states = np.stack(
-            [encoder.environment_state(f, env.instruction, x[:3]) for f, x in zip(frames, states, strict=True)]
+            [encoder.environment_state(f, instruction, x[:3]) for f, x in zip(frames, states, strict=True)]
         )
-        demo = Demo(task, env.instruction, seed, states, env_states, episode.actions[:end])
+        demo = Demo(task, instruction, seed, states, env_states, episode.actions[:end])
         results.append((seed, demo))
     env.close()
     return results
 
 
 def collect_demos(
-    tasks: tuple[str, ...],
+    tasks: tuple[str, ...] | dict[str, int],
     per_task: int,
     noise: float,
     first_seed: int,
@@ -72,28 +83,32 @@ def collect_demos(
     image_size: int = 128,
     workers: int = 2,
     max_attempts_factor: int = 5,
+    styled: bool = False,
+    phrased: bool = False,
 ) -> dict[str, list[Demo]]:
-    """`per_task` successful expert demonstrations per task, from consecutive random-layout seeds."""
-    demos: dict[str, list[Demo]] = {t: [] for t in tasks}
-    next_seed = dict.fromkeys(tasks, first_seed)
-    while any(len(demos[t]) < per_task for t in tasks):
+    """`per_task` successful expert demonstrations per task (or a task -> count mapping: a corpus), from
+    consecutive random-layout seeds."""
+    wanted = dict(tasks) if isinstance(tasks, dict) else dict.fromkeys(tasks, per_task)
+    demos: dict[str, list[Demo]] = {t: [] for t in wanted}
+    next_seed = dict.fromkeys(wanted, first_seed)
+    while any(len(demos[t]) < wanted[t] for t in wanted):
         jobs = []
-        for task in tasks:
-            missing = per_task - len(demos[task])
+        for task, count in wanted.items():
+            missing = count - len(demos[task])
             if missing <= 0:
                 continue
-            if next_seed[task] - first_seed >= per_task * max_attempts_factor:
+            if next_seed[task] - first_seed >= max(count * max_attempts_factor, 10):
                 raise RuntimeError(
-                    f"{task}: only {len(demos[task])} of {per_task} expert demos succeeded in "
+                    f"{task}: only {len(demos[task])} of {count} expert demos succeeded in "
                     f"{next_seed[task] - first_seed} attempts at noise {noise}; lower pretrain.demo_noise"
                 )
             seeds = list(range(next_seed[task], next_seed[task] + missing))
             next_seed[task] += missing
             halves = [seeds[: len(seeds) // 2], seeds[len(seeds) // 2 :]] if len(seeds) > 1 else [seeds]
-            jobs += [(task, half, noise, encoder, image_size) for half in halves if half]
+            jobs += [(task, half, noise, encoder, image_size, styled, phrased) for half in halves if half]
         for job, results in zip(jobs, map_in_workers(demo_job, jobs, workers), strict=True):
             demos[job[0]] += [demo for _, demo in results if demo is not None]
-    return {task: sorted(items, key=lambda d: d.seed)[:per_task] for task, items in demos.items()}
+    return {task: sorted(items, key=lambda d: d.seed)[: wanted[task]] for task, items in demos.items()}
 
 
 def dataset_features(env_state_dim: int) -> dict:

@@ -44,7 +44,7 @@ DEMO_SOURCES = (
     "envs/__init__.py", "envs/base.py", "envs/camera.py", "envs/expert_episodes.py", "envs/registry.py",
     "envs/workers.py",
     "envs/tabletop/__init__.py", "envs/tabletop/env.py", "envs/tabletop/expert.py", "envs/tabletop/scene.py",
-    "envs/tabletop/success.py", "envs/tabletop/tasks.py",
+    "envs/tabletop/success.py", "envs/tabletop/tasks.py", "envs/tabletop/corpus.py",
     "perception/__init__.py", "perception/color_detector.py", "perception/grounding.py",
 )  # fmt: skip
 
@@ -56,7 +56,7 @@ def demo_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
         "demos_per_task": p.demos_per_task, "demo_noise": p.demo_noise, "demo_seed": p.demo_seed,
         "tasks": list(config.sim.tasks), "image_size": config.sim.image_size, "encoder": encoder.to_dict(),
         "code": source_hash(*DEMO_SOURCES, "generators/demos.py", "generators/features.py"),
-    }  # fmt: skip
+    } | ({"corpus": p.corpus.model_dump(mode="json")} if p.corpus else {})  # fmt: skip
 
 
 def pretrain_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
@@ -119,11 +119,14 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
 
     if not (dataset_root / "meta" / "info.json").is_file():
         shutil.rmtree(dataset_root, ignore_errors=True)  # a dataset without metadata was never finalized
+        corpus = config.pretrain.corpus
+        wanted = corpus.demo_counts(config.sim.tasks) if corpus else config.sim.tasks
         demos = collect_demos(
-            config.sim.tasks, config.pretrain.demos_per_task, config.pretrain.demo_noise,
-            config.pretrain.demo_seed, encoder, image_size=config.sim.image_size, workers=workers,
+            wanted, config.pretrain.demos_per_task, config.pretrain.demo_noise, config.pretrain.demo_seed, encoder,
+            image_size=config.sim.image_size, workers=workers, styled=bool(corpus and corpus.styles),
+            phrased=bool(corpus and corpus.phrasings),
         )  # fmt: skip
-        ordered = [demo for task in config.sim.tasks for demo in demos[task]]
+        ordered = [demo for task in demos for demo in demos[task]]
         write_lerobot_dataset(ordered, dataset_root, f"local/demos-{demos_id}", encoder.dim)
 
     final.parent.mkdir(parents=True, exist_ok=True)

@@ -23,6 +23,7 @@ from veritas_core.envs.base import (
     validate_action,
 )
 from veritas_core.envs.camera import PinholeCamera
+from veritas_core.envs.tabletop.corpus import task_spec
 from veritas_core.envs.tabletop.scene import (
     CAMERA_NAME,
     FINGER_MAX,
@@ -32,7 +33,7 @@ from veritas_core.envs.tabletop.scene import (
     scene_xml,
 )
 from veritas_core.envs.tabletop.success import SuccessTracker
-from veritas_core.envs.tabletop.tasks import TASKS, Layout, fixed_layout, random_layout
+from veritas_core.envs.tabletop.tasks import Layout, fixed_layout, random_layout
 
 MAX_TRANSLATION = 0.05  # metres per control step (Bridge deltas are mostly under 3 cm at 5 Hz)
 MAX_ROTATION = 0.25  # radians per control step
@@ -109,9 +110,7 @@ class TabletopEnv:
         depth: bool = False,
         control_hz: float = 5.0,
     ) -> None:
-        if task not in TASKS:
-            raise ValueError(f"unknown task {task!r}; known: {', '.join(TASKS)}")
-        self.task = TASKS[task]
+        self.task = task_spec(task)  # an evaluation task or a pretraining-corpus pair
         self.instruction = self.task.instruction
         self.max_steps = self.task.max_steps
         self.image_size = image_size

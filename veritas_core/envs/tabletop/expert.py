@@ -4,6 +4,10 @@ The expert is closed-loop over phases (approach, descend, close, lift, transport
 each a goal for the tool centre point that it moves toward at a bounded speed. `noise` is the stand-in for the
 variability of human teleoperation (the demo-noise knob of pretraining): action noise, a random approach
 via-point, grasp and placement offsets, yaw error and speed changes, all scaled by one number (0 = clean).
+`style` is what differs between operators rather than between one operator's attempts (the pretraining corpus
+draws one per demonstration): the side and height of the approach, where along the object the jaws close, which
+of a cube's face pairs they take, the carry height, and an occasional re-grasp. The default style is the single
+strategy the SimplerEnv tasks' demonstrations have always used.
 """
 
 from __future__ import annotations
@@ -53,6 +57,37 @@ def grasp_pose(source: str, pose: np.ndarray, offset=(0.0, 0.0), yaw_error: floa
     return np.array([xy[0], xy[1], grasp_z]), nearest_equivalent_yaw(yaw + yaw_error, 0.0, symmetry)
 
 
+# Where along its long axis an operator may grasp each object, metres from the default grasp point (the spoon on
+# its handle only: -6 to +1.5 cm is the capsule, the default -2.5 cm).
+GRASP_ALONG = {"spoon": (-0.02, 0.012), "carrot": (-0.025, 0.02), "eggplant": (-0.025, 0.025)}
+REGRASP_LIFT = 0.03
+
+
+@dataclass(frozen=True)
+class ExpertStyle:
+    """One operator's strategy for one episode. The defaults are the suite's original single strategy."""
+
+    hover_z: float = HOVER_Z
+    carry_z: float | None = None  # None: CARRY_Z (CARRY_Z_BASKET into the basket)
+    approach_offset: tuple[float, float] = (0.0, 0.0)  # via-point at hover height, xy from above the grasp
+    grasp_along: float = 0.0  # metres along the object's long axis from the default grasp point
+    yaw_turn: int = 0  # cubes: take the face pair a quarter turn away (+1 or -1) instead of the nearest
+    regrasp: bool = False  # open after the first close, lift, descend and close again
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, source: str, target: str) -> ExpertStyle:
+        side = rng.uniform(-np.pi, np.pi)
+        reach = rng.uniform(0.0, 0.08)
+        low, high = GRASP_ALONG.get(source, (0.0, 0.0))
+        carry = rng.uniform(0.14, 0.17) if target == "basket" else rng.uniform(0.09, 0.15)
+        turn = int(rng.choice([-1, 1])) if source in YAW_SYMMETRY and rng.random() < 0.3 else 0
+        return cls(
+            hover_z=float(rng.uniform(0.07, 0.12)), carry_z=float(carry),
+            approach_offset=(float(reach * np.cos(side)), float(reach * np.sin(side))),
+            grasp_along=float(rng.uniform(low, high)), yaw_turn=turn, regrasp=bool(rng.random() < 0.15),
+        )  # fmt: skip
+
+
 @dataclass
 class ExpertNoise:
     """Per-episode draws of the variability knobs, all zero when scale = 0."""
@@ -83,19 +118,23 @@ class ExpertNoise:
 class ScriptedExpert:
     """One episode's expert. Call `act(observation)` every control step."""
 
-    def __init__(self, task: TaskSpec, *, noise: float = 0.0, seed: int = 0) -> None:
+    def __init__(self, task: TaskSpec, *, noise: float = 0.0, seed: int = 0, style: ExpertStyle | None = None) -> None:
         self.task = task
         self.rng = np.random.default_rng(seed)
         self.noise = ExpertNoise.draw(self.rng, noise)
+        self.style = style or ExpertStyle()
         self.phase = "approach"
         self.phase_steps = 0
-        self.via_reached = noise == 0
+        self.via_reached = noise == 0 and self.style.approach_offset == (0.0, 0.0)
+        self._regrasped = False
         self._grasp_yaw: float | None = None
         self._hold_offset = 0.0  # source centre height above the TCP once grasped
 
     def _grasp_pose(self, obs: Observation) -> tuple[np.ndarray, float]:
-        return grasp_pose(self.task.source, obs.object_poses[self.task.source], self.noise.grasp_offset,
-                          self.noise.grasp_yaw)  # fmt: skip
+        offset = self.noise.grasp_offset + np.array([self.style.grasp_along, 0.0])
+        position, yaw = grasp_pose(self.task.source, obs.object_poses[self.task.source], offset,
+                                   self.noise.grasp_yaw)  # fmt: skip
+        return position, yaw + self.style.yaw_turn * YAW_SYMMETRY.get(self.task.source, np.pi)
 
     def _place_point(self, obs: Observation) -> np.ndarray:
         target = obs.object_poses[self.task.target]
@@ -107,18 +146,25 @@ class ScriptedExpert:
 
     def _goal(self, obs: Observation) -> tuple[np.ndarray, float | None, float]:
         """(TCP goal, yaw goal or None to hold yaw, gripper command) for the current phase."""
-        carry_z = CARRY_Z_BASKET if self.task.target == "basket" else CARRY_Z
+        carry_z = self.style.carry_z or (CARRY_Z_BASKET if self.task.target == "basket" else CARRY_Z)
         if self.phase in ("approach", "descend"):
             grasp, yaw = self._grasp_pose(obs)
             self._grasp_yaw = yaw
             if self.phase == "descend":
                 return grasp, yaw, 1.0
-            hover = np.array([grasp[0], grasp[1], HOVER_Z])
+            hover = np.array([grasp[0], grasp[1], self.style.hover_z])
             if not self.via_reached:
-                return hover + self.noise.via_offset, yaw, 1.0
+                via = hover + self.noise.via_offset
+                via[:2] += self.style.approach_offset
+                return via, yaw, 1.0
             return hover, yaw, 1.0
         if self.phase == "close":
             return obs.ee_pos.copy(), None, 0.0
+        if self.phase == "regrasp_open":
+            return obs.ee_pos.copy(), None, 1.0
+        if self.phase == "regrasp_lift":
+            grasp, yaw = self._grasp_pose(obs)
+            return np.array([grasp[0], grasp[1], grasp[2] + REGRASP_LIFT]), yaw, 1.0
         if self.phase == "lift":
             return np.array([obs.ee_pos[0], obs.ee_pos[1], carry_z]), None, 0.0
         place = self._place_point(obs)
@@ -138,9 +184,19 @@ class ScriptedExpert:
         if self.phase == "approach" and reached and not self.via_reached:
             self.via_reached = True
             return
-        timed = {"close": CLOSE_STEPS, "release": RELEASE_STEPS}
+        timed = {"close": CLOSE_STEPS, "release": RELEASE_STEPS, "regrasp_open": RELEASE_STEPS}
         done = self.phase_steps >= timed[self.phase] if self.phase in timed else reached
         if not done:
+            return
+        if self.phase == "close" and self.style.regrasp and not self._regrasped:
+            self._regrasped = True  # an operator unhappy with the first grasp: open, back off, try again
+            self.phase, self.phase_steps = "regrasp_open", 0
+            return
+        if self.phase == "regrasp_open":
+            self.phase, self.phase_steps = "regrasp_lift", 0
+            return
+        if self.phase == "regrasp_lift":
+            self.phase, self.phase_steps = "descend", 0
             return
         if self.phase == "close":
             source = obs.object_poses[self.task.source]
@@ -154,7 +210,8 @@ class ScriptedExpert:
         goal, yaw_goal, gripper = self._goal(obs)
         self._advance(obs, goal, yaw_goal)
         goal, yaw_goal, gripper = self._goal(obs)  # the phase may have just changed
-        speed = {"descend": 0.02, "lower": 0.02, "lift": 0.025}.get(self.phase, 0.035) * self.noise.speed
+        speed = {"descend": 0.02, "lower": 0.02, "lift": 0.025, "regrasp_lift": 0.02}.get(self.phase, 0.035)
+        speed *= self.noise.speed
         delta = goal - obs.ee_pos
         distance = np.linalg.norm(delta)
         if distance > speed:

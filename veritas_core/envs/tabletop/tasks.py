@@ -88,10 +88,16 @@ def _place_distractors(
     return placed
 
 
+def _spec_and_index(task_name: str) -> tuple[TaskSpec, int]:
+    from veritas_core.envs.tabletop.corpus import task_index, task_spec  # corpus builds on this module
+
+    return task_spec(task_name), task_index(task_name)
+
+
 def fixed_layout(task_name: str, index: int) -> Layout:
     """Configuration `index` of the task's 24: source and target on opposite sides of the table centre, the
     source at one of the fixed yaws; distractors drawn once from a seed fixed by (task, index)."""
-    task = TASKS[task_name]
+    task, task_number = _spec_and_index(task_name)
     if not 0 <= index < task.n_fixed_layouts:
         raise ValueError(f"{task_name} has fixed layouts 0..{task.n_fixed_layouts - 1}, got {index}")
     position, yaw_index = divmod(index, len(task.source_yaws))
@@ -104,7 +110,7 @@ def fixed_layout(task_name: str, index: int) -> Layout:
         task.source: (float(src_xy[0]), float(src_xy[1]), float(task.source_yaws[yaw_index])),
         task.target: (float(tgt_xy[0]), float(tgt_xy[1]), 0.0),
     }
-    seed = 7919 * (list(TASKS).index(task_name) + 1) + index
+    seed = 7919 * (task_number + 1) + index
     for attempt in range(100):
         placed = _place_distractors(np.random.default_rng([seed, attempt]), task, dict(base))
         if placed is not None:
@@ -114,8 +120,8 @@ def fixed_layout(task_name: str, index: int) -> Layout:
 
 def random_layout(task_name: str, seed: int) -> Layout:
     """A seeded random layout: source and target anywhere in the task area, then the distractors."""
-    task = TASKS[task_name]
-    rng = np.random.default_rng([seed, list(TASKS).index(task_name), 17])
+    task, task_number = _spec_and_index(task_name)
+    rng = np.random.default_rng([seed, task_number, 17])
     for _ in range(500):
         src = rng.uniform([TASK_AREA_X[0], TASK_AREA_Y[0]], [TASK_AREA_X[1], TASK_AREA_Y[1]])
         tgt = rng.uniform([TASK_AREA_X[0], TASK_AREA_Y[0]], [TASK_AREA_X[1], TASK_AREA_Y[1]])
