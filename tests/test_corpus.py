@@ -1,5 +1,7 @@
 """The Bridge-like pretraining corpus: every pair is solvable and grounded, and the evaluation tasks are untouched."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -119,3 +121,77 @@ def test_corpus_demos_carry_their_phrasing_and_a_style():
     for demo in demos["carrot_on_towel"]:
         assert demo.instruction in phrasings("carrot_on_towel") and len(demo.states) == len(demo.actions)
     assert len({d.instruction for d in demos["carrot_on_towel"]}) >= 2
+
+
+def test_scene_encoder_gives_every_object_a_slot_and_no_grounding():
+    from veritas_core.generators.features import SCENE_CLASSES, SCENE_TOKENS, SLOT_DIM, FeatureEncoder
+
+    env = TabletopEnv("carrot_on_towel", image_size=128)
+    obs = env.reset(seed=2)
+    encoder = FeatureEncoder(camera=env.camera, kind="scene")
+    vector = encoder.environment_state(obs.rgb, env.instruction, obs.ee_pos)
+    env.close()
+    assert vector.shape == (encoder.dim,) == (SCENE_TOKENS + SLOT_DIM * len(SCENE_CLASSES),)
+    ids, slots = vector[:SCENE_TOKENS], vector[SCENE_TOKENS:].reshape(len(SCENE_CLASSES), SLOT_DIM)
+    assert np.count_nonzero(ids) == len(env.instruction.split()) and ids.max() < 256
+    np.testing.assert_array_equal(ids, encoder.word_ids(env.instruction.upper()))
+    assert slots[:, 0].sum() >= 7  # every object in view (one may hide behind another)
+    np.testing.assert_array_equal(slots[:, 6:], np.eye(len(SCENE_CLASSES)))
+    # an instruction the lexicon cannot ground is still an input: grounding is the policy's job now
+    assert encoder.environment_state(obs.rgb, "tidy up the table", obs.ee_pos).shape == (encoder.dim,)
+
+
+def test_slot_attention_reads_word_ids_unclipped_and_ignores_objects_out_of_view():
+    import torch
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from veritas_core.generators.flow_policy.configuration_veritas_flow import VeritasFlowConfig
+    from veritas_core.generators.flow_policy.modeling_veritas_flow import VeritasFlowPolicy
+
+    tokens, slots, slot_dim = 4, 3, 5
+    config = VeritasFlowConfig(
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+                        "observation.environment_state": PolicyFeature(FeatureType.ENV, (tokens + slots * slot_dim,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+        hidden_dim=32, num_layers=2, scene_tokens=tokens, scene_slots=slots, slot_dim=slot_dim, embed_dim=8,
+    )  # fmt: skip
+    policy = VeritasFlowPolicy(config)
+    scene = torch.zeros(2, tokens + slots * slot_dim)
+    scene[:, :tokens] = torch.tensor([200.0, 17.0, 0.0, 0.0])  # ids far beyond input_clip
+    body = scene[:, tokens:].view(2, slots, slot_dim)
+    body[:, :2, 0] = 1.0  # slots 0 and 1 visible, slot 2 not
+    body[:, 2, 1:] = 50.0  # an unseen slot's junk must not leak into the condition
+    batch = {"observation.state": torch.zeros(2, 7), "observation.environment_state": scene}
+    condition = policy._condition(batch)
+    assert condition.shape == (2, policy.scene.dim) and torch.isfinite(condition).all()
+    assert condition.abs().max() < 10
+    other = dict(batch, **{"observation.environment_state": scene.clone()})
+    other["observation.environment_state"][:, 0] = 201.0
+    assert not torch.allclose(policy._condition(other), condition)  # a different word changes the condition
+    assert policy.predict_action_chunk(batch).shape == (2, config.chunk_size, 7)
+
+
+def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root):
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+    from veritas_core.generators.pretrain import pretrain
+
+    config = ExperimentConfig.model_validate({
+        "name": "tiny-generalist", "sim": {"tasks": ["carrot_on_plate"]},
+        "pretrain": {"observation": "scene", "train_steps": 4, "batch_size": 8, "demo_noise": 0.3, "hidden_dim": 64,
+                     "corpus": {"pairs": ["carrot_on_towel", "spoon_on_plate", "carrot_on_plate"],
+                                "demos_per_pair": 2, "rare_demos": 1}},
+    })  # fmt: skip
+    result = pretrain(config, workers=0, root=data_root)
+    policy_config = json.loads((result.checkpoint / "config.json").read_text())
+    assert policy_config["scene_tokens"] == 12 and policy_config["scene_slots"] == 8
+    tasks = result.dataset / "meta" / "tasks.parquet"
+    import pandas as pd
+
+    instructions = list(pd.read_parquet(tasks).index)
+    assert len(instructions) >= 3  # several pairs (and phrasings), the evaluation task among them, rarely
+    env = TabletopEnv("carrot_on_plate")
+    obs = env.reset(layout=0)
+    batch = LeRobotGenerator(result.checkpoint).sample(obs, env.instruction, 4, seed=0)
+    env.close()
+    assert batch.actions.shape == (4, 8, 7) and np.all(np.isfinite(batch.actions))

@@ -85,6 +85,11 @@ class PretrainConfig(Section):
     demos_per_task: int = Field(100, ge=1)
     demo_noise: float = Field(0.5, ge=0, description="scale of the expert's action noise and approach variation")
     demo_seed: int = Field(0, ge=0, description="first random-layout seed for demonstrations")
+    observation: Literal["grounded", "scene"] = Field(
+        "grounded",
+        description="grounded: the two objects the instruction names (a lexicon); scene: every object's "
+        "slot and the instruction's words, grounding learned (veritas_flow only)",
+    )
     corpus: CorpusConfig | None = Field(
         None, description="a Bridge-like multi-task corpus (the generalist); none: demos_per_task of each sim.tasks"
     )
@@ -101,6 +106,12 @@ class PretrainConfig(Section):
     down_dims: tuple[int, ...] = Field((32, 64, 128), min_length=1, description="U-Net widths: about 1.2 M params")
     horizon: int = Field(16, ge=2, description="actions the diffusion model predicts; the first chunk_length run")
     inference_steps: int = Field(10, ge=1, description="sampler steps (DDIM for diffusion, Euler for veritas_flow)")
+
+    @model_validator(mode="after")
+    def _scene_needs_veritas_flow(self) -> PretrainConfig:
+        if self.observation == "scene" and self.policy != "veritas_flow":
+            raise ValueError("pretrain.observation: scene needs pretrain.policy: veritas_flow (its slot attention)")
+        return self
 
     @model_validator(mode="after")
     def _horizon_fits_unet(self) -> PretrainConfig:

@@ -309,4 +309,5 @@ def _encoder(payload: dict):
     from veritas_core.envs.camera import PinholeCamera
     from veritas_core.generators.features import FeatureEncoder
 
-    return FeatureEncoder(camera=PinholeCamera.from_dict(payload["camera"]), instruction_dim=payload["instruction_dim"])
+    return FeatureEncoder(camera=PinholeCamera.from_dict(payload["camera"]), instruction_dim=payload["instruction_dim"],
+                          kind=payload.get("kind", "grounded"))  # fmt: skip

@@ -15,6 +15,11 @@ pixel coordinates alone (the policy learned the motion pattern but not where to 
 objects' features (held-out action error above the action variance at 20 demos per task: the policy cannot learn
 to ignore distractors from so few demonstrations; 0% success). The encoder's parameters are saved with the
 checkpoint (`veritas_encoder.json`) so that a checkpoint always reads the features it was trained on.
+
+`kind: scene` is the generalist's input (issue: a policy that must learn grounding): no lexicon. The instruction
+becomes up to SCENE_TOKENS hashed word ids, and every object the detector knows gets a slot, in a fixed order:
+(visible, dx, dy, cos 2a * e, sin 2a * e, size, class one-hot). Which slot the instruction means is left to the
+policy (flow_policy's SceneConditioner attends from the instruction over the slots).
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from veritas_core.envs.camera import PinholeCamera
-from veritas_core.perception.color_detector import detect_objects
+from veritas_core.perception.color_detector import HSV_WINDOWS, detect_objects
 from veritas_core.perception.grounding import ground_instruction
 
 ENCODER_FILE = "veritas_encoder.json"
@@ -37,6 +42,10 @@ SLOTS = ("source", "target")
 OBJECT_PLANE_Z = 0.012  # typical height of an object's visible centre above the table
 RELATIVE_SCALE = 5.0  # metres -> about unit range over the workspace
 VERSION = 3
+SCENE_TOKENS = 12  # words kept of an instruction (the corpus's longest phrasing has 10)
+SCENE_VOCAB = 256  # hashed word ids 1..255; 0 pads
+SCENE_CLASSES = tuple(HSV_WINDOWS)  # the slot order: one slot per object the detector knows
+SLOT_DIM = 6 + len(SCENE_CLASSES)  # visible, dx, dy, cos 2a * e, sin 2a * e, size, class one-hot
 
 
 @dataclass(frozen=True)
@@ -44,10 +53,49 @@ class FeatureEncoder:
     camera: PinholeCamera
     instruction_dim: int = 16
     version: int = VERSION
+    kind: str = "grounded"  # or "scene" (module docstring)
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("grounded", "scene"):
+            raise ValueError(f"feature encoder kind must be 'grounded' or 'scene', got {self.kind!r}")
 
     @property
     def dim(self) -> int:
+        if self.kind == "scene":
+            return SCENE_TOKENS + SLOT_DIM * len(SCENE_CLASSES)
         return self.instruction_dim + PER_OBJECT * len(SLOTS)
+
+    def policy_arguments(self) -> dict[str, str]:
+        """What veritas_flow must know to read this encoder's vector (--policy.<key> for lerobot-train)."""
+        if self.kind != "scene":
+            return {}
+        return {"scene_tokens": str(SCENE_TOKENS), "scene_slots": str(len(SCENE_CLASSES)),
+                "slot_dim": str(SLOT_DIM), "vocab_size": str(SCENE_VOCAB)}  # fmt: skip
+
+    @staticmethod
+    def word_ids(instruction: str) -> np.ndarray:
+        """(SCENE_TOKENS,) hashed word ids in 1..SCENE_VOCAB-1, zero-padded (a stable hash: no vocabulary file)."""
+        ids = np.zeros(SCENE_TOKENS)
+        words = re.findall(r"[a-z]+", instruction.lower())[:SCENE_TOKENS]
+        for i, word in enumerate(words):
+            digest = int.from_bytes(hashlib.blake2b(word.encode(), digest_size=8).digest(), "little")
+            ids[i] = 1 + digest % (SCENE_VOCAB - 1)
+        return ids
+
+    def scene_slots(self, rgb: np.ndarray, ee_position: np.ndarray) -> np.ndarray:
+        """(len(SCENE_CLASSES) * SLOT_DIM,) one slot per known object, zeros but the class for one not visible."""
+        detections = detect_objects(rgb, SCENE_CLASSES)
+        slots = np.zeros((len(SCENE_CLASSES), SLOT_DIM))
+        slots[:, 6:] = np.eye(len(SCENE_CLASSES))
+        for i, name in enumerate(SCENE_CLASSES):
+            d = detections[name]
+            if d.visible:
+                on_table = self.camera.backproject_to_plane(d.centroid, OBJECT_PLANE_Z)
+                relative = (on_table[:2] - ee_position[:2]) * RELATIVE_SCALE
+                axis = np.array([np.cos(2 * d.axis_angle), np.sin(2 * d.axis_angle)]) * d.elongation
+                size = np.sqrt(d.area_px) / rgb.shape[0] * 4.0  # about unit for the largest object
+                slots[i, :6] = (1.0, *relative, *axis, size)
+        return slots.ravel()
 
     def instruction_embedding(self, instruction: str) -> np.ndarray:
         vector = np.zeros(self.instruction_dim)
@@ -71,10 +119,14 @@ class FeatureEncoder:
         return features.ravel()
 
     def environment_state(self, rgb: np.ndarray, instruction: str, ee_position: np.ndarray) -> np.ndarray:
-        """(dim,) float32: the instruction embedding, then the source's and the target's features.
-        Raises `GroundingError` for an instruction that names no known source and target."""
+        """(dim,) float32. Grounded: the instruction embedding, then the source's and the target's features (raises
+        `GroundingError` for an instruction that names no known source and target). Scene: the word ids, then
+        every known object's slot."""
         if rgb is None:
             raise ValueError("the embedded policy needs the camera frame: create the env with render=True")
+        if self.kind == "scene":
+            slots = self.scene_slots(rgb, np.asarray(ee_position))
+            return np.concatenate([self.word_ids(instruction), slots]).astype(np.float32)
         grounded = ground_instruction(instruction)
         objects = self.object_features(rgb, (grounded.source, grounded.target), np.asarray(ee_position))
         return np.concatenate([self.instruction_embedding(instruction), objects]).astype(np.float32)
@@ -99,4 +151,5 @@ class FeatureEncoder:
                 f"{path} was written by feature encoder version {payload.get('version')}; this code reads version "
                 f"{VERSION}: pretrain again (`veritas pretrain`)"
             )
-        return cls(camera=PinholeCamera.from_dict(payload["camera"]), instruction_dim=payload["instruction_dim"])
+        return cls(camera=PinholeCamera.from_dict(payload["camera"]), instruction_dim=payload["instruction_dim"],
+                   kind=payload.get("kind", "grounded"))  # fmt: skip

@@ -108,7 +108,7 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
     start = time.perf_counter()
     root = Path(root or config.runtime.data_root or data_root())
     camera = TabletopEnv(config.sim.tasks[0], image_size=config.sim.image_size, render=False).camera
-    encoder = FeatureEncoder(camera=camera)
+    encoder = FeatureEncoder(camera=camera, kind=config.pretrain.observation)
     inputs = pretrain_inputs(config, encoder)
     pretrain_id = content_hash(inputs)
     final = root / "checkpoints" / f"pretrain-{pretrain_id}"
@@ -140,7 +140,7 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
             batch_size=config.pretrain.batch_size,
             lr=config.pretrain.lr,
             seed=config.seed,
-            policy_args=policy_arguments(config),
+            policy_args=policy_arguments(config) | encoder.policy_arguments(),
         )
         model = run_lerobot_train(run, staging / "train.log", threads=config.runtime.torch_threads)
         shutil.move(str(model), staging / "pretrained_model")

@@ -23,6 +23,11 @@ class VeritasFlowConfig(PreTrainedConfig):
             flow-matching draws per loaded sample use the data more fully at the same reading cost.
         input_clip: normalised inputs are clipped to +-input_clip, so an out-of-range observation cannot blow up
             the velocity field.
+        scene_tokens, scene_slots, slot_dim, vocab_size, embed_dim: with scene_tokens > 0 the environment state is
+            the scene encoder's (generators/features.py, kind "scene"): scene_tokens word ids of the instruction,
+            then scene_slots object slots of slot_dim features. The instruction then queries the slots by
+            attention for the object to move and the place to put it (grounding learned from data, not given);
+            0 keeps the flat MLP over the grounded features.
     """
 
     n_obs_steps: int = 1
@@ -33,6 +38,11 @@ class VeritasFlowConfig(PreTrainedConfig):
     num_inference_steps: int = 10
     noise_draws_per_sample: int = 8
     input_clip: float = 8.0
+    scene_tokens: int = 0
+    scene_slots: int = 0
+    slot_dim: int = 0
+    vocab_size: int = 256
+    embed_dim: int = 64
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -57,6 +67,11 @@ class VeritasFlowConfig(PreTrainedConfig):
         for name in ("hidden_dim", "num_layers", "num_inference_steps", "noise_draws_per_sample"):
             if getattr(self, name) < 1:
                 raise ValueError(f"veritas_flow {name} must be >= 1, got {getattr(self, name)}")
+        if self.scene_tokens and (self.scene_slots < 1 or self.slot_dim < 2 or self.embed_dim < 1):
+            raise ValueError(
+                f"veritas_flow scene input needs scene_slots >= 1, slot_dim >= 2 and embed_dim >= 1, got "
+                f"{self.scene_slots}, {self.slot_dim}, {self.embed_dim}"
+            )
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay)

@@ -4,6 +4,11 @@ Training (rectified flow, as pi0's action expert): for a normalised chunk a (H x
 t ~ U(0, 1), the model sees x_t = (1 - t) z + t a and regresses the velocity a - z. Sampling integrates
 dx/dt = v(x, t | obs) from x_0 = noise to t = 1 with Euler steps, so the initial noise alone decides the sample:
 a seeded noise gives a reproducible chunk, and scaling it (the generator's noise_scale) is the diversity knob.
+
+With the scene encoder's input (config.scene_tokens > 0) the condition comes from `SceneConditioner`: the
+instruction's word embeddings are pooled into a text vector, which makes two queries (what to move, where to put
+it) that attend over the object slots; the attended slots' features join the proprioception. Which slot an
+instruction means is learned from the corpus, as a generalist must, instead of read off a lexicon.
 """
 
 from __future__ import annotations
@@ -18,6 +23,38 @@ from torch import Tensor, nn
 from veritas_core.generators.flow_policy.configuration_veritas_flow import VeritasFlowConfig
 
 
+class SceneConditioner(nn.Module):
+    """(state, scene environment state) -> condition vector, by instruction-to-slot attention.
+
+    The scene vector is [word ids (scene_tokens, 0 = padding) | slots (scene_slots x slot_dim)], each slot
+    starting with its visible flag (generators/features.py)."""
+
+    def __init__(self, config: VeritasFlowConfig, state_dim: int) -> None:
+        super().__init__()
+        d = config.embed_dim
+        self.tokens, self.slots, self.slot_dim = config.scene_tokens, config.scene_slots, config.slot_dim
+        self.vocab = config.vocab_size
+        self.words = nn.Embedding(config.vocab_size, d, padding_idx=0)
+        self.text = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))
+        self.keys = nn.Sequential(nn.Linear(self.slot_dim, d), nn.GELU(), nn.Linear(d, d))
+        self.queries = nn.Linear(d, 2 * d)  # the object to move, the place it goes
+        self.dim = state_dim + d + 2 * (d + self.slot_dim)
+
+    def forward(self, state: Tensor, scene: Tensor) -> Tensor:
+        b, d = scene.shape[0], self.words.embedding_dim
+        ids = scene[:, : self.tokens].round().long().clamp(0, self.vocab - 1)
+        slots = scene[:, self.tokens : self.tokens + self.slots * self.slot_dim].reshape(b, self.slots, -1)
+        present = (ids > 0).unsqueeze(-1).float()
+        text = self.text((self.words(ids) * present).sum(1) / present.sum(1).clamp(min=1.0))
+        keys = self.keys(slots)  # (B, S, d)
+        queries = self.queries(text).reshape(b, 2, d)
+        logits = queries @ keys.transpose(1, 2) / d**0.5  # (B, 2, S)
+        logits = logits.masked_fill(slots[:, None, :, 0] < 0.5, -1e4)  # never attend to an object not in view
+        weights = logits.softmax(-1)
+        attended = torch.cat([weights @ slots, weights @ keys], dim=-1).reshape(b, -1)
+        return torch.cat([state, text, attended], dim=-1)
+
+
 class VeritasFlowPolicy(PreTrainedPolicy):
     config_class = VeritasFlowConfig
     name = "veritas_flow"
@@ -29,6 +66,13 @@ class VeritasFlowPolicy(PreTrainedPolicy):
         self.action_dim = config.action_feature.shape[0]
         self.obs_keys = [k for k in (OBS_STATE, OBS_ENV_STATE) if k in config.input_features]
         obs_dim = sum(config.input_features[k].shape[0] for k in self.obs_keys)
+        self.scene = None
+        if config.scene_tokens:
+            if OBS_ENV_STATE not in config.input_features:
+                raise ValueError("veritas_flow scene input (scene_tokens > 0) needs observation.environment_state")
+            state_dim = config.input_features[OBS_STATE].shape[0] if OBS_STATE in config.input_features else 0
+            self.scene = SceneConditioner(config, state_dim)
+            obs_dim = self.scene.dim
         chunk_dim = config.chunk_size * self.action_dim
         layers: list[nn.Module] = []
         width = obs_dim + chunk_dim + 1
@@ -46,8 +90,13 @@ class VeritasFlowPolicy(PreTrainedPolicy):
         self._queue.clear()
 
     def _condition(self, batch: dict[str, Tensor]) -> Tensor:
+        clip = self.config.input_clip
+        if self.scene is not None:  # word ids must reach the embedding unclipped
+            env = batch[OBS_ENV_STATE].reshape(batch[OBS_ENV_STATE].shape[0], -1)
+            state = batch[OBS_STATE].reshape(env.shape[0], -1) if OBS_STATE in batch else env[:, :0]
+            return self.scene(state.clamp(-clip, clip), env)
         parts = [batch[k].reshape(batch[k].shape[0], -1) for k in self.obs_keys]
-        return torch.cat(parts, dim=-1).clamp(-self.config.input_clip, self.config.input_clip)
+        return torch.cat(parts, dim=-1).clamp(-clip, clip)
 
     def _velocity(self, condition: Tensor, x: Tensor, t: Tensor) -> Tensor:
         return self.velocity(torch.cat([condition, x, t], dim=-1))
