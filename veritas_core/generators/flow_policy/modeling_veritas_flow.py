@@ -27,7 +27,11 @@ class SceneConditioner(nn.Module):
     """(state, scene environment state) -> condition vector, by instruction-to-slot attention.
 
     The scene vector is [word ids (scene_tokens, 0 = padding) | slots (scene_slots x slot_dim)], each slot
-    starting with its visible flag (generators/features.py)."""
+    starting with its visible flag (generators/features.py). Grounding in two steps, each an attention: a role
+    query (what to move, where to put it) picks words of the instruction after one self-attention layer over the
+    words (so "the carrot" before "on the towel" can tell the source from the target), and the picked words'
+    vectors pick slots. The first version pooled the words into one bag before querying the slots: after 9000
+    steps it attended to the wrong object about half the time and solved 0 of 30 corpus episodes."""
 
     def __init__(self, config: VeritasFlowConfig, state_dim: int) -> None:
         super().__init__()
@@ -35,23 +39,34 @@ class SceneConditioner(nn.Module):
         self.tokens, self.slots, self.slot_dim = config.scene_tokens, config.scene_slots, config.slot_dim
         self.vocab = config.vocab_size
         self.words = nn.Embedding(config.vocab_size, d, padding_idx=0)
-        self.text = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))
+        self.positions = nn.Embedding(config.scene_tokens, d)
+        heads = 4 if d % 4 == 0 else 1
+        self.context = nn.TransformerEncoderLayer(d, heads, dim_feedforward=2 * d, dropout=0.0, batch_first=True)
+        self.roles = nn.Parameter(torch.randn(2, d) / d**0.5)  # the object to move, the place it goes
         self.keys = nn.Sequential(nn.Linear(self.slot_dim, d), nn.GELU(), nn.Linear(d, d))
-        self.queries = nn.Linear(d, 2 * d)  # the object to move, the place it goes
         self.dim = state_dim + d + 2 * (d + self.slot_dim)
 
-    def forward(self, state: Tensor, scene: Tensor) -> Tensor:
+    def attention(self, scene: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(text vector (B, d), slot weights per role (B, 2, S), slots (B, S, slot_dim), slot keys (B, S, d))."""
         b, d = scene.shape[0], self.words.embedding_dim
         ids = scene[:, : self.tokens].round().long().clamp(0, self.vocab - 1)
         slots = scene[:, self.tokens : self.tokens + self.slots * self.slot_dim].reshape(b, self.slots, -1)
-        present = (ids > 0).unsqueeze(-1).float()
-        text = self.text((self.words(ids) * present).sum(1) / present.sum(1).clamp(min=1.0))
-        keys = self.keys(slots)  # (B, S, d)
-        queries = self.queries(text).reshape(b, 2, d)
-        logits = queries @ keys.transpose(1, 2) / d**0.5  # (B, 2, S)
+        pad = ids == 0
+        pad_all = pad.all(-1, keepdim=True)
+        pad = pad & ~pad_all  # an empty instruction attends to its padding rather than to nothing
+        words = self.context(self.words(ids) + self.positions.weight, src_key_padding_mask=pad)
+        present = (~pad).unsqueeze(-1).float()
+        text = (words * present).sum(1) / present.sum(1).clamp(min=1.0)
+        picks = (self.roles @ words.transpose(1, 2) / d**0.5).masked_fill(pad[:, None, :], -1e4).softmax(-1)
+        role_words = picks @ words  # (B, 2, d)
+        keys = self.keys(slots)
+        logits = role_words @ keys.transpose(1, 2) / d**0.5
         logits = logits.masked_fill(slots[:, None, :, 0] < 0.5, -1e4)  # never attend to an object not in view
-        weights = logits.softmax(-1)
-        attended = torch.cat([weights @ slots, weights @ keys], dim=-1).reshape(b, -1)
+        return text, logits.softmax(-1), slots, keys
+
+    def forward(self, state: Tensor, scene: Tensor) -> Tensor:
+        text, weights, slots, keys = self.attention(scene)
+        attended = torch.cat([weights @ slots, weights @ keys], dim=-1).reshape(scene.shape[0], -1)
         return torch.cat([state, text, attended], dim=-1)
 
 
