@@ -265,12 +265,13 @@ def sim_expert(
     fixed: Annotated[int, typer.Option(help="fixed configurations per task (the first N of 24)")] = 24,
     noise: Annotated[float, typer.Option(help="expert noise scale (0 = clean)")] = 0.0,
     workers: Annotated[int, typer.Option(help="spawned worker processes")] = 2,
+    corpus: Annotated[bool, typer.Option(help="the 17 pretraining-corpus pairs, styled operators")] = False,
     json_out: JsonFlag = False,
 ) -> None:
     """Scripted-expert success per task on the 24 fixed configurations and on random seeds, with 95% CIs."""
     from veritas_core.envs.expert_episodes import expert_success_report
 
-    report = expert_success_report(seeds=seeds, noise=noise, workers=workers, fixed=fixed)
+    report = expert_success_report(seeds=seeds, noise=noise, workers=workers, fixed=fixed, corpus=corpus)
     if json_out:
         _print_json(report)
         return

@@ -76,7 +76,7 @@ def run_expert_episode(
 
 
 def expert_success_job(
-    task: str, layouts: list[int], seeds: list[int], noise: float = 0.0
+    task: str, layouts: list[int], seeds: list[int], noise: float = 0.0, styled: bool = False
 ) -> list[tuple[str, bool, str | None]]:
     """Worker job: run the expert on fixed `layouts` and random `seeds` of one task, without rendering.
     Returns (layout label, success at the final step, failure reason) per episode."""
@@ -84,28 +84,34 @@ def expert_success_job(
     results = []
     for kind, values in (("layout", layouts), ("seed", seeds)):
         for value in values:
-            episode = run_expert_episode(env, noise=noise, expert_seed=value, **{kind: value})
+            episode = run_expert_episode(env, noise=noise, expert_seed=value, styled=styled, **{kind: value})
             results.append((episode.layout_label, episode.success, episode.failure_reason))
     env.close()
     return results
 
 
-def expert_success_report(seeds: int = 100, noise: float = 0.0, workers: int = 2, fixed: int | None = None) -> dict:
+def expert_success_report(
+    seeds: int = 100, noise: float = 0.0, workers: int = 2, fixed: int | None = None, corpus: bool = False
+) -> dict:
     """Expert success per task on the fixed configurations (all 24, or the first `fixed`) and on `seeds` random
-    layouts, with 95% CIs and the failures listed. Jobs are (task, a third of the layouts) on spawned workers."""
+    layouts, with 95% CIs and the failures listed. Jobs are (task, a third of the layouts) on spawned workers.
+    `corpus`: every pretraining-corpus pair instead of the evaluation tasks, each episode by a styled operator."""
+    from veritas_core.envs.tabletop.corpus import CORPUS
+
+    tasks = CORPUS if corpus else TASKS
     jobs = []
-    for name, task in TASKS.items():
+    for name, task in tasks.items():
         half = seeds // 2
         jobs += [
-            (name, list(range(task.n_fixed_layouts if fixed is None else fixed)), [], noise),
-            (name, [], list(range(half)), noise),
-            (name, [], list(range(half, seeds)), noise),
+            (name, list(range(task.n_fixed_layouts if fixed is None else fixed)), [], noise, corpus),
+            (name, [], list(range(half)), noise, corpus),
+            (name, [], list(range(half, seeds)), noise, corpus),
         ]
-    episodes: dict[str, dict[str, list]] = {name: {"fixed": [], "random": []} for name in TASKS}
+    episodes: dict[str, dict[str, list]] = {name: {"fixed": [], "random": []} for name in tasks}
     for (name, *_), outcome in zip(jobs, map_in_workers(expert_success_job, jobs, workers), strict=True):
         episodes[name]["fixed"] += [e for e in outcome if "/fixed/" in e[0]]
         episodes[name]["random"] += [e for e in outcome if "/random/" in e[0]]
-    report: dict = {"noise": noise, "seeds_per_task": seeds, "tasks": {}}
+    report: dict = {"noise": noise, "seeds_per_task": seeds, "styled": corpus, "tasks": {}}
     for name, splits in episodes.items():
         entry = report["tasks"][name] = {}
         for split, outcome in splits.items():
