@@ -190,6 +190,11 @@ def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root):
 
     instructions = list(pd.read_parquet(tasks).index)
     assert len(instructions) >= 3  # several pairs (and phrasings), the evaluation task among them, rarely
+    info = json.loads((result.dataset / "meta" / "info.json").read_text())
+    assert info["features"]["annotation.grounding"]["shape"] == [2]  # the task label, never a policy input
+    assert "annotation.grounding" not in policy_config["input_features"]
+    log = result.checkpoint.parent / "train.log"
+    assert "grounding_loss" in log.read_text()  # the batch carried the label to the policy
     env = TabletopEnv("carrot_on_plate")
     obs = env.reset(layout=0)
     batch = LeRobotGenerator(result.checkpoint).sample(obs, env.instruction, 4, seed=0)

@@ -24,12 +24,16 @@ from veritas_core.envs.expert_episodes import run_expert_episode
 from veritas_core.envs.tabletop.corpus import phrasing
 from veritas_core.envs.tabletop.env import TabletopEnv
 from veritas_core.envs.workers import map_in_workers
-from veritas_core.generators.features import FeatureEncoder
+from veritas_core.generators.features import SCENE_CLASSES, FeatureEncoder
 
 FPS = 5  # the suite's control rate
 OBS_STATE = "observation.state"
 OBS_ENV_STATE = "observation.environment_state"
 ACTION = "action"
+# Which scene slots the demonstrated task moved and placed onto (the operator's task label, as Bridge annotates
+# every episode with its instruction): training-only supervision for the generalist's slot attention, never an
+# input (see flow_policy's grounding_loss_weight). Written only with the scene encoder.
+GROUNDING = "annotation.grounding"
 IDLE_TAIL = 3
 
 
@@ -41,6 +45,7 @@ class Demo:
     states: np.ndarray  # (T, 7) observation before each action
     env_states: np.ndarray  # (T, D)
     actions: np.ndarray  # (T, 7) as executed
+    grounding: tuple[int, int] | None = None  # (source slot, target slot) with the scene encoder
 
 
 def demo_job(
@@ -68,7 +73,10 @@ def demo_job(
         env_states = np.stack(
             [encoder.environment_state(f, instruction, x[:3]) for f, x in zip(frames, states, strict=True)]
         )
-        demo = Demo(task, instruction, seed, states, env_states, episode.actions[:end])
+        grounding = None
+        if encoder.kind == "scene":
+            grounding = (SCENE_CLASSES.index(env.task.source), SCENE_CLASSES.index(env.task.target))
+        demo = Demo(task, instruction, seed, states, env_states, episode.actions[:end], grounding)
         results.append((seed, demo))
     env.close()
     return results
@@ -111,12 +119,15 @@ def collect_demos(
     return {task: sorted(items, key=lambda d: d.seed)[: wanted[task]] for task, items in demos.items()}
 
 
-def dataset_features(env_state_dim: int) -> dict:
-    return {
+def dataset_features(env_state_dim: int, grounding: bool = False) -> dict:
+    features = {
         OBS_STATE: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
         OBS_ENV_STATE: {"dtype": "float32", "shape": (env_state_dim,), "names": None},
         ACTION: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
     }
+    if grounding:
+        features[GROUNDING] = {"dtype": "int64", "shape": (2,), "names": ["source", "target"]}
+    return features
 
 
 def write_lerobot_dataset(demos: list[Demo], root: Path, repo_id: str, env_state_dim: int) -> Path:
@@ -129,18 +140,22 @@ def write_lerobot_dataset(demos: list[Demo], root: Path, repo_id: str, env_state
     root.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=root.parent, prefix=f".{root.name}.")) / "dataset"
     try:
+        grounded = all(demo.grounding is not None for demo in demos)
         dataset = LeRobotDataset.create(
-            repo_id, fps=FPS, features=dataset_features(env_state_dim), root=staging,
+            repo_id, fps=FPS, features=dataset_features(env_state_dim, grounded), root=staging,
             robot_type="veritas_tabletop_gripper", use_videos=False,
         )  # fmt: skip
         for demo in demos:
             for state, env_state, action in zip(demo.states, demo.env_states, demo.actions, strict=True):
-                dataset.add_frame({
+                frame = {
                     OBS_STATE: state.astype(np.float32),
                     OBS_ENV_STATE: env_state.astype(np.float32),
                     ACTION: action.astype(np.float32),
                     "task": demo.instruction,
-                })  # fmt: skip
+                }
+                if grounded:
+                    frame[GROUNDING] = np.asarray(demo.grounding, dtype=np.int64)
+                dataset.add_frame(frame)
             dataset.save_episode()
         dataset.finalize()
         staging.rename(root)

@@ -28,6 +28,9 @@ class VeritasFlowConfig(PreTrainedConfig):
             then scene_slots object slots of slot_dim features. The instruction then queries the slots by
             attention for the object to move and the place to put it (grounding learned from data, not given);
             0 keeps the flat MLP over the grounded features.
+        grounding_loss_weight: weight of a cross-entropy on the slot attention toward the demonstrated task's
+            source and target slots, where the training batch carries them (`annotation.grounding`, written with
+            the scene encoder's pretraining demos); batches without them (fine-tuning data) train the flow alone.
     """
 
     n_obs_steps: int = 1
@@ -43,6 +46,7 @@ class VeritasFlowConfig(PreTrainedConfig):
     slot_dim: int = 0
     vocab_size: int = 256
     embed_dim: int = 64
+    grounding_loss_weight: float = 1.0
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {

@@ -22,6 +22,8 @@ from torch import Tensor, nn
 
 from veritas_core.generators.flow_policy.configuration_veritas_flow import VeritasFlowConfig
 
+GROUNDING = "annotation.grounding"  # the demonstrated task's (source, target) slots (generators/demos.py)
+
 
 class SceneConditioner(nn.Module):
     """(state, scene environment state) -> condition vector, by instruction-to-slot attention.
@@ -47,7 +49,7 @@ class SceneConditioner(nn.Module):
         self.dim = state_dim + d + 2 * (d + self.slot_dim)
 
     def attention(self, scene: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """(text vector (B, d), slot weights per role (B, 2, S), slots (B, S, slot_dim), slot keys (B, S, d))."""
+        """(text vector (B, d), slot logits per role (B, 2, S), slots (B, S, slot_dim), slot keys (B, S, d))."""
         b, d = scene.shape[0], self.words.embedding_dim
         ids = scene[:, : self.tokens].round().long().clamp(0, self.vocab - 1)
         slots = scene[:, self.tokens : self.tokens + self.slots * self.slot_dim].reshape(b, self.slots, -1)
@@ -62,12 +64,14 @@ class SceneConditioner(nn.Module):
         keys = self.keys(slots)
         logits = role_words @ keys.transpose(1, 2) / d**0.5
         logits = logits.masked_fill(slots[:, None, :, 0] < 0.5, -1e4)  # never attend to an object not in view
-        return text, logits.softmax(-1), slots, keys
+        return text, logits, slots, keys
 
-    def forward(self, state: Tensor, scene: Tensor) -> Tensor:
-        text, weights, slots, keys = self.attention(scene)
+    def forward(self, state: Tensor, scene: Tensor) -> tuple[Tensor, Tensor]:
+        """(condition (B, dim), slot logits per role (B, 2, S))."""
+        text, logits, slots, keys = self.attention(scene)
+        weights = logits.softmax(-1)
         attended = torch.cat([weights @ slots, weights @ keys], dim=-1).reshape(scene.shape[0], -1)
-        return torch.cat([state, text, attended], dim=-1)
+        return torch.cat([state, text, attended], dim=-1), logits
 
 
 class VeritasFlowPolicy(PreTrainedPolicy):
@@ -105,27 +109,38 @@ class VeritasFlowPolicy(PreTrainedPolicy):
         self._queue.clear()
 
     def _condition(self, batch: dict[str, Tensor]) -> Tensor:
+        return self._condition_and_slot_logits(batch)[0]
+
+    def _condition_and_slot_logits(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
         clip = self.config.input_clip
         if self.scene is not None:  # word ids must reach the embedding unclipped
             env = batch[OBS_ENV_STATE].reshape(batch[OBS_ENV_STATE].shape[0], -1)
             state = batch[OBS_STATE].reshape(env.shape[0], -1) if OBS_STATE in batch else env[:, :0]
             return self.scene(state.clamp(-clip, clip), env)
         parts = [batch[k].reshape(batch[k].shape[0], -1) for k in self.obs_keys]
-        return torch.cat(parts, dim=-1).clamp(-clip, clip)
+        return torch.cat(parts, dim=-1).clamp(-clip, clip), None
 
     def _velocity(self, condition: Tensor, x: Tensor, t: Tensor) -> Tensor:
         return self.velocity(torch.cat([condition, x, t], dim=-1))
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
-        condition = self._condition(batch)
+        condition, slot_logits = self._condition_and_slot_logits(batch)
+        grounding_loss = None
+        if slot_logits is not None and GROUNDING in batch and self.config.grounding_loss_weight > 0:
+            labels = batch[GROUNDING].reshape(-1, 2).long()
+            grounding_loss = nn.functional.cross_entropy(slot_logits.reshape(-1, slot_logits.shape[-1]),
+                                                         labels.reshape(-1))  # fmt: skip
         target = batch[ACTION].reshape(condition.shape[0], -1)
         k = self.config.noise_draws_per_sample
         condition, target = condition.repeat(k, 1), target.repeat(k, 1)
         noise = torch.randn_like(target)
         t = torch.rand(target.shape[0], 1, device=target.device)
         x_t = (1 - t) * noise + t * target
-        loss = ((self._velocity(condition, x_t, t) - (target - noise)) ** 2).mean()
-        return loss, {"flow_loss": loss.item()}
+        flow_loss = ((self._velocity(condition, x_t, t) - (target - noise)) ** 2).mean()
+        if grounding_loss is None:
+            return flow_loss, {"flow_loss": flow_loss.item()}
+        loss = flow_loss + self.config.grounding_loss_weight * grounding_loss
+        return loss, {"flow_loss": flow_loss.item(), "grounding_loss": grounding_loss.item()}
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
