@@ -173,6 +173,7 @@ def test_slot_attention_reads_word_ids_unclipped_and_ignores_objects_out_of_view
 
 def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root):
     from veritas_core.config import ExperimentConfig
+    from veritas_core.generators.features import SCENE_CLASSES
     from veritas_core.generators.lerobot_adapter import LeRobotGenerator
     from veritas_core.generators.pretrain import pretrain
 
@@ -190,11 +191,14 @@ def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root):
 
     instructions = list(pd.read_parquet(tasks).index)
     assert len(instructions) >= 3  # several pairs (and phrasings), the evaluation task among them, rarely
-    info = json.loads((result.dataset / "meta" / "info.json").read_text())
-    assert info["features"]["annotation.grounding"]["shape"] == [2]  # the task label, never a policy input
-    assert "annotation.grounding" not in policy_config["input_features"]
-    log = result.checkpoint.parent / "train.log"
-    assert "grounding_loss" in log.read_text()  # the batch carried the label to the policy
+    labels = json.loads((result.dataset / "meta" / "veritas_grounding.json").read_text())
+    assert set(labels) == set(instructions)  # every demonstrated phrasing, labelled with its pair's slots
+    for instruction, (source, target) in labels.items():
+        named = ground_instruction(instruction)  # the lexicon as the test's oracle only
+        assert (SCENE_CLASSES[source], SCENE_CLASSES[target]) == (named.source, named.target)
+    assert set(policy_config["input_features"]) == {"observation.state", "observation.environment_state"}
+    log = (result.checkpoint.parent / "train.log").read_text()
+    assert "grounding_loss:" in log  # the instructions reached the policy with their labels
     env = TabletopEnv("carrot_on_plate")
     obs = env.reset(layout=0)
     batch = LeRobotGenerator(result.checkpoint).sample(obs, env.instruction, 4, seed=0)

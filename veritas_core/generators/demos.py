@@ -12,6 +12,7 @@ half-written dataset (LeRobot's Parquet files have no footer until `finalize()`)
 
 from __future__ import annotations
 
+import json
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -30,10 +31,11 @@ FPS = 5  # the suite's control rate
 OBS_STATE = "observation.state"
 OBS_ENV_STATE = "observation.environment_state"
 ACTION = "action"
-# Which scene slots the demonstrated task moved and placed onto (the operator's task label, as Bridge annotates
-# every episode with its instruction): training-only supervision for the generalist's slot attention, never an
-# input (see flow_policy's grounding_loss_weight). Written only with the scene encoder.
-GROUNDING = "annotation.grounding"
+# Which scene slots each instruction's demonstrated task moved and placed onto (the operator's task label, as
+# Bridge annotates every episode with its instruction), as {instruction: [source slot, target slot]} beside the
+# dataset's own metadata: training-only supervision for the generalist's slot attention, never an input (see
+# flow_policy's grounding_loss_weight). Written only with the scene encoder.
+GROUNDING_FILE = "veritas_grounding.json"
 IDLE_TAIL = 3
 
 
@@ -119,15 +121,12 @@ def collect_demos(
     return {task: sorted(items, key=lambda d: d.seed)[: wanted[task]] for task, items in demos.items()}
 
 
-def dataset_features(env_state_dim: int, grounding: bool = False) -> dict:
-    features = {
+def dataset_features(env_state_dim: int) -> dict:
+    return {
         OBS_STATE: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
         OBS_ENV_STATE: {"dtype": "float32", "shape": (env_state_dim,), "names": None},
         ACTION: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
     }
-    if grounding:
-        features[GROUNDING] = {"dtype": "int64", "shape": (2,), "names": ["source", "target"]}
-    return features
 
 
 def write_lerobot_dataset(demos: list[Demo], root: Path, repo_id: str, env_state_dim: int) -> Path:
@@ -140,24 +139,23 @@ def write_lerobot_dataset(demos: list[Demo], root: Path, repo_id: str, env_state
     root.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=root.parent, prefix=f".{root.name}.")) / "dataset"
     try:
-        grounded = all(demo.grounding is not None for demo in demos)
         dataset = LeRobotDataset.create(
-            repo_id, fps=FPS, features=dataset_features(env_state_dim, grounded), root=staging,
+            repo_id, fps=FPS, features=dataset_features(env_state_dim), root=staging,
             robot_type="veritas_tabletop_gripper", use_videos=False,
         )  # fmt: skip
         for demo in demos:
             for state, env_state, action in zip(demo.states, demo.env_states, demo.actions, strict=True):
-                frame = {
+                dataset.add_frame({
                     OBS_STATE: state.astype(np.float32),
                     OBS_ENV_STATE: env_state.astype(np.float32),
                     ACTION: action.astype(np.float32),
                     "task": demo.instruction,
-                }
-                if grounded:
-                    frame[GROUNDING] = np.asarray(demo.grounding, dtype=np.int64)
-                dataset.add_frame(frame)
+                })  # fmt: skip
             dataset.save_episode()
         dataset.finalize()
+        if demos and all(demo.grounding is not None for demo in demos):
+            labels = {demo.instruction: list(demo.grounding) for demo in demos}
+            (staging / "meta" / GROUNDING_FILE).write_text(json.dumps(labels, indent=1, sort_keys=True))
         staging.rename(root)
     finally:
         shutil.rmtree(staging.parent, ignore_errors=True)

@@ -19,7 +19,7 @@ from pathlib import Path
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig
 from veritas_core.envs.tabletop.env import TabletopEnv
-from veritas_core.generators.demos import collect_demos, write_lerobot_dataset
+from veritas_core.generators.demos import GROUNDING_FILE, collect_demos, write_lerobot_dataset
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
 from veritas_core.hashing import content_hash, source_hash
@@ -104,6 +104,12 @@ def policy_arguments(config: ExperimentConfig) -> dict[str, str]:
     }
 
 
+def grounding_arguments(dataset_root: Path) -> dict[str, str]:
+    """The demonstrations' task labels for veritas_flow's grounding loss, when the dataset has them."""
+    labels = Path(dataset_root) / "meta" / GROUNDING_FILE
+    return {"grounding_labels_path": str(labels.resolve())} if labels.is_file() else {}
+
+
 def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = None) -> PretrainResult:
     start = time.perf_counter()
     root = Path(root or config.runtime.data_root or data_root())
@@ -140,7 +146,7 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
             batch_size=config.pretrain.batch_size,
             lr=config.pretrain.lr,
             seed=config.seed,
-            policy_args=policy_arguments(config) | encoder.policy_arguments(),
+            policy_args=policy_arguments(config) | encoder.policy_arguments() | grounding_arguments(dataset_root),
         )
         model = run_lerobot_train(run, staging / "train.log", threads=config.runtime.torch_threads)
         shutil.move(str(model), staging / "pretrained_model")

@@ -28,9 +28,10 @@ class VeritasFlowConfig(PreTrainedConfig):
             then scene_slots object slots of slot_dim features. The instruction then queries the slots by
             attention for the object to move and the place to put it (grounding learned from data, not given);
             0 keeps the flat MLP over the grounded features.
-        grounding_loss_weight: weight of a cross-entropy on the slot attention toward the demonstrated task's
-            source and target slots, where the training batch carries them (`annotation.grounding`, written with
-            the scene encoder's pretraining demos); batches without them (fine-tuning data) train the flow alone.
+        grounding_loss_weight, grounding_labels_path: a cross-entropy on the slot attention toward the source and
+            target slots of each training frame's instruction, from the pretraining dataset's task labels
+            (`meta/veritas_grounding.json`, {instruction: [source slot, target slot]}, written with the scene
+            encoder); an instruction without a label (or no file) trains the flow alone. Training only.
     """
 
     n_obs_steps: int = 1
@@ -47,6 +48,7 @@ class VeritasFlowConfig(PreTrainedConfig):
     vocab_size: int = 256
     embed_dim: int = 64
     grounding_loss_weight: float = 1.0
+    grounding_labels_path: str | None = None
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {

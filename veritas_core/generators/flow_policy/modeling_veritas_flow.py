@@ -13,7 +13,9 @@ instruction means is learned from the corpus, as a generalist must, instead of r
 
 from __future__ import annotations
 
+import json
 from collections import deque
+from pathlib import Path
 
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -21,8 +23,6 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import Tensor, nn
 
 from veritas_core.generators.flow_policy.configuration_veritas_flow import VeritasFlowConfig
-
-GROUNDING = "annotation.grounding"  # the demonstrated task's (source, target) slots (generators/demos.py)
 
 
 class SceneConditioner(nn.Module):
@@ -101,6 +101,10 @@ class VeritasFlowPolicy(PreTrainedPolicy):
         layers.append(nn.Linear(width, chunk_dim))
         self.velocity = nn.Sequential(*layers)
         self._queue: deque[Tensor] = deque(maxlen=config.n_action_steps)
+        # instruction -> (source slot, target slot): the pretraining demos' task labels, for the grounding loss
+        path = config.grounding_labels_path
+        has_labels = self.scene is not None and path is not None and Path(path).is_file()
+        self._grounding = json.loads(Path(path).read_text()) if has_labels else {}
 
     def get_optim_params(self) -> dict:
         return self.parameters()
@@ -126,10 +130,12 @@ class VeritasFlowPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         condition, slot_logits = self._condition_and_slot_logits(batch)
         grounding_loss = None
-        if slot_logits is not None and GROUNDING in batch and self.config.grounding_loss_weight > 0:
-            labels = batch[GROUNDING].reshape(-1, 2).long()
-            grounding_loss = nn.functional.cross_entropy(slot_logits.reshape(-1, slot_logits.shape[-1]),
-                                                         labels.reshape(-1))  # fmt: skip
+        tasks = batch.get("task")
+        if slot_logits is not None and self._grounding and tasks is not None and self.config.grounding_loss_weight:
+            labels = torch.tensor([self._grounding.get(t, (-100, -100)) for t in tasks], device=slot_logits.device)
+            if (labels >= 0).any():
+                grounding_loss = nn.functional.cross_entropy(slot_logits.reshape(-1, slot_logits.shape[-1]),
+                                                             labels.reshape(-1), ignore_index=-100)  # fmt: skip
         target = batch[ACTION].reshape(condition.shape[0], -1)
         k = self.config.noise_draws_per_sample
         condition, target = condition.repeat(k, 1), target.repeat(k, 1)
