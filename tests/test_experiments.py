@@ -215,6 +215,11 @@ def test_the_headline_figures_come_from_the_n8_verifier_comparison(tmp_path):
     (tmp_path / "verifiers-paper-n5.json").write_text(json.dumps(summary))  # the paper's N = 5: its own figures
     names = [f["figure"] for f in headline(tmp_path)]
     assert names.count("base_success") == 1 and {"steering_gain.best.n5", "efficiency.best.n5"} <= set(names)
+    generalist = summary | {"failures": {"base": {"overall": {"success": 90, "wrong_object": 22, "not_placed": 88}}}}
+    (tmp_path / "verifiers-generalist.json").write_text(json.dumps(generalist))  # a base-policy profile
+    profile = {f["figure"]: f for f in headline(tmp_path) if f["figure"].endswith(".generalist")}
+    assert profile["base_success.generalist"]["value"] == 0.45
+    assert profile["wrong_object_share.generalist"]["value"] == 0.2 and profile["steering_gain.veritas.n8.generalist"]
     section = render_section(tmp_path)
     assert "oracle_lookahead (privileged)" in section and "| foresight | 0.35 |" in section
 

@@ -15,6 +15,7 @@ import json
 from pathlib import Path
 
 from veritas_core.atomic_io import atomic_write_bytes
+from veritas_core.stats import rate_with_interval
 
 PRIVILEGED = ("oracle_lookahead",)  # verifier names whose conditions read simulator state
 RESULT_KEYS = ("successes", "trials", "rate", "ci95_low", "ci95_high")
@@ -118,16 +119,45 @@ def best_verifier(result: dict) -> str | None:
 HEADLINE_COMPARISONS = {"n8": "verifiers-paper-n8", "n5": "verifiers-paper-n5"}
 
 
-def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISONS) -> list[dict]:
+# Base-policy profiles (issue: a generalist base) and the N = 8 verifier comparison of each.
+PROFILE_COMPARISONS = {"generalist": "verifiers-generalist"}
+
+
+def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISONS,
+             profiles: dict[str, str] = PROFILE_COMPARISONS) -> list[dict]:  # fmt: skip
     """The headline figures (fractions) from the verifier comparisons `results/<name>.json`: the plain policy's
     success (from the first comparison present), then per comparison the gains of veritas, of every privileged
     reference and of the best non-privileged verifier (its name in "verifier"), its efficiency, Kendall tau with
-    the oracle and length-matched AUROC."""
+    the oracle and length-matched AUROC; then per base-policy profile P its `base_success.P`,
+    `wrong_object_share.P` (of the base's failures) and `steering_gain.veritas.n8.P`."""
     figures: list[dict] = []
     for suffix, comparison in comparisons.items():
         path = Path(results_dir) / f"{comparison}.json"
         if path.is_file():
             figures += _comparison_figures(json.loads(path.read_text()), suffix, with_base=not figures)
+    for profile, comparison in profiles.items():
+        path = Path(results_dir) / f"{comparison}.json"
+        if path.is_file():
+            figures += _profile_figures(json.loads(path.read_text()), profile)
+    return figures
+
+
+def _profile_figures(r: dict, profile: str) -> list[dict]:
+    base = r["table"]["base"]["overall"]
+    figures = [{"figure": f"base_success.{profile}", "value": base["rate"], "ci_low": base["ci95_low"],
+                "ci_high": base["ci95_high"], "episodes": base["trials"], "command": r["command"]}]  # fmt: skip
+    kinds = (r.get("failures", {}).get("base") or {}).get("overall")
+    if kinds:
+        failures = sum(v for k, v in kinds.items() if k != "success")
+        if failures:
+            share = rate_with_interval(kinds["wrong_object"], failures)  # Clopper-Pearson over the failures
+            figures.append({"figure": f"wrong_object_share.{profile}", "value": share["rate"],
+                            "ci_low": share["ci95_low"], "ci_high": share["ci95_high"], "episodes": failures,
+                            "command": r["command"], "unit": "failed base episodes"})  # fmt: skip
+    d = _diff(r, "veritas")
+    if d:
+        figures.append({"figure": f"steering_gain.veritas.n8.{profile}", "value": d["mean"], "ci_low": d["ci95_low"],
+                        "ci_high": d["ci95_high"], "episodes": d["pairs"], "command": r["command"]})  # fmt: skip
     return figures
 
 
