@@ -142,22 +142,26 @@ def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISO
     return figures
 
 
+def _figure(name: str, value, low, high, episodes, command: str, **extra) -> dict:
+    """One headline entry (the format results/headline.json documents)."""
+    return {"figure": name, "value": value, "ci_low": low, "ci_high": high, "episodes": episodes, "command": command,
+            **extra}  # fmt: skip
+
+
 def _profile_figures(r: dict, profile: str) -> list[dict]:
     base = r["table"]["base"]["overall"]
-    figures = [{"figure": f"base_success.{profile}", "value": base["rate"], "ci_low": base["ci95_low"],
-                "ci_high": base["ci95_high"], "episodes": base["trials"], "command": r["command"]}]  # fmt: skip
+    figures = [_figure(f"base_success.{profile}", base["rate"], base["ci95_low"], base["ci95_high"], base["trials"],
+                       r["command"])]  # fmt: skip
     kinds = (r.get("failures", {}).get("base") or {}).get("overall")
-    if kinds:
-        failures = sum(v for k, v in kinds.items() if k != "success")
-        if failures:
-            share = rate_with_interval(kinds["wrong_object"], failures)  # Clopper-Pearson over the failures
-            figures.append({"figure": f"wrong_object_share.{profile}", "value": share["rate"],
-                            "ci_low": share["ci95_low"], "ci_high": share["ci95_high"], "episodes": failures,
-                            "command": r["command"], "unit": "failed base episodes"})  # fmt: skip
+    failures = sum(v for k, v in kinds.items() if k != "success") if kinds else 0
+    if failures:
+        share = rate_with_interval(kinds["wrong_object"], failures)  # Clopper-Pearson over the failures
+        figures.append(_figure(f"wrong_object_share.{profile}", share["rate"], share["ci95_low"], share["ci95_high"],
+                               failures, r["command"], unit="failed base episodes"))  # fmt: skip
     d = _diff(r, "veritas")
     if d:
-        figures.append({"figure": f"steering_gain.veritas.n8.{profile}", "value": d["mean"], "ci_low": d["ci95_low"],
-                        "ci_high": d["ci95_high"], "episodes": d["pairs"], "command": r["command"]})  # fmt: skip
+        figures.append(_figure(f"steering_gain.veritas.n8.{profile}", d["mean"], d["ci95_low"], d["ci95_high"],
+                               d["pairs"], r["command"]))  # fmt: skip
     return figures
 
 
@@ -166,8 +170,7 @@ def _comparison_figures(r: dict, suffix: str, *, with_base: bool) -> list[dict]:
 
     def add(name: str, value, low=None, high=None, episodes=None, **extra) -> None:
         if value is not None:
-            figures.append({"figure": name, "value": value, "ci_low": low, "ci_high": high, "episodes": episodes,
-                            "command": command, **extra})  # fmt: skip
+            figures.append(_figure(name, value, low, high, episodes, command, **extra))
 
     if with_base:
         base = r["table"]["base"]["overall"]

@@ -48,6 +48,11 @@ SCENE_CLASSES = tuple(HSV_WINDOWS)  # the slot order: one slot per object the de
 SLOT_DIM = 6 + len(SCENE_CLASSES)  # visible, dx, dy, cos 2a * e, sin 2a * e, size, class one-hot
 
 
+def _word_hash(word: str) -> int:
+    """A stable 64-bit hash of a word (Python's hash() is salted per process)."""
+    return int.from_bytes(hashlib.blake2b(word.encode(), digest_size=8).digest(), "little")
+
+
 @dataclass(frozen=True)
 class FeatureEncoder:
     camera: PinholeCamera
@@ -78,8 +83,7 @@ class FeatureEncoder:
         ids = np.zeros(SCENE_TOKENS)
         words = re.findall(r"[a-z]+", instruction.lower())[:SCENE_TOKENS]
         for i, word in enumerate(words):
-            digest = int.from_bytes(hashlib.blake2b(word.encode(), digest_size=8).digest(), "little")
-            ids[i] = 1 + digest % (SCENE_VOCAB - 1)
+            ids[i] = 1 + _word_hash(word) % (SCENE_VOCAB - 1)
         return ids
 
     def scene_slots(self, rgb: np.ndarray, ee_position: np.ndarray) -> np.ndarray:
@@ -90,17 +94,22 @@ class FeatureEncoder:
         for i, name in enumerate(SCENE_CLASSES):
             d = detections[name]
             if d.visible:
-                on_table = self.camera.backproject_to_plane(d.centroid, OBJECT_PLANE_Z)
-                relative = (on_table[:2] - ee_position[:2]) * RELATIVE_SCALE
-                axis = np.array([np.cos(2 * d.axis_angle), np.sin(2 * d.axis_angle)]) * d.elongation
                 size = np.sqrt(d.area_px) / rgb.shape[0] * 4.0  # about unit for the largest object
-                slots[i, :6] = (1.0, *relative, *axis, size)
+                slots[i, :6] = (*self._seen_object(d, ee_position), size)
         return slots.ravel()
+
+    def _seen_object(self, d, ee_position: np.ndarray) -> tuple[float, ...]:
+        """(1, dx, dy, cos 2a * e, sin 2a * e) of a visible detection: its centroid on the table plane relative to
+        the end effector, and its principal axis."""
+        on_table = self.camera.backproject_to_plane(d.centroid, OBJECT_PLANE_Z)
+        relative = (on_table[:2] - ee_position[:2]) * RELATIVE_SCALE
+        axis = np.array([np.cos(2 * d.axis_angle), np.sin(2 * d.axis_angle)]) * d.elongation
+        return (1.0, *relative, *axis)
 
     def instruction_embedding(self, instruction: str) -> np.ndarray:
         vector = np.zeros(self.instruction_dim)
         for word in re.findall(r"[a-z]+", instruction.lower()):
-            digest = int.from_bytes(hashlib.blake2b(word.encode(), digest_size=8).digest(), "little")
+            digest = _word_hash(word)
             vector[digest % self.instruction_dim] += 1.0 if (digest >> 32) & 1 else -1.0
         norm = np.linalg.norm(vector)
         return vector / norm if norm > 0 else vector
@@ -110,12 +119,8 @@ class FeatureEncoder:
         detections = detect_objects(rgb, objects)
         features = np.zeros((len(objects), PER_OBJECT))
         for i, name in enumerate(objects):
-            d = detections[name]
-            if d.visible:
-                on_table = self.camera.backproject_to_plane(d.centroid, OBJECT_PLANE_Z)
-                relative = (on_table[:2] - ee_position[:2]) * RELATIVE_SCALE
-                axis = np.array([np.cos(2 * d.axis_angle), np.sin(2 * d.axis_angle)]) * d.elongation
-                features[i] = (1.0, *relative, *axis)
+            if detections[name].visible:
+                features[i] = self._seen_object(detections[name], ee_position)
         return features.ravel()
 
     def environment_state(self, rgb: np.ndarray, instruction: str, ee_position: np.ndarray) -> np.ndarray:

@@ -48,13 +48,16 @@ def _sensible(source: str, target: str) -> bool:
     return source != target and (target not in CUBES or source in CUBES)
 
 
+def _templates(target: str) -> tuple[str, ...]:
+    return IN_TEMPLATES if target == "basket" else STACK_TEMPLATES if target in CUBES else ON_TEMPLATES
+
+
 def _spec(source: str, target: str) -> TaskSpec:
     name = pair_name(source, target)
     if name in TASKS:
         return TASKS[name]
     basket = target == "basket"
-    templates = IN_TEMPLATES if basket else STACK_TEMPLATES if target in CUBES else ON_TEMPLATES
-    instruction = templates[0].format(s=NOUNS[source][0], t=NOUNS[target][0])
+    instruction = _templates(target)[0].format(s=NOUNS[source][0], t=NOUNS[target][0])
     return TaskSpec(name, instruction, source, target, 120 if basket else 60, 0.06 if basket else 0.02,
                     target in ("plate", *CUBES), SUPPORT_Z[target], 12, (0.0, np.pi / 2))  # fmt: skip
 
@@ -86,8 +89,7 @@ def phrasings(name: str) -> tuple[str, ...]:
     The SimplerEnv tasks' own instructions stay first, so an evaluation reads exactly what SimplerEnv's does."""
     spec = task_spec(name)
     s, t = spec.source, spec.target
-    templates = IN_TEMPLATES if t == "basket" else STACK_TEMPLATES if t in CUBES else ON_TEMPLATES
-    options = [tpl.format(s=sn, t=tn) for tpl in templates for sn in NOUNS[s] for tn in NOUNS[t]]
+    options = [tpl.format(s=sn, t=tn) for tpl in _templates(t) for sn in NOUNS[s] for tn in NOUNS[t]]
     return tuple(dict.fromkeys([spec.instruction, *options]))
 
 
