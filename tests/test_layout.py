@@ -65,6 +65,15 @@ def test_user_settings_win_over_project_defaults():
     assert "PREFECT_HOME" not in applied and "HF_HOME" in applied
 
 
+def test_a_fresh_checkout_gets_its_prefect_home(tmp_path):
+    """Prefect makes its home without parents; without .veritas/ its temporary server cannot open its DB."""
+    state = tmp_path / "fresh" / ".veritas"
+    script = "from veritas_core.runtime_env import apply_project_env; apply_project_env()"
+    env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_HOME", "VERITAS_STATE_DIR")}
+    subprocess.run([sys.executable, "-c", script], env=env | {"VERITAS_STATE_DIR": str(state)}, check=True, cwd=ROOT)
+    assert (state / "prefect").is_dir()
+
+
 def test_python_version_is_pinned_for_pyenv_and_uv():
     assert (ROOT / ".python-version").read_text().strip() == "3.12.1"
     assert sys.version_info[:2] == (3, 12)

@@ -59,6 +59,10 @@ def apply_project_env(environ: dict[str, str] | None = None) -> dict[str, str]:
         if key not in env:
             env[key] = value
             applied[key] = value
+    if environ is None:
+        # Prefect creates its home without parents: on a fresh checkout (no .veritas/ yet) it warns, and its
+        # temporary server then cannot open its SQLite file and the first flow fails.
+        Path(env["PREFECT_HOME"]).mkdir(parents=True, exist_ok=True)
     return applied
 
 
