@@ -236,7 +236,10 @@ def test_every_episode_ends_in_exactly_one_kind():
         "success_lost": {"first_success_step": 30},
         "wrong_object": {"moved_wrong_obj": True},
         "missed_grasp": {"grasped": False},
-        "not_placed": {},
+        "timeout": {"held_at_end": True, "final_target_distance_m": 0.02},
+        "misplaced": {"held_at_end": False, "final_target_distance_m": 0.07},
+        "dropped": {"held_at_end": False, "final_target_distance_m": 0.25},
+        "not_placed": {},  # a row from before the store recorded how a grasped source ended
     }
     rows = [base | change for change in cases.values()]
     assert [failure_kind(r) for r in rows] == list(cases)

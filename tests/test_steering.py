@@ -53,6 +53,9 @@ def test_veritas_steering_beats_first_sample_on_a_constructed_case(env):
     for key in ("sample_s", "verify_s", "act_s", "render_s"):
         assert record.episode[key] >= 0
     assert record.episode["render_s"] > 0 and record.episode["act_s"] > 0
+    # how it ended, for the failure taxonomy: a success is released, on the target
+    assert record.episode["success"] and record.episode["held_at_end"] is False
+    assert 0 <= record.episode["final_target_distance_m"] < 0.05
 
 
 def test_store_round_trip_versions_and_readers(env, tmp_path):

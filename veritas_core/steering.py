@@ -182,6 +182,7 @@ def run_steered_episode(
         "verifier": verifier.name, "n": n, "exec_horizon": exec_horizon,
         "success": bool(info["success"]), "first_success_step": info.get("first_success_step"),
         "grasped": bool(info.get("ever_grasped", False)), "moved_wrong_obj": bool(info.get("moved_wrong_obj", False)),
+        "held_at_end": bool(info.get("grasped", False)), "final_target_distance_m": info.get("source_target_xy"),
         "failure_reason": info.get("failure_reason"), "length": int(obs.t), "decisions": decision,
         "verifier_complete": complete, "plan_error": plan_error, "reset_s": reset_s, **timing,
         "final_frame_png": encode_png(obs.rgb) if obs.rgb is not None else None,

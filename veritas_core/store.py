@@ -30,6 +30,8 @@ EPISODE_SCHEMA = pa.schema([
     ("reset_s", pa.float64()), ("sample_s", pa.float64()), ("verify_s", pa.float64()), ("act_s", pa.float64()),
     ("render_s", pa.float64()), ("mcap_path", pa.string()), ("plan_json", pa.string()),
     ("steps_version", pa.int64()), ("final_frame_png", pa.binary()), ("audit_s", pa.float64()),
+    # how it ended (the failure taxonomy): the source still held at the last step, its xy distance to the target
+    ("held_at_end", pa.bool_()), ("final_target_distance_m", pa.float64()),
 ])  # fmt: skip
 STEP_SCHEMA = pa.schema([
     ("episode_id", pa.string()), ("t", pa.int32()), ("decision", pa.int32()), ("state", pa.list_(pa.float64())),

@@ -4,14 +4,21 @@ so that a table can show which failures steering or fine-tuning removed, not onl
 Kinds, first match wins: `success`; `physics` (the simulation went unstable); `object_lost` (an object left the
 table, usually flung); `success_lost` (the task held at some step and not at the end: knocked off, dragged);
 `wrong_object` (a distractor was moved more than the source); `missed_grasp` (never grasped by both pads);
-`not_placed` (grasped, but not on the target at the end: dropped on the way or released beside it).
+then, grasped but not on the target at the end: `timeout` (still held when the episode ran out), `misplaced`
+(released within MISPLACED_M of the target's centre: beside it or on its edge), `dropped` (released farther away:
+lost on the way). Rows recorded before the store kept `held_at_end` and `final_target_distance_m` cannot tell
+these three apart and count as `not_placed`.
 """
 
 from __future__ import annotations
 
 from collections import Counter
 
-KINDS = ("success", "physics", "object_lost", "success_lost", "wrong_object", "missed_grasp", "not_placed")
+KINDS = ("success", "physics", "object_lost", "success_lost", "wrong_object", "missed_grasp", "timeout", "misplaced",
+         "dropped", "not_placed")
+# Released this close to the target's centre (metres, xy): a placement that missed, not a drop in transit. The
+# largest target (the towel) reaches about 9 cm from its centre to a corner.
+MISPLACED_M = 0.10
 
 
 def failure_kind(row: dict) -> str:
@@ -29,7 +36,12 @@ def failure_kind(row: dict) -> str:
         return "wrong_object"
     if not row.get("grasped"):
         return "missed_grasp"
-    return "not_placed"
+    if row.get("held_at_end"):
+        return "timeout"
+    distance = row.get("final_target_distance_m")
+    if distance is None or distance != distance:  # not recorded (older rows), or NaN from a null column
+        return "not_placed"
+    return "misplaced" if distance <= MISPLACED_M else "dropped"
 
 
 def taxonomy(rows: list[dict]) -> dict[str, dict[str, int]]:
