@@ -14,8 +14,18 @@ from __future__ import annotations
 
 from collections import Counter
 
-KINDS = ("success", "physics", "object_lost", "success_lost", "wrong_object", "missed_grasp", "timeout", "misplaced",
-         "dropped", "not_placed")
+KINDS = (
+    "success",
+    "physics",
+    "object_lost",
+    "success_lost",
+    "wrong_object",
+    "missed_grasp",
+    "timeout",
+    "misplaced",
+    "dropped",
+    "not_placed",
+)
 # Released this close to the target's centre (metres, xy): a placement that missed, not a drop in transit. The
 # largest target (the towel) reaches about 9 cm from its centre to a corner.
 MISPLACED_M = 0.10
