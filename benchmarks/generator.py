@@ -10,14 +10,14 @@ from benchmarks.stats import summarize_seconds
 N_VALUES = (1, 8, 32)
 
 
-def run(checkpoint: str, rounds: int = 15, task: str = "carrot_on_plate") -> dict:
+def run(checkpoint: str, rounds: int = 15, task: str = "carrot_on_plate", device: str = "cpu") -> dict:
     import torch
 
     from veritas_core.envs.tabletop.env import TabletopEnv
     from veritas_core.generators.lerobot_adapter import LeRobotGenerator
 
     torch.set_num_threads(1)
-    generator = LeRobotGenerator(checkpoint)
+    generator = LeRobotGenerator(checkpoint, device=device)
     env = TabletopEnv(task)
     observation = env.reset(layout=0)
     for n in N_VALUES:  # warm-up: first calls allocate
@@ -32,6 +32,7 @@ def run(checkpoint: str, rounds: int = 15, task: str = "carrot_on_plate") -> dic
     return {
         "benchmark": "generator",
         "checkpoint": str(checkpoint),
+        "device": device,
         "parameters": generator.parameter_count,
         "chunk_length": generator.chunk_length,
         "latency": latency,

@@ -166,8 +166,9 @@ def bench_generator(
     from benchmarks import generator
     from veritas_core.generators import resolve_checkpoint
 
-    ckpt = checkpoint or resolve_checkpoint(_load_or_exit(config, None))
-    result = generator.run(str(ckpt), rounds=rounds)
+    experiment = _load_or_exit(config, None)
+    ckpt = checkpoint or resolve_checkpoint(experiment)
+    result = generator.run(str(ckpt), rounds=rounds, device=experiment.generator.device)
     if json_out:
         _print_json(result)
         return

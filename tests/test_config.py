@@ -126,3 +126,32 @@ def test_configs_are_frozen():
     config = ExperimentConfig(name="x")
     with pytest.raises(ValueError, match="frozen"):
         config.steer.n = 3  # type: ignore[misc]
+
+
+def test_every_config_key_is_read_somewhere():
+    """A key nothing reads is a knob that silently does nothing (a GPU device that never reaches the policy):
+    every field of every section must appear as an attribute read (`x.field`) or a string key (`x["field"]`)
+    in the code, or in one of config.py's public methods (its validators only check what others read)."""
+    import ast
+
+    from pydantic import BaseModel
+
+    from veritas_core import config as config_module
+
+    root = Path(__file__).resolve().parents[1]
+    used: set[str] = set()
+    config_file = root / "veritas_core" / "config.py"
+    for folder in ("veritas_core", "flows", "tasks", "benchmarks"):
+        for path in (root / folder).rglob("*.py"):
+            tree = ast.parse(path.read_text())
+            scopes = [tree] if path != config_file else [
+                n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and not n.name.startswith("_")]  # fmt: skip
+            for node in (n for scope in scopes for n in ast.walk(scope)):
+                if isinstance(node, ast.Attribute):
+                    used.add(node.attr)
+                elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+                    used.add(node.value)
+    sections = [c for c in vars(config_module).values()
+                if isinstance(c, type) and issubclass(c, BaseModel) and c.__module__ == config_module.__name__]  # fmt: skip
+    unread = sorted(f"{c.__name__}.{f}" for c in sections for f in c.model_fields if f not in used)
+    assert not unread, f"config keys nothing reads (wire them or remove them): {unread}"

@@ -295,3 +295,28 @@ def test_eval_command_runs_the_evaluation_layouts_as_split_eval(tiny_pretrain, t
     assert result.exit_code == 0, result.output
     rows = EpisodeStore(tmp_path / "store").episodes().to_pylist()
     assert {r["split"] for r in rows} == {"eval"} and {r["layout"] for r in rows} == {0}  # fixed configuration 0
+
+
+def test_generator_device_reaches_the_policy_in_every_rollout_worker(monkeypatch):
+    """generator.device is where the checkpoint runs: a GPU config must not silently sample on the CPU."""
+    from conftest import TINY
+
+    from veritas_core.batch import SteerSettings, steer_job
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.generators import lerobot_adapter
+
+    seen = {}
+
+    class Reached(Exception):
+        pass
+
+    def fake_generator(checkpoint, *, device="cpu", noise_scale=1.0):
+        seen["device"] = device
+        raise Reached
+
+    monkeypatch.setattr(lerobot_adapter, "LeRobotGenerator", fake_generator)
+    experiment = ExperimentConfig.model_validate({**TINY, "generator": {"device": "cuda:1"}})
+    settings = SteerSettings.from_config(experiment, "ckpt", None, {})
+    with pytest.raises(Reached):
+        steer_job(settings, [EpisodeSpec("stack_cube", 0, None, 0)])
+    assert settings.device == "cuda:1" and seen == {"device": "cuda:1"}

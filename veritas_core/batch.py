@@ -39,6 +39,7 @@ class SteerSettings:
     meta: dict | None = None  # columns for every episode row: config_hash, checkpoint_id, round, split, ...
     audit: bool = False  # log the privileged lookahead's potential of every candidate (sim only)
     data_root: str | None = None  # where a learned verifier's relative `model=` path lives (not part of any key)
+    device: str = "cpu"  # where the generator runs (generator.device): not part of any key, like the data root
 
     @property
     def privileged(self) -> bool:
@@ -59,7 +60,8 @@ class SteerSettings:
         )
         return cls(str(checkpoint), experiment.steer.n, experiment.steer.exec_horizon, v.name, params,
                    experiment.planner.model_dump(mode="json"), experiment.generator.noise_scale,
-                   experiment.sim.image_size, mcap_dir, meta, v.audit)  # fmt: skip
+                   experiment.sim.image_size, mcap_dir, meta, v.audit,
+                   device=experiment.generator.device)  # fmt: skip
 
 
 def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
@@ -77,7 +79,7 @@ def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
     from veritas_core.verifiers.base import verifier_class
 
     torch.set_num_threads(1)
-    generator = LeRobotGenerator(settings.checkpoint, noise_scale=settings.noise_scale)
+    generator = LeRobotGenerator(settings.checkpoint, device=settings.device, noise_scale=settings.noise_scale)
     env = make_env(specs[0].task, image_size=settings.image_size)
     planner_config = PlannerConfig(**settings.planner)
     needs_plan = verifier_class(settings.verifier).needs_plan

@@ -37,9 +37,6 @@ class SimConfig(Section):
 
     tasks: tuple[TaskName, ...] = ALL_TASKS
     image_size: int = Field(128, ge=32, le=1024, description="square RGB side in pixels, verifier camera")
-    control_hz: float = Field(5.0, gt=0, description="SimplerEnv Bridge runs at 5 Hz")
-    layouts: Literal["fixed", "random"] = Field("fixed", description="24 fixed configurations or seeded random")
-    depth: bool = False
 
 
 class CorpusConfig(Section):
