@@ -351,140 +351,144 @@ def pretrain(
     typer.echo(f"checkpoint {result.checkpoint} ({verb})\ndemonstrations {result.dataset}")
 
 
-@app.command()
-def rollout(
-    config: ConfigPath,
-    set_: SetOption = None,
-    checkpoint: Annotated[Path | None, typer.Option(help="a LeRobot pretrained_model folder (default: config's)")] = (
-        None
-    ),
-    episodes_per_task: Annotated[int | None, typer.Option("--episodes", help="default: rollout.episodes_per_task")] = (
-        None
-    ),
-    evaluation: Annotated[
-        bool, typer.Option(help="the evaluation layouts (fixed, then evaluate.seed) instead")
-    ] = False,
-    sample_seed: Annotated[int, typer.Option(help="sampling seed offset (repeat layouts with new samples)")] = 0,
-    round_: Annotated[int, typer.Option("--round", help="flywheel round recorded with the episodes")] = 0,
-    split: Annotated[str, typer.Option(help="split recorded with the episodes")] = "train",
-    store: Annotated[Path | None, typer.Option(help="episode store folder (default: <data root>/store)")] = None,
-    workers: Annotated[int | None, typer.Option(help="spawned rollout processes (default: rollout.workers)")] = None,
-    json_out: JsonFlag = False,
-) -> None:
-    """Steered rollouts (Best-of-N with the config's verifier) into the episode store, with MCAP logs: success
-    per task with 95% CIs and the new store version."""
-    from veritas_core.batch import BatchError, SteerSettings, run_batch
-    from veritas_core.config import config_hash
+def _rollout_batches(experiment, checkpoint: Path | None, *, purpose: str, condition: str, episodes: int | None,
+                     round_: int, repeat: int, workers: int | None, quiet: bool) -> dict:  # fmt: skip
+    """The batches every rollout command runs (one per sim task, with batch ids, resume and locks); exits with
+    the reason on a failed batch."""
+    from veritas_core.batch import BatchError
+    from veritas_core.flywheel import rollout_report
     from veritas_core.generators import resolve_checkpoint
-    from veritas_core.rollout import collection_episodes, evaluation_episodes
     from veritas_core.runtime_env import data_root
-    from veritas_core.stats import rate_with_interval
-    from veritas_core.store import EpisodeStore
 
-    experiment = _load_or_exit(config, set_)
-    root = Path(experiment.runtime.data_root or data_root())
+    section = "rollout" if purpose == "collect" else "evaluate"
+    if episodes is not None:
+        experiment = experiment.model_copy(update={
+            section: getattr(experiment, section).model_copy(update={"episodes_per_task": episodes})})  # fmt: skip
     ckpt = Path(checkpoint or resolve_checkpoint(experiment))
-    count = episodes_per_task or (experiment.evaluate.episodes_per_task if evaluation else
-                                  experiment.rollout.episodes_per_task)  # fmt: skip
-    specs = []
-    for task in experiment.sim.tasks:
-        if evaluation:
-            specs += evaluation_episodes(task, count, experiment.evaluate.seed, sample_seed=sample_seed)
-        else:
-            specs += collection_episodes(task, count, experiment.rollout.seed + 10_000 * round_, sample_seed)
-    meta = {"config_hash": config_hash(experiment), "checkpoint_id": ckpt.parent.name, "round": round_, "split": split}
-    settings = SteerSettings.from_config(experiment, str(ckpt), str(root / "mcap"), meta)
-    episode_store = EpisodeStore(store or root / "store")
+    root = Path(experiment.runtime.data_root or data_root())
 
     def progress(done: int, total: int) -> None:
-        if not json_out:
+        if not quiet:
             typer.echo(f"  {done}/{total} episodes committed", err=True)
 
     try:
-        version, rows = run_batch(settings, specs, episode_store, workers=experiment.rollout.workers
-                                  if workers is None else workers, per_job=experiment.rollout.episodes_per_job,
-                                  on_progress=progress)  # fmt: skip
-    except BatchError as exc:
+        return rollout_report(experiment, str(ckpt), purpose=purpose, condition=condition, root=root, round_k=round_,
+                              workers=experiment.rollout.workers if workers is None else workers, repeat=repeat,
+                              on_progress=progress)  # fmt: skip
+    except (BatchError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    report = {"store": str(episode_store.root), "store_version": version, "verifier": settings.verifier,
-              "n": settings.n, "exec_horizon": settings.exec_horizon, "checkpoint": str(ckpt), "tasks": {}}  # fmt: skip
-    for task in experiment.sim.tasks:
-        mine = [r for r in rows if r["task"] == task]
-        report["tasks"][task] = rate_with_interval(sum(r["success"] for r in mine), len(mine))
-    report["overall"] = rate_with_interval(sum(r["success"] for r in rows), len(rows))
-    if json_out:
-        _print_json(report)
-        return
-    table = Table(
-        title=f"{settings.verifier} steering, N={settings.n}, H_exec={settings.exec_horizon}: success at the final step"
-    )
+
+
+def _print_rollout(report: dict, title: str) -> None:
+    table = Table(title=title)
     for column in ("task", "success [95% CI]"):
         table.add_column(column)
     for task, r in report["tasks"].items():
         table.add_row(task, f"{r['successes']}/{r['trials']} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}]")
     console.print(table)
-    typer.echo(f"store {episode_store.root} version {version}")
+    typer.echo(f"store {report['store']} version {report['store_version']} "
+               f"({report['ran']} episodes run, {report['resumed']} already there)")  # fmt: skip
+
+
+EpisodesOption = Annotated[int | None, typer.Option("--episodes", help="per task (default: the config's)")]
+RepeatOption = Annotated[int, typer.Option(help="the same layouts with the k-th set of sampling seeds")]
+RoundOption = Annotated[int, typer.Option("--round", help="flywheel round (collection: its layouts)")]
+WorkersOption = Annotated[int | None, typer.Option(help="spawned rollout processes (default: rollout.workers)")]
+CheckpointOption = Annotated[Path | None, typer.Option(help="a LeRobot pretrained_model folder (default: config's)")]
+
+
+@app.command()
+def rollout(
+    config: ConfigPath,
+    set_: SetOption = None,
+    checkpoint: CheckpointOption = None,
+    episodes_per_task: EpisodesOption = None,
+    evaluation: Annotated[
+        bool, typer.Option(help="the evaluation layouts (fixed, then evaluate.seed) instead")
+    ] = False,
+    repeat: RepeatOption = 0,
+    round_: RoundOption = 0,
+    workers: WorkersOption = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """Steered rollouts (Best-of-N with the config's verifier) into the episode store, with MCAP logs: success
+    per task with 95% CIs and the store version. A batch already in the store is not run again."""
+    experiment = _load_or_exit(config, set_)
+    report = _rollout_batches(experiment, checkpoint, purpose="eval" if evaluation else "collect",
+                              condition="steered", episodes=episodes_per_task, round_=round_, repeat=repeat,
+                              workers=workers, quiet=json_out)  # fmt: skip
+    if json_out:
+        _print_json(report)
+        return
+    _print_rollout(report, f"{report['verifier']} steering, N={report['n']}, H_exec={report['exec_horizon']}: "
+                           "success at the final step")  # fmt: skip
 
 
 @app.command("eval")
 def evaluate(
     config: ConfigPath,
     set_: SetOption = None,
-    checkpoint: Annotated[Path | None, typer.Option(help="a LeRobot pretrained_model folder (default: config's)")] = (
-        None
-    ),
-    episodes_per_task: Annotated[int | None, typer.Option("--episodes", help="default: evaluate.episodes_per_task")] = (
-        None
-    ),
-    sample_seed: Annotated[int, typer.Option(help="sampling seed offset")] = 0,
-    round_: Annotated[int, typer.Option("--round", help="flywheel round recorded with the episodes")] = 0,
-    store: Annotated[Path | None, typer.Option(help="episode store folder (default: <data root>/store)")] = None,
-    workers: Annotated[int | None, typer.Option(help="spawned rollout processes (default: rollout.workers)")] = None,
+    checkpoint: CheckpointOption = None,
+    episodes_per_task: EpisodesOption = None,
+    repeat: RepeatOption = 0,
+    workers: WorkersOption = None,
     json_out: JsonFlag = False,
 ) -> None:
     """Evaluate (checkpoint, the config's verifier, N, H) on the fixed evaluation layouts (the 24 fixed
     configurations, then evaluate.seed, disjoint from collection seeds) into the store as split "eval"."""
-    rollout(config, set_, checkpoint, episodes_per_task, evaluation=True, sample_seed=sample_seed, round_=round_,
-            split="eval", store=store, workers=workers, json_out=json_out)  # fmt: skip
+    rollout(config, set_, checkpoint, episodes_per_task, evaluation=True, repeat=repeat, workers=workers,
+            json_out=json_out)  # fmt: skip
 
 
 @app.command()
 def spread(
     config: ConfigPath,
     set_: SetOption = None,
-    checkpoint: Annotated[
-        Path | None, typer.Option(help="a LeRobot pretrained_model folder (default: config's)")
-    ] = None,
-    episodes_per_task: Annotated[int | None, typer.Option(help="default: evaluate.episodes_per_task")] = None,
+    checkpoint: CheckpointOption = None,
+    episodes_per_task: EpisodesOption = None,
     n_samples: Annotated[int, typer.Option(help="chunks sampled per decision (only the first is executed)")] = 8,
-    workers: Annotated[int, typer.Option(help="spawned rollout processes")] = 2,
+    workers: WorkersOption = None,
     json_out: JsonFlag = False,
 ) -> None:
-    """Unsteered rollouts of a policy: success per task with 95% CIs, and the spread of its N samples."""
-    from veritas_core.generators import resolve_checkpoint
-    from veritas_core.rollout import evaluate_policy
+    """The plain policy on the evaluation layouts, sampling N chunks per decision and executing the first (the
+    first of N draws is the plain policy's draw): success per task with 95% CIs, and the spread of the N."""
+    import numpy as np
+
+    from veritas_core.flywheel import batch_rows
+    from veritas_core.rollout import candidate_spread
+    from veritas_core.store import EpisodeStore
 
     experiment = _load_or_exit(config, set_)
-    ckpt = checkpoint or resolve_checkpoint(experiment, workers=workers)
-    report = evaluate_policy(
-        str(ckpt), experiment.sim.tasks, episodes_per_task or experiment.evaluate.episodes_per_task,
-        experiment.evaluate.seed, exec_horizon=experiment.steer.exec_horizon, n_samples=n_samples,
-        noise_scale=experiment.generator.noise_scale, image_size=experiment.sim.image_size, workers=workers,
-    )  # fmt: skip
+    report = _rollout_batches(experiment, checkpoint, purpose="eval", condition=f"first_sample:n={n_samples}",
+                              episodes=episodes_per_task, round_=0, repeat=0, workers=workers,
+                              quiet=json_out)  # fmt: skip
+    store = EpisodeStore(report["store"])
+    for task, batch_id in report["batches"].items():
+        rows = batch_rows(store, [batch_id])
+        spreads = candidate_spread(store, [r["episode_id"] for r in rows])
+        endpoint = [s["endpoint_spread_m"] for s in spreads.values() if s["endpoint_spread_m"] is not None]
+        gripper = [s["gripper_disagreement"] for s in spreads.values() if s["gripper_disagreement"] is not None]
+        report["tasks"][task] |= {
+            "grasped": float(np.mean([r["grasped"] for r in rows])),
+            "moved_wrong_obj": float(np.mean([r["moved_wrong_obj"] for r in rows])),
+            "endpoint_spread_cm_median": float(np.median(endpoint) * 100) if endpoint else None,
+            "gripper_disagreement_mean": float(np.mean(gripper)) if gripper else None,
+        }  # fmt: skip
     if json_out:
         _print_json(report)
         return
-    table = Table(title=f"unsteered policy, noise scale {report['noise_scale']}: success at the final step")
+    table = Table(title=f"plain policy, {n_samples} samples per decision, noise scale "
+                        f"{experiment.generator.noise_scale}: success at the final step")  # fmt: skip
     for column in ("task", "success [95% CI]", "grasped", "wrong object", "endpoint spread (cm)", "gripper split"):
         table.add_column(column)
     for task, r in report["tasks"].items():
-        spread = "-" if r["endpoint_spread_cm_median"] is None else f"{r['endpoint_spread_cm_median']:.2f}"
+        endpoint = "-" if r["endpoint_spread_cm_median"] is None else f"{r['endpoint_spread_cm_median']:.2f}"
         split = "-" if r["gripper_disagreement_mean"] is None else f"{r['gripper_disagreement_mean']:.2f}"
         table.add_row(task, f"{r['successes']}/{r['trials']} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}]",
-                      f"{r['grasped']:.2f}", f"{r['moved_wrong_obj']:.2f}", spread, split)  # fmt: skip
+                      f"{r['grasped']:.2f}", f"{r['moved_wrong_obj']:.2f}", endpoint, split)  # fmt: skip
     console.print(table)
-    typer.echo(f"checkpoint {ckpt}")
+    typer.echo(f"checkpoint {report['checkpoint']}")
 
 
 @app.command()
@@ -677,37 +681,34 @@ def experiment_steering(
     episodes_per_task: Annotated[int, typer.Option(help="evaluation layouts per task")] = 50,
     base_seeds: Annotated[int, typer.Option(help="unsteered runs per layout (the ceiling uses min(N, this))")] = 8,
     steer_seeds: Annotated[int, typer.Option(help="steered runs per layout, paired with base runs")] = 3,
-    verifier: Annotated[list[str] | None, typer.Option(help="label=name[:k=v,...], repeatable")] = None,
+    verifier: Annotated[
+        list[str] | None, typer.Option(help="label=condition, e.g. v16=veritas:n=16 (repeatable)")
+    ] = None,
     out: Annotated[Path | None, typer.Option(help="write the JSON report here too")] = None,
     json_out: JsonFlag = False,
 ) -> None:
     """Base vs steered success per task, paired on layouts and sampling seeds, beside the ceiling."""
-    import yaml
-
     from veritas_core.experiments import steering_experiment
     from veritas_core.generators import resolve_checkpoint
     from veritas_core.runtime_env import data_root
 
     experiment = _load_or_exit(config, set_)
+    experiment = experiment.model_copy(update={
+        "evaluate": experiment.evaluate.model_copy(update={"episodes_per_task": episodes_per_task})})  # fmt: skip
     ckpt = str(checkpoint or resolve_checkpoint(experiment))
-    verifiers = {}
-    for item in verifier or [f"veritas=veritas:alpha={experiment.verifier.alpha},tau={experiment.verifier.tau}"]:
-        label, _, spec = item.partition("=")
-        name, _, raw = spec.partition(":")
-        params = {k: yaml.safe_load(v) for k, v in (p.split("=", 1) for p in raw.split(",") if p)}
-        verifiers[label] = (name, params)
-    root = Path(experiment.runtime.data_root or data_root())
-    import time as _time
-
-    store_root = root / "experiments" / f"steering-{int(_time.time())}"
-    report = steering_experiment(
-        ckpt, experiment.sim.tasks, episodes_per_task=episodes_per_task, first_seed=experiment.evaluate.seed,
-        base_seeds=base_seeds, steer_seeds=steer_seeds, n=experiment.steer.n,
-        exec_horizon=experiment.steer.exec_horizon, verifiers=verifiers, store_root=store_root,
-        planner=experiment.planner.model_dump(mode="json"), noise_scale=experiment.generator.noise_scale,
-        image_size=experiment.sim.image_size,
-        on_progress=None if json_out else lambda d, t: typer.echo(f"  {d}/{t}", err=True),
-    )  # fmt: skip
+    conditions = {}
+    for item in verifier or ["veritas=steered"]:
+        label, _, condition = item.partition("=")
+        conditions[label] = condition or label
+    try:
+        report = steering_experiment(
+            experiment, ckpt, conditions, base_seeds=base_seeds, steer_seeds=steer_seeds,
+            root=Path(experiment.runtime.data_root or data_root()), workers=experiment.rollout.workers,
+            on_progress=None if json_out else lambda d, t: typer.echo(f"  {d}/{t}", err=True),
+        )  # fmt: skip
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(report, indent=2))
@@ -716,7 +717,7 @@ def experiment_steering(
         return
     table = Table(title=f"steering, N={report['n']}, {episodes_per_task} layouts/task")
     fmt = lambda r: f"{r['rate']:.2f} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}]"  # noqa: E731
-    labels = list(verifiers)
+    labels = list(conditions)
     for column in ("task", "base", *labels, *(f"{lb} - base" for lb in labels), "ceiling"):
         table.add_column(column)
     for task, e in report["tasks"].items():

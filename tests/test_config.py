@@ -151,7 +151,7 @@ def test_every_config_key_is_read_somewhere():
                     used.add(node.attr)
                 elif isinstance(node, ast.Constant) and isinstance(node.value, str):
                     used.add(node.value)
-    sections = [c for c in vars(config_module).values()
-                if isinstance(c, type) and issubclass(c, BaseModel) and c.__module__ == config_module.__name__]  # fmt: skip
+    own = [c for c in vars(config_module).values() if isinstance(c, type) and c.__module__ == config_module.__name__]
+    sections = [c for c in own if issubclass(c, BaseModel)]
     unread = sorted(f"{c.__name__}.{f}" for c in sections for f in c.model_fields if f not in used)
     assert not unread, f"config keys nothing reads (wire them or remove them): {unread}"

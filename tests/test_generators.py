@@ -197,13 +197,45 @@ def test_evaluation_episodes_are_fixed_layouts_then_disjoint_random_seeds():
     assert len({s.sample_seed for s in specs}) == 30
 
 
-def test_unsteered_rollout_runs_a_whole_episode(generator):
-    from veritas_core.rollout import run_policy_episode
+def test_spread_runs_the_plain_policy_through_the_batch_runner_with_the_base_seeds(tiny_pretrain, tmp_path):
+    """One seed rule: `veritas spread` executes the first of its N draws, which is the `base` condition's own
+    chunk (same layout, same seed): its episodes are the plain policy's (up to float rounding, which later steps
+    can amplify); the spread comes from the candidates the store kept."""
+    import json as _json
 
-    env = TabletopEnv("stack_cube")
-    result = run_policy_episode(env, generator, evaluation_episodes("stack_cube", 1, 0)[0], exec_horizon=4, n_samples=4)
-    assert result["length"] == TASKS["stack_cube"].max_steps or result["failure_reason"]
-    assert result["endpoint_spread_m"] > 0 and isinstance(result["success"], bool)
+    from conftest import TINY
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.flywheel import batch_rows, rollout_report
+    from veritas_core.store import EpisodeStore
+
+    config = tmp_path / "tiny.yaml"
+    config.write_text(_json.dumps({**TINY, "sim": {"tasks": ["stack_cube"]}, "runtime": {"data_root": str(tmp_path)}}))
+    ckpt = str(tiny_pretrain[2].checkpoint)
+    args = ["spread", "-c", str(config), "--checkpoint", ckpt, "--episodes", "1", "--n-samples", "3", "--workers", "0",
+            "--json"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = _json.loads(result.stdout)
+    entry = report["tasks"]["stack_cube"]
+    assert entry["trials"] == 1 and entry["endpoint_spread_cm_median"] > 0 and report["n"] == 3
+    again = CliRunner().invoke(app, args)  # the same batch: resumed from the store, nothing re-run
+    assert again.exit_code == 0 and _json.loads(again.stdout)["ran"] == 0
+
+    experiment = ExperimentConfig.model_validate(
+        _json.loads(config.read_text()) | {"evaluate": {"episodes_per_task": 1}}
+    )
+    base = rollout_report(experiment, ckpt, purpose="eval", condition="base", root=tmp_path, workers=0)
+    store = EpisodeStore(tmp_path / "store")
+    plain, drawn = (batch_rows(store, [r["batches"]["stack_cube"]])[0] for r in (base, report))
+    assert plain["sample_seed"] == drawn["sample_seed"] and plain["n"] == 1 and drawn["n"] == 3
+    actions = [store.steps([row["episode_id"]], columns=["action"]).column("action").to_pylist()
+               for row in (plain, drawn)]  # fmt: skip
+    # the same draw, up to float rounding of a batch of 3 against a batch of 1 (a few 1e-9)
+    first = min(len(actions[0]), len(actions[1]), experiment.steer.exec_horizon)
+    np.testing.assert_allclose(actions[0][:first], actions[1][:first], atol=1e-5)
 
 
 def test_bench_generator_reports_latency_and_ratio(tiny_pretrain):

@@ -266,17 +266,23 @@ def test_rollout_command_runs_a_steered_batch_into_the_store(tiny_pretrain, tmp_
 
 
 def test_steering_experiment_pairs_runs_and_reports_the_ceiling(tiny_pretrain, tmp_path):
+    from conftest import TINY
+
+    from veritas_core.config import ExperimentConfig
     from veritas_core.experiments import steering_experiment
 
-    report = steering_experiment(
-        str(tiny_pretrain[2].checkpoint), ("stack_cube",), episodes_per_task=2, first_seed=1_000_000, base_seeds=2,
-        steer_seeds=1, n=2, exec_horizon=4, verifiers={"veritas": ("veritas", {})}, store_root=tmp_path / "s",
-        planner={"kind": "offline"}, workers=0,
-    )  # fmt: skip
+    config = ExperimentConfig.model_validate({**TINY, "sim": {"tasks": ["stack_cube"]}, "steer": {"n": 2},
+                                              "evaluate": {"episodes_per_task": 2}})  # fmt: skip
+    run = dict(base_seeds=2, steer_seeds=1, root=tmp_path, workers=0)
+    report = steering_experiment(config, str(tiny_pretrain[2].checkpoint), {"veritas": "steered"}, **run)
     entry = report["tasks"]["stack_cube"]
     assert entry["base"]["trials"] == 4 and entry["veritas"]["trials"] == 2
     assert entry["ceiling_any_of_2"]["trials"] == 2 and entry["veritas_minus_base_paired"]["pairs"] == 2
     assert entry["ceiling_any_of_2"]["rate"] >= entry["base"]["rate"] - 1e-9
+    # every run is a batch in the data root's store: asked again, nothing runs and the figures are the same
+    version = report["store_version"]
+    again = steering_experiment(config, str(tiny_pretrain[2].checkpoint), {"veritas": "steered"}, **run)
+    assert again["store_version"] == version and again["tasks"] == report["tasks"]
 
 
 def test_eval_command_runs_the_evaluation_layouts_as_split_eval(tiny_pretrain, tmp_path):

@@ -9,58 +9,45 @@ from __future__ import annotations
 from collections import defaultdict
 from pathlib import Path
 
-from veritas_core.batch import SteerSettings, run_batch
-from veritas_core.rollout import evaluation_episodes
 from veritas_core.stats import paired_difference, rate_with_interval
 from veritas_core.store import EpisodeStore
 from veritas_core.taxonomy import taxonomy
 
 
-def steering_experiment(
-    checkpoint: str,
-    tasks: tuple[str, ...],
-    *,
-    episodes_per_task: int,
-    first_seed: int,
-    base_seeds: int,
-    steer_seeds: int,
-    n: int,
-    exec_horizon: int,
-    verifiers: dict[str, tuple[str, dict]],  # label -> (registry name, params)
-    store_root: Path,
-    planner: dict,
-    noise_scale: float = 1.0,
-    image_size: int = 128,
-    workers: int = 2,
-    per_job: int = 25,
-    on_progress=None,
-) -> dict:
+def steering_experiment(config, checkpoint: str, conditions: dict[str, str], *, base_seeds: int, steer_seeds: int,
+                        root: Path, workers: int = 1, on_progress=None) -> dict:  # fmt: skip
+    """The plain policy `base_seeds` times and each condition (label -> condition, see
+    `flywheel.steer_settings`) `steer_seeds` times on the evaluation layouts, every repeat a batch of its own
+    (cached, resumable); steered runs are paired with the plain run of the same layout and seed set."""
+    from veritas_core.flywheel import batch_rows, rollouts
+
     if steer_seeds > base_seeds:
         raise ValueError("steer_seeds must be <= base_seeds: every steered run needs its paired base run")
-    store = EpisodeStore(store_root)
+    tasks = config.sim.tasks
 
-    def batch(label: str, verifier: str, params: dict, seeds: int, n_samples: int) -> list[dict]:
-        specs = [s for task in tasks for k in range(seeds)
-                 for s in evaluation_episodes(task, episodes_per_task, first_seed, sample_seed=k * 1_000)]  # fmt: skip
-        settings = SteerSettings(checkpoint, n_samples, exec_horizon, verifier, params, planner, noise_scale,
-                                 image_size, None, {"split": f"experiment/{label}", "round": 0})  # fmt: skip
-        _, rows = run_batch(settings, specs, store, workers=workers, per_job=per_job, on_progress=on_progress)
-        for r in rows:
-            r["condition"] = label
+    def runs(label: str, condition: str, repeats: int) -> list[dict]:
+        rows = []
+        for task in tasks:
+            for k in range(repeats):
+                batch = rollouts(config, checkpoint, task, purpose="eval", condition=condition, round_k=0, root=root,
+                                 workers=workers, repeat=k, on_progress=on_progress)  # fmt: skip
+                rows += [r | {"condition": label, "repeat": k} for r in batch_rows(EpisodeStore(batch["store"]),
+                                                                                  [batch["batch_id"]])]  # fmt: skip
         return rows
 
-    base = batch("base", "first_sample", {}, base_seeds, 1)
-    steered = {label: batch(label, name, params, steer_seeds, n) for label, (name, params) in verifiers.items()}
+    base = runs("base", "base", base_seeds)
+    steered = {label: runs(label, condition, steer_seeds) for label, condition in conditions.items()}
+    store = EpisodeStore(Path(root) / "store")
 
     def key(r: dict) -> tuple:
         return (r["task"], r["label"], r["sample_seed"])
 
     base_by_key = {key(r): r["success"] for r in base}
     report: dict = {
-        "checkpoint": checkpoint, "episodes_per_task": episodes_per_task, "first_seed": first_seed,
-        "base_seeds": base_seeds, "steer_seeds": steer_seeds, "n": n, "exec_horizon": exec_horizon,
-        "noise_scale": noise_scale, "verifiers": {k: {"name": v[0], "params": v[1]} for k, v in verifiers.items()},
-        "store": str(store_root), "store_version": store.version(), "tasks": {},
+        "checkpoint": checkpoint, "episodes_per_task": config.evaluate.episodes_per_task,
+        "first_seed": config.evaluate.seed, "base_seeds": base_seeds, "steer_seeds": steer_seeds,
+        "n": config.steer.n, "exec_horizon": config.steer.exec_horizon, "noise_scale": config.generator.noise_scale,
+        "conditions": dict(conditions), "store": str(store.root), "store_version": store.version(), "tasks": {},
     }  # fmt: skip
     for task in (*tasks, "overall"):
 
@@ -68,11 +55,11 @@ def steering_experiment(
             return [r for r in rows if task == "overall" or r["task"] == task]
 
         b = mine(base)
-        b_paired = [r for r in b if r["sample_seed"] // 1_000 < steer_seeds]
+        b_paired = [r for r in b if r["repeat"] < steer_seeds]
         by_layout = defaultdict(list)
         for r in b:
             by_layout[(r["task"], r["label"])].append(r["success"])
-        ceiling_k = min(n, base_seeds)
+        ceiling_k = min(config.steer.n, base_seeds)
         solved = sum(any(v[:ceiling_k]) for v in by_layout.values())
         entry = {
             "base": rate_with_interval(sum(r["success"] for r in b), len(b)),

@@ -87,13 +87,15 @@ def checkpoint_id(checkpoint: str | Path) -> str:
     return path.parent.name if path.name == "pretrained_model" else content_hash(str(path.resolve()))
 
 
-def batch_specs(config: ExperimentConfig, task: str, purpose: str, round_k: int):
+def batch_specs(config: ExperimentConfig, task: str, purpose: str, round_k: int, repeat: int = 0):
+    """The episodes of a batch. `repeat` k runs the same layouts with the k-th set of sampling seeds."""
     from veritas_core.rollout import collection_episodes, evaluation_episodes
 
     if purpose == "collect":  # new random layouts every round (round k starts at seed + 10,000 k)
-        return collection_episodes(task, config.rollout.episodes_per_task, config.rollout.seed + 10_000 * round_k)
+        return collection_episodes(task, config.rollout.episodes_per_task, config.rollout.seed + 10_000 * round_k,
+                                   repeat)  # fmt: skip
     if purpose == "eval":  # the same layouts and sampling seeds for every checkpoint: paired comparisons
-        return evaluation_episodes(task, config.evaluate.episodes_per_task, config.evaluate.seed)
+        return evaluation_episodes(task, config.evaluate.episodes_per_task, config.evaluate.seed, repeat)
     raise ValueError(f"unknown purpose {purpose!r}; purposes: {', '.join(PURPOSES)}")
 
 
@@ -156,13 +158,14 @@ def refuse_privileged_collection(config: ExperimentConfig, settings, purpose: st
                          "unless flywheel.allow_privileged is true")  # fmt: skip
 
 
-def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: str, condition: str, round_k: int):
+def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: str, condition: str, round_k: int,
+                repeat: int = 0):  # fmt: skip
     """The batch id: everything that decides which episodes a batch runs and how, and nothing else. An
     evaluation does not depend on the round that asks for it (a checkpoint evaluated as round k's result is round
     k+1's base, run once), nor on the condition's name ("steered" and "veritas" with the config's parameters are
     the same episodes)."""
     settings = steer_settings(config, checkpoint, condition, None, {})
-    specs = [(s.label, s.sample_seed) for s in batch_specs(config, task, purpose, round_k)]
+    specs = [(s.label, s.sample_seed) for s in batch_specs(config, task, purpose, round_k, repeat)]
     collect_round = round_k if purpose == "collect" else None
     return content_hash({"checkpoint": checkpoint_id(checkpoint), "task": task, "purpose": purpose,
                          "round": collect_round, "n": settings.n, "h": settings.exec_horizon,
@@ -173,34 +176,56 @@ def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: s
 
 
 def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: str, condition: str, round_k: int,
-             root: Path, workers: int = 1) -> dict:  # fmt: skip
-    """Run one batch into `<root>/store` (skipping its episodes already there); its summary."""
+             root: Path, workers: int = 1, repeat: int = 0, on_progress=None) -> dict:  # fmt: skip
+    """Run one batch into `<root>/store` (skipping its episodes already there); its summary. Every episode of
+    every command runs here: `repeat` k samples the same layouts with the k-th seed set (see rollout.py)."""
     from veritas_core.batch import run_batch
     from veritas_core.store import EpisodeStore
 
     store = EpisodeStore(Path(root) / "store")
-    batch_id = rollout_key(config, checkpoint, task, purpose, condition, round_k)
+    batch_id = rollout_key(config, checkpoint, task, purpose, condition, round_k, repeat)
     split = "train" if purpose == "collect" else "eval"
     meta = {"config_hash": config_hash(config), "checkpoint_id": checkpoint_id(checkpoint), "round": round_k,
             "split": split, "batch_id": batch_id}  # fmt: skip
     settings = replace(steer_settings(config, str(checkpoint), condition, str(Path(root) / "mcap"), meta),
                        data_root=str(root))  # fmt: skip
     refuse_privileged_collection(config, settings, purpose, condition)
-    specs = batch_specs(config, task, purpose, round_k)
+    specs = batch_specs(config, task, purpose, round_k, repeat)
     with batch_lock(Path(root) / "locks" / f"{batch_id}.lock"):  # the same batch asked twice at once runs once
         done = {(r["label"], r["sample_seed"]) for r in batch_rows(store, [batch_id])}
         todo = [s for s in specs if (s.label, s.sample_seed) not in done]
         if todo:
-            run_batch(settings, todo, store, workers=workers, per_job=config.rollout.episodes_per_job)
+            run_batch(settings, todo, store, workers=workers, per_job=config.rollout.episodes_per_job,
+                      on_progress=on_progress)  # fmt: skip
         rows = batch_rows(store, [batch_id])
     keys = [(r["label"], r["sample_seed"]) for r in rows]
     if len(keys) != len(set(keys)) or set(keys) != {(s.label, s.sample_seed) for s in specs}:
         raise RuntimeError(f"batch {batch_id}: the store holds {len(keys)} episodes for {len(specs)} specs")
     return {"batch_id": batch_id, "task": task, "purpose": purpose, "condition": condition, "round": round_k,
             "checkpoint": str(checkpoint), "store": str(store.root), "store_version": store.version(),
-            "n": settings.n, "verifier": settings.verifier, "privileged": settings.privileged,
+            "n": settings.n, "exec_horizon": settings.exec_horizon, "verifier": settings.verifier,
+            "privileged": settings.privileged, "repeat": repeat,
             "resumed": len(done), "ran": len(todo),
             **rate_with_interval(sum(r["success"] for r in rows), len(rows))}  # fmt: skip
+
+
+def rollout_report(config: ExperimentConfig, checkpoint: str, *, purpose: str, condition: str, root: Path,
+                   round_k: int = 0, workers: int = 1, repeat: int = 0, on_progress=None) -> dict:  # fmt: skip
+    """One batch per sim task (`rollouts`), and success per task and overall with 95% intervals: what
+    `veritas rollout`, `eval` and `spread` print."""
+    batches = [rollouts(config, checkpoint, task, purpose=purpose, condition=condition, round_k=round_k, root=root,
+                        workers=workers, repeat=repeat, on_progress=on_progress)
+               for task in config.sim.tasks]  # fmt: skip
+    first = batches[0]
+    return {"store": first["store"], "store_version": max(b["store_version"] for b in batches),
+            "condition": condition, "verifier": first["verifier"], "n": first["n"],
+            "exec_horizon": first["exec_horizon"], "checkpoint": str(checkpoint), "purpose": purpose,
+            "round": round_k, "repeat": repeat, "batches": {b["task"]: b["batch_id"] for b in batches},
+            "ran": sum(b["ran"] for b in batches), "resumed": sum(b["resumed"] for b in batches),
+            "tasks": {b["task"]: {k: b[k] for k in ("successes", "trials", "rate", "ci95_low", "ci95_high")}
+                      for b in batches},
+            "overall": rate_with_interval(sum(b["successes"] for b in batches),
+                                          sum(b["trials"] for b in batches))}  # fmt: skip
 
 
 @contextlib.contextmanager
