@@ -215,12 +215,11 @@ def bench_steer(
     from benchmarks import steer
     from veritas_core.flywheel import parse_condition
     from veritas_core.generators import resolve_checkpoint
-    from veritas_core.runtime_env import data_root
 
     experiment = _load_or_exit(config, None)
     ckpt = checkpoint or resolve_checkpoint(experiment)
     name, params = parse_condition(verifier)
-    root = str(experiment.runtime.data_root or data_root())
+    root = str(experiment.data_root)
     result = steer.run(str(ckpt), episodes=episodes, verifier=name, params=params, data_root=root)
     if json_out:
         _print_json(result)
@@ -358,14 +357,13 @@ def _rollout_batches(experiment, checkpoint: Path | None, *, purpose: str, condi
     from veritas_core.batch import BatchError
     from veritas_core.flywheel import rollout_report
     from veritas_core.generators import resolve_checkpoint
-    from veritas_core.runtime_env import data_root
 
     section = "rollout" if purpose == "collect" else "evaluate"
     if episodes is not None:
         experiment = experiment.model_copy(update={
             section: getattr(experiment, section).model_copy(update={"episodes_per_task": episodes})})  # fmt: skip
     ckpt = Path(checkpoint or resolve_checkpoint(experiment))
-    root = Path(experiment.runtime.data_root or data_root())
+    root = experiment.data_root
 
     def progress(done: int, total: int) -> None:
         if not quiet:
@@ -581,12 +579,11 @@ def export_lerobot_command(
     from veritas_core.export import ExportError, export_lerobot
     from veritas_core.generators import resolve_checkpoint
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.runtime_env import data_root
     from veritas_core.selection import select_episodes
     from veritas_core.store import EpisodeStore
 
     experiment = _load_or_exit(config, set_)
-    root = Path(out or experiment.runtime.data_root or data_root())
+    root = Path(out or experiment.data_root)
     episode_store = EpisodeStore(store or root / "store")
     selection = select_episodes(episode_store, rule=rule, version=version, rounds=round_, tasks=task, split=split)
     encoder = FeatureEncoder.load(checkpoint or resolve_checkpoint(experiment))
@@ -616,12 +613,11 @@ def finetune(
     from veritas_core.config import config_hash
     from veritas_core.finetune import finetune as run_finetune
     from veritas_core.generators import resolve_checkpoint
-    from veritas_core.runtime_env import data_root
 
     experiment = _load_or_exit(config, set_)
     f = experiment.finetune
     base = Path(checkpoint or resolve_checkpoint(experiment))
-    root = Path(experiment.runtime.data_root or data_root())
+    root = experiment.data_root
     if f.mix_pretrain_fraction > 0:
         from veritas_core.export import ExportError, mix_with_pretraining
         from veritas_core.flywheel import pretraining_dataset
@@ -690,7 +686,6 @@ def experiment_steering(
     """Base vs steered success per task, paired on layouts and sampling seeds, beside the ceiling."""
     from veritas_core.experiments import steering_experiment
     from veritas_core.generators import resolve_checkpoint
-    from veritas_core.runtime_env import data_root
 
     experiment = _load_or_exit(config, set_)
     experiment = experiment.model_copy(update={
@@ -703,7 +698,7 @@ def experiment_steering(
     try:
         report = steering_experiment(
             experiment, ckpt, conditions, base_seeds=base_seeds, steer_seeds=steer_seeds,
-            root=Path(experiment.runtime.data_root or data_root()), workers=experiment.rollout.workers,
+            root=experiment.data_root, workers=experiment.rollout.workers,
             on_progress=None if json_out else lambda d, t: typer.echo(f"  {d}/{t}", err=True),
         )  # fmt: skip
     except ValueError as exc:
@@ -916,7 +911,6 @@ def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption =
     from veritas_core.config import config_hash
     from veritas_core.doctor import run_checks
     from veritas_core.envs.contact_sheet import contact_sheet
-    from veritas_core.runtime_env import data_root
 
     experiment = _load_or_exit(config, set_)
     console.print(f"[bold]veritas demo[/bold]: {config} validated, config hash {config_hash(experiment)}")
@@ -926,7 +920,7 @@ def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption =
     if any(c.status == "fail" for c in checks):
         raise typer.Exit(1)
     console.print("\nThe embedded MuJoCo suite, one scripted-expert episode per task (fixed configuration 0):")
-    folder = Path(experiment.runtime.data_root or data_root()) / "contact_sheets"
+    folder = experiment.data_root / "contact_sheets"
     for task in experiment.sim.tasks:
         sheet = contact_sheet(task, folder / f"{task}.png", image_size=experiment.sim.image_size)
         verdict = "success" if sheet["success"] else "FAILED"

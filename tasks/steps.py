@@ -15,7 +15,7 @@ import threading
 from datetime import timedelta
 from pathlib import Path
 
-from prefect import task
+from prefect import get_run_logger, task
 
 from veritas_core import flywheel
 from veritas_core.config import ExperimentConfig
@@ -62,10 +62,13 @@ def _config(config: dict) -> ExperimentConfig:
     return ExperimentConfig.model_validate(config)
 
 
-def data_root_of(config: dict) -> Path:
-    from veritas_core.runtime_env import data_root
+def say(message: str) -> None:
+    """One line in the task's Prefect log saying what the step did (the UI shows it beside the state)."""
+    get_run_logger().info(message)
 
-    return Path(_config(config).runtime.data_root or data_root())
+
+def data_root_of(config: dict) -> Path:
+    return _config(config).data_root
 
 
 @task(name="pretrain", **CACHED)
@@ -74,7 +77,9 @@ def pretrain_task(config: dict) -> str:
     from veritas_core.generators import resolve_checkpoint
 
     experiment = _config(config)
-    return str(resolve_checkpoint(experiment, workers=experiment.rollout.workers))
+    checkpoint = str(resolve_checkpoint(experiment, workers=experiment.rollout.workers))
+    say(f"base checkpoint {flywheel.checkpoint_id(checkpoint)} ({checkpoint})")
+    return checkpoint
 
 
 def rollout_run_name() -> str:
@@ -104,24 +109,45 @@ def rollouts_task(config: dict, checkpoint: str, task: str, purpose: str, condit
     called without the config's runner would otherwise start one process per batch)."""
     experiment = _config(config)
     with _process_slots(max(experiment.rollout.workers, 1)) if workers else contextlib.nullcontext():
-        return flywheel.rollouts(experiment, checkpoint, task, purpose=purpose, condition=condition,
-                                 round_k=round_k, root=data_root_of(config), workers=workers)  # fmt: skip
+        batch = flywheel.rollouts(experiment, checkpoint, task, purpose=purpose, condition=condition,
+                                  round_k=round_k, root=data_root_of(config), workers=workers)  # fmt: skip
+    say(
+        f"{purpose} {condition} on {task} with {flywheel.checkpoint_id(checkpoint)}: {batch['successes']}/"
+        f"{batch['trials']} successes [{batch['ci95_low']:.2f}, {batch['ci95_high']:.2f}], {batch['ran']} episodes "
+        f"run, {batch['resumed']} already in the store; batch {batch['batch_id']}, store v{batch['store_version']}"
+    )
+    return batch
 
 
 @task(name="select", **CACHED)
 def select_task(config: dict, store: str, store_version: int, batch_ids: list[str]) -> dict:
-    return flywheel.select(store, store_version, sorted(batch_ids), _config(config).flywheel.selection_rule,
-                           data_root_of(config))  # fmt: skip
+    selection = flywheel.select(store, store_version, sorted(batch_ids), _config(config).flywheel.selection_rule,
+                                data_root_of(config))  # fmt: skip
+    say(
+        f"{selection['episodes']} episodes kept by {selection['rule']} from {len(batch_ids)} batches at store "
+        f"v{store_version}; selection {selection['selection_id']}"
+    )
+    return selection
 
 
 @task(name="materialise", **CACHED)
 def materialise_task(config: dict, selection_path: str, selection_id: str, checkpoint: str) -> dict:
-    return flywheel.materialise(_config(config), selection_path, checkpoint, data_root_of(config))
+    dataset = flywheel.materialise(_config(config), selection_path, checkpoint, data_root_of(config))
+    say(
+        f"D_auto: {dataset['episodes']} episodes as LeRobot dataset {Path(dataset['auto']).name}; "
+        f"training on {Path(dataset['dataset']).name}"
+    )
+    return dataset
 
 
 @task(name="finetune", **CACHED)
 def finetune_task(config: dict, checkpoint: str, dataset: str) -> dict:
-    return flywheel.finetune(_config(config), checkpoint, dataset, data_root_of(config))
+    result = flywheel.finetune(_config(config), checkpoint, dataset, data_root_of(config))
+    say(
+        f"fine-tuned {flywheel.checkpoint_id(checkpoint)} on {Path(dataset).name} -> checkpoint "
+        f"{flywheel.checkpoint_id(result['checkpoint'])}"
+    )
+    return result
 
 
 @task(name="report", **CACHED)
@@ -129,7 +155,9 @@ def report_task(config: dict, summary: dict) -> dict:
     from veritas_core.report import write_round_report
 
     out = data_root_of(config) / "reports" / f"{summary['config_name']}-{summary['summary_id']}"
-    return write_round_report(summary, out, overlays=_config(config).flywheel.report_overlays)
+    written = write_round_report(summary, out, overlays=_config(config).flywheel.report_overlays)
+    say(f"round {summary['round']} report {written['report']}")
+    return written
 
 
 @task(name="experiment-report", **CACHED)
@@ -145,7 +173,9 @@ def experiment_report_task(config: dict, experiment: str, evaluated: list[dict],
                                    pairs=tuple(tuple(p) for p in meta.get("pairs", ())))  # fmt: skip
     summary = {**meta, **numbers, "experiment": experiment, "store": store, "batches": evaluated}
     out = data_root_of(config) / "experiments" / experiment / f"{parsed.name}-{content_hash(summary)}"
-    return write_experiment_report(summary, out)
+    written = write_experiment_report(summary, out)
+    say(f"{experiment}: {len(evaluated)} batches compared; report {written['report']}")
+    return written
 
 
 @task(name="train-vgps", **CACHED)
@@ -158,8 +188,10 @@ def train_vgps_task(config: dict, checkpoint: str, store: str, store_version: in
 @task(name="train-verifier", **CACHED)
 def train_verifier_task(config: dict, verifier: str, store: str, store_version: int, batch_ids: list[str]) -> dict:
     """A learned verifier (foresight) trained on the batches' episodes: its model path, relative to the data root."""
-    return flywheel.train_learned_verifier(_config(config), verifier, store, store_version, sorted(batch_ids),
-                                           data_root_of(config))  # fmt: skip
+    model = flywheel.train_learned_verifier(_config(config), verifier, store, store_version, sorted(batch_ids),
+                                            data_root_of(config))  # fmt: skip
+    say(f"{verifier} trained on {len(batch_ids)} batches at store v{store_version}: {model['model']}")
+    return model
 
 
 @task(name="train-robomonkey", **CACHED)

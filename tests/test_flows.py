@@ -67,13 +67,27 @@ def artifact_keys() -> set[str]:
 
 
 def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain):
+    import logging
+
     from flows.flywheel import flywheel
     from veritas_core.finetune import lineage_chain
     from veritas_core.store import EpisodeStore
 
     config = tiny_flywheel(tiny_pretrain[1])  # the session data root, where the tiny base is already trained
-    first = flywheel(config, return_state=True)
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler(logging.INFO)
+    handler.emit = records.append  # Prefect's run loggers do not propagate to the root logger
+    task_logs = logging.getLogger("prefect.task_runs")
+    task_logs.addHandler(handler)
+    try:
+        first = flywheel(config, return_state=True)
+    finally:
+        task_logs.removeHandler(handler)
     result = first.result()
+    # each task's log says what the step did, not only its state
+    said = "\n".join(r.getMessage() for r in records)
+    assert "successes [" in said and "episodes kept by all" in said and "D_auto: " in said
+    assert "-> checkpoint ft-" in said and "round 2 report " in said
     assert len(result["rounds"]) == 2
     chain = lineage_chain(Path(result["checkpoint"]))
     assert [c["kind"] for c in chain] == ["finetune", "finetune", "pretrain"]  # round 2 fine-tuned round 1's

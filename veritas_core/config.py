@@ -277,6 +277,13 @@ class ExperimentConfig(Section):
     experiments: ExperimentsConfig = ExperimentsConfig()
     runtime: RuntimeConfig = RuntimeConfig()
 
+    @property
+    def data_root(self) -> Path:
+        """Where this experiment's runs live: runtime.data_root, else $VERITAS_DATA_ROOT or the project's datasets/."""
+        from veritas_core.runtime_env import data_root
+
+        return Path(self.runtime.data_root or data_root())
+
     @model_validator(mode="after")
     def _horizon_fits_chunk(self) -> ExperimentConfig:
         if self.generator.chunk_length > self.pretrain.horizon:
