@@ -42,6 +42,9 @@ def project_env_defaults() -> dict[str, str]:
         # Nothing may be fetched from a hub at run time: fail loudly instead of trying.
         "HF_HUB_OFFLINE": "1",
         "HF_DATASETS_OFFLINE": "1",
+        # HF datasets draws a "Map:" bar for every split and every episode LeRobot loads: dozens of lines per step
+        # that say nothing; our own progress lines say what a step is doing.
+        "HF_DATASETS_DISABLE_PROGRESS_BARS": "1",
         "TORCH_HOME": str(state / "torch"),
         "MPLCONFIGDIR": str(state / "matplotlib"),
         # Offscreen rendering with Mesa (llvmpipe on CPU); unset, MuJoCo tries GLFW and fails without a display.
