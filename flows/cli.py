@@ -658,7 +658,7 @@ def lineage(checkpoint: Annotated[Path, typer.Argument(help="a pretrained_model 
             typer.echo(f"{pad}{link}")
 
 
-experiment_app = typer.Typer(help="Experiments behind the README's figures (slow; seeds and CIs reported).",
+experiment_app = typer.Typer(help="Experiments behind the published figures (slow; seeds and CIs reported).",
                              no_args_is_help=True)  # fmt: skip
 app.add_typer(experiment_app, name="experiment")
 
@@ -758,33 +758,35 @@ def experiment_run(
 
 @experiment_app.command("results")
 def experiment_results(
-    readme: Annotated[Path, typer.Option(help="Markdown file whose results section is regenerated")] = Path(
-        "README.md"
+    doc: Annotated[Path, typer.Option(help="Markdown file whose results section is regenerated")] = Path(
+        "docs/results.md"
     ),
     results: Annotated[Path, typer.Option(help="folder of the committed result summaries")] = Path("results"),
+    picture: Annotated[Path, typer.Option(help="the README's success picture")] = Path("docs/img/success.png"),
     collect: Annotated[
         bool, typer.Option(help="first refresh results/ from the latest experiment outputs under the data root")
     ] = True,
     config_name: Annotated[str | None, typer.Option("--config-name", help="only this config's results")] = None,
 ) -> None:
     """Refresh results/ (one small JSON summary per experiment, no absolute paths) from the latest outputs under
-    <data root>/experiments/, derive results/headline.json, and regenerate the README's results section from
-    results/ alone: nothing in it is typed by hand, and the repository can check it."""
+    <data root>/experiments/, derive results/headline.json, regenerate the results section of docs/results.md
+    and the README's picture from results/ alone: nothing in them is typed by hand."""
     from veritas_core.report import replace_results_section
     from veritas_core.results import collect as collect_results
-    from veritas_core.results import render_section, write_headline
+    from veritas_core.results import plot_overall, render_section, write_headline
     from veritas_core.runtime_env import data_root
 
     written = collect_results(data_root() / "experiments", results, config_name) if collect else []
     headline = write_headline(results)
     section = render_section(results)
     try:
-        replace_results_section(readme, section)
+        replace_results_section(doc, section)
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    typer.echo(f"{results}: {len(written)} summaries refreshed, {headline}; {readme}: results section regenerated "
-               f"({section.count('### ')} experiments)")  # fmt: skip
+    plotted = plot_overall(results, picture)
+    typer.echo(f"{results}: {len(written)} summaries refreshed, {headline}; {doc}: results section regenerated "
+               f"({section.count('### ')} experiments); picture {plotted or 'none (no verifier comparison)'}")  # fmt: skip
 
 
 UI_HOST, UI_PORT = "127.0.0.1", 4200

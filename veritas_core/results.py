@@ -313,3 +313,44 @@ def render_section(results_dir: Path) -> str:
     if not results:
         lines.append("No results yet: run `veritas experiment run NAME -c CONFIG`, then `veritas experiment results`.")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def plot_overall(results_dir: Path, out: Path, conditions: tuple[str, ...] = ("base", "veritas", "foresight",
+                 "oracle_lookahead")) -> Path | None:  # fmt: skip
+    """The README's picture: overall success with 95% intervals per profile's verifier comparison
+    (results/verifiers-*.json), the privileged reference hatched. None when results/ holds no comparison."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = sorted(Path(results_dir).glob("verifiers-*.json"))
+    if not files:
+        return None
+    summaries = [json.loads(f.read_text()) for f in files]
+    fig, ax = plt.subplots(figsize=(7.5, 3.2))
+    width = 0.8 / len(conditions)
+    for j, condition in enumerate(conditions):
+        xs, rates, errors = [], [], [[], []]
+        for i, s in enumerate(summaries):
+            rate = s["table"].get(condition, {}).get("overall")
+            if rate is None:
+                continue
+            xs.append(i + (j - (len(conditions) - 1) / 2) * width)
+            rates.append(rate["rate"])
+            errors[0].append(rate["rate"] - rate["ci95_low"])
+            errors[1].append(rate["ci95_high"] - rate["rate"])
+        privileged = condition in PRIVILEGED
+        ax.bar(xs, rates, width, yerr=errors, capsize=2, label=condition + (" (privileged)" if privileged else ""),
+               hatch="//" if privileged else None, edgecolor="black", linewidth=0.5)  # fmt: skip
+    ax.set_xticks(range(len(summaries)), [f"{s['config']}\n{s['checkpoint']}" for s in summaries], fontsize=7)
+    ax.set_ylabel("success, all 4 tasks")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7, ncol=2, loc="upper left")
+    ax.set_title("Best-of-N steering: overall success with 95% intervals (results/verifiers-*.json)", fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
