@@ -245,3 +245,16 @@ def test_every_episode_ends_in_exactly_one_kind():
     assert [failure_kind(r) for r in rows] == list(cases)
     counts = taxonomy(rows)
     assert counts["overall"] == dict.fromkeys(KINDS, 1) and counts["t"] == counts["overall"]
+
+
+def test_the_published_results_page_is_what_results_renders():
+    """docs/results.md's generated section is render_section(results/) exactly: no figure typed by hand, none
+    stale, and no machine path."""
+    from veritas_core.report import RESULTS_BEGIN, RESULTS_END
+    from veritas_core.results import render_section
+
+    root = Path(__file__).resolve().parents[1]
+    page = (root / "docs" / "results.md").read_text()
+    published = page.split(RESULTS_BEGIN, 1)[1].split(RESULTS_END, 1)[0]
+    assert published == "\n" + render_section(root / "results")
+    assert "/work/" not in page and "/home/" not in page and "/tmp/" not in page
