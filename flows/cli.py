@@ -52,7 +52,30 @@ def _print_table(title: str, columns: tuple[str, ...], rows: list[tuple[str, ...
         table.add_column(column)
     for row in rows:
         table.add_row(*row)
-    console.print(table)
+    _show(table)
+
+
+def markdown_table(table: Table) -> str:
+    """A rich table as plain Markdown (title line, header, rows): what a log file or a pipe should receive."""
+    from rich.text import Text
+
+    def plain(cell) -> str:  # markup such as [green]ok[/green] is for terminals
+        return Text.from_markup(cell).plain if isinstance(cell, str) else str(cell)
+
+    columns = table.columns
+    header = "| " + " | ".join(plain(c.header) for c in columns) + " |"
+    cells = [[plain(cell) for cell in c.cells] for c in columns]
+    rows = ["| " + " | ".join(col[i] for col in cells) + " |" for i in range(table.row_count)]
+    title = [f"{table.title}", ""] if table.title else []
+    return "\n".join([*title, header, "|" + "---|" * len(columns), *rows]) + "\n"
+
+
+def _show(table: Table) -> None:
+    """Boxes on a terminal (rich wraps them to its width); plain Markdown when output goes to a file or a pipe."""
+    if console.is_terminal:
+        _show(table)
+    else:
+        sys.stdout.write(markdown_table(table))
 
 
 def _timing_cells(s: dict, digits: int) -> tuple[str, str]:
@@ -89,7 +112,7 @@ def doctor(json_out: JsonFlag = False) -> None:
             table.add_column(column, overflow="fold")
         for c in checks:
             table.add_row(c.name, STATUS_STYLE[c.status], c.detail, c.fix)
-        console.print(table)
+        _show(table)
     if failed:
         raise typer.Exit(1)
 
@@ -287,7 +310,7 @@ def sim_expert(
             )
         failures = entry["fixed_failures"] + entry["random_failures"]
         table.add_row(name, *cells, "; ".join(f"{label}: {reason or 'not placed'}" for label, reason in failures[:3]))
-    console.print(table)
+    _show(table)
 
 
 @sim_app.command("calibration")
@@ -384,7 +407,7 @@ def _print_rollout(report: dict, title: str) -> None:
         table.add_column(column)
     for task, r in report["tasks"].items():
         table.add_row(task, f"{r['successes']}/{r['trials']} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}]")
-    console.print(table)
+    _show(table)
     typer.echo(f"store {report['store']} version {report['store_version']} "
                f"({report['ran']} episodes run, {report['resumed']} already there)")  # fmt: skip
 
@@ -485,7 +508,7 @@ def spread(
         split = "-" if r["gripper_disagreement_mean"] is None else f"{r['gripper_disagreement_mean']:.2f}"
         table.add_row(task, f"{r['successes']}/{r['trials']} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}]",
                       f"{r['grasped']:.2f}", f"{r['moved_wrong_obj']:.2f}", endpoint, split)  # fmt: skip
-    console.print(table)
+    _show(table)
     typer.echo(f"checkpoint {report['checkpoint']}")
 
 
@@ -721,7 +744,7 @@ def experiment_steering(
         table.add_row(task, fmt(e["base"]), *(fmt(e[lb]) for lb in labels),
                       *(f"{d['mean']:+.2f} [{d['ci95_low']:+.2f}, {d['ci95_high']:+.2f}]" for d in diffs),
                       fmt(ceiling))  # fmt: skip
-    console.print(table)
+    _show(table)
 
 
 @experiment_app.command("run")
@@ -784,9 +807,9 @@ def experiment_results(
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    plotted = plot_overall(results, picture)
+    plotted = plot_overall(results, picture) or "none (no verifier comparison)"
     typer.echo(f"{results}: {len(written)} summaries refreshed, {headline}; {doc}: results section regenerated "
-               f"({section.count('### ')} experiments); picture {plotted or 'none (no verifier comparison)'}")  # fmt: skip
+               f"({section.count('### ')} experiments); picture {plotted}")  # fmt: skip
 
 
 UI_HOST, UI_PORT = "127.0.0.1", 4200
@@ -817,18 +840,21 @@ def _round_rows(report: Path) -> tuple[dict, dict]:
     return summary, summary["eval"]
 
 
+def _percent(rate: dict) -> str:
+    """'28 [22, 35]': a rate and its 95% interval in percent, narrow enough for four conditions in 80 columns."""
+    return f"{rate['rate'] * 100:.0f} [{rate['ci95_low'] * 100:.0f}, {rate['ci95_high'] * 100:.0f}]"
+
+
 def _print_round(report: str) -> None:
     summary, table = _round_rows(Path(report))
     per_task = summary["eval_episodes_per_task"]
-    title = f"round {summary['round']}: success at the final step, 95% CI ({per_task} per task)"
-    out = Table(title=title)
+    out = Table(title=f"round {summary['round']}: success % at the final step, 95% CI ({per_task} per task)")
     out.add_column("task")
     for label in table:
         out.add_column(label)
     for task in next(iter(table.values())):
-        out.add_row(task, *(f"{table[label][task]['rate']:.2f} [{table[label][task]['ci95_low']:.2f}, "
-                            f"{table[label][task]['ci95_high']:.2f}]" for label in table))  # fmt: skip
-    console.print(out)
+        out.add_row(task, *(_percent(table[label][task]) for label in table))
+    _show(out)
     console.print(f"  report      {report}", highlight=False)
     console.print(f"  D_auto      {summary['dataset']['auto']}", highlight=False)
     console.print(f"  checkpoint  {summary['checkpoint_out']}", highlight=False)

@@ -114,3 +114,28 @@ def test_sim_expert_json_reports_rates_with_intervals():
     for entry in report["tasks"].values():
         assert entry["fixed"]["trials"] == 1 and entry["random"]["trials"] == 2
         assert entry["fixed"]["ci95_low"] <= entry["fixed"]["rate"] <= entry["fixed"]["ci95_high"]
+
+
+def test_tables_are_plain_markdown_when_output_is_not_a_terminal():
+    """A log file or a pipe gets Markdown rows, not box-drawing characters."""
+    result = runner.invoke(app, ["doctor"])
+    assert "│" not in result.output and "┃" not in result.output and "[green]" not in result.output
+    assert "| check | status | detail | how to fix |" in result.output and "| python | ok |" in result.output
+
+
+def test_a_round_row_fits_an_80_column_terminal():
+    from rich.console import Console
+    from rich.table import Table
+
+    from flows.cli import _percent, markdown_table
+
+    table = Table(title="round 1")
+    for column in ("task", "base", "steered", "fine-tuned", "fine-tuned + steered"):
+        table.add_column(column)
+    cell = _percent({"rate": 0.285, "ci95_low": 0.222, "ci95_high": 0.354})
+    assert cell == "28 [22, 35]"
+    table.add_row("eggplant_in_basket", cell, cell, cell, cell)
+    console = Console(width=80, record=True, force_terminal=True)
+    console.print(table)
+    assert all(len(line) <= 80 for line in console.export_text().splitlines())
+    assert "|---|---|---|---|---|" in markdown_table(table)
