@@ -88,7 +88,7 @@ export_lerobot(store, Selection("killed", store.version(), "all", {}, ids), Feat
 
 
 def test_a_killed_export_leaves_no_dataset_and_the_next_one_completes(tiny_pretrain, tiny_store):
-    from veritas_core.export import export_lerobot
+    from veritas_core.export import auto_dataset_name, export_lerobot
     from veritas_core.generators.features import FeatureEncoder
     from veritas_core.selection import Selection
 
@@ -96,11 +96,24 @@ def test_a_killed_export_leaves_no_dataset_and_the_next_one_completes(tiny_pretr
     ckpt = tiny_pretrain[2].checkpoint
     done = subprocess.run([sys.executable, "-c", KILL_MIDWAY, str(root), str(ckpt)], capture_output=True)
     assert done.returncode == -9
-    final = root / "lerobot" / "auto-killed"
-    assert not final.exists() and list(final.parent.glob(".auto-killed.*"))  # only hidden staging is left
+    final = root / "lerobot" / auto_dataset_name("killed")
+    assert not final.exists() and list(final.parent.glob(f".{final.name}.*"))  # only hidden staging is left
     ids = tuple(sorted(store.episodes().column("episode_id").to_pylist()))
     path = export_lerobot(store, Selection("killed", store.version(), "all", {}, ids), FeatureEncoder.load(ckpt), root)
-    assert (path / "meta" / "info.json").is_file() and not list(final.parent.glob(".auto-killed.*"))
+    assert (path / "meta" / "info.json").is_file() and not list(final.parent.glob(f".{final.name}.*"))
+
+
+def test_a_verified_success_is_cloned_up_to_just_after_it_first_held():
+    """As the demonstrations end IDLE_TAIL steps after the expert is done, so does a success in D_auto: the rest
+    is the policy wandering until the step limit."""
+    from veritas_core.export import auto_dataset_name, training_length
+    from veritas_core.generators.demos import IDLE_TAIL
+
+    assert training_length({"success": True, "first_success_step": 20, "length": 60}) == 20 + IDLE_TAIL
+    assert training_length({"success": True, "first_success_step": 59, "length": 60}) == 60
+    assert training_length({"success": False, "first_success_step": 20, "length": 60}) == 60  # kept whole
+    assert training_length({"success": True, "first_success_step": None, "length": 60}) == 60
+    assert auto_dataset_name("abc") != auto_dataset_name("abd") and auto_dataset_name("abc", "video").endswith("-video")
 
 
 def test_an_empty_selection_is_refused(tiny_pretrain, tiny_store):

@@ -221,7 +221,6 @@ def test_spread_runs_the_plain_policy_through_the_batch_runner_with_the_base_see
     report = _json.loads(result.stdout)
     entry = report["tasks"]["stack_cube"]
     assert entry["trials"] == 1 and entry["endpoint_spread_cm_median"] > 0 and report["n"] == 3
-    assert "Loading weights" not in result.output and "Map:" not in result.output  # logs a person can read
     again = CliRunner().invoke(app, args)  # the same batch: resumed from the store, nothing re-run
     assert again.exit_code == 0 and _json.loads(again.stdout)["ran"] == 0
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from veritas_core.atomic_io import atomic_write_bytes
-from veritas_core.generators.demos import ACTION, FPS, OBS_ENV_STATE, OBS_STATE, Demo, dataset_features
+from veritas_core.generators.demos import ACTION, FPS, IDLE_TAIL, OBS_ENV_STATE, OBS_STATE, Demo, dataset_features
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.hashing import content_hash
 from veritas_core.images import decode_png
@@ -93,6 +93,24 @@ def _check_readback(final: Path, repo_id: str, episodes: int) -> None:
         raise ExportError(f"{final} did not read back as the expected LeRobot v3.0 dataset; removed")
 
 
+def training_length(episode: dict) -> int:
+    """The steps of a stored episode worth cloning: a success up to IDLE_TAIL steps after it first held, as the
+    demonstrations end IDLE_TAIL steps after the expert is done. Without the cut, half of a verified success's
+    frames are the policy wandering after the task was done (episodes run to the step limit), which nothing in
+    pretraining shows and which BC would then teach; other episodes are kept whole."""
+    first = episode.get("first_success_step")
+    if episode.get("success") and first is not None:
+        return min(int(episode["length"]), int(first) + IDLE_TAIL)
+    return int(episode["length"])
+
+
+def auto_dataset_name(selection_id: str, images: str = "none") -> str:
+    """Named by the selection and by how its episodes are cut: a dataset exported under another rule is never
+    reused for this one."""
+    recipe = content_hash({"selection": selection_id, "idle_tail": IDLE_TAIL})
+    return f"auto-{recipe}" + ("" if images == "none" else f"-{images}")
+
+
 def export_lerobot(store, selection, encoder: FeatureEncoder, root: Path, *, repo_prefix: str = "local",
                    images: str = "none") -> Path:  # fmt: skip
     """The LeRobot dataset of `selection` (a `selection.Selection`), built once and reused."""
@@ -102,7 +120,7 @@ def export_lerobot(store, selection, encoder: FeatureEncoder, root: Path, *, rep
         raise ExportError(
             f"selection {selection.selection_id} ({selection.rule}) holds no episodes: nothing to train on"
         )
-    name = f"auto-{selection.selection_id}" + ("" if images == "none" else f"-{images}")
+    name = auto_dataset_name(selection.selection_id, images)
     final = Path(root) / "lerobot" / name
     repo_id = f"{repo_prefix}/{name}"
     if reuse_or_clear(final):
@@ -117,6 +135,7 @@ def export_lerobot(store, selection, encoder: FeatureEncoder, root: Path, *, rep
         ep, rows = episodes[episode_id], by_episode.get(episode_id, [])
         if len(rows) != ep["length"]:
             raise ExportError(f"episode {episode_id}: {len(rows)} step rows for length {ep['length']}")
+        rows = rows[: training_length(ep)]
         rgb = [decode_png(r["frame_png"]) for r in rows]
         states = np.array([r["state"] for r in rows])
         env_states = np.stack([
