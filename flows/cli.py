@@ -579,6 +579,41 @@ def plan(
     typer.echo(f"overlay {path}")
 
 
+store_app = typer.Typer(help="The episode store: is it whole, and what is safe to repair.", no_args_is_help=True)
+app.add_typer(store_app, name="store")
+
+
+@store_app.command("check")
+def store_check(
+    store: Annotated[Path | None, typer.Option(help="episode store folder (default: <data root>/store)")] = None,
+    repair: Annotated[bool, typer.Option(help="restore a damaged table to its last intact version")] = False,
+    quick: Annotated[bool, typer.Option(help="open the latest version only (what a flywheel runs first)")] = False,
+    json_out: JsonFlag = False,
+) -> None:
+    """Check every Delta version, Parquet footer, episode's steps and MCAP file of a store; exit 1 naming each
+    damaged file or row. --repair does only what is safe and says what it did."""
+    from veritas_core.runtime_env import data_root
+    from veritas_core.store_check import check_store, repair_store
+
+    root = store or data_root() / "store"
+    if not (root / "episodes").is_dir():
+        typer.echo(f"error: no episode store at {root}", err=True)
+        raise typer.Exit(1)
+    report = repair_store(root) if repair else check_store(root, every_version=not quick)
+    if json_out:
+        _print_json(report.to_dict())
+    else:
+        typer.echo(f"store {root}: {report.episodes} episodes, versions {report.versions}, "
+                   f"{report.files_checked} Parquet files checked")  # fmt: skip
+        for finding in report.findings:
+            fix = f" -> {finding.fix}" if finding.fix else ""
+            typer.echo(f"  {finding.severity}: {finding.kind}: {finding.where}: {finding.detail}{fix}")
+        for action in report.repaired:
+            typer.echo(f"  repaired: {action}")
+        typer.echo("ok" if report.ok else f"DAMAGED: {len(report.errors())} problems")
+    raise typer.Exit(0 if report.ok else 1)
+
+
 export_app = typer.Typer(help="Materialise selections of the episode store for other tools.", no_args_is_help=True)
 app.add_typer(export_app, name="export")
 

@@ -38,6 +38,7 @@ from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.hashing import content_hash
 from veritas_core.store import EpisodeStore
+from veritas_core.store_check import require_whole_store
 from veritas_core.verifiers.base import verifier_class
 
 
@@ -185,6 +186,7 @@ def flywheel(config: dict, command: str = "") -> dict:
     """R rounds of Algorithm 1; each round's generator is the previous round's checkpoint."""
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
+    require_whole_store(root / "store")  # fail fast, naming the damaged file, before hours of work
     checkpoint = with_results(pretrain_task, root)(config)
     rounds, history = [], []
     for k in range(1, experiment.flywheel.rounds + 1):
