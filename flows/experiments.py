@@ -180,8 +180,11 @@ def rounds_experiment(config: dict, checkpoint: str | None = None, command: str 
         summary = json.loads((Path(r["report"]).parent / "summary.json").read_text())
         evaluated += [b | {"label": f"round {r['round']}: {b['label']}"} for b in summary["eval_batches"]
                       if r["round"] == 1 or b["label"].startswith("fine-tuned")]  # fmt: skip
-    description = f"{experiment.flywheel.rounds} flywheel rounds; round k's base is round k-1's fine-tuned checkpoint."
-    return report_experiment(config, "rounds", result["checkpoint"], evaluated, description, command)
+    last = experiment.flywheel.rounds
+    description = f"{last} flywheel rounds; round k's base is round k-1's fine-tuned checkpoint."
+    # distillation: the last round's policy unsteered against round 1's steered policy, on the same episodes
+    pairs = [[f"round {last}: fine-tuned", "round 1: steered"]]
+    return report_experiment(config, "rounds", result["checkpoint"], evaluated, description, command, pairs=pairs)
 
 
 @flow(name="experiment-data-scaling")

@@ -220,6 +220,16 @@ def test_the_headline_figures_come_from_the_n8_verifier_comparison(tmp_path):
     profile = {f["figure"]: f for f in headline(tmp_path) if f["figure"].endswith(".generalist")}
     assert profile["base_success.generalist"]["value"] == 0.45
     assert profile["wrong_object_share.generalist"]["value"] == 0.2 and profile["steering_gain.veritas.n8.generalist"]
+    rounds = summary | {"experiment": "rounds", "config": "generalist", "privileged": [],
+                        "conditions": ["round 1: base", "round 1: steered", "round 1: fine-tuned", "round 3: fine-tuned"],
+                        "differences": {"round 1: fine-tuned - round 1: base": diff(0.08),
+                                        "round 3: fine-tuned - round 1: base": diff(0.12),
+                                        "round 3: fine-tuned - round 1: steered": diff(-0.02)}}  # fmt: skip
+    (tmp_path / "rounds-generalist.json").write_text(json.dumps(rounds))
+    profile = {f["figure"]: f["value"] for f in headline(tmp_path) if f["figure"].endswith(".generalist")}
+    assert profile["finetune_gain.round1.generalist"] == 0.08 and profile["finetune_gain.round3.generalist"] == 0.12
+    assert profile["distillation_gap.generalist"] == -0.02
+    (tmp_path / "rounds-generalist.json").unlink()
     section = render_section(tmp_path)
     assert "oracle_lookahead (privileged)" in section and "| foresight | 0.35 |" in section
 

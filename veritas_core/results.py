@@ -119,17 +119,20 @@ def best_verifier(result: dict) -> str | None:
 HEADLINE_COMPARISONS = {"n8": "verifiers-paper-n8", "n5": "verifiers-paper-n5"}
 
 
-# Base-policy profiles (issue: a generalist base) and the N = 8 verifier comparison of each.
+# Base-policy profiles (issue: a generalist base) and the N = 8 verifier comparison of each, and its rounds.
 PROFILE_COMPARISONS = {"generalist": "verifiers-generalist"}
+PROFILE_ROUNDS = {"generalist": "rounds-generalist", "specialist": "rounds-paper"}
 
 
 def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISONS,
-             profiles: dict[str, str] = PROFILE_COMPARISONS) -> list[dict]:  # fmt: skip
+             profiles: dict[str, str] = PROFILE_COMPARISONS,
+             rounds: dict[str, str] = PROFILE_ROUNDS) -> list[dict]:  # fmt: skip
     """The headline figures (fractions) from the verifier comparisons `results/<name>.json`: the plain policy's
     success (from the first comparison present), then per comparison the gains of veritas, of every privileged
     reference and of the best non-privileged verifier (its name in "verifier"), its efficiency, Kendall tau with
     the oracle and length-matched AUROC; then per base-policy profile P its `base_success.P`,
-    `wrong_object_share.P` (of the base's failures) and `steering_gain.veritas.n8.P`."""
+    `wrong_object_share.P` (of the base's failures) and `steering_gain.veritas.n8.P`; then from each profile's
+    rounds experiment its fine-tuning gains and distillation gap (`_rounds_figures`)."""
     figures: list[dict] = []
     for suffix, comparison in comparisons.items():
         path = Path(results_dir) / f"{comparison}.json"
@@ -139,6 +142,27 @@ def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISO
         path = Path(results_dir) / f"{comparison}.json"
         if path.is_file():
             figures += _profile_figures(json.loads(path.read_text()), profile)
+    for profile, name in rounds.items():
+        path = Path(results_dir) / f"{name}.json"
+        if path.is_file():
+            figures += _rounds_figures(json.loads(path.read_text()), profile)
+    return figures
+
+
+def _rounds_figures(r: dict, profile: str) -> list[dict]:
+    """`finetune_gain.round1.P` and `.round3.P` (round k's fine-tuned policy unsteered, paired against round 1's
+    base) and `distillation_gap.P` (the last round's unsteered policy minus round 1's steered one)."""
+    figures, reference = [], r["conditions"][0]
+    rounds = sorted({int(c.split(":")[0].split()[1]) for c in r["conditions"] if c.startswith("round ")})
+    for k in (1, rounds[-1] if rounds else None):
+        d = _diff(r, f"round {k}: fine-tuned", reference) if k else None
+        if d:
+            figures.append(_figure(f"finetune_gain.round{k}.{profile}", d["mean"], d["ci95_low"], d["ci95_high"],
+                                   d["pairs"], r["command"]))  # fmt: skip
+    d = _diff(r, f"round {rounds[-1]}: fine-tuned", "round 1: steered") if rounds else None
+    if d:
+        figures.append(_figure(f"distillation_gap.{profile}", d["mean"], d["ci95_low"], d["ci95_high"], d["pairs"],
+                               r["command"]))  # fmt: skip
     return figures
 
 
