@@ -220,8 +220,8 @@ def test_the_headline_figures_come_from_the_n8_verifier_comparison(tmp_path):
     profile = {f["figure"]: f for f in headline(tmp_path) if f["figure"].endswith(".generalist")}
     assert profile["base_success.generalist"]["value"] == 0.45
     assert profile["wrong_object_share.generalist"]["value"] == 0.2 and profile["steering_gain.veritas.n8.generalist"]
-    rounds = summary | {"experiment": "rounds", "config": "generalist", "privileged": [],
-                        "conditions": ["round 1: base", "round 1: steered", "round 1: fine-tuned", "round 3: fine-tuned"],
+    labels = ["round 1: base", "round 1: steered", "round 1: fine-tuned", "round 3: fine-tuned"]
+    rounds = summary | {"experiment": "rounds", "config": "generalist", "privileged": [], "conditions": labels,
                         "differences": {"round 1: fine-tuned - round 1: base": diff(0.08),
                                         "round 3: fine-tuned - round 1: base": diff(0.12),
                                         "round 3: fine-tuned - round 1: steered": diff(-0.02)}}  # fmt: skip
