@@ -75,7 +75,7 @@ def run(rounds: int = 50, task: str = "carrot_on_plate") -> dict:
     env = TabletopEnv(task, image_size=128)
     obs = env.reset(layout=0)
     plan = OfflinePlanner().plan(PlanningFrame(obs.rgb, env.instruction, env.camera, obs.ee_pos))
-    # 10 waypoints, as the issue asks: the planner's 7, densified by the same validation a VLM reply goes through
+    # 10 waypoints, a long VLM trace: the planner's 7, densified by the same validation a VLM reply goes through
     uv = plan.trace.uv
     dense = np.concatenate([np.linspace(uv[i], uv[i + 1], 3)[:-1] for i in range(len(uv) - 1)] + [uv[-1:]])
     keep = np.round(np.linspace(0, len(dense) - 1, WAYPOINTS)).astype(int)

@@ -119,7 +119,7 @@ def best_verifier(result: dict) -> str | None:
 HEADLINE_COMPARISONS = {"n8": "verifiers-paper-n8", "n5": "verifiers-paper-n5"}
 
 
-# Base-policy profiles (issue: a generalist base) and the N = 8 verifier comparison of each, and its rounds.
+# Base-policy profiles (the generalist, the specialist) with the N = 8 verifier comparison and the rounds of each.
 PROFILE_COMPARISONS = {"generalist": "verifiers-generalist"}
 PROFILE_ROUNDS = {"generalist": "rounds-generalist", "specialist": "rounds-paper"}
 
