@@ -453,11 +453,16 @@ def build(name: str, env, folder):
 
 @pytest.mark.parametrize("name", sorted(VERIFIER_REGISTRY))
 def test_every_registered_verifier_keeps_the_contract(name, scene, tmp_path):
+    from veritas_core.config import VerifierConfig
     from veritas_core.verifiers.base import VerifierBase
 
     env, obs, plan = scene
     cls = VERIFIER_REGISTRY[name]
     assert issubclass(cls, VerifierBase) and cls.name == name
+    # the verifier section's fields it takes are real fields, and the verifier accepts them as parameters
+    assert set(cls.config_params) <= set(VerifierConfig.model_fields)
+    if cls.config_params:
+        make_verifier(name, **{k: getattr(VerifierConfig(name=name), k) for k in cls.config_params})
     v = build(name, env, tmp_path)
     if cls.privileged:
         v.bind(env)

@@ -52,12 +52,12 @@ class SteerSettings:
 
     @classmethod
     def from_config(cls, experiment, checkpoint: str, mcap_dir: str | None, meta: dict) -> SteerSettings:
-        """The experiment's steering: its verifier (alpha and tau for the trace verifiers, plus its params),
+        """The experiment's steering: its verifier (the section fields it declares in `config_params`, then params),
         N, horizon, planner and generator noise scale."""
+        from veritas_core.verifiers.base import verifier_class
+
         v = experiment.verifier
-        params = (
-            {"alpha": v.alpha, "tau": v.tau, **v.params} if v.name in ("veritas", "vlm_constraints") else dict(v.params)
-        )
+        params = {**{k: getattr(v, k) for k in verifier_class(v.name).config_params}, **v.params}
         return cls(str(checkpoint), experiment.steer.n, experiment.steer.exec_horizon, v.name, params,
                    experiment.planner.model_dump(mode="json"), experiment.generator.noise_scale,
                    experiment.sim.image_size, mcap_dir, meta, v.audit,
@@ -66,6 +66,9 @@ class SteerSettings:
 
 def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
     """Worker job: the episodes `specs` (one task), each a whole `EpisodeRecord` (frames dropped)."""
+    import contextlib
+    import io
+
     import torch
 
     from veritas_core.config import PlannerConfig
@@ -79,7 +82,8 @@ def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
     from veritas_core.verifiers.base import verifier_class
 
     torch.set_num_threads(1)
-    generator = LeRobotGenerator(settings.checkpoint, device=settings.device, noise_scale=settings.noise_scale)
+    with contextlib.redirect_stdout(io.StringIO()):  # LeRobot prints "Loading weights ..." on every load
+        generator = LeRobotGenerator(settings.checkpoint, device=settings.device, noise_scale=settings.noise_scale)
     env = make_env(specs[0].task, image_size=settings.image_size)
     planner_config = PlannerConfig(**settings.planner)
     needs_plan = verifier_class(settings.verifier).needs_plan

@@ -66,6 +66,7 @@ def resolve_reference(ref: str, plan: Plan, tracked: dict[str, ObjectDetection])
 @register_verifier("vlm_constraints")
 class ConstraintsVerifier(VerifierBase):
     needs_plan = True
+    config_params = ("alpha", "tau")
     needs_reference = True
 
     def __init__(self, alpha: float = 0.5, tau: float = 1.0, hysteresis: float = 0.2, stall_steps: int = 8,

@@ -80,6 +80,7 @@ def break_ties(scores: np.ndarray, secondary: np.ndarray) -> np.ndarray:
 @register_verifier("veritas")
 class VeritasVerifier(VerifierBase):
     needs_plan = True
+    config_params = ("alpha", "tau")
 
     def __init__(self, alpha: float = 0.5, tau: float = 20.0, form: Literal["progress", "segment"] = "progress",
                  skip_ahead: bool = False, gripper_weight: float = 0.0, depth_aware: bool | None = None,
