@@ -76,6 +76,11 @@ def _quiet_video_backend_probe() -> None:
     that logger themselves."""
     import logging
 
+    import warnings
+
+    # LeRobot re-enables HF datasets' progress bars on every load; with them disabled (above) datasets warns
+    # each time instead. The bars stay off, the warning says nothing a user can act on.
+    warnings.filterwarnings("ignore", message="Cannot enable progress bars", category=UserWarning)
     probe = logging.getLogger("lerobot.utils.import_utils")
     if probe.level == logging.NOTSET:
         probe.setLevel(logging.ERROR)
