@@ -75,7 +75,6 @@ def _quiet_video_backend_probe() -> None:
     probe's outcome never matters here; keep its warning out of `make demo`'s output unless a user configured
     that logger themselves."""
     import logging
-
     import warnings
 
     # LeRobot re-enables HF datasets' progress bars on every load; with them disabled (above) datasets warns
