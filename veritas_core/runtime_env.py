@@ -56,7 +56,7 @@ def apply_project_env(environ: dict[str, str] | None = None) -> dict[str, str]:
     """Fill in the project defaults without overriding anything the user set. Returns what was set."""
     env = os.environ if environ is None else environ
     if environ is None:
-        _quiet_video_backend_probe()
+        _quiet_library_noise()
     applied = {}
     for key, value in project_env_defaults().items():
         if key not in env:
@@ -69,7 +69,7 @@ def apply_project_env(environ: dict[str, str] | None = None) -> dict[str, str]:
     return applied
 
 
-def _quiet_video_backend_probe() -> None:
+def _quiet_library_noise() -> None:
     """LeRobot probes torchcodec when a dataset opens and, where its FFmpeg libraries are missing, logs a warning
     holding four pages of loader tracebacks before falling back to pyav. Our datasets hold no video, so the
     probe's outcome never matters here; keep its warning out of `make demo`'s output unless a user configured
