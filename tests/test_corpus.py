@@ -171,6 +171,38 @@ def test_slot_attention_reads_word_ids_unclipped_and_ignores_objects_out_of_view
     assert policy.predict_action_chunk(batch).shape == (2, config.chunk_size, 7)
 
 
+def test_the_grounding_loss_ignores_a_label_on_an_object_out_of_view(tmp_path):
+    """An out-of-view object's slot logit is masked to -1e4; its label would cost ~1e4 and swamp the batch."""
+    import json as _json
+
+    import torch
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from veritas_core.generators.flow_policy.configuration_veritas_flow import VeritasFlowConfig
+    from veritas_core.generators.flow_policy.modeling_veritas_flow import VeritasFlowPolicy
+
+    tokens, slots, slot_dim = 4, 3, 5
+    labels = tmp_path / "grounding.json"
+    labels.write_text(_json.dumps({"put a on b": [0, 1], "put c on b": [2, 1]}))
+    config = VeritasFlowConfig(
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+                        "observation.environment_state": PolicyFeature(FeatureType.ENV, (tokens + slots * slot_dim,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+        hidden_dim=32, num_layers=2, scene_tokens=tokens, scene_slots=slots, slot_dim=slot_dim, embed_dim=8,
+        grounding_labels_path=str(labels),
+    )  # fmt: skip
+    policy = VeritasFlowPolicy(config)
+    scene = torch.zeros(2, tokens + slots * slot_dim)
+    scene[:, :tokens] = torch.tensor([3.0, 5.0, 7.0, 0.0])
+    scene[:, tokens:].view(2, slots, slot_dim)[:, :2, 0] = 1.0  # slot 2 (object c) out of view in both frames
+    batch = {"observation.state": torch.zeros(2, 7), "observation.environment_state": scene,
+             "action": torch.zeros(2, config.chunk_size, 7), "task": ["put a on b", "put c on b"]}  # fmt: skip
+    _, parts = policy.forward(batch)
+    assert parts["grounding_loss"] < 10  # ~ln 2 per role, not ~1e4 / 4
+    _, alone = policy.forward(dict(batch, task=["put c on b", "put c on b"]))
+    assert alone["grounding_loss"] < 10  # only the in-view target's label counts
+
+
 def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root):
     from veritas_core.config import ExperimentConfig
     from veritas_core.generators.features import SCENE_CLASSES

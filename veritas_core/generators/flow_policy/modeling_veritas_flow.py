@@ -133,6 +133,10 @@ class VeritasFlowPolicy(PreTrainedPolicy):
         tasks = batch.get("task")
         if slot_logits is not None and self._grounding and tasks is not None and self.config.grounding_loss_weight:
             labels = torch.tensor([self._grounding.get(t, (-100, -100)) for t in tasks], device=slot_logits.device)
+            # a labelled object out of view has its logit masked to -1e4: its cross-entropy (~1e4) would swamp the
+            # batch's and teach nothing, so such a frame's label is ignored like a missing one
+            masked = slot_logits.gather(-1, labels.clamp(min=0)[..., None])[..., 0] <= -1e3
+            labels = labels.masked_fill((labels >= 0) & masked, -100)
             if (labels >= 0).any():
                 grounding_loss = nn.functional.cross_entropy(slot_logits.reshape(-1, slot_logits.shape[-1]),
                                                              labels.reshape(-1), ignore_index=-100)  # fmt: skip
