@@ -259,9 +259,9 @@ def test_rollout_command_reports_success_with_intervals_and_spread(tiny_pretrain
     from flows.cli import app
 
     config = tmp_path / "tiny.yaml"
-    config.write_text(json.dumps(TINY))  # JSON is YAML
-    args = ["spread", "-c", str(config), "--checkpoint", str(tiny_pretrain[2].checkpoint), "--episodes-per-task",
-            "1", "--n-samples", "3", "--workers", "0", "--json"]  # fmt: skip
+    config.write_text(json.dumps({**TINY, "runtime": {"data_root": str(tmp_path)}}))  # JSON is YAML
+    args = ["spread", "-c", str(config), "--checkpoint", str(tiny_pretrain[2].checkpoint), "--episodes", "1",
+            "--n-samples", "3", "--workers", "0", "--json"]  # fmt: skip
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
