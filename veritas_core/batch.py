@@ -66,9 +66,6 @@ class SteerSettings:
 
 def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
     """Worker job: the episodes `specs` (one task), each a whole `EpisodeRecord` (frames dropped)."""
-    import contextlib
-    import io
-
     import torch
 
     from veritas_core.config import PlannerConfig
@@ -82,8 +79,7 @@ def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
     from veritas_core.verifiers.base import verifier_class
 
     torch.set_num_threads(1)
-    with contextlib.redirect_stdout(io.StringIO()):  # LeRobot prints "Loading weights ..." on every load
-        generator = LeRobotGenerator(settings.checkpoint, device=settings.device, noise_scale=settings.noise_scale)
+    generator = LeRobotGenerator(settings.checkpoint, device=settings.device, noise_scale=settings.noise_scale)
     env = make_env(specs[0].task, image_size=settings.image_size)
     planner_config = PlannerConfig(**settings.planner)
     needs_plan = verifier_class(settings.verifier).needs_plan

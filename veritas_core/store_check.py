@@ -83,9 +83,9 @@ def _log_versions(table: Path) -> list[int]:
 def _version_files(table: Path, version: int) -> list[Path]:
     from deltalake import DeltaTable
 
+    # add actions name data files relative to the table folder (the store writes no partitions)
     delta = DeltaTable(str(table), version=version)
-    return [table / Path(str(f)).name if "://" in str(f) else table / str(f)
-            for f in delta.get_add_actions(flatten=True).column("path").to_pylist()]  # fmt: skip
+    return [table / str(f) for f in delta.get_add_actions(flatten=True).column("path").to_pylist()]
 
 
 def _check_table(table: Path, report: StoreReport, footers: dict[Path, str | None],

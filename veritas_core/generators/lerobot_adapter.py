@@ -14,7 +14,7 @@ Checkpoints load from safetensors only; a missing or unreadable file is a `Check
 from __future__ import annotations
 
 import contextlib
-import sys
+import io
 import time
 from collections import deque
 from pathlib import Path
@@ -71,8 +71,9 @@ class LeRobotGenerator:
         try:
             config = PreTrainedConfig.from_pretrained(self.checkpoint)
             config.device = device
-            # LeRobot prints while loading; stdout must stay clean for `--json` output.
-            with contextlib.redirect_stdout(sys.stderr):
+            # LeRobot prints "Loading weights from local directory" on every load (every rollout worker): stdout
+            # must stay clean for `--json` output, and the line says nothing a user can act on.
+            with contextlib.redirect_stdout(io.StringIO()):
                 self.policy = get_policy_class(config.type).from_pretrained(self.checkpoint, config=config)
             self.preprocessor, self.postprocessor = make_pre_post_processors(
                 config, pretrained_path=str(self.checkpoint)
