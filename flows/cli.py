@@ -646,7 +646,8 @@ def export_lerobot_command(
     selection = select_episodes(episode_store, rule=rule, version=version, rounds=round_, tasks=task, split=split)
     encoder = FeatureEncoder.load(checkpoint or resolve_checkpoint(experiment))
     try:
-        path = export_lerobot(episode_store, selection, encoder, root, images=images)
+        path = export_lerobot(episode_store, selection, encoder, root, images=images,
+                              actions=experiment.flywheel.action_labels)  # fmt: skip
     except ExportError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None

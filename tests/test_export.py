@@ -116,6 +116,51 @@ def test_a_verified_success_is_cloned_up_to_just_after_it_first_held():
     assert auto_dataset_name("abc") != auto_dataset_name("abd") and auto_dataset_name("abc", "video").endswith("-video")
 
 
+def test_denoised_labels_keep_the_motion_and_drop_the_sampling_noise():
+    """Smooth motion plus iid noise: the denoised deltas are closer to the motion than the executed ones, the
+    summed displacement stays near the executed one, and every jaw command is open or closed."""
+    import numpy as np
+
+    from veritas_core.export import GRIPPER, denoised_actions
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 1, 60)[:, None]
+    motion = np.hstack([0.01 * np.sin(2 * np.pi * t + k) for k in range(6)])  # one slow cycle per episode
+    jaw = (t[:, 0] < 0.5).astype(float)  # open, then closed on the object
+    executed = np.hstack([motion + rng.normal(0, 0.01, motion.shape), (jaw + rng.normal(0, 0.2, 60))[:, None]])
+    labels = denoised_actions(executed)
+    assert labels.shape == executed.shape
+    assert np.abs(labels[:, :GRIPPER] - motion).std() < 0.6 * np.abs(executed[:, :GRIPPER] - motion).std()
+    assert np.allclose(labels[:, :GRIPPER].sum(0), executed[:, :GRIPPER].sum(0), atol=0.02)
+    assert set(np.unique(labels[:, GRIPPER])) <= {0.0, 1.0}
+    assert np.array_equal(labels[:, GRIPPER], (executed[:, GRIPPER] >= 0.5).astype(float))
+
+
+def test_denoised_export_is_its_own_dataset(tiny_pretrain, tiny_store):
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from veritas_core.export import ExportError, export_lerobot
+    from veritas_core.generators.features import FeatureEncoder
+
+    root, store = tiny_store
+    encoder = FeatureEncoder.load(tiny_pretrain[2].checkpoint)
+    executed = export_lerobot(store, every_episode(store), encoder, root)
+    denoised = export_lerobot(store, every_episode(store), encoder, root, actions="denoised")
+    assert denoised != executed
+    assert json.loads((denoised / "veritas_export.json").read_text())["actions"] == "denoised"
+
+    def actions(path):
+        files = sorted((path / "data").rglob("*.parquet"))
+        return np.concatenate([np.stack(pq.read_table(f, columns=["action"])["action"].to_numpy()) for f in files])
+
+    a, b = actions(executed), actions(denoised)
+    assert a.shape == b.shape and not np.allclose(a, b)
+    assert set(np.unique(b[:, -1])) <= {0.0, 1.0}
+    with pytest.raises(ExportError, match="unknown action labels"):
+        export_lerobot(store, every_episode(store), encoder, root, actions="smoothed")
+
+
 def test_an_empty_selection_is_refused(tiny_pretrain, tiny_store):
     from veritas_core.export import ExportError, export_lerobot
     from veritas_core.generators.features import FeatureEncoder

@@ -4,11 +4,12 @@ The dataset is named by the selection id (`<root>/lerobot/auto-<selection_id>`),
 finalized (Parquet footers written, stats computed) and renamed into place, so a killed export leaves no dataset
 under the final name and a re-run reuses a complete one. Its features are the generator's inputs: proprioception,
 and `observation.environment_state` recomputed from the stored camera frames with the encoder saved beside the
-checkpoint, so the data matches what that policy reads at run time; actions are the executed ones; the
-instruction is each frame's `task`. LeRobot pain points (../shared/ANCHORS.md) made impossible or loud here:
-half-written datasets (staging + rename), `create()` on an existing folder (never called on the final name; a
-complete dataset is reused, anything else at that name is an error), a format drift (the result is re-opened
-with `LeRobotDataset` and its codebase version checked before it is returned).
+checkpoint, so the data matches what that policy reads at run time; actions are the executed ones, or those
+denoised (`flywheel.action_labels`); the instruction is each frame's `task`. LeRobot pain points
+(../shared/ANCHORS.md) made impossible or loud here: half-written datasets (staging + rename), `create()` on an
+existing folder (never called on the final name; a complete dataset is reused, anything else at that name is an
+error), a format drift (the result is re-opened with `LeRobotDataset` and its codebase version checked before it
+is returned).
 """
 
 from __future__ import annotations
@@ -32,6 +33,14 @@ IMAGE_KEY = "observation.images.front"
 # step as PNG inside the Parquet files; "video": plus the frames as one MP4 per episode (LeRobot's video mode),
 # for policies that read images (SmolVLA, pi0, diffusion with a vision backbone) and for LeRobot's viewers.
 IMAGE_MODES = ("none", "image", "video")
+# What D_auto's action column holds. "executed": the sampled actions as the robot ran them. "denoised": the same
+# motion without the sampler's step-to-step noise (see denoised_actions), which behaviour cloning would otherwise
+# learn as signal and add to its own on the next sample.
+ACTION_LABELS = ("executed", "denoised")
+# Centred moving-average window (steps) of the denoised motion deltas: iid noise shrinks by sqrt(5), while a
+# phase of the task (approach, descend, lift, carry) lasts longer than 5 steps, so the motion itself survives.
+DENOISE_WINDOW = 5
+GRIPPER = 6  # action column of the jaw command: 1 open, 0 closed (what the scripted experts send)
 
 
 class ExportError(RuntimeError):
@@ -104,23 +113,46 @@ def training_length(episode: dict) -> int:
     return int(episode["length"])
 
 
-def auto_dataset_name(selection_id: str, images: str = "none") -> str:
-    """Named by the selection and by how its episodes are cut: a dataset exported under another rule is never
-    reused for this one."""
-    recipe = content_hash({"selection": selection_id, "idle_tail": IDLE_TAIL})
+def denoised_actions(actions: np.ndarray) -> np.ndarray:
+    """An episode's executed actions with the sampling noise taken out, for cloning.
+
+    A flow-matching policy's samples carry per-step noise the demonstrations never had: on the embedded
+    generalist, droll's step-to-step spread is 0.022 in D_auto against 0.003 in the demonstrations, and a third
+    of its jaw commands sit between open and closed (the fingers' position target, so a half-closed grasp). The
+    six motion deltas are averaged over a centred DENOISE_WINDOW (shrinking at the episode's ends, so the summed
+    displacement is nearly the executed one) and the jaw command is snapped to open or closed at 0.5."""
+    actions = np.asarray(actions, dtype=np.float64)
+    out = actions.copy()
+    half = DENOISE_WINDOW // 2
+    for t in range(len(actions)):
+        out[t, :GRIPPER] = actions[max(0, t - half) : t + half + 1, :GRIPPER].mean(axis=0)
+    out[:, GRIPPER] = (actions[:, GRIPPER] >= 0.5).astype(np.float64)
+    return out
+
+
+def auto_dataset_name(selection_id: str, images: str = "none", actions: str = "executed") -> str:
+    """Named by the selection and by how its episodes are cut and labelled: a dataset exported under another rule
+    is never reused for this one."""
+    recipe = {"selection": selection_id, "idle_tail": IDLE_TAIL}
+    if actions != "executed":  # executed datasets keep the names they had before labels were a choice
+        recipe |= {"actions": actions, "window": DENOISE_WINDOW}
+    recipe = content_hash(recipe)
     return f"auto-{recipe}" + ("" if images == "none" else f"-{images}")
 
 
 def export_lerobot(store, selection, encoder: FeatureEncoder, root: Path, *, repo_prefix: str = "local",
-                   images: str = "none") -> Path:  # fmt: skip
-    """The LeRobot dataset of `selection` (a `selection.Selection`), built once and reused."""
+                   images: str = "none", actions: str = "executed") -> Path:  # fmt: skip
+    """The LeRobot dataset of `selection` (a `selection.Selection`), built once and reused; `actions` is one of
+    ACTION_LABELS."""
     if images not in IMAGE_MODES:
         raise ExportError(f"unknown image mode {images!r}; modes: {', '.join(IMAGE_MODES)}")
+    if actions not in ACTION_LABELS:
+        raise ExportError(f"unknown action labels {actions!r}; labels: {', '.join(ACTION_LABELS)}")
     if not selection.episode_ids:
         raise ExportError(
             f"selection {selection.selection_id} ({selection.rule}) holds no episodes: nothing to train on"
         )
-    name = auto_dataset_name(selection.selection_id, images)
+    name = auto_dataset_name(selection.selection_id, images, actions)
     final = Path(root) / "lerobot" / name
     repo_id = f"{repo_prefix}/{name}"
     if reuse_or_clear(final):
@@ -142,8 +174,9 @@ def export_lerobot(store, selection, encoder: FeatureEncoder, root: Path, *, rep
             encoder.environment_state(image, ep["instruction"], np.asarray(r["state"][:3]))
             for image, r in zip(rgb, rows, strict=True)
         ])  # fmt: skip
-        demos.append(Demo(ep["task"], ep["instruction"], ep["seed"] or 0, states, env_states,
-                          np.array([r["action"] for r in rows])))  # fmt: skip
+        executed = np.array([r["action"] for r in rows])
+        labels = denoised_actions(executed) if actions == "denoised" else executed
+        demos.append(Demo(ep["task"], ep["instruction"], ep["seed"] or 0, states, env_states, labels))
         frames.append(rgb if images != "none" else None)
     write_dataset(demos, final, repo_id, encoder.dim, frames=frames if images != "none" else None, mode=images)
     _check_readback(final, repo_id, len(demos))
@@ -152,6 +185,7 @@ def export_lerobot(store, selection, encoder: FeatureEncoder, root: Path, *, rep
         "store": str(store.root),
         "encoder": encoder.to_dict(),
         "images": images,
+        "actions": actions,
     }
     atomic_write_bytes(final / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
     return final

@@ -298,11 +298,12 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
 
     selection, store_root = load_selection(selection_path)
     encoder = FeatureEncoder.load(checkpoint)
-    auto = export_lerobot(EpisodeStore(store_root), selection, encoder, Path(root))
+    labels = config.flywheel.action_labels
+    auto = export_lerobot(EpisodeStore(store_root), selection, encoder, Path(root), actions=labels)
     result = {"auto": str(auto), "dataset": str(auto), "episodes": len(selection.episode_ids)}
     if config.flywheel.export_images != "none":
         images = export_lerobot(EpisodeStore(store_root), selection, encoder, Path(root),
-                                images=config.flywheel.export_images)  # fmt: skip
+                                images=config.flywheel.export_images, actions=labels)  # fmt: skip
         result["with_images"] = str(images)
     fraction = config.finetune.mix_pretrain_fraction
     if fraction > 0:

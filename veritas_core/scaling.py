@@ -56,7 +56,7 @@ def auto_subsets(config: ExperimentConfig, selection_path: str, checkpoint: str,
         if not ids:
             out[str(k)] = {"dataset": None, "per_task": {}}
             continue
-        dataset = export_lerobot(store, subset, encoder, Path(root))
+        dataset = export_lerobot(store, subset, encoder, Path(root), actions=config.flywheel.action_labels)
         out[str(k)] = {"dataset": str(_mixed(config, dataset, checkpoint, Path(root))), "auto": str(dataset),
                        "per_task": {t: len(v) for t, v in per_task.items()}}  # fmt: skip
     return out
