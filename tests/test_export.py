@@ -97,10 +97,10 @@ def test_a_killed_export_leaves_no_dataset_and_the_next_one_completes(tiny_pretr
     done = subprocess.run([sys.executable, "-c", KILL_MIDWAY, str(root), str(ckpt)], capture_output=True)
     assert done.returncode == -9
     final = root / "lerobot" / auto_dataset_name("killed")
-    assert not final.exists() and list(final.parent.glob(f".{final.name}.*"))  # only hidden staging is left
+    assert not final.exists() and list(final.parent.glob(f".{final.name}.*.staging"))  # only hidden staging
     ids = tuple(sorted(store.episodes().column("episode_id").to_pylist()))
     path = export_lerobot(store, Selection("killed", store.version(), "all", {}, ids), FeatureEncoder.load(ckpt), root)
-    assert (path / "meta" / "info.json").is_file() and not list(final.parent.glob(f".{final.name}.*"))
+    assert (path / "meta" / "info.json").is_file() and not list(final.parent.glob(f".{final.name}.*.staging"))
 
 
 def test_a_verified_success_is_cloned_up_to_just_after_it_first_held():
@@ -225,8 +225,9 @@ def test_finetuning_changes_the_policy_and_records_its_lineage(tiny_pretrain, ti
 def test_export_with_camera_frames_loads_in_lerobot(tiny_pretrain, tiny_store, mode):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from veritas_core.export import IMAGE_KEY, export_lerobot
+    from veritas_core.export import export_lerobot
     from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.lerobot_io import IMAGE_KEY
 
     root, store = tiny_store
     path = export_lerobot(store, every_episode(store), FeatureEncoder.load(tiny_pretrain[2].checkpoint), root,
@@ -243,8 +244,9 @@ def test_export_with_camera_frames_loads_in_lerobot(tiny_pretrain, tiny_store, m
 def test_mixing_pretraining_episodes_reaches_the_asked_frame_share(tiny_pretrain, tiny_store):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from veritas_core.export import ExportError, export_lerobot, mix_with_pretraining, read_episodes
+    from veritas_core.export import ExportError, export_lerobot, mix_with_pretraining
     from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.lerobot_io import read_episodes
 
     root, store = tiny_store
     auto = export_lerobot(store, every_episode(store), FeatureEncoder.load(tiny_pretrain[2].checkpoint), root)

@@ -109,7 +109,7 @@ def test_checkpoint_is_content_addressed_with_lineage_and_reused(tiny_pretrain):
 
     # a training-only change keeps the demonstrations: same dataset
     assert content_hash(demo_inputs(longer, encoder)) == content_hash(demo_inputs(config, encoder))
-    assert not list(root.glob("checkpoints/.*"))  # no staging folder left behind
+    assert not list(root.glob("checkpoints/.*.staging"))  # no staging folder left behind
 
 
 def test_embedded_policy_is_a_lerobot_plugin_policy(tiny_pretrain):

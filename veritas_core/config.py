@@ -218,8 +218,9 @@ class FlywheelConfig(Section):
         "none", description="camera frames in the exported datasets (the embedded policy reads none)"
     )
     action_labels: Literal["executed", "denoised"] = Field(
-        "executed", description="D_auto's actions: as executed, or denoised (motion deltas averaged over 5 steps, "
-        "jaw snapped open/closed): the policy's sampling noise is then not cloned"
+        "executed",
+        description="D_auto's actions: as executed, or denoised (motion deltas averaged over 5 steps, "
+        "jaw snapped open/closed): the policy's sampling noise is then not cloned",
     )
     evaluate_steered: bool = Field(True, description="also evaluate each checkpoint with steering")
     allow_privileged: bool = Field(False, description="let a privileged verifier or planner (oracle_lookahead, "

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 import time
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import numpy as np
 
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.hashing import content_hash
+from veritas_core.staging import build_once
 
 LINEAGE_FILE = "veritas_lineage.json"
 FLOW_PLUGIN = "veritas_core.generators.flow_policy"
@@ -84,13 +84,11 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
               "steps": steps, "lr": lr, "batch_size": batch_size, "seed": seed, "stats": "base"}  # fmt: skip
     finetune_id = content_hash(inputs)
     final = Path(root) / "checkpoints" / f"ft-{finetune_id}"
-    if (final / "pretrained_model" / "model.safetensors").is_file():
-        return final / "pretrained_model"
-    final.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}."))
-    start = time.perf_counter()
-    try:
-        view = staging / "dataset"
+
+    def build(target: Path) -> None:
+        work = target.parent  # build_once's private folder: the dataset view and lerobot-train's output
+        start = time.perf_counter()
+        view = work / "dataset"
         shutil.copytree(dataset, view)
         stats = json.loads((view / "meta" / "stats.json").read_text())
         base_stats = checkpoint_stats(base)
@@ -100,26 +98,21 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
         (view / "meta" / "stats.json").write_text(json.dumps(stats))
         config = json.loads((base / "config.json").read_text())
         plugin = FLOW_PLUGIN if config.get("type") == "veritas_flow" else None
-        run = FinetuneRun(view, f"local/{dataset.name}", staging / "train", steps=steps, batch_size=batch_size, lr=lr,
+        run = FinetuneRun(view, f"local/{dataset.name}", work / "train", steps=steps, batch_size=batch_size, lr=lr,
                           seed=seed, init_from=base, plugin=plugin)  # fmt: skip
-        model = run_lerobot_train(run, staging / "train.log", threads=threads)
-        shutil.move(str(model), staging / "pretrained_model")
+        target.mkdir()
+        model = run_lerobot_train(run, target / "train.log", threads=threads)
+        shutil.move(str(model), target / "pretrained_model")
         for extra in ("veritas_encoder.json",):
             if (base / extra).is_file():
-                shutil.copy2(base / extra, staging / "pretrained_model" / extra)
+                shutil.copy2(base / extra, target / "pretrained_model" / extra)
         lineage = {"kind": "finetune", "finetune_id": finetune_id, "parent": str(base), "parent_lineage": parent,
                    "dataset": str(dataset), "dataset_id": dataset.name, "selection": export.get("selection"),
                    "store": export.get("store"), "config_hash": config_hash, "inputs": inputs,
                    "seconds": time.perf_counter() - start, "lerobot_train_args": run.arguments()}  # fmt: skip
-        atomic_write_bytes(staging / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
-        shutil.rmtree(staging / "train")
-        shutil.rmtree(view)
-        if final.exists():
-            shutil.rmtree(staging)
-        else:
-            staging.rename(final)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        atomic_write_bytes(target / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
+
+    build_once(final, build, complete=lambda folder: (folder / "pretrained_model" / "model.safetensors").is_file())
     return final / "pretrained_model"
 
 

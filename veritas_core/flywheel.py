@@ -15,9 +15,7 @@ so a step asked again for the same inputs finds its earlier result instead of re
 
 from __future__ import annotations
 
-import contextlib
 import json
-import threading
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,11 +23,10 @@ from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.generators.pretrain import DEMO_SOURCES
 from veritas_core.hashing import content_hash, source_hash
+from veritas_core.staging import exclusive
 from veritas_core.stats import rate_with_interval
 
 PURPOSES = ("collect", "eval")
-_THREAD_LOCKS: dict[str, threading.Lock] = {}  # flock alone does not exclude threads of one process reliably
-_THREAD_LOCKS_GUARD = threading.Lock()
 
 
 # The sources each step's result depends on: results computed by other code are not reused, while an edit to,
@@ -42,10 +39,11 @@ STEP_SOURCES = {
     "rollouts": ("envs", "generators", "perception", "verifiers/base.py", "verifiers/baselines.py", "steering.py",
                  "batch.py", "rollout.py", "mcap_log.py", "images.py"),
     "select": ("selection.py",),
-    "materialise": ("export.py", "generators/demos.py", "generators/features.py", "perception"),
+    "materialise": ("export.py", "lerobot_io.py", "generators/demos.py", "generators/features.py", "perception"),
     "finetune": ("finetune.py", "generators"),
-    "learned": ("learned.py", "perception", "generators/features.py", "export.py", "verifiers/foresight.py"),
-    "scaling": ("scaling.py", "export.py", "envs", "generators", "perception"),
+    "learned": ("learned.py", "perception", "generators/features.py", "export.py", "lerobot_io.py",
+                "verifiers/foresight.py"),
+    "scaling": ("scaling.py", "export.py", "lerobot_io.py", "envs", "generators", "perception"),
     "report": ("report.py", "experiments.py", "stats.py", "flywheel.py", "planning/overlay.py", "audit.py",
                "taxonomy.py"),
 }  # fmt: skip
@@ -191,7 +189,7 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
                        data_root=str(root))  # fmt: skip
     refuse_privileged_collection(config, settings, purpose, condition)
     specs = batch_specs(config, task, purpose, round_k, repeat)
-    with batch_lock(Path(root) / "locks" / f"{batch_id}.lock"):  # the same batch asked twice at once runs once
+    with exclusive(Path(root) / "locks" / f"{batch_id}.lock"):  # the same batch asked twice at once runs once
         done = {(r["label"], r["sample_seed"]) for r in batch_rows(store, [batch_id])}
         todo = [s for s in specs if (s.label, s.sample_seed) not in done]
         if todo:
@@ -226,22 +224,6 @@ def rollout_report(config: ExperimentConfig, checkpoint: str, *, purpose: str, c
                       for b in batches},
             "overall": rate_with_interval(sum(b["successes"] for b in batches),
                                           sum(b["trials"] for b in batches))}  # fmt: skip
-
-
-@contextlib.contextmanager
-def batch_lock(path: Path):
-    """An exclusive lock file (flock: released by the kernel if the holder dies), across threads and processes."""
-    import fcntl
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with _THREAD_LOCKS_GUARD:
-        thread_lock = _THREAD_LOCKS.setdefault(str(path), threading.Lock())
-    with thread_lock, open(path, "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def batch_rows(store, batch_ids: list[str], version: int | None = None) -> list[dict]:

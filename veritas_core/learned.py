@@ -279,8 +279,8 @@ def fit_scorer_from_dataset(dataset: Path, encoder, root: Path, settings: Scorer
     """Train on a LeRobot dataset's (state + environment state, action) frames; `<root>/learned/robomonkey-<id>.pt`.
     `encoder` is the one that computed the dataset's environment states, saved so the verifier computes the same."""
 
-    from veritas_core.export import read_episodes
     from veritas_core.hashing import source_hash
+    from veritas_core.lerobot_io import read_episodes
 
     dataset = Path(dataset).resolve()
     model_id = content_hash({"dataset": dataset.name, "settings": asdict(settings), "encoder": encoder.to_dict(),

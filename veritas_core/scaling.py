@@ -12,6 +12,7 @@ the only difference between "auto K" and "expert K" is where the K trajectories 
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -62,26 +63,45 @@ def auto_subsets(config: ExperimentConfig, selection_path: str, checkpoint: str,
     return out
 
 
+SUBSET_FILE = "veritas_subset.json"  # episodes per task in an expert subset, beside its LeRobot metadata
+
+
 def expert_subsets(config: ExperimentConfig, checkpoint: str, sizes: list[int], root: Path,
                    workers: int = 0) -> dict[str, dict]:  # fmt: skip
     """K -> {dataset to train on, episodes per task}: the first K of max(sizes) expert demos per task."""
-    from veritas_core.export import reuse_or_clear, write_dataset
     from veritas_core.generators.demos import collect_demos
     from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.lerobot_io import is_dataset, write_dataset
+    from veritas_core.staging import build_once
 
     encoder = FeatureEncoder.load(checkpoint)
     first_seed = config.rollout.seed + EXPERT_SEED_OFFSET
-    demos = collect_demos(config.sim.tasks, max(sizes), config.pretrain.demo_noise, first_seed, encoder,
-                          image_size=config.sim.image_size, workers=workers)  # fmt: skip
+    collected: dict[str, list] = {}
+
+    def demos() -> dict[str, list]:  # collected once, and only when some subset is not built yet
+        if not collected:
+            collected.update(collect_demos(config.sim.tasks, max(sizes), config.pretrain.demo_noise, first_seed,
+                                           encoder, image_size=config.sim.image_size, workers=workers))  # fmt: skip
+        return collected
+
     out = {}
     for k in sizes:
         key = {"tasks": list(config.sim.tasks), "k": k, "seed": first_seed, "noise": config.pretrain.demo_noise,
                "encoder": encoder.to_dict()}  # fmt: skip
         name = f"expert-{content_hash(key)}"
         path = Path(root) / "lerobot" / name
-        if not reuse_or_clear(path):
-            chosen = [d for task in config.sim.tasks for d in demos[task][:k]]
-            write_dataset(chosen, path, f"local/{name}", encoder.dim)
+
+        def build(target: Path, k: int = k, name: str = name) -> None:
+            chosen = {task: demos()[task][:k] for task in config.sim.tasks}
+            counts = json.dumps({task: len(items) for task, items in chosen.items()}).encode()
+            write_dataset(target, [d for items in chosen.values() for d in items], f"local/{name}", encoder.dim,
+                          files={SUBSET_FILE: counts})  # fmt: skip
+
+        build_once(path, build, complete=is_dataset)
+        if (path / SUBSET_FILE).is_file():
+            per_task = json.loads((path / SUBSET_FILE).read_text())
+        else:  # built before the counts were written beside it
+            per_task = {t: min(k, len(demos()[t])) for t in config.sim.tasks}
         out[str(k)] = {"dataset": str(_mixed(config, path, checkpoint, Path(root))), "expert": str(path),
-                       "per_task": {t: min(k, len(demos[t])) for t in config.sim.tasks}}  # fmt: skip
+                       "per_task": per_task}  # fmt: skip
     return out

@@ -6,21 +6,15 @@ that succeed at the final step are kept, as a human teleoperator's failed attemp
 ends IDLE_TAIL frames after the expert has retreated, as a teleoperated recording stops when the operator is done:
 a long tail of "hold still, gripper open, above the table" frames taught the policy to stop right after its
 first approach (measured: 0% success with the tail, the policy idling at hover height from step 4).
-The dataset is written into a temporary folder, finalized, and renamed into place: a killed run leaves no
-half-written dataset (LeRobot's Parquet files have no footer until `finalize()`).
+They are written by veritas_core.lerobot_io, the one LeRobot writer.
 """
 
 from __future__ import annotations
 
-import json
-import shutil
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from veritas_core.envs.base import ACTION_NAMES, STATE_NAMES
 from veritas_core.envs.expert_episodes import run_expert_episode
 from veritas_core.envs.tabletop.corpus import phrasing
 from veritas_core.envs.tabletop.env import TabletopEnv
@@ -119,44 +113,3 @@ def collect_demos(
         for job, results in zip(jobs, map_in_workers(demo_job, jobs, workers), strict=True):
             demos[job[0]] += [demo for _, demo in results if demo is not None]
     return {task: sorted(items, key=lambda d: d.seed)[: wanted[task]] for task, items in demos.items()}
-
-
-def dataset_features(env_state_dim: int) -> dict:
-    return {
-        OBS_STATE: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
-        OBS_ENV_STATE: {"dtype": "float32", "shape": (env_state_dim,), "names": None},
-        ACTION: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
-    }
-
-
-def write_lerobot_dataset(demos: list[Demo], root: Path, repo_id: str, env_state_dim: int) -> Path:
-    """Write `demos` as a finalized LeRobot v3 dataset at `root` (which must not exist), atomically."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    root = Path(root)
-    if root.exists():
-        raise FileExistsError(f"{root} exists; datasets are immutable, pick a new name")
-    root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=root.parent, prefix=f".{root.name}.")) / "dataset"
-    try:
-        dataset = LeRobotDataset.create(
-            repo_id, fps=FPS, features=dataset_features(env_state_dim), root=staging,
-            robot_type="veritas_tabletop_gripper", use_videos=False,
-        )  # fmt: skip
-        for demo in demos:
-            for state, env_state, action in zip(demo.states, demo.env_states, demo.actions, strict=True):
-                dataset.add_frame({
-                    OBS_STATE: state.astype(np.float32),
-                    OBS_ENV_STATE: env_state.astype(np.float32),
-                    ACTION: action.astype(np.float32),
-                    "task": demo.instruction,
-                })  # fmt: skip
-            dataset.save_episode()
-        dataset.finalize()
-        if demos and all(demo.grounding is not None for demo in demos):
-            labels = {demo.instruction: list(demo.grounding) for demo in demos}
-            (staging / "meta" / GROUNDING_FILE).write_text(json.dumps(labels, indent=1, sort_keys=True))
-        staging.rename(root)
-    finally:
-        shutil.rmtree(staging.parent, ignore_errors=True)
-    return root

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,11 +18,13 @@ from pathlib import Path
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig
 from veritas_core.envs.tabletop.env import TabletopEnv
-from veritas_core.generators.demos import GROUNDING_FILE, collect_demos, write_lerobot_dataset
+from veritas_core.generators.demos import GROUNDING_FILE, collect_demos
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
 from veritas_core.hashing import content_hash, source_hash
+from veritas_core.lerobot_io import is_dataset, write_dataset
 from veritas_core.runtime_env import data_root
+from veritas_core.staging import build_once
 
 LINEAGE_FILE = "veritas_lineage.json"
 
@@ -55,7 +56,7 @@ def demo_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
     return {
         "demos_per_task": p.demos_per_task, "demo_noise": p.demo_noise, "demo_seed": p.demo_seed,
         "tasks": list(config.sim.tasks), "image_size": config.sim.image_size, "encoder": encoder.to_dict(),
-        "code": source_hash(*DEMO_SOURCES, "generators/demos.py", "generators/features.py"),
+        "code": source_hash(*DEMO_SOURCES, "generators/demos.py", "generators/features.py", "lerobot_io.py"),
     } | ({"corpus": p.corpus.model_dump(mode="json")} if p.corpus else {})  # fmt: skip
 
 
@@ -67,7 +68,7 @@ def pretrain_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
         "chunk_length": config.generator.chunk_length,
         "seed": config.seed,
         "encoder": encoder.to_dict(),
-        "code": source_hash(*DEMO_SOURCES, "generators"),
+        "code": source_hash(*DEMO_SOURCES, "generators", "lerobot_io.py"),
     }
 
 
@@ -110,6 +111,11 @@ def grounding_arguments(dataset_root: Path) -> dict[str, str]:
     return {"grounding_labels_path": str(labels.resolve())} if labels.is_file() else {}
 
 
+def has_weights(checkpoint_folder: Path) -> bool:
+    """A published checkpoint folder (`<root>/checkpoints/<id>`) holds its weights."""
+    return (Path(checkpoint_folder) / "pretrained_model" / "model.safetensors").is_file()
+
+
 def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = None) -> PretrainResult:
     start = time.perf_counter()
     root = Path(root or config.runtime.data_root or data_root())
@@ -120,11 +126,10 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
     final = root / "checkpoints" / f"pretrain-{pretrain_id}"
     demos_id = content_hash(demo_inputs(config, encoder))
     dataset_root = root / "lerobot" / f"demos-{demos_id}"
-    if (final / "pretrained_model" / "model.safetensors").is_file():
+    if has_weights(final):
         return PretrainResult(final / "pretrained_model", dataset_root, pretrain_id, True, time.perf_counter() - start)
 
-    if not (dataset_root / "meta" / "info.json").is_file():
-        shutil.rmtree(dataset_root, ignore_errors=True)  # a dataset without metadata was never finalized
+    def build_demos(target: Path) -> None:
         corpus = config.pretrain.corpus
         wanted = corpus.demo_counts(config.sim.tasks) if corpus else config.sim.tasks
         demos = collect_demos(
@@ -133,32 +138,32 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
             phrased=bool(corpus and corpus.phrasings),
         )  # fmt: skip
         ordered = [demo for task in demos for demo in demos[task]]
-        write_lerobot_dataset(ordered, dataset_root, f"local/demos-{demos_id}", encoder.dim)
+        files = {}
+        if ordered and all(demo.grounding is not None for demo in ordered):
+            labels = {demo.instruction: list(demo.grounding) for demo in ordered}
+            files[f"meta/{GROUNDING_FILE}"] = json.dumps(labels, indent=1, sort_keys=True).encode()
+        write_dataset(target, ordered, f"local/demos-{demos_id}", encoder.dim, files=files)
 
-    final.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}."))
-    try:
+    def build_checkpoint(target: Path) -> None:
+        work = target.parent  # build_once's private folder: lerobot-train's output stays out of the final one
         run = TrainRun(
             dataset_root=dataset_root,
             repo_id=f"local/demos-{demos_id}",
-            output_dir=staging / "train",
+            output_dir=work / "train",
             steps=config.pretrain.train_steps,
             batch_size=config.pretrain.batch_size,
             lr=config.pretrain.lr,
             seed=config.seed,
             policy_args=policy_arguments(config) | encoder.policy_arguments() | grounding_arguments(dataset_root),
         )
-        model = run_lerobot_train(run, staging / "train.log", threads=config.runtime.torch_threads)
-        shutil.move(str(model), staging / "pretrained_model")
-        encoder.save(staging / "pretrained_model")
+        target.mkdir()
+        model = run_lerobot_train(run, target / "train.log", threads=config.runtime.torch_threads)
+        shutil.move(str(model), target / "pretrained_model")
+        encoder.save(target / "pretrained_model")
         lineage = {"kind": "pretrain", "pretrain_id": pretrain_id, "dataset": str(dataset_root), "inputs": inputs,
                    "lerobot_train_args": run.arguments()}  # fmt: skip
-        atomic_write_bytes(staging / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
-        shutil.rmtree(staging / "train")
-        if final.exists():  # another process finished the same inputs first: keep theirs
-            shutil.rmtree(staging)
-        else:
-            staging.rename(final)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-    return PretrainResult(final / "pretrained_model", dataset_root, pretrain_id, False, time.perf_counter() - start)
+        atomic_write_bytes(target / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
+
+    build_once(dataset_root, build_demos, complete=is_dataset)
+    built = build_once(final, build_checkpoint, complete=has_weights)
+    return PretrainResult(final / "pretrained_model", dataset_root, pretrain_id, not built, time.perf_counter() - start)

@@ -1,0 +1,106 @@
+"""LeRobot v3 datasets of this suite's episodes: the one writer (demonstrations, D_auto, mixes and expert subsets
+all go through it) and the reader the mixes and learned verifiers use.
+
+Features are the embedded policy's inputs: proprioception (`observation.state`), the encoder's
+`observation.environment_state`, the 7-d action, the instruction as each frame's `task`; camera frames are
+optional (`mode`: none, PNG images in the Parquet files, or one MP4 per episode). A dataset is written into a path
+that does not exist yet, finalized (LeRobot's Parquet files have no footer until `finalize()`), then re-opened
+with `LeRobotDataset` and its format checked, all before `staging.build_once` renames it into place.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from veritas_core.envs.base import ACTION_NAMES, STATE_NAMES
+from veritas_core.generators.demos import ACTION, FPS, OBS_ENV_STATE, OBS_STATE, Demo
+
+IMAGE_KEY = "observation.images.front"
+# "none": the embedded policy's inputs only (smallest, what fine-tuning reads); "image": plus the camera frame per
+# step as PNG inside the Parquet files; "video": plus the frames as one MP4 per episode (LeRobot's video mode),
+# for policies that read images (SmolVLA, pi0, diffusion with a vision backbone) and for LeRobot's viewers.
+IMAGE_MODES = ("none", "image", "video")
+CODEBASE_VERSION = "v3.0"
+ROBOT_TYPE = "veritas_tabletop_gripper"
+
+
+class DatasetFormatError(RuntimeError):
+    pass
+
+
+def is_dataset(path: Path) -> bool:
+    """A finalized LeRobot dataset (LeRobot writes meta/info.json at creation, so also look for the episodes
+    table that only `finalize()` leaves complete)."""
+    meta = Path(path) / "meta"
+    return (meta / "info.json").is_file() and any((meta / "episodes").rglob("*.parquet"))
+
+
+def dataset_features(env_state_dim: int) -> dict:
+    return {
+        OBS_STATE: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
+        OBS_ENV_STATE: {"dtype": "float32", "shape": (env_state_dim,), "names": None},
+        ACTION: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
+    }
+
+
+def write_dataset(target: Path, episodes: list[Demo], repo_id: str, env_state_dim: int, *,
+                  frames: list[list[np.ndarray]] | None = None, mode: str = "none",
+                  files: dict[str, bytes] | None = None) -> Path:  # fmt: skip
+    """`episodes` (with their camera frames unless mode is none) as a finalized LeRobot v3 dataset at `target`,
+    which must not exist; `files` ({relative path: bytes}) are written inside it too (lineage, labels)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if mode not in IMAGE_MODES:
+        raise DatasetFormatError(f"unknown image mode {mode!r}; modes: {', '.join(IMAGE_MODES)}")
+    if mode != "none" and frames is None:
+        raise DatasetFormatError(f"image mode {mode!r} needs the camera frames")
+    features = dataset_features(env_state_dim)
+    if mode != "none":
+        h, w, c = frames[0][0].shape
+        features[IMAGE_KEY] = {"dtype": mode, "shape": (h, w, c), "names": ["height", "width", "channels"]}
+    dataset = LeRobotDataset.create(repo_id, fps=FPS, features=features, root=Path(target), robot_type=ROBOT_TYPE,
+                                    use_videos=mode == "video")  # fmt: skip
+    for i, ep in enumerate(episodes):
+        for t, (state, env_state, action) in enumerate(zip(ep.states, ep.env_states, ep.actions, strict=True)):
+            frame = {OBS_STATE: state.astype(np.float32), OBS_ENV_STATE: env_state.astype(np.float32),
+                     ACTION: action.astype(np.float32), "task": ep.instruction}  # fmt: skip
+            if mode != "none":
+                frame[IMAGE_KEY] = frames[i][t]
+            dataset.add_frame(frame)
+        dataset.save_episode()
+    dataset.finalize()
+    for relative, payload in (files or {}).items():
+        (Path(target) / relative).write_bytes(payload)
+    check_readback(Path(target), repo_id, len(episodes))
+    return Path(target)
+
+
+def check_readback(path: Path, repo_id: str, episodes: int) -> None:
+    """Re-open with LeRobot: a version drift or a short write is caught before the dataset is published."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset(repo_id, root=path)
+    version, total = dataset.meta.info.codebase_version, dataset.meta.total_episodes
+    if version != CODEBASE_VERSION or total != episodes:
+        raise DatasetFormatError(f"{path.name} read back as LeRobot {version} with {total} episodes, expected "
+                                 f"{CODEBASE_VERSION} with {episodes}")  # fmt: skip
+
+
+def read_episodes(dataset: Path) -> list[Demo]:
+    """The episodes of a LeRobot v3 dataset with this suite's features (state, environment_state, action)."""
+    import pyarrow.parquet as pq
+
+    dataset = Path(dataset)
+    tasks = pq.read_table(dataset / "meta" / "tasks.parquet").to_pandas()
+    instruction_of = {int(i): str(name) for name, i in zip(tasks.index, tasks["task_index"], strict=True)}
+    columns = [OBS_STATE, OBS_ENV_STATE, ACTION, "episode_index", "task_index", "frame_index"]
+    table = pq.read_table(sorted((dataset / "data").rglob("*.parquet")), columns=columns).to_pandas()
+    table = table.sort_values(["episode_index", "frame_index"])
+    episodes = []
+    for _, frame in table.groupby("episode_index", sort=True):
+        instruction = instruction_of[int(frame["task_index"].iloc[0])]
+        arrays = [np.stack(frame[key].to_numpy()) for key in (OBS_STATE, OBS_ENV_STATE, ACTION)]
+        episodes.append(Demo("", instruction, 0, *arrays))
+    return episodes

@@ -1,0 +1,77 @@
+"""Content-addressed folders (LeRobot datasets, checkpoints) are built once, in staging, and published by a rename.
+
+Every such folder is named by a hash of what went into it, so two builds of one name hold the same thing. Three
+processes can ask for one at the same time (a flywheel and `veritas experiment run` on one data root, a test
+suite and a demo), and any of them can be killed mid-build. `build_once` makes both safe: an exclusive lock per
+name (flock, which the kernel drops when the holder dies) lets one process build while the others wait and then
+reuse its result; the build writes into a hidden folder beside the final name and is renamed into place only when
+complete, so no half-written folder ever sits under a final name; staging left by a killed build is removed by
+the next one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import shutil
+import tempfile
+import threading
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+_THREAD_LOCKS: dict[str, threading.Lock] = {}
+_THREAD_LOCKS_GUARD = threading.Lock()
+
+
+LOCKS = ".locks"  # beside the folders they guard; a lock file is never removed (see exclusive)
+
+
+class StagingError(RuntimeError):
+    pass
+
+
+@contextlib.contextmanager
+def exclusive(lock_file: Path) -> Iterator[None]:
+    """An exclusive lock across threads and processes (flock: released by the kernel if the holder dies). The
+    file stays: unlinking a lock file while another process waits on it would let a third lock a new one."""
+    lock_file = Path(lock_file)
+    lock_file.parent.mkdir(parents=True, exist_ok=True)
+    with _THREAD_LOCKS_GUARD:  # flock is per open file, so threads of one process need their own lock too
+        thread_lock = _THREAD_LOCKS.setdefault(str(lock_file.resolve()), threading.Lock())
+    with thread_lock, open(lock_file, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def build_once(final: Path, build: Callable[[Path], None], *, complete: Callable[[Path], bool]) -> bool:
+    """Make `final` a complete folder, building it at most once across processes. Returns True when this call
+    built it, False when a complete one was there (or another process finished it while this one waited).
+
+    `build(target)` creates `target` (a path that does not exist yet, as `LeRobotDataset.create` and
+    `lerobot-train` want) inside a private hidden folder beside `final`, where it may also keep scratch files;
+    `target` is renamed to `final` when `build` returns and the private folder is removed. `complete(path)` says
+    whether a folder is finished (a LeRobot dataset's meta/info.json, a checkpoint's weights). A folder at
+    `final` that is not complete was not made here: it is an error, never deleted."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    with exclusive(final.parent / LOCKS / f"{final.name}.lock"):
+        if final.exists():
+            if complete(final):
+                return False
+            raise StagingError(f"{final} exists but is incomplete (not built by this tool, or damaged since): "
+                               "move it away to build it again")  # fmt: skip
+        for stale in final.parent.glob(f".{final.name}.*.staging"):  # left by a killed build
+            shutil.rmtree(stale, ignore_errors=True)
+        work = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.", suffix=".staging"))
+        try:
+            target = work / final.name
+            build(target)
+            if not complete(target):
+                raise StagingError(f"building {final.name} finished without a complete result")
+            target.rename(final)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+    return True
