@@ -10,7 +10,8 @@ from veritas_core.runtime_env import apply_project_env
 
 apply_project_env()
 
-import json  # noqa: E402 - the environment above must be in place before any further import
+import contextlib  # noqa: E402 - the environment above must be in place before any further import
+import json  # noqa: E402
 import sys  # noqa: E402
 from enum import Enum  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -68,6 +69,34 @@ def markdown_table(table: Table) -> str:
     rows = ["| " + " | ".join(col[i] for col in cells) + " |" for i in range(table.row_count)]
     title = [f"{table.title}", ""] if table.title else []
     return "\n".join([*title, header, "|" + "---|" * len(columns), *rows]) + "\n"
+
+
+@contextlib.contextmanager
+def _progress(quiet: bool = False):
+    """The OnProgress a command hands to the library (veritas_core.progress): a rich bar per count (demonstrations,
+    lerobot-train steps, episodes) with done/total and time left on a terminal, one line per tenth on stderr
+    otherwise, nothing when quiet (--json)."""
+    from veritas_core.progress import Milestones
+
+    if quiet:
+        yield None
+        return
+    err = Console(stderr=True)
+    if not err.is_terminal:
+        yield Milestones(lambda line: typer.echo(f"  {line}", err=True))
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    bars: dict[str, int] = {}
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  console=err, transient=False) as shown:  # fmt: skip
+
+        def update(what: str, done: int, total: int) -> None:
+            if what not in bars:
+                bars[what] = shown.add_task(what, total=total)
+            shown.update(bars[what], completed=done, total=total)
+
+        yield update
 
 
 def _show(table: Table) -> None:
@@ -363,7 +392,8 @@ def pretrain(
     from veritas_core.generators.pretrain import pretrain as run_pretrain
 
     experiment = _load_or_exit(config, set_)
-    result = run_pretrain(experiment, workers=workers)
+    with _progress(json_out) as progress:
+        result = run_pretrain(experiment, workers=workers, on_progress=progress)
     payload = {"checkpoint": str(result.checkpoint), "dataset": str(result.dataset), "pretrain_id": result.pretrain_id,
                "reused": result.reused, "seconds": result.seconds}  # fmt: skip
     if json_out:
@@ -388,14 +418,11 @@ def _rollout_batches(experiment, checkpoint: Path | None, *, purpose: str, condi
     ckpt = Path(checkpoint or resolve_checkpoint(experiment))
     root = experiment.data_root
 
-    def progress(done: int, total: int) -> None:
-        if not quiet:
-            typer.echo(f"  {done}/{total} episodes committed", err=True)
-
     try:
-        return rollout_report(experiment, str(ckpt), purpose=purpose, condition=condition, root=root, round_k=round_,
-                              workers=experiment.rollout.workers if workers is None else workers, repeat=repeat,
-                              on_progress=progress)  # fmt: skip
+        with _progress(quiet) as progress:
+            return rollout_report(experiment, str(ckpt), purpose=purpose, condition=condition, root=root,
+                                  round_k=round_, workers=experiment.rollout.workers if workers is None else workers,
+                                  repeat=repeat, on_progress=progress)  # fmt: skip
     except (BatchError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
@@ -669,8 +696,8 @@ def finetune(
 ) -> None:
     """BC fine-tuning with the real lerobot-train from a checkpoint on D_auto (finetune.steps, finetune.lr);
     keeps the base checkpoint's normalisation statistics; records the lineage."""
-    from veritas_core.config import config_hash
-    from veritas_core.finetune import finetune as run_finetune
+    from veritas_core.finetune import FinetuneInputError
+    from veritas_core.flywheel import finetune as flywheel_finetune
     from veritas_core.generators import resolve_checkpoint
 
     experiment = _load_or_exit(config, set_)
@@ -687,8 +714,12 @@ def finetune(
         except (ExportError, ValueError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(1) from None
-    model = run_finetune(base, dataset, root, steps=f.steps, lr=f.lr, batch_size=f.batch_size, seed=experiment.seed,
-                         config_hash=config_hash(experiment))  # fmt: skip
+    try:
+        with _progress(json_out) as progress:
+            model = flywheel_finetune(experiment, str(base), str(dataset), root, on_progress=progress)["checkpoint"]
+    except FinetuneInputError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
     if json_out:
         _print_json({"checkpoint": str(model), "parent": str(base), "dataset": str(dataset)})
         return
@@ -755,11 +786,11 @@ def experiment_steering(
         label, _, condition = item.partition("=")
         conditions[label] = condition or label
     try:
-        report = steering_experiment(
-            experiment, ckpt, conditions, base_seeds=base_seeds, steer_seeds=steer_seeds,
-            root=experiment.data_root, workers=experiment.rollout.workers,
-            on_progress=None if json_out else lambda d, t: typer.echo(f"  {d}/{t}", err=True),
-        )  # fmt: skip
+        with _progress(json_out) as progress:
+            report = steering_experiment(
+                experiment, ckpt, conditions, base_seeds=base_seeds, steer_seeds=steer_seeds,
+                root=experiment.data_root, workers=experiment.rollout.workers, on_progress=progress,
+            )  # fmt: skip
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None

@@ -20,6 +20,7 @@ from prefect import get_run_logger, task
 from veritas_core import flywheel
 from veritas_core.config import ExperimentConfig
 from veritas_core.hashing import content_hash
+from veritas_core.progress import Milestones
 
 # Parameters that say how to run a step, not what it computes: never part of a cache key.
 HOW_NOT_WHAT = ("workers",)
@@ -67,6 +68,12 @@ def say(message: str) -> None:
     get_run_logger().info(message)
 
 
+def progress_log() -> Milestones:
+    """Long steps (demonstrations, lerobot-train, rollout batches) say how far they are, with counts and time left,
+    one log line per tenth: the UI and the terminal are never silent for minutes."""
+    return Milestones(say)
+
+
 def data_root_of(config: dict) -> Path:
     return _config(config).data_root
 
@@ -77,7 +84,7 @@ def pretrain_task(config: dict) -> str:
     from veritas_core.generators import resolve_checkpoint
 
     experiment = _config(config)
-    checkpoint = str(resolve_checkpoint(experiment, workers=experiment.rollout.workers))
+    checkpoint = str(resolve_checkpoint(experiment, workers=experiment.rollout.workers, on_progress=progress_log()))
     say(f"base checkpoint {flywheel.checkpoint_id(checkpoint)} ({checkpoint})")
     return checkpoint
 
@@ -110,7 +117,8 @@ def rollouts_task(config: dict, checkpoint: str, task: str, purpose: str, condit
     experiment = _config(config)
     with _process_slots(max(experiment.rollout.workers, 1)) if workers else contextlib.nullcontext():
         batch = flywheel.rollouts(experiment, checkpoint, task, purpose=purpose, condition=condition,
-                                  round_k=round_k, root=data_root_of(config), workers=workers)  # fmt: skip
+                                  round_k=round_k, root=data_root_of(config), workers=workers,
+                                  on_progress=progress_log())  # fmt: skip
     say(
         f"{purpose} {condition} on {task} with {flywheel.checkpoint_id(checkpoint)}: {batch['successes']}/"
         f"{batch['trials']} successes [{batch['ci95_low']:.2f}, {batch['ci95_high']:.2f}], {batch['ran']} episodes "
@@ -142,7 +150,7 @@ def materialise_task(config: dict, selection_path: str, selection_id: str, check
 
 @task(name="finetune", **CACHED)
 def finetune_task(config: dict, checkpoint: str, dataset: str) -> dict:
-    result = flywheel.finetune(_config(config), checkpoint, dataset, data_root_of(config))
+    result = flywheel.finetune(_config(config), checkpoint, dataset, data_root_of(config), on_progress=progress_log())
     say(
         f"fine-tuned {flywheel.checkpoint_id(checkpoint)} on {Path(dataset).name} -> checkpoint "
         f"{flywheel.checkpoint_id(result['checkpoint'])}"
@@ -213,4 +221,5 @@ def expert_subsets_task(config: dict, checkpoint: str, sizes: list[int], workers
     """K -> the dataset of K scripted-expert demonstrations per task on fresh layouts."""
     from veritas_core.scaling import expert_subsets
 
-    return expert_subsets(_config(config), checkpoint, sizes, data_root_of(config), workers=workers)
+    return expert_subsets(_config(config), checkpoint, sizes, data_root_of(config), workers=workers,
+                          on_progress=progress_log())  # fmt: skip

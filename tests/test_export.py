@@ -267,3 +267,54 @@ def test_mixing_pretraining_episodes_reaches_the_asked_frame_share(tiny_pretrain
     ]  # asked for more than there is: all of it, and the lineage says so
     with pytest.raises(ExportError, match="mix_pretrain_fraction"):
         mix_with_pretraining(auto, demos, 1.0, root)
+
+
+def test_finetune_refuses_bad_inputs_before_any_work_naming_the_file(tiny_pretrain, tiny_store, tmp_path):
+    """A truncated checkpoint, a corrupted info.json, a dataset without a feature the policy reads or with
+    another encoder's shapes: each a clear error naming the file or feature, and no lerobot-train started."""
+    import shutil
+
+    from veritas_core.export import export_lerobot
+    from veritas_core.finetune import FinetuneInputError, finetune
+    from veritas_core.generators.features import FeatureEncoder
+
+    root, store = tiny_store
+    good_ckpt = tiny_pretrain[2].checkpoint
+    good = export_lerobot(store, every_episode(store), FeatureEncoder.load(good_ckpt), root)
+
+    def attempt(ckpt, dataset):
+        with pytest.raises(FinetuneInputError) as err:
+            finetune(ckpt, dataset, tmp_path / "root", steps=2, lr=1e-4, batch_size=4)
+        assert not (tmp_path / "root" / "checkpoints").exists() or not any(
+            (tmp_path / "root" / "checkpoints").glob("ft-*")
+        )
+        return str(err.value)
+
+    truncated = shutil.copytree(good_ckpt, tmp_path / "truncated")
+    weights = truncated / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    assert "model.safetensors" in attempt(truncated, good)
+
+    def dataset_with(name, edit):
+        copy = shutil.copytree(good, tmp_path / name)
+        info = copy / "meta" / "info.json"
+        info.write_text(edit(info.read_text()))
+        return copy
+
+    message = attempt(good_ckpt, dataset_with("corrupt", lambda text: text[: len(text) // 2]))
+    assert "info.json is not valid JSON" in message and "export the dataset again" in message
+
+    def drop_action(text):
+        info = json.loads(text)
+        del info["features"]["action"]
+        return json.dumps(info)
+
+    assert "has no feature 'action'" in attempt(good_ckpt, dataset_with("no-action", drop_action))
+
+    def other_encoder(text):
+        info = json.loads(text)
+        info["features"]["observation.environment_state"]["shape"] = [3]
+        return json.dumps(info)
+
+    message = attempt(good_ckpt, dataset_with("other-encoder", other_encoder))
+    assert "observation.environment_state has shape [3]" in message

@@ -230,7 +230,7 @@ def test_a_killed_worker_leaves_no_partial_episode_and_the_next_batch_commits(ti
     specs = collection_episodes("stack_cube", 1, 500_000) + collection_episodes("carrot_on_plate", 5, 500_000)
     killed = []
 
-    def kill_one(done, total):  # after the first commit, kill a worker: the pool breaks, the long job is lost
+    def kill_one(what, done, total):  # after the first commit, kill a worker: the pool breaks, the long job is lost
         if not killed:
             victim = multiprocessing.active_children()[0]
             os.kill(victim.pid, signal.SIGKILL)

@@ -131,9 +131,10 @@ def run_batch(
     *,
     workers: int = 2,
     per_job: int = 6,
-    on_progress: Callable[[int, int], None] | None = None,
+    on_progress: Callable[[str, int, int], None] | None = None,
 ) -> tuple[int, list[dict]]:
-    """Run `specs`, committing each finished job to `store`. Returns (store version, episode rows)."""
+    """Run `specs`, committing each finished job to `store`. Returns (store version, episode rows);
+    `on_progress` gets ("episodes", committed, total) after each commit (see veritas_core.progress)."""
     from veritas_core.envs.workers import spawn_pool
 
     jobs = split_jobs(specs, per_job)
@@ -147,7 +148,7 @@ def run_batch(
         rows.extend(r.episode for r in records)
         done += len(records)
         if on_progress:
-            on_progress(done, len(specs))
+            on_progress("episodes", done, len(specs))
 
     if workers == 0:
         for job in jobs:

@@ -27,6 +27,45 @@ FLOW_PLUGIN = "veritas_core.generators.flow_policy"
 POLICY_FEATURES = ("observation.state", "observation.environment_state", "action")
 
 
+class FinetuneInputError(ValueError):
+    """The checkpoint or dataset given to fine-tuning cannot be used; raised before any work starts."""
+
+
+def check_inputs(base: Path, dataset: Path) -> None:
+    """The base checkpoint loads as a LeRobot policy folder and the dataset is a finalized LeRobot dataset with
+    every feature the policy reads and writes, in the policy's shapes: each problem named, with its file."""
+    from veritas_core.generators.lerobot_adapter import CheckpointError, check_checkpoint
+
+    base, dataset = Path(base), Path(dataset)
+    try:
+        check_checkpoint(base)
+    except CheckpointError as exc:
+        raise FinetuneInputError(str(exc)) from None
+    config_file, info_file = base / "config.json", dataset / "meta" / "info.json"
+    if not info_file.is_file():
+        raise FinetuneInputError(f"{info_file} is missing: is {dataset} a finalized LeRobot dataset?")
+    parsed = {}
+    for path in (config_file, info_file):
+        try:
+            parsed[path] = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            what = "export the dataset" if path == info_file else "copy the checkpoint"
+            raise FinetuneInputError(f"{path} is not valid JSON ({exc}); restore it or {what} again") from None
+    policy, info = parsed[config_file], parsed[info_file]
+    wants = {**policy.get("input_features", {}), **policy.get("output_features", {})}
+    has = info.get("features", {})
+    for name, feature in wants.items():
+        if name.startswith("observation.images"):
+            continue  # image policies are checked by LeRobot against the video/image keys it finds
+        if name not in has:
+            raise FinetuneInputError(f"{dataset.name} has no feature {name!r}, which the {policy.get('type')} "
+                                     f"checkpoint {base} reads; its features: {', '.join(sorted(has))}")  # fmt: skip
+        if list(has[name].get("shape", [])) != list(feature.get("shape", [])):
+            raise FinetuneInputError(f"{dataset.name}'s {name} has shape {list(has[name]['shape'])}, the "
+                                     f"checkpoint {base} expects {list(feature['shape'])} (exported with another "
+                                     "encoder?)")  # fmt: skip
+
+
 def checkpoint_stats(checkpoint: Path) -> dict[str, dict[str, list]]:
     """The normaliser statistics saved with a checkpoint's preprocessor, as stats.json-style lists."""
     from safetensors.numpy import load_file
@@ -68,13 +107,15 @@ def lineage_of(checkpoint: Path) -> dict:
 
 
 def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, batch_size: int, seed: int = 0,
-             config_hash: str | None = None, threads: int = 1) -> Path:  # fmt: skip
+             config_hash: str | None = None, threads: int = 1, on_progress=None) -> Path:  # fmt: skip
     """Fine-tune `base` on the exported LeRobot dataset `dataset`; returns the new pretrained_model folder
-    (`<root>/checkpoints/ft-<id>/pretrained_model`, reused when the same inputs were trained before)."""
+    (`<root>/checkpoints/ft-<id>/pretrained_model`, reused when the same inputs were trained before).
+    `on_progress` gets lerobot-train's steps (see veritas_core.progress)."""
     from veritas_core.generators.lerobot_train import run_lerobot_train
 
     FinetuneRun = _finetune_run_class()
     base, dataset = Path(base).resolve(), Path(dataset).resolve()
+    check_inputs(base, dataset)
     export = (
         json.loads((dataset / "veritas_export.json").read_text()) if (dataset / "veritas_export.json").is_file() else {}
     )
@@ -101,7 +142,7 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
         run = FinetuneRun(view, f"local/{dataset.name}", work / "train", steps=steps, batch_size=batch_size, lr=lr,
                           seed=seed, init_from=base, plugin=plugin)  # fmt: skip
         target.mkdir()
-        model = run_lerobot_train(run, target / "train.log", threads=threads)
+        model = run_lerobot_train(run, target / "train.log", threads=threads, on_progress=on_progress)
         shutil.move(str(model), target / "pretrained_model")
         for extra in ("veritas_encoder.json",):
             if (base / extra).is_file():

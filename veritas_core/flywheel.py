@@ -193,8 +193,10 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
         done = {(r["label"], r["sample_seed"]) for r in batch_rows(store, [batch_id])}
         todo = [s for s in specs if (s.label, s.sample_seed) not in done]
         if todo:
+            label = f"{purpose} {condition} {task}" + (f" (repeat {repeat})" if repeat else "")
+            counted = (lambda what, n, total: on_progress(f"{label} {what}", n, total)) if on_progress else None
             run_batch(settings, todo, store, workers=workers, per_job=config.rollout.episodes_per_job,
-                      on_progress=on_progress)  # fmt: skip
+                      on_progress=counted)  # fmt: skip
         rows = batch_rows(store, [batch_id])
     keys = [(r["label"], r["sample_seed"]) for r in rows]
     if len(keys) != len(set(keys)) or set(keys) != {(s.label, s.sample_seed) for s in specs}:
@@ -295,13 +297,13 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
     return result
 
 
-def finetune(config: ExperimentConfig, checkpoint: str, dataset: str, root: Path) -> dict:
+def finetune(config: ExperimentConfig, checkpoint: str, dataset: str, root: Path, on_progress=None) -> dict:
     from veritas_core.finetune import finetune as run_finetune
 
     f = config.finetune
     model = run_finetune(Path(checkpoint), Path(dataset), Path(root), steps=f.steps, lr=f.lr,
                          batch_size=f.batch_size, seed=config.seed, config_hash=config_hash(config),
-                         threads=config.runtime.torch_threads)  # fmt: skip
+                         threads=config.runtime.torch_threads, on_progress=on_progress)  # fmt: skip
     return {"checkpoint": str(model), "parent": str(checkpoint), "dataset": str(dataset)}
 
 

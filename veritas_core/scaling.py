@@ -67,7 +67,7 @@ SUBSET_FILE = "veritas_subset.json"  # episodes per task in an expert subset, be
 
 
 def expert_subsets(config: ExperimentConfig, checkpoint: str, sizes: list[int], root: Path,
-                   workers: int = 0) -> dict[str, dict]:  # fmt: skip
+                   workers: int = 0, on_progress=None) -> dict[str, dict]:  # fmt: skip
     """K -> {dataset to train on, episodes per task}: the first K of max(sizes) expert demos per task."""
     from veritas_core.generators.demos import collect_demos
     from veritas_core.generators.features import FeatureEncoder
@@ -81,7 +81,8 @@ def expert_subsets(config: ExperimentConfig, checkpoint: str, sizes: list[int], 
     def demos() -> dict[str, list]:  # collected once, and only when some subset is not built yet
         if not collected:
             collected.update(collect_demos(config.sim.tasks, max(sizes), config.pretrain.demo_noise, first_seed,
-                                           encoder, image_size=config.sim.image_size, workers=workers))  # fmt: skip
+                                           encoder, image_size=config.sim.image_size, workers=workers,
+                                           on_progress=on_progress))  # fmt: skip
         return collected
 
     out = {}

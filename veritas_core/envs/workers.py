@@ -10,7 +10,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
 
 from veritas_core.runtime_env import apply_project_env
@@ -29,12 +29,22 @@ def spawn_pool(workers: int) -> ProcessPoolExecutor:
     )
 
 
-def map_in_workers[T](fn: Callable[..., T], jobs: Iterable[tuple[Any, ...]], workers: int) -> list[T]:
+def map_in_workers[T](fn: Callable[..., T], jobs: Iterable[tuple[Any, ...]], workers: int,
+                      on_done: Callable[[int, T], None] | None = None) -> list[T]:  # fmt: skip
     """fn(*job) for every job, in `workers` spawned processes (0 = in this process); results in job order.
-    `fn` must be importable at module level so that a spawned process can find it."""
+    `on_done(index, result)` is called in this process as each job finishes, in finishing order. `fn` must be
+    importable at module level so that a spawned process can find it."""
     jobs = list(jobs)
     if workers == 0:
-        return [fn(*job) for job in jobs]
+        results = []
+        for index, job in enumerate(jobs):
+            results.append(fn(*job))
+            if on_done:
+                on_done(index, results[-1])
+        return results
     with spawn_pool(min(workers, max(len(jobs), 1))) as pool:
-        futures = [pool.submit(fn, *job) for job in jobs]
+        futures = {pool.submit(fn, *job): index for index, job in enumerate(jobs)}
+        if on_done:
+            for future in as_completed(futures):
+                on_done(futures[future], future.result())
         return [f.result() for f in futures]

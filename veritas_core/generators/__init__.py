@@ -10,11 +10,11 @@ from veritas_core.generators.base import ChunkBatch, Generator, NonFiniteActionE
 __all__ = ["ChunkBatch", "Generator", "NonFiniteActionError", "resolve_checkpoint"]
 
 
-def resolve_checkpoint(config: ExperimentConfig, *, workers: int = 2) -> Path:
+def resolve_checkpoint(config: ExperimentConfig, *, workers: int = 2, on_progress=None) -> Path:
     """The checkpoint an experiment samples from: the configured LeRobot checkpoint, or the embedded base policy
     (pretrained on first use, then reused: its folder is named by a hash of its inputs)."""
     if config.generator.kind == "lerobot":
         return Path(config.generator.checkpoint)
     from veritas_core.generators.pretrain import pretrain
 
-    return pretrain(config, workers=workers).checkpoint
+    return pretrain(config, workers=workers, on_progress=on_progress).checkpoint

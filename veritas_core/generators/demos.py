@@ -11,6 +11,7 @@ They are written by veritas_core.lerobot_io, the one LeRobot writer.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,12 +90,23 @@ def collect_demos(
     max_attempts_factor: int = 5,
     styled: bool = False,
     phrased: bool = False,
+    on_progress: Callable[[str, int, int], None] | None = None,
 ) -> dict[str, list[Demo]]:
     """`per_task` successful expert demonstrations per task (or a task -> count mapping: a corpus), from
-    consecutive random-layout seeds."""
+    consecutive random-layout seeds; `on_progress` gets ("expert demonstrations", kept, wanted)."""
     wanted = dict(tasks) if isinstance(tasks, dict) else dict.fromkeys(tasks, per_task)
     demos: dict[str, list[Demo]] = {t: [] for t in wanted}
     next_seed = dict.fromkeys(wanted, first_seed)
+    total, kept, running = sum(wanted.values()), [0], []
+
+    def keep(index: int, results: list) -> None:  # as each job finishes: keep its successes, say how many
+        task = running[index][0]
+        had = min(len(demos[task]), wanted[task])
+        demos[task] += [demo for _, demo in results if demo is not None]
+        kept[0] += min(len(demos[task]), wanted[task]) - had
+        if on_progress:
+            on_progress("expert demonstrations", kept[0], total)
+
     while any(len(demos[t]) < wanted[t] for t in wanted):
         jobs = []
         for task, count in wanted.items():
@@ -110,6 +122,6 @@ def collect_demos(
             next_seed[task] += missing
             halves = [seeds[: len(seeds) // 2], seeds[len(seeds) // 2 :]] if len(seeds) > 1 else [seeds]
             jobs += [(task, half, noise, encoder, image_size, styled, phrased) for half in halves if half]
-        for job, results in zip(jobs, map_in_workers(demo_job, jobs, workers), strict=True):
-            demos[job[0]] += [demo for _, demo in results if demo is not None]
+        running[:] = jobs
+        map_in_workers(demo_job, jobs, workers, on_done=keep)
     return {task: sorted(items, key=lambda d: d.seed)[: wanted[task]] for task, items in demos.items()}

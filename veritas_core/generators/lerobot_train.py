@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+# lerobot-train's tqdm bar, as it lands in the log: "Training:  42%|####  | 3780/9000 [04:31<06:15, 13.9step/s]"
+STEP_COUNT = re.compile(rb"(\d+)/(\d+) \[")
+POLL_S = 2.0
 
 
 class TrainingError(RuntimeError):
@@ -69,19 +76,45 @@ def lerobot_train_executable() -> str:
     return found
 
 
-def run_lerobot_train(run: TrainRun, log_path: Path, threads: int = 1) -> Path:
-    """Train; returns the final `pretrained_model` folder. The full log goes to `log_path`."""
+def run_lerobot_train(run: TrainRun, log_path: Path, threads: int = 1,
+                      on_progress: Callable[[str, int, int], None] | None = None) -> Path:  # fmt: skip
+    """Train; returns the final `pretrained_model` folder. The full log goes to `log_path`; `on_progress` gets
+    ("lerobot-train steps", done, total) as the log shows them (see veritas_core.progress)."""
     env = dict(os.environ)
     env.update({"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1"})
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    with log_path.open("w") as log:
-        completed = subprocess.run(
-            [lerobot_train_executable(), *run.arguments()], stdout=log, stderr=subprocess.STDOUT, env=env, check=False
-        )
-    if completed.returncode != 0:
-        tail = "\n".join(log_path.read_text().splitlines()[-25:])
-        raise TrainingError(f"lerobot-train exited {completed.returncode}; last lines of {log_path}:\n{tail}")
+    with log_path.open("wb") as log:
+        process = subprocess.Popen([lerobot_train_executable(), *run.arguments()], stdout=log,
+                                   stderr=subprocess.STDOUT, env=env)  # fmt: skip
+        try:
+            _follow(process, log_path, on_progress)
+        finally:
+            if process.poll() is None:  # this process is being interrupted: do not leave the trainer running
+                process.kill()
+                process.wait()
+    if process.returncode != 0:
+        tail = "\n".join(log_path.read_text(errors="replace").splitlines()[-25:])
+        raise TrainingError(f"lerobot-train exited {process.returncode}; last lines of {log_path}:\n{tail}")
     model = run.output_dir / "checkpoints" / "last" / "pretrained_model"
     if not (model / "model.safetensors").is_file():
         raise TrainingError(f"lerobot-train finished but wrote no checkpoint at {model}")
+    if on_progress:
+        on_progress("lerobot-train steps", run.steps, run.steps)
     return model.resolve()
+
+
+def _follow(process: subprocess.Popen, log_path: Path, on_progress) -> None:
+    """Wait for `process`, reading the step counter from the new part of its log every POLL_S seconds."""
+    offset = 0
+    while process.poll() is None:
+        time.sleep(POLL_S)
+        if on_progress is None:
+            continue
+        with log_path.open("rb") as handle:
+            handle.seek(offset)
+            new = handle.read()
+        offset += len(new)
+        counts = STEP_COUNT.findall(new)
+        if counts:
+            done, total = map(int, counts[-1])
+            on_progress("lerobot-train steps", done, total)

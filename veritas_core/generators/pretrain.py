@@ -23,6 +23,7 @@ from veritas_core.generators.features import FeatureEncoder
 from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
 from veritas_core.hashing import content_hash, source_hash
 from veritas_core.lerobot_io import is_dataset, write_dataset
+from veritas_core.progress import OnProgress
 from veritas_core.runtime_env import data_root
 from veritas_core.staging import build_once
 
@@ -116,7 +117,10 @@ def has_weights(checkpoint_folder: Path) -> bool:
     return (Path(checkpoint_folder) / "pretrained_model" / "model.safetensors").is_file()
 
 
-def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = None) -> PretrainResult:
+def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = None,
+             on_progress: OnProgress | None = None) -> PretrainResult:  # fmt: skip
+    """The embedded base policy for `config`: demonstrations -> LeRobot dataset -> lerobot-train, each built once
+    (named by a hash of its inputs) and reused; `on_progress` sees the demonstrations and the training steps."""
     start = time.perf_counter()
     root = Path(root or config.runtime.data_root or data_root())
     camera = TabletopEnv(config.sim.tasks[0], image_size=config.sim.image_size, render=False).camera
@@ -135,7 +139,7 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
         demos = collect_demos(
             wanted, config.pretrain.demos_per_task, config.pretrain.demo_noise, config.pretrain.demo_seed, encoder,
             image_size=config.sim.image_size, workers=workers, styled=bool(corpus and corpus.styles),
-            phrased=bool(corpus and corpus.phrasings),
+            phrased=bool(corpus and corpus.phrasings), on_progress=on_progress,
         )  # fmt: skip
         ordered = [demo for task in demos for demo in demos[task]]
         files = {}
@@ -157,7 +161,8 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
             policy_args=policy_arguments(config) | encoder.policy_arguments() | grounding_arguments(dataset_root),
         )
         target.mkdir()
-        model = run_lerobot_train(run, target / "train.log", threads=config.runtime.torch_threads)
+        model = run_lerobot_train(run, target / "train.log", threads=config.runtime.torch_threads,
+                                  on_progress=on_progress)  # fmt: skip
         shutil.move(str(model), target / "pretrained_model")
         encoder.save(target / "pretrained_model")
         lineage = {"kind": "pretrain", "pretrain_id": pretrain_id, "dataset": str(dataset_root), "inputs": inputs,
