@@ -103,3 +103,35 @@ def test_threads_of_one_process_are_excluded_too(tmp_path):
     for t in threads:
         t.join()
     assert most[0] == 1
+
+
+PRETRAIN = """
+import json, sys
+from veritas_core.runtime_env import apply_project_env
+apply_project_env()
+from veritas_core.config import ExperimentConfig
+from veritas_core.generators.pretrain import pretrain
+
+config = ExperimentConfig.model_validate(json.loads(sys.argv[1]))
+result = pretrain(config, workers=0, root=sys.argv[2])
+print(json.dumps({"checkpoint": str(result.checkpoint), "reused": result.reused}))
+"""
+
+
+def test_two_runs_pretraining_on_one_data_root_at_once_build_the_demos_and_checkpoint_once(tmp_path):
+    """What a flywheel and `veritas experiment run` started together on one data root do first: before,
+    the second died on FileExistsError when the first published the demonstrations."""
+    import json
+
+    from conftest import TINY
+
+    config = json.dumps({**TINY, "seed": 7})  # not the session's tiny base: built here from nothing
+    runs = [subprocess.Popen([sys.executable, "-c", PRETRAIN, config, str(tmp_path)], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True) for _ in range(2)]  # fmt: skip
+    outputs = [p.communicate(timeout=600) for p in runs]
+    assert [p.returncode for p in runs] == [0, 0], [err[-2000:] for _, err in outputs]
+    results = [json.loads(out.strip().splitlines()[-1]) for out, _ in outputs]
+    assert results[0]["checkpoint"] == results[1]["checkpoint"]
+    assert sorted(r["reused"] for r in results) == [False, True]
+    assert len(list((tmp_path / "lerobot").glob("demos-*"))) == 1
+    assert not list(tmp_path.rglob("*.staging"))
