@@ -82,10 +82,19 @@ def test_top_level_must_be_a_mapping(tmp_path):
 
 def test_overrides_apply_on_top_of_the_file(tmp_path):
     path = write(tmp_path, "name: x\nsteer:\n  n: 4\n")
-    config = load_config(path, ["steer.n=8", "verifier.params.gripper_aware=true", "sim.tasks=[stack_cube]"])
+    config = load_config(path, ["steer.n=8", "verifier.params.depth_aware=true", "sim.tasks=[stack_cube]"])
     assert config.steer.n == 8
-    assert config.verifier.params == {"gripper_aware": True}
+    assert config.verifier.params == {"depth_aware": True}
     assert config.sim.tasks == ("stack_cube",)
+
+
+def test_a_verifier_parameter_the_verifier_does_not_take_is_refused(tmp_path):
+    """It would otherwise pass validation and fail at the first episode, an hour into a flywheel."""
+    path = write(tmp_path, "name: x\n")
+    with pytest.raises(ConfigError, match=r"verifier 'veritas' has no parameter 'gripper_aware' \(params: form"):
+        load_config(path, ["verifier.params.gripper_aware=true"])
+    with pytest.raises(ConfigError, match=r"unknown verifier 'veritass'; registered: first_sample"):
+        load_config(path, ["verifier.name=veritass"])
 
 
 def test_bad_override_names_the_override(tmp_path):

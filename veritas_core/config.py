@@ -29,7 +29,8 @@ class ConfigError(ValueError):
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # allow_inf_nan: YAML spells .inf and .nan, and a bound like gt=0 alone lets infinity through
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class SimConfig(Section):
@@ -168,6 +169,24 @@ class VerifierConfig(Section):
     params: dict[str, float | int | str | bool] = Field(default_factory=dict)
     audit: bool = Field(False, description="sim only: log the privileged lookahead's potential of every "
                         "candidate beside the verifier's choice (which it leaves unchanged)")  # fmt: skip
+
+    @model_validator(mode="after")
+    def _known_verifier_and_parameters(self) -> VerifierConfig:
+        """A misspelt verifier or parameter fails here, naming what exists, not at the first episode."""
+        import inspect
+
+        from veritas_core.verifiers.base import verifier_class  # lazily: registering them imports numpy only
+
+        cls = verifier_class(self.name)  # ValueError listing the registered verifiers
+        accepted = inspect.signature(cls.__init__).parameters
+        if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in accepted.values()):
+            return self
+        own = [name for name in accepted if name != "self" and name not in cls.config_params]
+        unknown = sorted(set(self.params) - set(own))
+        if unknown:
+            raise ValueError(f"verifier {self.name!r} has no parameter {', '.join(map(repr, unknown))} (params: "
+                             f"{', '.join(own) or 'none'}; alpha and tau are keys of their own)")  # fmt: skip
+        return self
 
 
 class SteerConfig(Section):
