@@ -123,6 +123,7 @@ def rollouts_task(config: dict, checkpoint: str, task: str, purpose: str, condit
         f"{purpose} {condition} on {task} with {flywheel.checkpoint_id(checkpoint)}: {batch['successes']}/"
         f"{batch['trials']} successes [{batch['ci95_low']:.2f}, {batch['ci95_high']:.2f}], {batch['ran']} episodes "
         f"run, {batch['resumed']} already in the store; batch {batch['batch_id']}, store v{batch['store_version']}"
+        + (f"; {batch['plan_errors']} without a plan (ran unsteered: see plan_error)" if batch["plan_errors"] else "")
     )
     return batch
 

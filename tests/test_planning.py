@@ -387,3 +387,18 @@ def test_plan_command_exits_nonzero_with_the_reason_on_a_bad_endpoint(tmp_path, 
                                           "--json", "--out", str(tmp_path / "o.png")])  # fmt: skip
     assert result.exit_code == 1
     assert json.loads(result.stdout)["error"] == "PlanRejected"
+
+
+def test_an_endpoint_failing_on_the_reference_call_keeps_the_good_trace(tmp_path, key_env):
+    """Objects and trace answered, then HTTP 500 on the reference prompt: the plan stands, without a reference,
+    and says why (only the constraints verifier needs one, and it refuses to run without it)."""
+    from veritas_core.planning.planners import PlanningFrame, VLMPlanner
+
+    server = ChatServer().reply(200, completion(json.dumps(OBJECTS))).reply(200, completion(json.dumps(trace_json())))
+    server.reply(500, "overloaded")
+    with server:
+        plan = VLMPlanner(make_client(server, tmp_path, key_env, max_retries=0, cache_dir=None)).plan(
+            PlanningFrame(FRAME, "put carrot on plate"), reference=True
+        )
+    assert len(plan.trace.waypoints) == 6 and plan.reference is None
+    assert plan.meta["reference_error"].startswith("VLM endpoint failed") and "HTTP 500" in plan.meta["reference_error"]

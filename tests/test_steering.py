@@ -326,3 +326,37 @@ def test_generator_device_reaches_the_policy_in_every_rollout_worker(monkeypatch
     with pytest.raises(Reached):
         steer_job(settings, [EpisodeSpec("stack_cube", 0, None, 0)])
     assert settings.device == "cuda:1" and seen == {"device": "cuda:1"}
+
+
+def test_a_vlm_outage_mid_batch_marks_its_episodes_and_the_batch_finishes(tiny_pretrain, tmp_path):
+    """The endpoint answers the first episode, returns HTTP 500 for the next two, then comes back: those two run
+    unsteered with plan_error saying why, the others are steered by the VLM's trace, and every episode commits."""
+    from dataclasses import replace
+
+    from chat_server import ChatServer, completion
+    from test_planning import OBJECTS, trace_json
+
+    from veritas_core.batch import run_batch
+    from veritas_core.rollout import collection_episodes
+    from veritas_core.store import EpisodeStore
+
+    def answer(body):
+        prompt = body["messages"][0]["content"][0]["text"]
+        return completion(json.dumps(OBJECTS if "List the objects" in prompt else trace_json()))
+
+    server = ChatServer().reply(200, answer).reply(200, answer).reply(500, "down").reply(500, "down")
+    server.reply(200, answer)  # and from then on
+    with server:
+        planner = {"kind": "openai", "base_url": server.base_url, "model": "test-model", "max_retries": 0,
+                   "cache": False, "timeout_s": 5.0}  # fmt: skip
+        settings = replace(tiny_settings(tiny_pretrain, tmp_path), planner=planner, verifier_params={})
+        store = EpisodeStore(tmp_path / "store")
+        _, rows = run_batch(settings, collection_episodes("carrot_on_plate", 4, 700_000), store, workers=0, per_job=4)
+    by_seed = sorted(rows, key=lambda r: r["sample_seed"])
+    errors = [r["plan_error"] for r in by_seed]
+    assert errors[0] is None and errors[3] is None
+    assert all(e and e.startswith("VLM endpoint failed") and "HTTP 500" in e for e in errors[1:3]), errors
+    assert store.episodes().num_rows == 4 and whole_episodes_only(store)
+    stored = sorted(store.episodes().to_pylist(), key=lambda r: r["sample_seed"])
+    assert [r["plan_json"] is not None for r in stored] == [True, False, False, True]
+    assert [r["plan_error"] is not None for r in stored] == [False, True, True, False]

@@ -206,6 +206,8 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
             "n": settings.n, "exec_horizon": settings.exec_horizon, "verifier": settings.verifier,
             "privileged": settings.privileged, "repeat": repeat,
             "resumed": len(done), "ran": len(todo),
+            # episodes whose plan failed (a rejected reply, an endpoint down): they ran unsteered, counted apart
+            "plan_errors": sum(1 for r in rows if r.get("plan_error")),
             **rate_with_interval(sum(r["success"] for r in rows), len(rows))}  # fmt: skip
 
 

@@ -96,6 +96,12 @@ def round_markdown(summary: dict, plot: Path | None, overlays: list[Path], out_d
              "| task | episodes | successes |", "|---|---|---|"]  # fmt: skip
     for b in summary["collect"]:
         lines.append(f"| {b['task']} | {b['trials']} | {fmt_rate(b)} |")
+    unplanned = [(b["purpose"], b["task"], b.get("plan_errors", 0)) for b in
+                 summary["collect"] + summary.get("eval_batches", []) if b.get("plan_errors")]  # fmt: skip
+    if unplanned:
+        lines += ["", "Episodes without a plan (the planner's reply was rejected or its endpoint failed; they ran "
+                  "unsteered and are marked `plan_error` in the store): "
+                  + ", ".join(f"{n} in {purpose} {task}" for purpose, task, n in unplanned) + "."]  # fmt: skip
     sel = summary["selection"]
     lines += ["", f"Selection `{sel['selection_id']}` ({sel['rule']}, store version {sel['store_version']}): "
               f"{sel['episodes']} episodes -> D_auto.", ""]  # fmt: skip

@@ -26,6 +26,7 @@ from veritas_core.envs.base import Observation
 from veritas_core.images import encode_png
 from veritas_core.planning.planners import Planner, PlanningFrame
 from veritas_core.planning.trace import PlanRejected
+from veritas_core.planning.vlm_client import VLMError
 from veritas_core.verifiers.base import ExecutedStep, Verifier, VerifierContext, forecast_positions, make_verifier
 
 
@@ -159,6 +160,8 @@ def run_steered_episode(
                                 reference=verifier.needs_reference)  # fmt: skip
         except PlanRejected as exc:
             plan_error = exc.reason
+        except VLMError as exc:  # the endpoint is down or erring: this episode runs unsteered, the batch goes on
+            plan_error = f"VLM endpoint failed: {exc}"
     active = verifier
     try:
         active.reset(env.instruction, obs.rgb, plan, env.camera, obs.state)

@@ -18,7 +18,7 @@ from veritas_core.perception.grounding import ground_instruction
 from veritas_core.planning import prompts
 from veritas_core.planning.repair import validate_objects, validate_reference_plan, validate_trace
 from veritas_core.planning.trace import Plan, PlanRejected, ReferencePlan, SceneObject
-from veritas_core.planning.vlm_client import ChatCompletionsClient, image_sha256
+from veritas_core.planning.vlm_client import ChatCompletionsClient, VLMError, image_sha256
 
 
 @dataclass(frozen=True)
@@ -173,6 +173,9 @@ def _reference(reply, object_names: set[str], meta: dict) -> ReferencePlan | Non
         return validate_reference_plan(reply(), object_names)
     except PlanRejected as exc:
         meta["reference_error"] = exc.reason
+        return None
+    except VLMError as exc:  # the trace arrived; an endpoint failing on the second call does not undo it
+        meta["reference_error"] = f"VLM endpoint failed: {exc}"
         return None
 
 
