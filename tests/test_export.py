@@ -37,7 +37,7 @@ def test_export_loads_offline_and_lerobot_train_runs_on_it(tiny_pretrain, tiny_s
 
     from veritas_core.export import export_lerobot
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
+    from veritas_core.generators.lerobot_train import STEP_COUNT, TrainRun, run_lerobot_train
     from veritas_core.generators.pretrain import FLOW_PLUGIN
 
     root, store = tiny_store
@@ -61,8 +61,12 @@ def test_export_loads_offline_and_lerobot_train_runs_on_it(tiny_pretrain, tiny_s
         num_workers=0,
         policy_args={"type": "veritas_flow", "discover_packages_path": FLOW_PLUGIN, "hidden_dim": "32"},
     )
-    model = run_lerobot_train(run, tmp_path / "train.log")
+    seen = []
+    model = run_lerobot_train(run, tmp_path / "train.log", on_progress=lambda *update: seen.append(update))
     assert (model / "model.safetensors").is_file()
+    # progress: the step counter as the real log prints it, and the end reported once training is done
+    counts = STEP_COUNT.findall((tmp_path / "train.log").read_bytes())
+    assert counts and counts[-1] == (b"2", b"2") and seen[-1] == ("lerobot-train steps", 2, 2)
 
 
 KILL_MIDWAY = """

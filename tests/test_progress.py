@@ -1,5 +1,5 @@
-"""Long steps report progress as a person reads it: a line per tenth with counts and time left, and the real
-lerobot-train's step counter read from its log."""
+"""Long steps report progress as a person reads it: a line per tenth with counts and time left (the real
+lerobot-train's step counter, read from its log, is tested with the training in test_export.py)."""
 
 from __future__ import annotations
 
@@ -28,19 +28,3 @@ def test_milestones_keep_each_count_apart_and_ignore_empty_totals():
     show("expert demonstrations", 5, 10)
     show("episodes", 3, 4)
     assert lines == ["expert demonstrations: 5/10 (50%)", "episodes: 3/4 (75%)"]
-
-
-def test_training_reports_lerobot_train_steps(tiny_pretrain, tmp_path):
-    """The tiny pretraining's dataset, trained for a few steps by the real lerobot-train: the step counter
-    reaches the total and the callback sees it."""
-    from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
-
-    dataset = tiny_pretrain[2].dataset
-    seen = []
-    run = TrainRun(dataset, f"local/{dataset.name}", tmp_path / "train", steps=30, batch_size=4, lr=1e-4,
-                   num_workers=0)  # fmt: skip
-    run_lerobot_train(
-        run, tmp_path / "train.log", on_progress=lambda what, done, total: seen.append((what, done, total))
-    )
-    assert seen and seen[-1] == ("lerobot-train steps", 30, 30)
-    assert all(what == "lerobot-train steps" and 0 <= done <= total == 30 for what, done, total in seen)
