@@ -210,6 +210,7 @@ def test_schedule_validates_the_cron_and_needs_a_server(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
     import flows.cli as cli
+    import flows.cli.runs as runs
     from flows.flywheel import flywheel_deployment
     from veritas_core.config import ExperimentConfig
 
@@ -217,7 +218,7 @@ def test_schedule_validates_the_cron_and_needs_a_server(tmp_path, monkeypatch):
     config.write_text(json.dumps(TINY))
     bad = CliRunner().invoke(cli.app, ["schedule", "-c", str(config), "--cron", "every night"])
     assert bad.exit_code == 2 and "not a valid cron expression" in bad.output
-    monkeypatch.setattr(cli, "_prefect_server", lambda: None)
+    monkeypatch.setattr(runs, "_prefect_server", lambda: None)
     no_server = CliRunner().invoke(cli.app, ["schedule", "-c", str(config), "--cron", "0 2 * * *"])
     assert no_server.exit_code == 1 and "make ui" in no_server.output
     deployment = flywheel_deployment(ExperimentConfig.model_validate(TINY), "0 2 * * *")

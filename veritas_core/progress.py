@@ -2,7 +2,7 @@
 
 Library functions take an `on_progress(what, done, total)` callback and never print. Callers choose the display:
 `Milestones` turns the updates into one line per tenth of the work with counts and the time left (Prefect task
-logs, log files, pipes); the CLI draws a rich bar on a terminal (flows/cli.py).
+logs, log files, pipes); the CLI draws a rich bar on a terminal (flows/cli/common.py).
 """
 
 from __future__ import annotations

@@ -1,0 +1,167 @@
+"""`veritas bench ...`: speed and memory benchmarks (benchmarks/), medians and ratios measured side by side."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from flows.cli.common import (
+    JsonFlag,
+    _load_or_exit,
+    _print_json,
+    _print_table,
+    _timing_cells,
+    bench_app,
+    console,
+)
+
+
+@bench_app.command("render")
+def bench_render(
+    size: Annotated[int, typer.Option(help="square frame side, pixels")] = 128,
+    frames: Annotated[int, typer.Option(help="frames per round and condition")] = 50,
+    rounds: Annotated[int, typer.Option(help="alternating rounds of the two conditions")] = 3,
+    json_out: JsonFlag = False,
+) -> None:
+    """Offscreen MuJoCo frame time without and with shadows, measured side by side."""
+    from benchmarks import render
+
+    result = render.run(size=size, frames=frames, rounds=rounds)
+    if json_out:
+        _print_json(result)
+        return
+    rows = [(name, *_timing_cells(result[name], 2), str(result[name]["n"])) for name in ("no_shadows", "shadows")]
+    _print_table(f"MuJoCo offscreen render, {size}x{size}, MUJOCO_GL={result['backend']}",
+                 ("condition", "median ms", "q1-q3 ms", "frames"), rows)  # fmt: skip
+    console.print(f"shadows cost {result['shadow_cost_ratio']:.1f}x per frame")
+
+
+@bench_app.command("sim")
+def bench_sim(
+    task: Annotated[str, typer.Option(help="suite task to step")] = "carrot_on_plate",
+    block_steps: Annotated[int, typer.Option(help="control steps per timed block")] = 30,
+    blocks: Annotated[int, typer.Option(help="timed blocks per worker")] = 8,
+    spawn_wait: Annotated[float, typer.Option(help="seconds for workers to start before timing begins")] = 8.0,
+    json_out: JsonFlag = False,
+) -> None:
+    """Control steps per second with and without rendering, in 1 and 2 spawned workers, and the scaling ratio."""
+    from benchmarks import sim
+
+    result = sim.run(task=task, block_steps=block_steps, blocks=blocks, spawn_wait_s=spawn_wait)
+    if json_out:
+        _print_json(result)
+        return
+    rows = [(key, f"{result[key]['workers_1']['steps_per_s']:.0f}", f"{result[key]['workers_2']['steps_per_s']:.0f}",
+             f"{result[key]['scaling_2_over_1']:.2f}") for key in ("no_render", "render")]  # fmt: skip
+    _print_table(f"tabletop sim, {task}, expert actions",
+                 ("rendering", "1 worker steps/s", "2 workers steps/s", "scaling 2/1"), rows)  # fmt: skip
+
+
+@bench_app.command("generator")
+def bench_generator(
+    config: Annotated[Path, typer.Option("--config", "-c", help="experiment whose generator to time")] = Path(
+        "configs/quickstart.yaml"
+    ),
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="a LeRobot pretrained_model folder (default: config's)")
+    ] = None,
+    rounds: Annotated[int, typer.Option(help="interleaved rounds over N = 1, 8, 32")] = 15,
+    json_out: JsonFlag = False,
+) -> None:
+    """Sampling latency for N = 1, 8 and 32 chunks in one batched call, and the ratio N=8 / N=1."""
+    from benchmarks import generator
+    from veritas_core.generators import resolve_checkpoint
+
+    experiment = _load_or_exit(config, None)
+    ckpt = checkpoint or resolve_checkpoint(experiment)
+    result = generator.run(str(ckpt), rounds=rounds, device=experiment.generator.device)
+    if json_out:
+        _print_json(result)
+        return
+    rows = [(key.removeprefix("n_"), *_timing_cells(s, 1)) for key, s in result["latency"].items()]
+    _print_table(f"generator sampling, {result['parameters'] / 1e6:.2f} M params, H={result['chunk_length']}",
+                 ("N", "median ms", "q1-q3 ms"), rows)  # fmt: skip
+    typer.echo(f"N=8 / N=1: {result['ratio_n8_over_n1']:.2f}x   N=32 / N=1: {result['ratio_n32_over_n1']:.2f}x")
+
+
+@bench_app.command("verifier")
+def bench_verifier(
+    rounds: Annotated[int, typer.Option(help="interleaved rounds")] = 50,
+    json_out: JsonFlag = False,
+) -> None:
+    """Verifier scoring latency: VERITAS at N = 5, 64, 1024 (H = 8, 10 waypoints) and every verifier at N = 8."""
+    from benchmarks import verifier
+
+    result = verifier.run(rounds=rounds)
+    if json_out:
+        _print_json(result)
+        return
+    rows = [("veritas", key.removeprefix("n_"), *_timing_cells(s, 3)) for key, s in result["veritas"].items()]
+    rows += [(name, "8", *_timing_cells(s, 3)) for name, s in result["all_at_n8"].items()]
+    _print_table(f"verifier scoring, H={result['horizon']}, {result['waypoints']} waypoints",
+                 ("verifier", "N", "median ms", "q1-q3 ms"), rows)  # fmt: skip
+    verdict = "meets" if result["veritas_n1024_meets_goal"] else "misses"
+    typer.echo(f"VERITAS at N=1024 {verdict} the 0.5 ms goal")
+
+
+@bench_app.command("steer")
+def bench_steer(
+    config: Annotated[Path, typer.Option("--config", "-c", help="experiment whose generator to run")] = Path(
+        "configs/quickstart.yaml"
+    ),
+    checkpoint: Annotated[Path | None, typer.Option(help="a LeRobot pretrained_model folder")] = None,
+    episodes: Annotated[int, typer.Option(help="episodes per condition")] = 8,
+    verifier: Annotated[
+        str, typer.Option(help="what steers the N = 8 runs, NAME[:k=v,...] (e.g. foresight:model=learned/X.pt)")
+    ] = "veritas",
+    json_out: JsonFlag = False,
+) -> None:
+    """Effective control rate (env steps/s, everything included) at N = 1 (the plain policy) and N = 8 (steered
+    by --verifier), with 1 and 2 workers."""
+    from benchmarks import steer
+    from veritas_core.flywheel import parse_condition
+    from veritas_core.generators import resolve_checkpoint
+
+    experiment = _load_or_exit(config, None)
+    ckpt = checkpoint or resolve_checkpoint(experiment)
+    name, params = parse_condition(verifier)
+    root = str(experiment.data_root)
+    result = steer.run(str(ckpt), episodes=episodes, verifier=name, params=params, data_root=root)
+    if json_out:
+        _print_json(result)
+        return
+    rows = [(str(r["n"]), str(r["workers"]), str(r["episodes"]), f"{r['steps_per_s']:.1f}",
+             f"{r['in_episode_steps_per_s_per_worker']:.1f}") for key, r in result["results"].items()
+            if "ratio" not in key]  # fmt: skip
+    _print_table("steered rollouts, effective control rate",
+                 ("N", "workers", "episodes", "env steps/s (wall, start-up included)", "in-episode steps/s/worker"),
+                 rows)  # fmt: skip
+
+
+@bench_app.command("store")
+def bench_store(
+    commits: Annotated[int, typer.Option(help="store commits of the synthetic store")] = 100,
+    frame_kb: Annotated[int, typer.Option(help="bytes per camera frame, KiB")] = 20,
+    wanted: Annotated[int, typer.Option(help="episodes whose steps are read")] = 30,
+    rounds: Annotated[int, typer.Option(help="alternating rounds of the two reads")] = 3,
+    json_out: JsonFlag = False,
+) -> None:
+    """Peak memory and time to read a few episodes' steps: filtered scan against the whole table, side by side."""
+    from benchmarks import store
+
+    result = store.run(commits=commits, frame_kb=frame_kb, wanted=wanted, rounds=rounds)
+    if json_out:
+        _print_json(result)
+        return
+    rows = [(name, *_timing_cells(result[name], 0), f"{result[name]['peak_rss_mb']:.0f}")
+            for name in ("filtered_scan", "whole_table")]  # fmt: skip
+    _print_table(
+        f"steps of {result['wanted_episodes']} of {result['store_episodes']} episodes "
+        f"({result['frames_mb']:.0f} MB of frames)",
+        ("read", "median ms", "q1-q3 ms", "peak RSS MB"),
+        rows,
+    )
+    ratios = f"memory {result['memory_ratio']:.1f}x, time {result['time_ratio']:.1f}x"
+    console.print(f"whole table / filtered scan: {ratios}")

@@ -1,0 +1,154 @@
+"""`veritas experiment ...`: the paper's experiments as Prefect flows, and the committed results."""
+
+from __future__ import annotations
+
+import json
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from flows.cli.common import (
+    ConfigPath,
+    JsonFlag,
+    SetOption,
+    _load_or_exit,
+    _prefect_server,
+    _print_json,
+    _progress,
+    _show,
+    app,
+    console,
+)
+
+experiment_app = typer.Typer(help="Experiments behind the published figures (slow; seeds and CIs reported).",
+                             no_args_is_help=True)  # fmt: skip
+app.add_typer(experiment_app, name="experiment")
+
+
+# The paper's experiments (flows/experiments.py EXPERIMENTS has one flow each): a choice, so --help and a typo's
+# error list them all.
+EXPERIMENT_NAMES = ("verifiers", "n-sweep", "horizon-sweep", "rounds", "data-scaling")
+ExperimentName = Enum("ExperimentName", {n.replace("-", "_"): n for n in EXPERIMENT_NAMES}, type=str)
+
+
+@experiment_app.command("steering")
+def experiment_steering(
+    config: ConfigPath,
+    set_: SetOption = None,
+    checkpoint: Annotated[Path | None, typer.Option(help="a LeRobot pretrained_model folder")] = None,
+    episodes_per_task: Annotated[int, typer.Option(help="evaluation layouts per task")] = 50,
+    base_seeds: Annotated[int, typer.Option(help="unsteered runs per layout (the ceiling uses min(N, this))")] = 8,
+    steer_seeds: Annotated[int, typer.Option(help="steered runs per layout, paired with base runs")] = 3,
+    verifier: Annotated[
+        list[str] | None, typer.Option(help="label=condition, e.g. v16=veritas:n=16 (repeatable)")
+    ] = None,
+    out: Annotated[Path | None, typer.Option(help="write the JSON report here too")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """Base vs steered success per task, paired on layouts and sampling seeds, beside the ceiling."""
+    from veritas_core.experiments import steering_experiment
+    from veritas_core.generators import resolve_checkpoint
+
+    experiment = _load_or_exit(config, set_)
+    experiment = experiment.model_copy(update={
+        "evaluate": experiment.evaluate.model_copy(update={"episodes_per_task": episodes_per_task})})  # fmt: skip
+    ckpt = str(checkpoint or resolve_checkpoint(experiment))
+    conditions = {}
+    for item in verifier or ["veritas=steered"]:
+        label, _, condition = item.partition("=")
+        conditions[label] = condition or label
+    try:
+        with _progress(json_out) as progress:
+            report = steering_experiment(
+                experiment, ckpt, conditions, base_seeds=base_seeds, steer_seeds=steer_seeds,
+                root=experiment.data_root, workers=experiment.rollout.workers, on_progress=progress,
+            )  # fmt: skip
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report, indent=2))
+    if json_out:
+        _print_json(report)
+        return
+    table = Table(title=f"steering, N={report['n']}, {episodes_per_task} layouts/task")
+    fmt = lambda r: f"{r['rate']:.2f} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}]"  # noqa: E731
+    labels = list(conditions)
+    for column in ("task", "base", *labels, *(f"{lb} - base" for lb in labels), "ceiling"):
+        table.add_column(column)
+    for task, e in report["tasks"].items():
+        ceiling = next(v for k, v in e.items() if k.startswith("ceiling"))
+        diffs = [e[f"{lb}_minus_base_paired"] for lb in labels]
+        table.add_row(task, fmt(e["base"]), *(fmt(e[lb]) for lb in labels),
+                      *(f"{d['mean']:+.2f} [{d['ci95_low']:+.2f}, {d['ci95_high']:+.2f}]" for d in diffs),
+                      fmt(ceiling))  # fmt: skip
+    _show(table)
+
+
+@experiment_app.command("run")
+def experiment_run(
+    name: Annotated[ExperimentName, typer.Argument(help="which of the paper's experiments")],
+    config: ConfigPath,
+    set_: SetOption = None,
+    checkpoint: Annotated[Path | None, typer.Option(help="checkpoint to evaluate (default: the config's base)")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """One of the paper's experiments as a Prefect flow (cached like the flywheel): its table with 95% CIs,
+    paired differences, plots, report.md and UI artifacts. Sizes come from the config (configs/smoke.yaml runs
+    every experiment tiny; configs/paper.yaml at the paper's scale)."""
+    experiment = _load_or_exit(config, set_)
+    api = _prefect_server()
+    from flows.experiments import EXPERIMENTS, command_line
+    from flows.flywheel import task_runner
+
+    name = name.value
+    command = command_line(name, str(config), list(set_ or []))
+    try:
+        run = EXPERIMENTS[name].with_options(task_runner=task_runner(experiment))
+        result = run(experiment.model_dump(mode="json"), str(checkpoint) if checkpoint else None, command)
+    except ValueError as exc:  # a bad condition string, named before anything runs
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    if json_out:
+        _print_json({k: v for k, v in result.items() if k != "markdown"})
+        return
+    console.print(result["markdown"], highlight=False, markup=False)
+    console.print(f"report {result['report']}; Prefect: {api or 'temporary server (make ui to browse)'}",
+                  highlight=False)  # fmt: skip
+
+
+@experiment_app.command("results")
+def experiment_results(
+    doc: Annotated[Path, typer.Option(help="Markdown file whose results section is regenerated")] = Path(
+        "docs/results.md"
+    ),
+    results: Annotated[Path, typer.Option(help="folder of the committed result summaries")] = Path("results"),
+    picture: Annotated[Path, typer.Option(help="the README's success picture")] = Path("docs/img/success.png"),
+    collect: Annotated[
+        bool, typer.Option(help="first refresh results/ from the latest experiment outputs under the data root")
+    ] = True,
+    config_name: Annotated[str | None, typer.Option("--config-name", help="only this config's results")] = None,
+) -> None:
+    """Refresh results/ (one small JSON summary per experiment, no absolute paths) from the latest outputs under
+    <data root>/experiments/, derive results/headline.json, regenerate the results section of docs/results.md
+    and the README's picture from results/ alone: nothing in them is typed by hand."""
+    from veritas_core.report import replace_results_section
+    from veritas_core.results import collect as collect_results
+    from veritas_core.results import plot_overall, render_section, write_headline
+    from veritas_core.runtime_env import data_root
+
+    written = collect_results(data_root() / "experiments", results, config_name) if collect else []
+    headline = write_headline(results)
+    section = render_section(results)
+    try:
+        replace_results_section(doc, section)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    plotted = plot_overall(results, picture) or "none (no verifier comparison)"
+    typer.echo(f"{results}: {len(written)} summaries refreshed, {headline}; {doc}: results section regenerated "
+               f"({section.count('### ')} experiments); picture {plotted}")  # fmt: skip
