@@ -23,6 +23,8 @@ def source_hash(*subpackages: str, exclude: tuple[str, ...] = ()) -> str:
     digest = hashlib.sha256()
     for sub in sorted(set(subpackages)):
         target = PACKAGE_ROOT / sub
+        if not target.exists():  # a stale name would silently drop out of every hash that lists it
+            raise FileNotFoundError(f"source_hash: veritas_core/{sub} does not exist")
         paths = (
             [target]
             if target.is_file()

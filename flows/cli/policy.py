@@ -28,7 +28,7 @@ def pretrain(
 ) -> None:
     """Pretrain the embedded base policy: expert demos -> LeRobot dataset -> lerobot-train (reused if done)."""
     from veritas_core.generators.pretrain import pretrain as run_pretrain
-    from veritas_core.generators.pretrain import ship as ship_checkpoint
+    from veritas_core.shipped import ship as ship_checkpoint
 
     experiment = _load_or_exit(config, set_)
     with _progress(json_out) as progress:

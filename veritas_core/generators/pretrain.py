@@ -24,7 +24,7 @@ from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
 from veritas_core.hashing import content_hash, source_hash
 from veritas_core.lerobot_io import is_dataset, write_dataset
 from veritas_core.progress import OnProgress
-from veritas_core.runtime_env import PROJECT_ROOT, data_root
+from veritas_core.runtime_env import data_root
 from veritas_core.staging import build_once
 
 LINEAGE_FILE = "veritas_lineage.json"
@@ -112,46 +112,6 @@ def grounding_arguments(dataset_root: Path) -> dict[str, str]:
     return {"grounding_labels_path": str(labels.resolve())} if labels.is_file() else {}
 
 
-# Base checkpoints committed to the repository (`veritas pretrain --ship`), so that a fresh clone's first `make demo`
-# does not spend ten minutes training what was trained here: used only when their id, which hashes every input
-# and every source file pretraining reads, is the one this code and config compute (tests/test_shipped.py checks
-# that the quickstart's is current). Data-root paths inside them are written as ROOT_PLACEHOLDER.
-SHIPPED_DIR = PROJECT_ROOT / "checkpoints"
-ROOT_PLACEHOLDER = "${VERITAS_DATA_ROOT}"
-PATH_FILES = ("config.json", "train_config.json", LINEAGE_FILE)  # the files that record data-root paths
-
-
-def ship(checkpoint_folder: Path, root: Path) -> Path:
-    """Copy a pretrained `<root>/checkpoints/pretrain-<id>` into SHIPPED_DIR: weights and metadata, and its
-    demonstrations (`demos/`, which fine-tuning mixes in), with the data root replaced by ROOT_PLACEHOLDER (no
-    machine path enters the repository)."""
-    source, dest = Path(checkpoint_folder), SHIPPED_DIR / Path(checkpoint_folder).name
-    if not has_weights(source):
-        raise FileNotFoundError(f"{source} holds no trained checkpoint to ship")
-    prefix = str(Path(root).resolve())
-    demos = Path(json.loads((source / "pretrained_model" / LINEAGE_FILE).read_text())["dataset"])
-
-    def build(target: Path) -> None:
-        shutil.copytree(source / "pretrained_model", target / "pretrained_model")
-        shutil.copytree(demos, target / "demos")
-        for name in PATH_FILES:
-            path = target / "pretrained_model" / name
-            if path.is_file():
-                path.write_text(path.read_text().replace(prefix, ROOT_PLACEHOLDER))
-
-    build_once(dest, build, complete=has_weights)
-    return dest
-
-
-def unpack_shipped(shipped: Path, target: Path, root: Path) -> None:
-    """A shipped checkpoint as `<root>/checkpoints/pretrain-<id>` (`target`), its paths under this data root."""
-    shutil.copytree(shipped / "pretrained_model", target / "pretrained_model")
-    for name in PATH_FILES:
-        path = target / "pretrained_model" / name
-        if path.is_file():
-            path.write_text(path.read_text().replace(ROOT_PLACEHOLDER, str(Path(root).resolve())))
-
-
 def has_weights(checkpoint_folder: Path) -> bool:
     """A published checkpoint folder (`<root>/checkpoints/<id>`) holds its weights."""
     return (Path(checkpoint_folder) / "pretrained_model" / "model.safetensors").is_file()
@@ -209,13 +169,9 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
 
     if has_weights(final):
         return PretrainResult(final / "pretrained_model", dataset_root, pretrain_id, True, time.perf_counter() - start)
-    shipped = SHIPPED_DIR / final.name
-    if has_weights(shipped):  # trained here before and committed, with its demonstrations (fine-tuning mixes them)
-        if is_dataset(shipped / "demos"):
-            build_once(dataset_root, lambda target: shutil.copytree(shipped / "demos", target), complete=is_dataset)
-        else:
-            build_once(dataset_root, build_demos, complete=is_dataset)
-        build_once(final, lambda target: unpack_shipped(shipped, target, root), complete=has_weights)
+    from veritas_core.shipped import install_shipped  # not in generators/: how checkpoints ship never re-keys one
+
+    if install_shipped(final, dataset_root, root, build_demos):  # trained here before and committed
         return PretrainResult(final / "pretrained_model", dataset_root, pretrain_id, True, time.perf_counter() - start)
     build_once(dataset_root, build_demos, complete=is_dataset)
     built = build_once(final, build_checkpoint, complete=has_weights)
