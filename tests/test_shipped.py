@@ -1,0 +1,76 @@
+"""The base checkpoint committed under checkpoints/ is the one `veritas pretrain` makes from this code and config:
+its id (a hash of every pretraining input and source file) is current, it carries no machine path, and it loads.
+When this fails after an edit to what pretraining reads, re-train and re-ship it:
+`veritas pretrain -c configs/quickstart.yaml --ship`, then commit checkpoints/."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from veritas_core.config import load_config
+from veritas_core.generators.pretrain import LINEAGE_FILE
+from veritas_core.shipped import PATH_FILES, ROOT_PLACEHOLDER, SHIPPED_DIR
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def current_id(config_path: Path) -> str:
+    from veritas_core.envs.tabletop.env import TabletopEnv
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.generators.pretrain import pretrain_inputs
+    from veritas_core.hashing import content_hash
+
+    config = load_config(config_path)
+    camera = TabletopEnv(config.sim.tasks[0], image_size=config.sim.image_size, render=False).camera
+    return content_hash(pretrain_inputs(config, FeatureEncoder(camera=camera, kind=config.pretrain.observation)))
+
+
+def test_the_demo_base_checkpoint_is_shipped_and_current():
+    wanted = SHIPPED_DIR / f"pretrain-{current_id(CONFIGS / 'quickstart.yaml')}"
+    shipped = sorted(p.name for p in SHIPPED_DIR.glob("pretrain-*"))
+    assert (wanted / "pretrained_model" / "model.safetensors").is_file(), (
+        f"{wanted.name} is not shipped (found: {shipped or 'none'}): pretraining's inputs or sources changed; run "
+        "`veritas pretrain -c configs/quickstart.yaml --ship` and commit checkpoints/"
+    )
+    lineage = json.loads((wanted / "pretrained_model" / LINEAGE_FILE).read_text())
+    assert lineage["kind"] == "pretrain" and lineage["pretrain_id"] == wanted.name.removeprefix("pretrain-")
+
+
+def test_nothing_stale_or_machine_specific_is_shipped():
+    current = {f"pretrain-{current_id(path)}" for path in CONFIGS.glob("*.yaml")}
+    for folder in SHIPPED_DIR.glob("pretrain-*"):
+        assert folder.name in current, f"{folder} matches no config's current pretraining: remove it"
+        for name in PATH_FILES:
+            path = folder / "pretrained_model" / name
+            if path.is_file():
+                text = path.read_text()
+                assert "/work/" not in text and "/home/" not in text and "/tmp/" not in text, f"{path}: machine path"
+
+
+def test_pretraining_on_a_fresh_data_root_uses_the_shipped_checkpoint_and_demos(tmp_path):
+    """What a fresh clone's `make demo` does first: no training, no demonstration collection; the checkpoint's
+    recorded paths point into this data root, fine-tuning finds the demonstrations to mix in, and it samples."""
+    import numpy as np
+
+    from veritas_core.envs.tabletop.env import TabletopEnv
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+    from veritas_core.generators.pretrain import pretrain
+    from veritas_core.lerobot_io import is_dataset
+
+    result = pretrain(load_config(CONFIGS / "quickstart.yaml"), workers=0, root=tmp_path)
+    assert result.reused and result.seconds < 60
+    assert result.checkpoint == tmp_path / "checkpoints" / f"pretrain-{result.pretrain_id}" / "pretrained_model"
+    for name in PATH_FILES:
+        path = result.checkpoint / name
+        if path.is_file():
+            assert ROOT_PLACEHOLDER not in path.read_text()
+    lineage = json.loads((result.checkpoint / LINEAGE_FILE).read_text())
+    assert Path(lineage["dataset"]) == result.dataset and is_dataset(result.dataset)
+    env = TabletopEnv("carrot_on_plate")
+    try:
+        obs = env.reset(layout=0)
+        batch = LeRobotGenerator(result.checkpoint).sample(obs, env.instruction, 4, seed=0)
+    finally:
+        env.close()
+    assert batch.actions.shape[0] == 4 and batch.actions.shape[2] == 7 and np.all(np.isfinite(batch.actions))
