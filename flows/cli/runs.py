@@ -145,8 +145,9 @@ def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption =
         verdict = "success" if sheet["success"] else "FAILED"
         console.print(f"  {task}: expert {verdict} in {sheet['length']} steps -> {sheet['path']}", highlight=False)
     console.print(
-        f"\nThe flywheel ({experiment.flywheel.rounds} round(s); the base policy is pretrained on first use, about "
-        "11 min here, then reused; planner: offline, a stand-in for the VLM):"
+        f"\nThe flywheel ({experiment.flywheel.rounds} round(s); the base policy comes from checkpoints/ when the "
+        "shipped one is current, else it is pretrained on first use (about 15 min here); planner: offline, a "
+        "stand-in for the VLM):"
     )
     result = _run_flywheel(experiment)
     for r in result["rounds"]:
