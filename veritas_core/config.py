@@ -237,9 +237,10 @@ class FlywheelConfig(Section):
         "none", description="camera frames in the exported datasets (the embedded policy reads none)"
     )
     action_labels: Literal["executed", "denoised"] = Field(
-        "executed",
-        description="D_auto's actions: as executed, or denoised (motion deltas averaged over 5 steps, "
-        "jaw snapped open/closed): the policy's sampling noise is then not cloned",
+        "denoised",
+        description="D_auto's actions: denoised (motion deltas averaged over 5 steps, jaw snapped open/closed, "
+        "so the policy's sampling noise is not cloned; on the generalist, round 2: +12 points against -4 as "
+        "executed) or as executed",
     )
     evaluate_steered: bool = Field(True, description="also evaluate each checkpoint with steering")
     allow_privileged: bool = Field(False, description="let a privileged verifier or planner (oracle_lookahead, "
