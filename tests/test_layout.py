@@ -77,3 +77,17 @@ def test_a_fresh_checkout_gets_its_prefect_home(tmp_path):
 def test_python_version_is_pinned_for_pyenv_and_uv():
     assert (ROOT / ".python-version").read_text().strip() == "3.12.1"
     assert sys.version_info[:2] == (3, 12)
+
+
+def test_importing_lerobot_leaves_the_root_logger_to_prefect():
+    """A LeRobot import that logs would otherwise install Python's default root handler, and `make demo` printed
+    every Prefect task log as `INFO:prefect.task_runs:...`."""
+    import subprocess
+    import sys
+
+    probe = ("from veritas_core.runtime_env import apply_project_env; apply_project_env(); import logging; "
+             "import lerobot.policies.factory; "
+             "print(sum(type(h) is logging.StreamHandler for h in logging.getLogger().handlers))")  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "0"

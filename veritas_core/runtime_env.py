@@ -83,3 +83,10 @@ def _quiet_library_noise() -> None:
     probe = logging.getLogger("lerobot.utils.import_utils")
     if probe.level == logging.NOTSET:
         probe.setLevel(logging.ERROR)
+    # Some LeRobot modules call logging.info() at import; with no handler on the root logger that installs
+    # Python's default one (basicConfig), and every Prefect log line then prints a second time, or instead of
+    # Prefect's own format, as "INFO:prefect.task_runs:...". A do-nothing root handler keeps the root unconfigured
+    # for whoever configures it (Prefect, a user's logging setup).
+    root = logging.getLogger()
+    if not root.handlers:
+        root.addHandler(logging.NullHandler())
