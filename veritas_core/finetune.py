@@ -153,7 +153,9 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
                    "seconds": time.perf_counter() - start, "lerobot_train_args": run.arguments()}  # fmt: skip
         atomic_write_bytes(target / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
 
-    build_once(final, build, complete=lambda folder: (folder / "pretrained_model" / "model.safetensors").is_file())
+    from veritas_core.generators.pretrain import has_weights
+
+    build_once(final, build, complete=has_weights)
     return final / "pretrained_model"
 
 

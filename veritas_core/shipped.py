@@ -37,10 +37,7 @@ def ship(checkpoint_folder: Path, root: Path) -> Path:
     def build(target: Path) -> None:
         shutil.copytree(source / "pretrained_model", target / "pretrained_model")
         shutil.copytree(demos, target / "demos")
-        for name in PATH_FILES:
-            path = target / "pretrained_model" / name
-            if path.is_file():
-                path.write_text(path.read_text().replace(prefix, ROOT_PLACEHOLDER))
+        _rewrite_paths(target / "pretrained_model", prefix, ROOT_PLACEHOLDER)
 
     build_once(dest, build, complete=has_weights)
     return dest
@@ -49,10 +46,14 @@ def ship(checkpoint_folder: Path, root: Path) -> Path:
 def unpack(shipped: Path, target: Path, root: Path) -> None:
     """A shipped checkpoint as `<root>/checkpoints/pretrain-<id>` (`target`), its paths under this data root."""
     shutil.copytree(shipped / "pretrained_model", target / "pretrained_model")
+    _rewrite_paths(target / "pretrained_model", ROOT_PLACEHOLDER, str(Path(root).resolve()))
+
+
+def _rewrite_paths(model_folder: Path, old: str, new: str) -> None:
     for name in PATH_FILES:
-        path = target / "pretrained_model" / name
+        path = model_folder / name
         if path.is_file():
-            path.write_text(path.read_text().replace(ROOT_PLACEHOLDER, str(Path(root).resolve())))
+            path.write_text(path.read_text().replace(old, new))
 
 
 def install_shipped(final: Path, dataset_root: Path, root: Path, build_demos: Callable[[Path], None]) -> bool:
