@@ -17,6 +17,8 @@ export SSL_CERT_FILE ?= /etc/ssl/certs/ca-certificates.crt
 endif
 
 PYTEST_ARGS ?=
+# The suite runs in two pytest-xdist workers: tests hold torch to one thread, so one process leaves a core idle.
+TEST_WORKERS ?= 2
 
 .PHONY: help sync test test-slow lint format demo ui doctor bench-render clean
 
@@ -32,7 +34,7 @@ sync: $(UV)  ## install the locked environment into .venv
 
 # pytest exits 5 when it collects nothing: that is "no tests", not a failure, so it is passed on as 0 here.
 test: sync  ## run the tests CI runs (everything not marked slow)
-	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(VENV_BIN)/python -m pytest $(PYTEST_ARGS); \
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(VENV_BIN)/python -m pytest -n $(TEST_WORKERS) $(PYTEST_ARGS); \
 	rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; rc=0; fi; exit $$rc
 
 test-slow: sync  ## run the slow experiments too

@@ -138,12 +138,13 @@ def test_data_scaling_fine_tunes_on_auto_and_expert_data_of_equal_size(harness, 
     from flows.experiments import data_scaling
     from veritas_core.finetune import lineage_chain
 
-    result = data_scaling(smoke)
+    # One K keeps this test to two lerobot-train runs (each ~20 s of imports alone); the loop over K is the same code.
+    result = data_scaling({**smoke, "experiments": {**smoke["experiments"], "data_sizes": [2]}})
     labels = list(result["table"])
-    assert labels == ["base", "auto K=1", "expert K=1", "auto K=2", "expert K=2"]
+    assert labels == ["base", "auto K=2", "expert K=2"]
     results = json.loads(Path(result["results"]).read_text())
     tuned = {b["label"]: b["checkpoint"] for b in results["batches"]}
-    assert len(set(tuned.values())) == 5  # base plus four distinct fine-tunes
+    assert len(set(tuned.values())) == 3  # base plus two distinct fine-tunes
     expert_dataset = lineage_chain(Path(tuned["expert K=2"]))[0]["dataset"]
     assert Path(expert_dataset).name.startswith("expert-")  # smoke mixes nothing in: the expert data itself
 
