@@ -13,9 +13,9 @@ from pathlib import Path
 def run(checkpoint: str, episodes: int = 8, task: str = "carrot_on_plate", exec_horizon: int = 4,
         verifier: str = "veritas", params: dict | None = None, data_root: str | None = None) -> dict:  # fmt: skip
     """`verifier` with `params` steers the N = 8 runs (a learned verifier's model relative to `data_root`)."""
-    from veritas_core.batch import SteerSettings, run_batch
-    from veritas_core.rollout import collection_episodes
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.steering.batch import SteerSettings, run_batch
+    from veritas_core.steering.specs import collection_episodes
 
     results = {}
     with tempfile.TemporaryDirectory() as tmp:

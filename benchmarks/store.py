@@ -18,7 +18,7 @@ from benchmarks.stats import summarize_seconds
 
 
 def _build(root: Path, commits: int, episodes_per_commit: int, steps_per_episode: int, frame_kb: int) -> list[str]:
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
 
     store, rng, ids = EpisodeStore(root), np.random.default_rng(0), []
     for c in range(commits):
@@ -41,7 +41,7 @@ def _read(root: str, wanted: list[str], whole_table: bool) -> tuple[float, float
     import pyarrow.compute as pc
     from deltalake import DeltaTable
 
-    from veritas_core.store import STEP_SCHEMA, EpisodeStore, _as_schema
+    from veritas_core.data.store import STEP_SCHEMA, EpisodeStore, _as_schema
 
     start = time.perf_counter()
     if whole_table:  # the previous implementation: read everything, then keep the wanted rows

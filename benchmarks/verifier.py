@@ -32,8 +32,8 @@ LEARNED = ("vgps", "robomonkey", "foresight")  # they need a model file: network
 def _learned(name: str, camera, folder: Path):
     """A learned verifier at its default network size (training does not change the scoring cost)."""
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.learned import IQLSettings, ScorerSettings, save_learned, train_action_scorer, train_iql
     from veritas_core.verifiers import make_verifier
+    from veritas_core.verifiers.learned import IQLSettings, ScorerSettings, save_learned, train_action_scorer, train_iql
 
     encoder = FeatureEncoder(camera=camera)
     rng = np.random.default_rng(0)

@@ -1,6 +1,6 @@
 """The paper's experiments (Sections 5.2-5.5) as flows over the same cached tasks as the flywheel.
 
-Each evaluates conditions (see `veritas_core.flywheel.steer_settings`) on the fixed evaluation layouts, one
+Each evaluates conditions (see `veritas_core.steering.conditions.steer_settings`) on the fixed evaluation layouts, one
 rollout task per (condition, sim task), then writes a report with a table, paired differences against the plain
 policy, plots, and a Prefect table + Markdown artifact:
 - `verifiers`: base vs each verifier at the config's N (experiments.verifiers), with calibration: how well each
@@ -34,9 +34,9 @@ from tasks.steps import (
     train_vgps_task,
     with_results,
 )
-from veritas_core import flywheel as lib
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
+from veritas_core.pipeline import versions
 
 
 def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str],
@@ -46,7 +46,7 @@ def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str],
     labels = labels or {}
     experiment = ExperimentConfig.model_validate(config)
     for condition in conditions:
-        lib.steer_settings(experiment, checkpoint, condition, None, {})
+        conditions.steer_settings(experiment, checkpoint, condition, None, {})
     rollouts = with_results(rollouts_task, data_root_of(config))
     workers = rollout_workers(experiment)
     futures = {c: [rollouts.submit(config, checkpoint, t, "eval", c, 0, workers) for t in experiment.sim.tasks]
@@ -58,7 +58,8 @@ def report_experiment(config: dict, name: str, checkpoint: str, evaluated: list[
                       command: str, calibrate: bool = False, pairs: list[list[str]] | None = None) -> dict:  # fmt: skip
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
-    meta = {"config_name": experiment.name, "config_hash": config_hash(experiment), "code_version": lib.code_version(),
+    meta = {"config_name": experiment.name, "config_hash": config_hash(experiment),
+            "code_version": versions.code_version(),
             "checkpoint": checkpoint, "episodes_per_task": experiment.evaluate.episodes_per_task,
             "eval_seed": experiment.evaluate.seed, "description": description, "calibrate": calibrate,
             "planner": experiment.planner.kind + (" (VLM stand-in)" if experiment.planner.kind == "offline" else ""),

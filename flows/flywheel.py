@@ -33,12 +33,13 @@ from tasks.steps import (
     train_verifier_task,
     with_results,
 )
-from veritas_core import flywheel as lib
+from veritas_core.analysis import comparison
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
+from veritas_core.data.store import EpisodeStore
+from veritas_core.data.store_check import require_whole_store
 from veritas_core.hashing import content_hash
-from veritas_core.store import EpisodeStore
-from veritas_core.store_check import require_whole_store
+from veritas_core.pipeline import versions
 from veritas_core.verifiers.base import verifier_class
 
 
@@ -118,20 +119,20 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     ids = {label: [b["batch_id"] for b in evaluated if b["label"] == label] for label in futures}
     differences = {}
     if tuned != checkpoint:
-        differences["fine-tuned - base"] = lib.paired_differences(store, ids["base"], ids["fine-tuned"])
+        differences["fine-tuned - base"] = comparison.paired_differences(store, ids["base"], ids["fine-tuned"])
     if "steered" in ids:
-        differences["steered - base"] = lib.paired_differences(store, ids["base"], ids["steered"])
+        differences["steered - base"] = comparison.paired_differences(store, ids["base"], ids["steered"])
     if "fine-tuned + steered" in ids:
-        differences["fine-tuned + steered - base"] = lib.paired_differences(
+        differences["fine-tuned + steered - base"] = comparison.paired_differences(
             store, ids["base"], ids["fine-tuned + steered"]
         )
 
     summary = {
         "round": round_k, "config_name": experiment.name, "config_hash": config_hash(experiment),
-        "code_version": lib.code_version(), "planner": experiment.planner.kind
+        "code_version": versions.code_version(), "planner": experiment.planner.kind
         + (" (VLM stand-in)" if experiment.planner.kind == "offline" else ""),
         "verifier": experiment.verifier.name, "n": experiment.steer.n, "exec_horizon": experiment.steer.exec_horizon,
-        "collect": collected, "selection": selection, "eval": lib.success_table(evaluated),
+        "collect": collected, "selection": selection, "eval": comparison.success_table(evaluated),
         "eval_batches": evaluated, "differences": differences,
         "eval_episodes_per_task": experiment.evaluate.episodes_per_task, "eval_seed": experiment.evaluate.seed,
         "checkpoint_in": checkpoint, "checkpoint_out": tuned,
@@ -221,7 +222,7 @@ def evaluate_flow(config: dict, checkpoint: str | None = None) -> dict:
     futures = {cond: [rollouts.submit(config, checkpoint, t, "eval", cond, 0, runner_workers)
                       for t in experiment.sim.tasks] for cond in conditions}  # fmt: skip
     evaluated = [b | {"label": cond} for cond, fs in futures.items() for b in (f.result() for f in fs)]
-    table = lib.success_table(evaluated)
-    create_table_artifact(key=artifact_key(experiment.name, "evaluate", lib.checkpoint_id(checkpoint)),
+    table = comparison.success_table(evaluated)
+    create_table_artifact(key=artifact_key(experiment.name, "evaluate", versions.checkpoint_id(checkpoint)),
                           table=table_rows(table))  # fmt: skip
     return {"checkpoint": checkpoint, "success": table}

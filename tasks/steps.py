@@ -1,4 +1,4 @@
-"""The flywheel's steps as Prefect tasks, each one `veritas_core.flywheel` call.
+"""The flywheel's steps as Prefect tasks, each one `veritas_core.pipeline.flywheel` call.
 
 Caching: a task's key is a content hash of its inputs (the config without its `runtime` section, checkpoint ids
 and paths, which are content-addressed folders, store versions, selection ids) and of the library's code version,
@@ -17,14 +17,15 @@ from pathlib import Path
 
 from prefect import get_run_logger, task
 
-from veritas_core import flywheel
 from veritas_core.config import ExperimentConfig
 from veritas_core.hashing import content_hash
+from veritas_core.pipeline import flywheel, versions
 from veritas_core.progress import Milestones
+from veritas_core.steering import conditions
 
 # Parameters that say how to run a step, not what it computes: never part of a cache key.
 HOW_NOT_WHAT = ("workers",)
-# Task name -> the library step whose sources version its results (veritas_core.flywheel.STEP_SOURCES).
+# Task name -> the library step whose sources version its results (veritas_core.pipeline.versions.STEP_SOURCES).
 TASK_STEP = {"experiment-report": "report", "train-vgps": "learned", "train-robomonkey": "learned",
              "train-verifier": "learned", "auto-subsets": "scaling", "expert-subsets": "scaling"}  # fmt: skip
 
@@ -34,7 +35,7 @@ def content_key(context, parameters: dict) -> str:
     if isinstance(inputs.get("config"), dict):
         inputs["config"] = {k: v for k, v in inputs["config"].items() if k != "runtime"}
     step = TASK_STEP.get(context.task.name, context.task.name)
-    return f"{context.task.name}-{content_hash({'inputs': inputs, 'code': flywheel.code_version(step)})}"
+    return f"{context.task.name}-{content_hash({'inputs': inputs, 'code': versions.code_version(step)})}"
 
 
 CACHED = {"cache_key_fn": content_key, "persist_result": True,
@@ -85,7 +86,7 @@ def pretrain_task(config: dict) -> str:
 
     experiment = _config(config)
     checkpoint = str(resolve_checkpoint(experiment, workers=experiment.rollout.workers, on_progress=progress_log()))
-    say(f"base checkpoint {flywheel.checkpoint_id(checkpoint)} ({checkpoint})")
+    say(f"base checkpoint {versions.checkpoint_id(checkpoint)} ({checkpoint})")
     return checkpoint
 
 
@@ -94,16 +95,16 @@ def rollout_run_name() -> str:
     from prefect.runtime import task_run
 
     p = task_run.parameters
-    return f"{p['purpose']}-{p['condition']}-{p['task']}@{flywheel.checkpoint_id(p['checkpoint'])}"
+    return f"{p['purpose']}-{p['condition']}-{p['task']}@{versions.checkpoint_id(p['checkpoint'])}"
 
 
 def batch_key(context, parameters: dict) -> str:
-    """A rollout task is cached on its batch id (veritas_core.flywheel.rollout_key): everything that decides its
+    """A rollout task is cached on its batch id (pipeline/flywheel.py rollout_key): everything that decides its
     episodes, including the code of the verifier that steers them and nothing else."""
     p = parameters
     config = _config(p["config"])
-    settings = flywheel.steer_settings(config, p["checkpoint"], p["condition"], None, {})
-    flywheel.refuse_privileged_collection(config, settings, p["purpose"], p["condition"])  # before any cache hit
+    settings = conditions.steer_settings(config, p["checkpoint"], p["condition"], None, {})
+    conditions.refuse_privileged_collection(config, settings, p["purpose"], p["condition"])  # before any cache hit
     return "rollouts-" + flywheel.rollout_key(config, p["checkpoint"], p["task"], p["purpose"], p["condition"],
                                               p["round_k"])  # fmt: skip
 
@@ -120,7 +121,7 @@ def rollouts_task(config: dict, checkpoint: str, task: str, purpose: str, condit
                                   round_k=round_k, root=data_root_of(config), workers=workers,
                                   on_progress=progress_log())  # fmt: skip
     say(
-        f"{purpose} {condition} on {task} with {flywheel.checkpoint_id(checkpoint)}: {batch['successes']}/"
+        f"{purpose} {condition} on {task} with {versions.checkpoint_id(checkpoint)}: {batch['successes']}/"
         f"{batch['trials']} successes [{batch['ci95_low']:.2f}, {batch['ci95_high']:.2f}], {batch['ran']} episodes "
         f"run, {batch['resumed']} already in the store; batch {batch['batch_id']}, store v{batch['store_version']}"
         + (f"; {batch['plan_errors']} without a plan (ran unsteered: see plan_error)" if batch["plan_errors"] else "")
@@ -153,15 +154,15 @@ def materialise_task(config: dict, selection_path: str, selection_id: str, check
 def finetune_task(config: dict, checkpoint: str, dataset: str) -> dict:
     result = flywheel.finetune(_config(config), checkpoint, dataset, data_root_of(config), on_progress=progress_log())
     say(
-        f"fine-tuned {flywheel.checkpoint_id(checkpoint)} on {Path(dataset).name} -> checkpoint "
-        f"{flywheel.checkpoint_id(result['checkpoint'])}"
+        f"fine-tuned {versions.checkpoint_id(checkpoint)} on {Path(dataset).name} -> checkpoint "
+        f"{versions.checkpoint_id(result['checkpoint'])}"
     )
     return result
 
 
 @task(name="report", **CACHED)
 def report_task(config: dict, summary: dict) -> dict:
-    from veritas_core.report import write_round_report
+    from veritas_core.analysis.report import write_round_report
 
     out = data_root_of(config) / "reports" / f"{summary['config_name']}-{summary['summary_id']}"
     written = write_round_report(summary, out, overlays=_config(config).flywheel.report_overlays)
@@ -172,8 +173,8 @@ def report_task(config: dict, summary: dict) -> dict:
 @task(name="experiment-report", **CACHED)
 def experiment_report_task(config: dict, experiment: str, evaluated: list[dict], meta: dict) -> dict:
     """Tables, paired differences, calibration (verifier comparison), plots and report.md of one experiment."""
-    from veritas_core.experiments import summarise_conditions
-    from veritas_core.report import write_experiment_report
+    from veritas_core.analysis.comparison import summarise_conditions
+    from veritas_core.analysis.report import write_experiment_report
 
     parsed = _config(config)
     store = evaluated[0]["store"]
@@ -212,7 +213,7 @@ def train_robomonkey_task(config: dict, checkpoint: str) -> dict:
 @task(name="auto-subsets", **CACHED)
 def auto_subsets_task(config: dict, selection_path: str, selection_id: str, checkpoint: str, sizes: list[int]) -> dict:
     """K -> the dataset of the first K verified successes per task (mixed as the fine-tune is configured)."""
-    from veritas_core.scaling import auto_subsets
+    from veritas_core.training.scaling import auto_subsets
 
     return auto_subsets(_config(config), selection_path, checkpoint, sizes, data_root_of(config))
 
@@ -220,7 +221,7 @@ def auto_subsets_task(config: dict, selection_path: str, selection_id: str, chec
 @task(name="expert-subsets", **CACHED)
 def expert_subsets_task(config: dict, checkpoint: str, sizes: list[int], workers: int = 0) -> dict:
     """K -> the dataset of K scripted-expert demonstrations per task on fresh layouts."""
-    from veritas_core.scaling import expert_subsets
+    from veritas_core.training.scaling import expert_subsets
 
     return expert_subsets(_config(config), checkpoint, sizes, data_root_of(config), workers=workers,
                           on_progress=progress_log())  # fmt: skip

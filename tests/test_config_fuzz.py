@@ -62,8 +62,8 @@ def set_at(tree: dict, path: tuple[str, ...], value) -> dict:
 
 def used_first(config: ExperimentConfig) -> None:
     """What every run does with a config before any episode: each must work on an accepted config."""
-    from veritas_core.flywheel import steer_settings
     from veritas_core.planning.planners import make_planner
+    from veritas_core.steering.conditions import steer_settings
 
     assert ExperimentConfig.model_validate(config.model_dump(mode="json")) == config  # round-trips
     config_hash(config)

@@ -60,7 +60,7 @@ def test_verifier_comparison_reports_success_differences_and_calibration(harness
 
 
 def test_length_matched_calibration_sees_no_signal_in_scores_that_ignore_the_chunks():
-    from veritas_core.experiments import calibration
+    from veritas_core.analysis.comparison import calibration
 
     # A verifier whose per-decision scores repeat the same draws in every episode (chance, ignoring what it scores):
     # successes end after 6 decisions, failures run 15. The all-decision mean differs by length alone.
@@ -75,7 +75,7 @@ def test_length_matched_calibration_sees_no_signal_in_scores_that_ignore_the_chu
 
 def test_n_and_horizon_sweeps_run_as_conditions(harness, smoke):
     from flows.experiments import horizon_sweep, n_sweep
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
 
     n = n_sweep(smoke)
     assert list(n["table"]) == ["base", "steered:n=2", "steered:n=4"]
@@ -90,8 +90,8 @@ def test_n_and_horizon_sweeps_run_as_conditions(harness, smoke):
 
 def test_rounds_experiment_and_the_generated_results_section(harness, smoke, tmp_path):
     from flows.experiments import rounds_experiment
-    from veritas_core.report import RESULTS_BEGIN, RESULTS_END, replace_results_section
-    from veritas_core.results import collect, render_section
+    from veritas_core.analysis.report import RESULTS_BEGIN, RESULTS_END, replace_results_section
+    from veritas_core.analysis.results import collect, render_section
 
     result = rounds_experiment(smoke)
     labels = list(result["table"])
@@ -119,7 +119,7 @@ def test_rounds_experiment_and_the_generated_results_section(harness, smoke, tmp
 
 def test_a_bad_condition_is_refused_before_anything_runs(smoke):
     from veritas_core.config import ExperimentConfig
-    from veritas_core.flywheel import steer_settings
+    from veritas_core.steering.conditions import steer_settings
 
     config = ExperimentConfig.model_validate(smoke)
     with pytest.raises(ValueError, match="unknown verifier 'veritass'"):
@@ -136,7 +136,7 @@ def test_a_bad_condition_is_refused_before_anything_runs(smoke):
 
 def test_data_scaling_fine_tunes_on_auto_and_expert_data_of_equal_size(harness, smoke):
     from flows.experiments import data_scaling
-    from veritas_core.finetune import lineage_chain
+    from veritas_core.training.finetune import lineage_chain
 
     # One K keeps this test to two lerobot-train runs (each ~20 s of imports alone); the loop over K is the same code.
     result = data_scaling({**smoke, "experiments": {**smoke["experiments"], "data_sizes": [2]}})
@@ -153,7 +153,7 @@ def test_two_names_for_the_same_steering_run_its_episodes_once(harness, smoke):
     from prefect import flow
 
     from flows.experiments import evaluate_conditions
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
 
     @flow
     def both(config: dict) -> list[dict]:
@@ -175,7 +175,7 @@ def test_two_names_for_the_same_steering_run_its_episodes_once(harness, smoke):
 
 
 def test_the_headline_figures_come_from_the_n8_verifier_comparison(tmp_path):
-    from veritas_core.results import best_verifier, headline, render_section
+    from veritas_core.analysis.results import best_verifier, headline, render_section
 
     def rate(k, n):
         return {"successes": k, "trials": n, "rate": k / n, "ci95_low": 0.0, "ci95_high": 1.0}
@@ -236,7 +236,7 @@ def test_the_headline_figures_come_from_the_n8_verifier_comparison(tmp_path):
 
 
 def test_every_episode_ends_in_exactly_one_kind():
-    from veritas_core.taxonomy import KINDS, failure_kind, taxonomy
+    from veritas_core.analysis.taxonomy import KINDS, failure_kind, taxonomy
 
     base = {"task": "t", "success": False, "failure_reason": None, "first_success_step": None,
             "moved_wrong_obj": False, "grasped": True}  # fmt: skip
@@ -261,8 +261,8 @@ def test_every_episode_ends_in_exactly_one_kind():
 def test_the_published_results_page_is_what_results_renders():
     """docs/results.md's generated section is render_section(results/) exactly: no figure typed by hand, none
     stale, and no machine path."""
-    from veritas_core.report import RESULTS_BEGIN, RESULTS_END
-    from veritas_core.results import render_section
+    from veritas_core.analysis.report import RESULTS_BEGIN, RESULTS_END
+    from veritas_core.analysis.results import render_section
 
     root = Path(__file__).resolve().parents[1]
     page = (root / "docs" / "results.md").read_text()

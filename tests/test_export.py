@@ -12,9 +12,9 @@ import pytest
 
 @pytest.fixture(scope="module")
 def tiny_store(tiny_pretrain, tmp_path_factory):
-    from veritas_core.batch import SteerSettings, run_batch
-    from veritas_core.rollout import collection_episodes
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.steering.batch import SteerSettings, run_batch
+    from veritas_core.steering.specs import collection_episodes
 
     root = tmp_path_factory.mktemp("export")
     store = EpisodeStore(root / "store")
@@ -26,7 +26,7 @@ def tiny_store(tiny_pretrain, tmp_path_factory):
 
 
 def every_episode(store):
-    from veritas_core.selection import Selection
+    from veritas_core.data.selection import Selection
 
     ids = tuple(sorted(store.episodes().column("episode_id").to_pylist()))
     return Selection(f"all-{len(ids)}", store.version(), "all", {}, ids)
@@ -35,7 +35,7 @@ def every_episode(store):
 def test_export_loads_offline_and_lerobot_train_runs_on_it(tiny_pretrain, tiny_store, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from veritas_core.export import export_lerobot
+    from veritas_core.data.export import export_lerobot
     from veritas_core.generators.features import FeatureEncoder
     from veritas_core.generators.lerobot_train import STEP_COUNT, TrainRun, run_lerobot_train
     from veritas_core.generators.pretrain import FLOW_PLUGIN
@@ -74,10 +74,10 @@ import os, signal, sys
 from veritas_core.runtime_env import apply_project_env
 apply_project_env()
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from veritas_core.export import export_lerobot
+from veritas_core.data.export import export_lerobot
 from veritas_core.generators.features import FeatureEncoder
-from veritas_core.selection import Selection
-from veritas_core.store import EpisodeStore
+from veritas_core.data.selection import Selection
+from veritas_core.data.store import EpisodeStore
 
 original = LeRobotDataset.save_episode
 def save_then_die(self, *args, **kwargs):
@@ -92,9 +92,9 @@ export_lerobot(store, Selection("killed", store.version(), "all", {}, ids), Feat
 
 
 def test_a_killed_export_leaves_no_dataset_and_the_next_one_completes(tiny_pretrain, tiny_store):
-    from veritas_core.export import auto_dataset_name, export_lerobot
+    from veritas_core.data.export import auto_dataset_name, export_lerobot
+    from veritas_core.data.selection import Selection
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.selection import Selection
 
     root, store = tiny_store
     ckpt = tiny_pretrain[2].checkpoint
@@ -110,7 +110,7 @@ def test_a_killed_export_leaves_no_dataset_and_the_next_one_completes(tiny_pretr
 def test_a_verified_success_is_cloned_up_to_just_after_it_first_held():
     """As the demonstrations end IDLE_TAIL steps after the expert is done, so does a success in D_auto: the rest
     is the policy wandering until the step limit."""
-    from veritas_core.export import auto_dataset_name, training_length
+    from veritas_core.data.export import auto_dataset_name, training_length
     from veritas_core.generators.demos import IDLE_TAIL
 
     assert training_length({"success": True, "first_success_step": 20, "length": 60}) == 20 + IDLE_TAIL
@@ -125,7 +125,7 @@ def test_denoised_labels_keep_the_motion_and_drop_the_sampling_noise():
     summed displacement stays near the executed one, and every jaw command is open or closed."""
     import numpy as np
 
-    from veritas_core.export import GRIPPER, denoised_actions
+    from veritas_core.data.export import GRIPPER, denoised_actions
 
     rng = np.random.default_rng(0)
     t = np.linspace(0, 1, 60)[:, None]
@@ -144,7 +144,7 @@ def test_denoised_export_is_its_own_dataset(tiny_pretrain, tiny_store):
     import numpy as np
     import pyarrow.parquet as pq
 
-    from veritas_core.export import ExportError, export_lerobot
+    from veritas_core.data.export import ExportError, export_lerobot
     from veritas_core.generators.features import FeatureEncoder
 
     root, store = tiny_store
@@ -166,9 +166,9 @@ def test_denoised_export_is_its_own_dataset(tiny_pretrain, tiny_store):
 
 
 def test_an_empty_selection_is_refused(tiny_pretrain, tiny_store):
-    from veritas_core.export import ExportError, export_lerobot
+    from veritas_core.data.export import ExportError, export_lerobot
+    from veritas_core.data.selection import Selection
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.selection import Selection
 
     root, store = tiny_store
     with pytest.raises(ExportError, match="holds no episodes"):
@@ -197,11 +197,11 @@ def test_finetuning_changes_the_policy_and_records_its_lineage(tiny_pretrain, ti
     from typer.testing import CliRunner
 
     from flows.cli import app
+    from veritas_core.data.export import export_lerobot
     from veritas_core.envs.tabletop.env import TabletopEnv
-    from veritas_core.export import export_lerobot
-    from veritas_core.finetune import checkpoint_stats, finetune
     from veritas_core.generators.features import FeatureEncoder
     from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+    from veritas_core.training.finetune import checkpoint_stats, finetune
 
     root, store = tiny_store
     base = tiny_pretrain[2].checkpoint
@@ -229,9 +229,9 @@ def test_finetuning_changes_the_policy_and_records_its_lineage(tiny_pretrain, ti
 def test_export_with_camera_frames_loads_in_lerobot(tiny_pretrain, tiny_store, mode):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from veritas_core.export import export_lerobot
+    from veritas_core.data.export import export_lerobot
+    from veritas_core.data.lerobot_io import IMAGE_KEY
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.lerobot_io import IMAGE_KEY
 
     root, store = tiny_store
     path = export_lerobot(store, every_episode(store), FeatureEncoder.load(tiny_pretrain[2].checkpoint), root,
@@ -248,9 +248,9 @@ def test_export_with_camera_frames_loads_in_lerobot(tiny_pretrain, tiny_store, m
 def test_mixing_pretraining_episodes_reaches_the_asked_frame_share(tiny_pretrain, tiny_store):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from veritas_core.export import ExportError, export_lerobot, mix_with_pretraining
+    from veritas_core.data.export import ExportError, export_lerobot, mix_with_pretraining
+    from veritas_core.data.lerobot_io import read_episodes
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.lerobot_io import read_episodes
 
     root, store = tiny_store
     auto = export_lerobot(store, every_episode(store), FeatureEncoder.load(tiny_pretrain[2].checkpoint), root)
@@ -278,9 +278,9 @@ def test_finetune_refuses_bad_inputs_before_any_work_naming_the_file(tiny_pretra
     another encoder's shapes: each a clear error naming the file or feature, and no lerobot-train started."""
     import shutil
 
-    from veritas_core.export import export_lerobot
-    from veritas_core.finetune import FinetuneInputError, finetune
+    from veritas_core.data.export import export_lerobot
     from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.training.finetune import FinetuneInputError, finetune
 
     root, store = tiny_store
     good_ckpt = tiny_pretrain[2].checkpoint

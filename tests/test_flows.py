@@ -70,8 +70,8 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     import logging
 
     from flows.flywheel import flywheel
-    from veritas_core.finetune import lineage_chain
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.training.finetune import lineage_chain
 
     config = tiny_flywheel(tiny_pretrain[1])  # the session data root, where the tiny base is already trained
     records: list[logging.LogRecord] = []
@@ -149,7 +149,7 @@ def test_a_flywheel_killed_during_rollouts_resumes_without_duplicates(harness, t
     from prefect.settings import PREFECT_API_URL
 
     from flows.flywheel import flywheel
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
 
     checkpoint = str(tiny_pretrain[2].checkpoint)
     config = tiny_flywheel(tmp_path, generator={"kind": "lerobot", "checkpoint": checkpoint},
@@ -186,7 +186,7 @@ def test_rollouts_fan_out_on_a_dask_cluster_bound_to_localhost(harness, tiny_pre
 
     from flows.flywheel import evaluate_flow, task_runner
     from veritas_core.config import ExperimentConfig
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
 
     # Worker processes report their task runs to this test's Prefect server, not a temporary one each.
     monkeypatch.setenv("PREFECT_API_URL", PREFECT_API_URL.value())

@@ -32,9 +32,9 @@ def test_the_hold_and_placed_labels_read_only_proprioception_and_detections():
 @pytest.fixture(scope="module")
 def store_of_expert_episodes(tmp_path_factory):
     """Noisy scripted-expert episodes of one task, logged by the steering loop (frames, proprioception)."""
+    from veritas_core.data.store import EpisodeStore
     from veritas_core.envs.tabletop.env import TabletopEnv
-    from veritas_core.steering import EpisodeSpec, run_steered_episode
-    from veritas_core.store import EpisodeStore
+    from veritas_core.steering.episode import EpisodeSpec, run_steered_episode
     from veritas_core.verifiers import make_verifier
 
     env = TabletopEnv("carrot_on_plate")

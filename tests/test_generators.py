@@ -13,7 +13,7 @@ from veritas_core.envs.tabletop.tasks import TASKS
 from veritas_core.generators.base import NonFiniteActionError, check_finite
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.generators.lerobot_adapter import CheckpointError, LeRobotGenerator, check_checkpoint
-from veritas_core.rollout import chunk_spread, evaluation_episodes
+from veritas_core.steering.specs import chunk_spread, evaluation_episodes
 
 
 @pytest.fixture(scope="module")
@@ -208,8 +208,8 @@ def test_spread_runs_the_plain_policy_through_the_batch_runner_with_the_base_see
 
     from flows.cli import app
     from veritas_core.config import ExperimentConfig
-    from veritas_core.flywheel import batch_rows, rollout_report
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore, batch_rows
+    from veritas_core.pipeline.flywheel import rollout_report
 
     config = tmp_path / "tiny.yaml"
     config.write_text(_json.dumps({**TINY, "sim": {"tasks": ["stack_cube"]}, "runtime": {"data_root": str(tmp_path)}}))

@@ -24,6 +24,44 @@ def test_veritas_core_never_imports_prefect_in_source():
     assert not offenders
 
 
+def _imports(path: Path) -> list[str]:
+    names = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names += [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.append(node.module)
+    return names
+
+
+# Lower layers never reach up: reading runs (analysis) never runs the pipeline, and neither the store nor an
+# episode knows about the flywheel that schedules them.
+NEVER_IMPORTS = {
+    "analysis": ("veritas_core.pipeline", "veritas_core.training"),
+    "data": ("veritas_core.pipeline", "veritas_core.analysis.report", "veritas_core.training"),
+    "steering": ("veritas_core.pipeline", "veritas_core.training"),
+    "envs": ("veritas_core.pipeline", "veritas_core.steering", "veritas_core.data"),
+}
+
+
+def test_imports_run_one_way_between_the_packages():
+    offenders = [
+        f"{path.relative_to(ROOT)} imports {name}"
+        for package, banned in NEVER_IMPORTS.items()
+        for path in (ROOT / "veritas_core" / package).rglob("*.py")
+        for name in _imports(path)
+        if name.startswith(banned)
+    ]
+    assert not offenders
+
+
+def test_the_library_has_few_flat_modules_beside_its_packages():
+    """The tree reads like the pipeline: the flat modules left are the shared utilities."""
+    flat = {p.stem for p in (ROOT / "veritas_core").glob("*.py")} - {"__init__"}
+    assert flat <= {"atomic_io", "config", "doctor", "hashing", "images", "progress", "render_probe", "runtime_env",
+                    "shipped", "staging"}  # fmt: skip
+
+
 def test_importing_every_veritas_core_module_does_not_load_prefect():
     modules = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts) for p in (ROOT / "veritas_core").rglob("*.py"))
     code = (

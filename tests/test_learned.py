@@ -8,7 +8,7 @@ import pytest
 
 
 def test_iql_learns_which_action_leads_to_success():
-    from veritas_core.learned import IQLSettings, train_iql
+    from veritas_core.verifiers.learned import IQLSettings, train_iql
 
     # One-step episodes: success (reward 1) exactly when the action's first coordinate is positive.
     rng = np.random.default_rng(0)
@@ -24,7 +24,7 @@ def test_iql_learns_which_action_leads_to_success():
 
 
 def test_iql_propagates_a_terminal_reward_back_through_an_episode():
-    from veritas_core.learned import IQLSettings, train_iql
+    from veritas_core.verifiers.learned import IQLSettings, train_iql
 
     # A 5-state chain: 'right' (a = +1) moves towards the goal (reward at the end), 'left' stays put.
     s, a, r, s2, d = [], [], [], [], []
@@ -44,12 +44,12 @@ def test_iql_propagates_a_terminal_reward_back_through_an_episode():
 
 
 def test_vgps_trains_from_store_episodes_and_steers(tiny_pretrain, tmp_path):
-    from veritas_core.batch import SteerSettings, run_batch
+    from veritas_core.data.store import EpisodeStore
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.learned import IQLSettings, fit_from_store, load_model
-    from veritas_core.rollout import collection_episodes
-    from veritas_core.store import EpisodeStore
+    from veritas_core.steering.batch import SteerSettings, run_batch
+    from veritas_core.steering.specs import collection_episodes
     from veritas_core.verifiers import make_verifier
+    from veritas_core.verifiers.learned import IQLSettings, fit_from_store, load_model
 
     store = EpisodeStore(tmp_path / "store")
     ckpt = str(tiny_pretrain[2].checkpoint)
@@ -70,7 +70,7 @@ def test_vgps_trains_from_store_episodes_and_steers(tiny_pretrain, tmp_path):
 
 
 def test_action_scorer_prefers_actions_near_the_demonstrated_ones():
-    from veritas_core.learned import ScorerSettings, train_action_scorer
+    from veritas_core.verifiers.learned import ScorerSettings, train_action_scorer
 
     rng = np.random.default_rng(1)
     s = rng.normal(size=(3000, 3))
@@ -83,13 +83,13 @@ def test_action_scorer_prefers_actions_near_the_demonstrated_ones():
 
 
 def test_robomonkey_proposals_follow_the_samples_and_it_steers(tiny_pretrain, tmp_path):
-    from veritas_core.batch import SteerSettings, run_batch
+    from veritas_core.data.store import EpisodeStore
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.learned import ScorerSettings, fit_scorer_from_dataset
-    from veritas_core.rollout import collection_episodes
-    from veritas_core.store import EpisodeStore
+    from veritas_core.steering.batch import SteerSettings, run_batch
+    from veritas_core.steering.specs import collection_episodes
     from veritas_core.verifiers import make_verifier
     from veritas_core.verifiers.base import VerifierContext
+    from veritas_core.verifiers.learned import ScorerSettings, fit_scorer_from_dataset
 
     ckpt = tiny_pretrain[2].checkpoint
     path = fit_scorer_from_dataset(tiny_pretrain[2].dataset, FeatureEncoder.load(ckpt), tmp_path,

@@ -9,7 +9,7 @@ from decoys import ExpertAmongDecoys
 
 from veritas_core.envs.tabletop.env import TabletopEnv
 from veritas_core.envs.tabletop.expert import ScriptedExpert
-from veritas_core.steering import EpisodeSpec, run_steered_episode
+from veritas_core.steering.episode import EpisodeSpec, run_steered_episode
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +52,7 @@ def test_a_snapshot_restored_into_another_env_continues_exactly(env):
 
 
 def test_the_stage_potential_orders_an_expert_episode_and_does_not_saturate_at_success(env):
-    from veritas_core.audit import stage_of
+    from veritas_core.analysis.audit import stage_of
     from veritas_core.envs.tabletop.potential import stage_potential
 
     obs = env.reset(layout=0)
@@ -111,7 +111,7 @@ def test_the_oracle_planner_draws_the_experts_path_with_its_gripper_events(env):
 
 
 def test_kendall_tau_and_the_decision_metrics():
-    from veritas_core.audit import audit_metrics, kendall_tau_b, stage_of
+    from veritas_core.analysis.audit import audit_metrics, kendall_tau_b, stage_of
 
     assert kendall_tau_b([1, 2, 3], [10, 20, 30]) == pytest.approx(1.0)
     assert kendall_tau_b([3, 2, 1], [10, 20, 30]) == pytest.approx(-1.0)
@@ -130,9 +130,9 @@ def test_kendall_tau_and_the_decision_metrics():
 
 
 def test_an_audited_episode_logs_the_oracle_beside_the_choice_and_replays_offline(env, tmp_path):
-    from veritas_core.audit import audit_metrics, replay_scores
+    from veritas_core.analysis.audit import audit_metrics, replay_scores
+    from veritas_core.data.store import EpisodeStore
     from veritas_core.planning.planners import OfflinePlanner
-    from veritas_core.store import EpisodeStore
     from veritas_core.verifiers import make_verifier
 
     spec = EpisodeSpec("carrot_on_plate", 1, None, sample_seed=1)
@@ -153,7 +153,8 @@ def test_an_audited_episode_logs_the_oracle_beside_the_choice_and_replays_offlin
 
 def test_a_privileged_reference_never_collects_training_data_unless_allowed(tiny_pretrain):
     from veritas_core.config import ExperimentConfig
-    from veritas_core.flywheel import rollouts, steer_settings
+    from veritas_core.pipeline.flywheel import rollouts
+    from veritas_core.steering.conditions import steer_settings
 
     config, root, result = tiny_pretrain
     checkpoint = str(result.checkpoint)

@@ -53,10 +53,10 @@ def test_pretraining_on_a_fresh_data_root_uses_the_shipped_checkpoint_and_demos(
     recorded paths point into this data root, fine-tuning finds the demonstrations to mix in, and it samples."""
     import numpy as np
 
+    from veritas_core.data.lerobot_io import is_dataset
     from veritas_core.envs.tabletop.env import TabletopEnv
     from veritas_core.generators.lerobot_adapter import LeRobotGenerator
     from veritas_core.generators.pretrain import pretrain
-    from veritas_core.lerobot_io import is_dataset
 
     result = pretrain(load_config(CONFIGS / "quickstart.yaml"), workers=0, root=tmp_path)
     assert result.reused and result.seconds < 60

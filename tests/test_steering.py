@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from decoys import ExpertAmongDecoys
 
-from veritas_core.steering import EpisodeSpec, run_steered_episode, select_best
+from veritas_core.steering.episode import EpisodeSpec, run_steered_episode, select_best
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,7 @@ def test_store_round_trip_versions_and_readers(env, tmp_path):
     import polars as pl
 
     from datasets import Dataset
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
 
     store = EpisodeStore(tmp_path / "store")
     a = run(env, "first_sample", 0)
@@ -92,7 +92,7 @@ def test_a_store_written_before_columns_were_added_still_reads_and_takes_new_epi
     import pyarrow as pa
     from deltalake import write_deltalake
 
-    from veritas_core.store import EPISODE_SCHEMA, STEP_SCHEMA, EpisodeStore
+    from veritas_core.data.store import EPISODE_SCHEMA, STEP_SCHEMA, EpisodeStore
 
     store = EpisodeStore(tmp_path / "store")
     old = run(env, "first_sample", 0)
@@ -111,7 +111,7 @@ def test_a_store_written_before_columns_were_added_still_reads_and_takes_new_epi
 
 
 def test_a_store_whose_first_commit_is_still_being_written_does_not_exist_yet(env, tmp_path):
-    from veritas_core.store import EpisodeStore, StoreError
+    from veritas_core.data.store import EpisodeStore, StoreError
 
     store = EpisodeStore(tmp_path / "store")
     log = store.episodes_path / "_delta_log"
@@ -128,7 +128,7 @@ def test_a_store_whose_first_commit_is_still_being_written_does_not_exist_yet(en
 def test_mcap_file_reads_back_with_schemas_and_counts(env, tmp_path):
     from mcap.reader import make_reader
 
-    from veritas_core.mcap_log import write_episode_mcap
+    from veritas_core.data.mcap_log import write_episode_mcap
 
     record = run(env, "veritas", 0)
     path = write_episode_mcap(tmp_path / "e.mcap", record, env.camera, {"episode_id": "e1", "config_hash": "abc"})
@@ -149,8 +149,8 @@ def test_mcap_file_reads_back_with_schemas_and_counts(env, tmp_path):
 
 
 def test_selection_rules_and_ids(env, tmp_path):
-    from veritas_core.selection import OfflineJudge, select_episodes
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.selection import OfflineJudge, select_episodes
+    from veritas_core.data.store import EpisodeStore
 
     store = EpisodeStore(tmp_path / "store")
     good = run(env, "veritas", 0, depth_aware=True)
@@ -180,7 +180,7 @@ def test_selection_rules_and_ids(env, tmp_path):
 
 
 def tiny_settings(tiny_pretrain, tmp_path, verifier="veritas"):
-    from veritas_core.batch import SteerSettings
+    from veritas_core.steering.batch import SteerSettings
 
     params = {"depth_aware": True} if verifier == "veritas" else {}
     meta = {"config_hash": "cfg", "checkpoint_id": "tiny", "round": 0, "split": "train"}
@@ -199,9 +199,9 @@ def whole_episodes_only(store) -> bool:
 
 
 def test_parallel_batch_commits_whole_episodes_with_mcap(tiny_pretrain, tmp_path):
-    from veritas_core.batch import run_batch
-    from veritas_core.rollout import collection_episodes
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.steering.batch import run_batch
+    from veritas_core.steering.specs import collection_episodes
 
     store = EpisodeStore(tmp_path / "store")
     specs = collection_episodes("stack_cube", 2, 500_000) + collection_episodes("carrot_on_plate", 2, 500_000)
@@ -219,9 +219,9 @@ def test_parallel_batch_commits_whole_episodes_with_mcap(tiny_pretrain, tmp_path
 def test_a_killed_worker_leaves_no_partial_episode_and_the_next_batch_commits(tiny_pretrain, tmp_path):
     import multiprocessing
 
-    from veritas_core.batch import BatchError, run_batch
-    from veritas_core.rollout import collection_episodes
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.steering.batch import BatchError, run_batch
+    from veritas_core.steering.specs import collection_episodes
 
     store = EpisodeStore(tmp_path / "store")
     settings = tiny_settings(tiny_pretrain, tmp_path, verifier="first_sample")
@@ -269,7 +269,7 @@ def test_steering_experiment_pairs_runs_and_reports_the_ceiling(tiny_pretrain, t
     from conftest import TINY
 
     from veritas_core.config import ExperimentConfig
-    from veritas_core.experiments import steering_experiment
+    from veritas_core.pipeline.experiments import steering_experiment
 
     config = ExperimentConfig.model_validate({**TINY, "sim": {"tasks": ["stack_cube"]}, "steer": {"n": 2},
                                               "evaluate": {"episodes_per_task": 2}})  # fmt: skip
@@ -290,7 +290,7 @@ def test_eval_command_runs_the_evaluation_layouts_as_split_eval(tiny_pretrain, t
     from typer.testing import CliRunner
 
     from flows.cli import app
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
 
     config = tmp_path / "tiny.yaml"
     config.write_text(json.dumps({**TINY, "steer": {"n": 2}, "verifier": {"name": "first_sample"},
@@ -307,9 +307,9 @@ def test_generator_device_reaches_the_policy_in_every_rollout_worker(monkeypatch
     """generator.device is where the checkpoint runs: a GPU config must not silently sample on the CPU."""
     from conftest import TINY
 
-    from veritas_core.batch import SteerSettings, steer_job
     from veritas_core.config import ExperimentConfig
     from veritas_core.generators import lerobot_adapter
+    from veritas_core.steering.batch import SteerSettings, steer_job
 
     seen = {}
 
@@ -336,9 +336,9 @@ def test_a_vlm_outage_mid_batch_marks_its_episodes_and_the_batch_finishes(tiny_p
     from chat_server import ChatServer, completion
     from test_planning import OBJECTS, trace_json
 
-    from veritas_core.batch import run_batch
-    from veritas_core.rollout import collection_episodes
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.steering.batch import run_batch
+    from veritas_core.steering.specs import collection_episodes
 
     def answer(body):
         prompt = body["messages"][0]["content"][0]["text"]

@@ -17,10 +17,10 @@ def good_store(tmp_path_factory):
     """Three commits of two whole episodes each, with MCAP logs: a store as a flywheel leaves it."""
     from decoys import ExpertAmongDecoys
 
+    from veritas_core.data.mcap_log import write_episode_mcap
+    from veritas_core.data.store import EpisodeStore
     from veritas_core.envs.tabletop.env import TabletopEnv
-    from veritas_core.mcap_log import write_episode_mcap
-    from veritas_core.steering import EpisodeSpec, run_steered_episode
-    from veritas_core.store import EpisodeStore
+    from veritas_core.steering.episode import EpisodeSpec, run_steered_episode
     from veritas_core.verifiers import make_verifier
 
     root = tmp_path_factory.mktemp("checked")
@@ -97,7 +97,7 @@ def test_episodes_without_their_steps_are_named(good_store, tmp_path):
 
 
 def test_a_truncated_mcap_is_named(good_store, tmp_path):
-    from veritas_core.store_check import mcap_problem
+    from veritas_core.data.store_check import mcap_problem
 
     mcap = next((good_store / "mcap").glob("*.mcap"))
     copy = tmp_path / mcap.name
@@ -106,7 +106,7 @@ def test_a_truncated_mcap_is_named(good_store, tmp_path):
 
 
 def test_a_flywheel_fails_fast_on_a_damaged_store_naming_the_file(good_store, tmp_path):
-    from veritas_core.store_check import DamagedStoreError, require_whole_store
+    from veritas_core.data.store_check import DamagedStoreError, require_whole_store
 
     store = damaged_copy(good_store, tmp_path)
     require_whole_store(store)  # whole: passes

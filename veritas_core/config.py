@@ -60,6 +60,8 @@ class CorpusConfig(Section):
         unknown = [] if self.pairs == "all" else [p for p in self.pairs if p not in CORPUS]
         if unknown:
             raise ValueError(f"unknown corpus pairs {unknown}; known: {', '.join(CORPUS)}")
+        if not self.pairs:  # found by the config fuzzer: an empty corpus passed and pretrained on nothing
+            raise ValueError("pairs is empty: name at least one corpus pair, or all")
         return self
 
     def demo_counts(self, evaluation: Iterable[str]) -> dict[str, int]:
@@ -320,6 +322,12 @@ class ExperimentConfig(Section):
             raise ValueError(
                 f"steer.exec_horizon ({self.steer.exec_horizon}) cannot exceed generator.chunk_length "
                 f"({self.generator.chunk_length}): only sampled actions can be executed"
+            )
+        corpus = self.pretrain.corpus
+        if corpus is not None and not corpus.demo_counts(self.sim.tasks):
+            raise ValueError(
+                "pretrain.corpus selects no demonstrations: its pairs are all evaluation tasks and "
+                "evaluation_tasks is held_out"
             )
         return self
 

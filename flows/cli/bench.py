@@ -121,8 +121,8 @@ def bench_steer(
     """Effective control rate (env steps/s, everything included) at N = 1 (the plain policy) and N = 8 (steered
     by --verifier), with 1 and 2 workers."""
     from benchmarks import steer
-    from veritas_core.flywheel import parse_condition
     from veritas_core.generators import resolve_checkpoint
+    from veritas_core.steering.conditions import parse_condition
 
     experiment = _load_or_exit(config, None)
     ckpt = checkpoint or resolve_checkpoint(experiment)

@@ -29,8 +29,8 @@ def store_check(
 ) -> None:
     """Check every Delta version, Parquet footer, episode's steps and MCAP file of a store; exit 1 naming each
     damaged file or row. --repair does only what is safe and says what it did."""
+    from veritas_core.data.store_check import check_store, repair_store
     from veritas_core.runtime_env import data_root
-    from veritas_core.store_check import check_store, repair_store
 
     root = store or data_root() / "store"
     if not (root / "episodes").is_dir():
@@ -71,11 +71,11 @@ def export_lerobot_command(
     json_out: JsonFlag = False,
 ) -> None:
     """A store selection -> a finalized LeRobot v3 dataset named by the selection hash (reused when complete)."""
-    from veritas_core.export import ExportError, export_lerobot
+    from veritas_core.data.export import ExportError, export_lerobot
+    from veritas_core.data.selection import select_episodes
+    from veritas_core.data.store import EpisodeStore
     from veritas_core.generators import resolve_checkpoint
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.selection import select_episodes
-    from veritas_core.store import EpisodeStore
 
     experiment = _load_or_exit(config, set_)
     root = Path(out or experiment.data_root)

@@ -49,8 +49,8 @@ def experiment_steering(
     json_out: JsonFlag = False,
 ) -> None:
     """Base vs steered success per task, paired on layouts and sampling seeds, beside the ceiling."""
-    from veritas_core.experiments import steering_experiment
     from veritas_core.generators import resolve_checkpoint
+    from veritas_core.pipeline.experiments import steering_experiment
 
     experiment = _load_or_exit(config, set_)
     experiment = experiment.model_copy(update={
@@ -136,9 +136,9 @@ def experiment_results(
     """Refresh results/ (one small JSON summary per experiment, no absolute paths) from the latest outputs under
     <data root>/experiments/, derive results/headline.json, regenerate the results section of docs/results.md
     and the README's picture from results/ alone: nothing in them is typed by hand."""
-    from veritas_core.report import replace_results_section
-    from veritas_core.results import collect as collect_results
-    from veritas_core.results import plot_overall, render_section, write_headline
+    from veritas_core.analysis.report import replace_results_section
+    from veritas_core.analysis.results import collect as collect_results
+    from veritas_core.analysis.results import plot_overall, render_section, write_headline
     from veritas_core.runtime_env import data_root
 
     written = collect_results(data_root() / "experiments", results, config_name) if collect else []

@@ -56,17 +56,17 @@ def finetune(
 ) -> None:
     """BC fine-tuning with the real lerobot-train from a checkpoint on D_auto (finetune.steps, finetune.lr);
     keeps the base checkpoint's normalisation statistics; records the lineage."""
-    from veritas_core.finetune import FinetuneInputError
-    from veritas_core.flywheel import finetune as flywheel_finetune
     from veritas_core.generators import resolve_checkpoint
+    from veritas_core.pipeline.flywheel import finetune as flywheel_finetune
+    from veritas_core.training.finetune import FinetuneInputError
 
     experiment = _load_or_exit(config, set_)
     f = experiment.finetune
     base = Path(checkpoint or resolve_checkpoint(experiment))
     root = experiment.data_root
     if f.mix_pretrain_fraction > 0:
-        from veritas_core.export import ExportError, mix_with_pretraining
-        from veritas_core.flywheel import pretraining_dataset
+        from veritas_core.data.export import ExportError, mix_with_pretraining
+        from veritas_core.pipeline.flywheel import pretraining_dataset
 
         try:
             dataset = mix_with_pretraining(dataset, pretraining_dataset(experiment, base), f.mix_pretrain_fraction,
@@ -89,7 +89,7 @@ def finetune(
 @app.command()
 def lineage(checkpoint: Annotated[Path, typer.Argument(help="a pretrained_model folder")], json_out: JsonFlag = False):
     """The chain from a checkpoint back to the rollouts and demonstrations that trained it."""
-    from veritas_core.finetune import lineage_chain
+    from veritas_core.training.finetune import lineage_chain
 
     chain = lineage_chain(checkpoint)
     if json_out:

@@ -24,9 +24,9 @@ def _rollout_batches(experiment, checkpoint: Path | None, *, purpose: str, condi
                      round_: int, repeat: int, workers: int | None, quiet: bool) -> dict:  # fmt: skip
     """The batches every rollout command runs (one per sim task, with batch ids, resume and locks); exits with
     the reason on a failed batch."""
-    from veritas_core.batch import BatchError
-    from veritas_core.flywheel import rollout_report
     from veritas_core.generators import resolve_checkpoint
+    from veritas_core.pipeline.flywheel import rollout_report
+    from veritas_core.steering.batch import BatchError
 
     section = "rollout" if purpose == "collect" else "evaluate"
     if episodes is not None:
@@ -120,9 +120,8 @@ def spread(
     first of N draws is the plain policy's draw): success per task with 95% CIs, and the spread of the N."""
     import numpy as np
 
-    from veritas_core.flywheel import batch_rows
-    from veritas_core.rollout import candidate_spread
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore, batch_rows
+    from veritas_core.steering.specs import candidate_spread
 
     experiment = _load_or_exit(config, set_)
     report = _rollout_batches(experiment, checkpoint, purpose="eval", condition=f"first_sample:n={n_samples}",

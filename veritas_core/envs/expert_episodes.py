@@ -6,11 +6,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from veritas_core.analysis.stats import rate_with_interval
 from veritas_core.envs.tabletop.env import TabletopEnv, clip_action
 from veritas_core.envs.tabletop.expert import ExpertStyle, ScriptedExpert
 from veritas_core.envs.tabletop.tasks import TASKS
 from veritas_core.envs.workers import map_in_workers
-from veritas_core.stats import rate_with_interval
 
 
 @dataclass

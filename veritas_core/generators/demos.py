@@ -6,7 +6,7 @@ that succeed at the final step are kept, as a human teleoperator's failed attemp
 ends IDLE_TAIL frames after the expert has retreated, as a teleoperated recording stops when the operator is done:
 a long tail of "hold still, gripper open, above the table" frames taught the policy to stop right after its
 first approach (measured: 0% success with the tail, the policy idling at hover height from step 4).
-They are written by veritas_core.lerobot_io, the one LeRobot writer.
+They are written by veritas_core.data.lerobot_io, the one LeRobot writer.
 """
 
 from __future__ import annotations

@@ -17,12 +17,12 @@ from pathlib import Path
 
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig
+from veritas_core.data.lerobot_io import is_dataset, write_dataset
 from veritas_core.envs.tabletop.env import TabletopEnv
 from veritas_core.generators.demos import GROUNDING_FILE, collect_demos
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
 from veritas_core.hashing import content_hash, source_hash
-from veritas_core.lerobot_io import is_dataset, write_dataset
 from veritas_core.progress import OnProgress
 from veritas_core.runtime_env import data_root
 from veritas_core.staging import build_once
@@ -57,7 +57,7 @@ def demo_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
     return {
         "demos_per_task": p.demos_per_task, "demo_noise": p.demo_noise, "demo_seed": p.demo_seed,
         "tasks": list(config.sim.tasks), "image_size": config.sim.image_size, "encoder": encoder.to_dict(),
-        "code": source_hash(*DEMO_SOURCES, "generators/demos.py", "generators/features.py", "lerobot_io.py"),
+        "code": source_hash(*DEMO_SOURCES, "generators/demos.py", "generators/features.py", "data/lerobot_io.py"),
     } | ({"corpus": p.corpus.model_dump(mode="json")} if p.corpus else {})  # fmt: skip
 
 
@@ -69,7 +69,7 @@ def pretrain_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
         "chunk_length": config.generator.chunk_length,
         "seed": config.seed,
         "encoder": encoder.to_dict(),
-        "code": source_hash(*DEMO_SOURCES, "generators", "lerobot_io.py"),
+        "code": source_hash(*DEMO_SOURCES, "generators", "data/lerobot_io.py"),
     }
 
 

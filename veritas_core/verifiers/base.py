@@ -96,7 +96,7 @@ class VerifierBase:
     # the verifier section's own fields it takes as parameters (verifier.alpha, verifier.tau), before verifier.params
     config_params: tuple[str, ...] = ()
     # library sources (relative to veritas_core/) besides its own module that decide how it scores: part of the
-    # code version of the episodes it steers (veritas_core.flywheel.rollout_code)
+    # code version of the episodes it steers (veritas_core.pipeline.versions.rollout_code)
     sources: tuple[str, ...] = ()
 
     @classmethod

@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 
 from veritas_core.hashing import content_hash
-from veritas_core.learned import save_learned_file
 from veritas_core.verifiers.base import (
     Scores,
     VerifierBase,
@@ -40,6 +39,7 @@ from veritas_core.verifiers.base import (
     project,
     register_verifier,
 )
+from veritas_core.verifiers.learned import save_learned_file
 
 PER_OBJECT = 14
 GLOBAL = 10
@@ -371,7 +371,7 @@ def polyline_progress(points: np.ndarray, polyline: np.ndarray) -> tuple[np.ndar
 
 @register_verifier("foresight")
 class ForesightVerifier(VerifierBase):
-    sources = ("learned.py",)
+    sources = ("verifiers/learned.py",)
     needs_plan = True
     learned = True
 

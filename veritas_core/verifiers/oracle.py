@@ -17,7 +17,7 @@ from veritas_core.verifiers.base import Scores, VerifierBase, VerifierContext, r
 
 @register_verifier("oracle_lookahead")
 class OracleLookaheadVerifier(VerifierBase):
-    sources = ("audit.py",)
+    sources = ("analysis/audit.py",)
     privileged = True
 
     def __init__(self, horizon: int = 0, stages_only: bool = False) -> None:
@@ -39,7 +39,7 @@ class OracleLookaheadVerifier(VerifierBase):
         horizon = self.horizon or context.exec_horizon or chunks.shape[1]
         values, stages = self.lookahead.potentials(chunks, horizon)
         if self.stages_only:
-            from veritas_core.audit import stage_of
+            from veritas_core.analysis.audit import stage_of
 
             values = stage_of(values).astype(float)
         return Scores(values, {"stage": stages, "horizon": horizon})

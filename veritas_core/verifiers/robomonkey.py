@@ -1,5 +1,5 @@
 """RoboMonkey-style steering: propose new candidates around the generator's samples, rank them with a learned
-action scorer (veritas_core/learned.py: R(s, a), trained on demonstration states with perturbed actions ranked
+action scorer (veritas_core/verifiers/learned.py: R(s, a), trained on demonstration states with perturbed actions ranked
 by distance to the demonstrated action).
 
 RoboMonkey (Kwok et al., 2025) samples a few actions from a VLA, fits a Gaussian to them (the gripper by majority
@@ -21,11 +21,11 @@ CONTINUOUS = slice(0, 6)  # dx, dy, dz, droll, dpitch, dyaw; index 6 is the grip
 
 @register_verifier("robomonkey")
 class RoboMonkeyVerifier(VerifierBase):
-    sources = ("learned.py",)
+    sources = ("verifiers/learned.py",)
     proposes = True
 
     def __init__(self, model: str | None = None, k: int = 16, seed: int = 0, min_std: float = 1e-3) -> None:
-        from veritas_core.learned import load_scorer
+        from veritas_core.verifiers.learned import load_scorer
 
         if not model:
             raise ValueError("the robomonkey verifier needs model=<path to a robomonkey-*.pt file>")

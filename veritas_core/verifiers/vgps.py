@@ -1,5 +1,5 @@
 """V-GPS-style learned verifier: rank candidates by a Q(s, a) learned offline with IQL on store episodes
-(veritas_core/learned.py), scoring each candidate chunk by its first action, as V-GPS does.
+(veritas_core/verifiers/learned.py), scoring each candidate chunk by its first action, as V-GPS does.
 
 `beta = 0`: argmax of Q. `beta > 0`: a sample from softmax(Q / beta), drawn with the Gumbel-max trick (argmax of
 Q / beta + Gumbel noise is distributed as that softmax), so steering's argmax rule stays the only selection rule.
@@ -14,13 +14,13 @@ from veritas_core.verifiers.base import Scores, VerifierBase, VerifierContext, r
 
 @register_verifier("vgps")
 class VGPSVerifier(VerifierBase):
-    sources = ("learned.py",)
+    sources = ("verifiers/learned.py",)
 
     def __init__(self, model: str | None = None, beta: float = 0.0, seed: int = 0) -> None:
-        from veritas_core.learned import load_model
+        from veritas_core.verifiers.learned import load_model
 
         if not model:
-            raise ValueError("the vgps verifier needs model=<path to a vgps-*.pt file> (veritas_core.learned)")
+            raise ValueError("the vgps verifier needs model=<path to a vgps-*.pt file> (verifiers/learned.py)")
         if beta < 0:
             raise ValueError(f"vgps: beta must be >= 0, got {beta}")
         self.q, self.encoder, self.meta = load_model(model)

@@ -14,8 +14,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from veritas_core.analysis.stats import rate_with_interval
 from veritas_core.atomic_io import atomic_write_bytes
-from veritas_core.stats import rate_with_interval
 
 PRIVILEGED = ("oracle_lookahead",)  # verifier names whose conditions read simulator state
 RESULT_KEYS = ("successes", "trials", "rate", "ci95_low", "ci95_high")
@@ -285,13 +285,13 @@ def _audit_table(result: dict) -> list[str]:
 
 
 def _failure_table(result: dict) -> list[str]:
-    """Episodes by how they ended, per condition, over all tasks (veritas_core/taxonomy.py)."""
-    from veritas_core.taxonomy import KINDS
+    """Episodes by how they ended, per condition, over all tasks (veritas_core/analysis/taxonomy.py)."""
+    from veritas_core.analysis.taxonomy import KINDS
 
     failures = result.get("failures") or {}
     if not failures:
         return []
-    lines = ["", "How episodes ended, all tasks (veritas_core/taxonomy.py):", "",
+    lines = ["", "How episodes ended, all tasks (veritas_core/analysis/taxonomy.py):", "",
              "| condition | " + " | ".join(k.replace("_", " ") for k in KINDS) + " |",
              "|---" * (len(KINDS) + 1) + "|"]  # fmt: skip
     for label, per_task in failures.items():

@@ -16,7 +16,7 @@ potential.py). From those, per verifier:
 - `regret`: mean potential lost against the oracle's pick;
 - `trace_complete_among_failures`: failed episodes whose verifier called its trace complete.
 The steering gain's share of the oracle's (`efficiency`) needs success rates and is computed in the experiment
-summary (veritas_core/experiments.py).
+summary (veritas_core/analysis/comparison.py).
 """
 
 from __future__ import annotations
@@ -186,7 +186,7 @@ def replay_scores(store, episode_ids: list[str], make, camera_of, planner=None, 
     from veritas_core.images import decode_png
     from veritas_core.planning.planners import PlanningFrame
     from veritas_core.planning.trace import Plan, PlanRejected
-    from veritas_core.steering import select_best
+    from veritas_core.steering.episode import select_best
     from veritas_core.verifiers.base import ExecutedStep, VerifierContext
 
     episodes = {r["episode_id"]: r for r in store.episodes(version, frames=False).to_pylist()}

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
+from veritas_core.data.lerobot_io import IMAGE_MODES, is_dataset, read_episodes, write_dataset
 from veritas_core.generators.demos import IDLE_TAIL, Demo
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.hashing import content_hash
 from veritas_core.images import decode_png
-from veritas_core.lerobot_io import IMAGE_MODES, is_dataset, read_episodes, write_dataset
 from veritas_core.staging import build_once
 
 LINEAGE_FILE = "veritas_export.json"

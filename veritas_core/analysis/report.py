@@ -59,11 +59,10 @@ def plot_success(table: dict[str, dict[str, dict]], path: Path, title: str) -> P
 def trace_overlays(store_root: str, batch_ids: list[str], out_dir: Path, count: int) -> list[Path]:
     """The plan and the executed end-effector path on the first frame, for up to `count` steered episodes
     (successes and failures alternately, so both are seen)."""
-    from veritas_core.flywheel import batch_rows
+    from veritas_core.data.store import EpisodeStore, batch_rows
     from veritas_core.images import decode_png
     from veritas_core.planning.overlay import save_overlay
     from veritas_core.planning.trace import Plan
-    from veritas_core.store import EpisodeStore
 
     store = EpisodeStore(store_root)
     rows = [r for r in batch_rows(store, batch_ids) if r["plan_json"]]
@@ -216,7 +215,7 @@ def write_experiment_report(summary: dict, out_dir: Path) -> dict:
         reliability = plot_reliability(summary["calibration"], out_dir / "reliability.png", "verifier calibration")
         lines += ["", f"![reliability]({reliability.name})"]
     if summary.get("audit") or summary.get("failures"):
-        from veritas_core.results import _audit_table, _failure_table, summarise_experiment
+        from veritas_core.analysis.results import _audit_table, _failure_table, summarise_experiment
 
         small = summarise_experiment(summary)
         lines += _audit_table(small) + _failure_table(small)

@@ -11,7 +11,7 @@ numbers instead of vanishing from them.
 
 Audit (`audit=True`, simulation only): at every decision the privileged lookahead also scores every candidate
 (envs/tabletop/potential.py) and the potentials are logged beside the verifier's scores, without changing the
-choice: how often a verifier picks what a perfect short-horizon judge would (veritas_core/audit.py).
+choice: how often a verifier picks what a perfect short-horizon judge would (veritas_core/analysis/audit.py).
 """
 
 from __future__ import annotations

@@ -1,79 +1,40 @@
-"""The steering experiment: base versus steered success, paired on the same layouts and sampling seeds, beside
-the ceiling (the share of layouts solved by at least one of K independent unsteered runs: no selection rule among
-K samples can beat it). `veritas experiment steering` runs it; every figure it prints carries its seeds, episode
-counts and 95% intervals.
-"""
+"""Reading evaluation batches side by side: success tables, paired differences, calibration of episode scores,
+the privileged audit and efficiency per condition, and the failure taxonomy."""
 
 from __future__ import annotations
 
 from collections import defaultdict
-from pathlib import Path
 
-from veritas_core.stats import paired_difference, rate_with_interval
-from veritas_core.store import EpisodeStore
-from veritas_core.taxonomy import taxonomy
+from veritas_core.analysis.stats import paired_difference, rate_with_interval
+from veritas_core.analysis.taxonomy import taxonomy
+from veritas_core.data.store import EpisodeStore, batch_rows
 
 
-def steering_experiment(config, checkpoint: str, conditions: dict[str, str], *, base_seeds: int, steer_seeds: int,
-                        root: Path, workers: int = 1, on_progress=None) -> dict:  # fmt: skip
-    """The plain policy `base_seeds` times and each condition (label -> condition, see
-    `flywheel.steer_settings`) `steer_seeds` times on the evaluation layouts, every repeat a batch of its own
-    (cached, resumable); steered runs are paired with the plain run of the same layout and seed set."""
-    from veritas_core.flywheel import batch_rows, rollouts
+def success_table(batches: list[dict]) -> dict[str, dict[str, dict]]:
+    """condition label -> task -> rate with interval (plus "overall"), from batch summaries."""
+    table: dict[str, dict[str, dict]] = {}
+    for b in batches:
+        table.setdefault(b["label"], {})[b["task"]] = {k: b[k] for k in ("successes", "trials", "rate",
+                                                                          "ci95_low", "ci95_high")}  # fmt: skip
+    for rows in table.values():
+        wins, trials = sum(r["successes"] for r in rows.values()), sum(r["trials"] for r in rows.values())
+        rows["overall"] = rate_with_interval(wins, trials)
+    return table
 
-    if steer_seeds > base_seeds:
-        raise ValueError("steer_seeds must be <= base_seeds: every steered run needs its paired base run")
-    tasks = config.sim.tasks
 
-    def runs(label: str, condition: str, repeats: int) -> list[dict]:
-        rows = []
-        for task in tasks:
-            for k in range(repeats):
-                batch = rollouts(config, checkpoint, task, purpose="eval", condition=condition, round_k=0, root=root,
-                                 workers=workers, repeat=k, on_progress=on_progress)  # fmt: skip
-                rows += [r | {"condition": label, "repeat": k} for r in batch_rows(EpisodeStore(batch["store"]),
-                                                                                  [batch["batch_id"]])]  # fmt: skip
-        return rows
-
-    base = runs("base", "base", base_seeds)
-    steered = {label: runs(label, condition, steer_seeds) for label, condition in conditions.items()}
-    store = EpisodeStore(Path(root) / "store")
-
-    def key(r: dict) -> tuple:
-        return (r["task"], r["label"], r["sample_seed"])
-
-    base_by_key = {key(r): r["success"] for r in base}
-    report: dict = {
-        "checkpoint": checkpoint, "episodes_per_task": config.evaluate.episodes_per_task,
-        "first_seed": config.evaluate.seed, "base_seeds": base_seeds, "steer_seeds": steer_seeds,
-        "n": config.steer.n, "exec_horizon": config.steer.exec_horizon, "noise_scale": config.generator.noise_scale,
-        "conditions": dict(conditions), "store": str(store.root), "store_version": store.version(), "tasks": {},
-    }  # fmt: skip
-    for task in (*tasks, "overall"):
-
-        def mine(rows: list[dict], task: str = task) -> list[dict]:
-            return [r for r in rows if task == "overall" or r["task"] == task]
-
-        b = mine(base)
-        b_paired = [r for r in b if r["repeat"] < steer_seeds]
-        by_layout = defaultdict(list)
-        for r in b:
-            by_layout[(r["task"], r["label"])].append(r["success"])
-        ceiling_k = min(config.steer.n, base_seeds)
-        solved = sum(any(v[:ceiling_k]) for v in by_layout.values())
-        entry = {
-            "base": rate_with_interval(sum(r["success"] for r in b), len(b)),
-            "base_paired_seeds": rate_with_interval(sum(r["success"] for r in b_paired), len(b_paired)),
-            f"ceiling_any_of_{ceiling_k}": rate_with_interval(solved, len(by_layout)),
-        }
-        for label, rows in steered.items():
-            s = mine(rows)
-            pairs = [(base_by_key[key(r)], r["success"]) for r in s]
-            entry[label] = rate_with_interval(sum(r["success"] for r in s), len(s))
-            entry[f"{label}_minus_base_paired"] = paired_difference(pairs)
-            entry[f"{label}_trace_complete"] = sum(r["verifier_complete"] for r in s) / max(len(s), 1)
-        report["tasks"][task] = entry
-    return report
+def paired_differences(store_root: str, a: list[str], b: list[str]) -> dict[str, dict]:
+    """Per task (and overall): success(b) - success(a) over episodes paired by layout and sampling seed."""
+    store = EpisodeStore(store_root)
+    left = {(r["label"], r["sample_seed"]): r for r in batch_rows(store, a)}
+    right = {(r["label"], r["sample_seed"]): r for r in batch_rows(store, b)}
+    pairs: dict[str, list] = {}
+    for key, row in left.items():
+        if key in right:
+            pairs.setdefault(row["task"], []).append((row["success"], right[key]["success"]))
+    out = {task: paired_difference(p) for task, p in pairs.items()}
+    if pairs:
+        out["overall"] = paired_difference([p for ps in pairs.values() for p in ps])
+    return out
 
 
 def episode_scores(store: EpisodeStore, episode_ids: list[str]) -> dict[str, list[float]]:
@@ -98,7 +59,7 @@ def calibration(rows: list[dict], scores: dict[str, list[float]], bins: int = 5)
     (verifier scores are not probabilities), equal-width bins, success rate and its 95% interval per bin."""
     import numpy as np
 
-    from veritas_core.stats import auroc
+    from veritas_core.analysis.stats import auroc
 
     kept = [r for r in rows if scores.get(r["episode_id"])]
     y = [bool(r["success"]) for r in kept]
@@ -126,8 +87,6 @@ def summarise_conditions(store_root: str, evaluated: list[dict], *, calibrate: b
     """From evaluation batch summaries (each with its condition `label`): success per task and condition,
     paired differences against "base" (when it was run) and for each (a, b) of `pairs`, and per steered condition
     the calibration of its episode scores."""
-    from veritas_core.flywheel import batch_rows, paired_differences, success_table
-
     table = success_table(evaluated)
     ids = defaultdict(list)
     for b in evaluated:
@@ -154,9 +113,9 @@ def summarise_conditions(store_root: str, evaluated: list[dict], *, calibrate: b
 
 
 def audit_conditions(store: EpisodeStore, rows_of: dict[str, list[dict]]) -> dict[str, dict]:
-    """Per audited condition (its steps carry the privileged lookahead's potentials): veritas_core.audit's
+    """Per audited condition (its steps carry the privileged lookahead's potentials): veritas_core.analysis.audit's
     metrics per task and overall."""
-    from veritas_core.audit import audit_by_task
+    from veritas_core.analysis.audit import audit_by_task
 
     out = {}
     for label, rows in rows_of.items():
@@ -172,7 +131,7 @@ def audit_conditions(store: EpisodeStore, rows_of: dict[str, list[dict]]) -> dic
 def efficiencies(rows_of: dict[str, list[dict]], reference: str | None) -> dict[str, dict]:
     """Per condition, the share of the privileged oracle's steering gain it gets, (verifier - base) / (oracle -
     base), per task and overall, paired on episode specs; empty without an oracle_lookahead condition."""
-    from veritas_core.stats import paired_efficiency
+    from veritas_core.analysis.stats import paired_efficiency
 
     oracle = next((label for label, rows in rows_of.items() if rows and rows[0]["verifier"] == "oracle_lookahead"),
                   None)  # fmt: skip

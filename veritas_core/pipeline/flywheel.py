@@ -9,8 +9,8 @@ so a step asked again for the same inputs finds its earlier result instead of re
 - `select`: the batches' episodes at a pinned store version -> a selection (saved as JSON under its id).
 - `materialise`: selection -> LeRobot dataset (D_auto), optionally mixed with pretraining episodes.
 - `finetune`: (checkpoint, dataset) -> new checkpoint with its lineage.
-- the evaluation conditions: "base" is the plain policy (one sample, executed), "steered" is Best-of-N with the
-  config's verifier; both run on the fixed evaluation layouts.
+The conditions a batch runs under ("base", "steered", "veritas:n=16", ...) are parsed in
+veritas_core/steering/conditions.py; the code versions that key cached results are in versions.py.
 """
 
 from __future__ import annotations
@@ -19,141 +19,14 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+from veritas_core.analysis.stats import rate_with_interval
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
-from veritas_core.generators.pretrain import DEMO_SOURCES
-from veritas_core.hashing import content_hash, source_hash
+from veritas_core.data.store import batch_rows
+from veritas_core.hashing import content_hash
+from veritas_core.pipeline.versions import checkpoint_id, rollout_code
 from veritas_core.staging import exclusive
-from veritas_core.stats import rate_with_interval
-
-PURPOSES = ("collect", "eval")
-
-
-# The sources each step's result depends on: results computed by other code are not reused, while an edit to,
-# say, the report leaves the rollouts (the expensive part) cached.
-STEP_SOURCES = {
-    "pretrain": (*DEMO_SOURCES, "generators"),
-    # plus the planning package when the verifier reads a plan, and the verifier's own module (rollout_code):
-    # an edit to one verifier re-runs its batches only
-    # (the privileged potential, envs/tabletop/potential.py, only for batches that use it: see rollout_code)
-    "rollouts": ("envs", "generators", "perception", "verifiers/base.py", "verifiers/baselines.py", "steering.py",
-                 "batch.py", "rollout.py", "mcap_log.py", "images.py"),
-    "select": ("selection.py",),
-    "materialise": ("export.py", "lerobot_io.py", "generators/demos.py", "generators/features.py", "perception"),
-    "finetune": ("finetune.py", "generators"),
-    "learned": ("learned.py", "perception", "generators/features.py", "export.py", "lerobot_io.py",
-                "verifiers/foresight.py"),
-    "scaling": ("scaling.py", "export.py", "lerobot_io.py", "envs", "generators", "perception"),
-    "report": ("report.py", "experiments.py", "stats.py", "flywheel.py", "planning/overlay.py", "audit.py",
-               "taxonomy.py"),
-}  # fmt: skip
-
-
-def code_version(step: str | None = None) -> str:
-    """Hash of the sources behind `step` (all of the library when None or not listed)."""
-    return source_hash(*STEP_SOURCES[step]) if step in STEP_SOURCES else source_hash(".")
-
-
-POTENTIAL = "envs/tabletop/potential.py"
-
-
-def rollout_code(verifier: str, audit: bool = False) -> str:
-    """The code version of a rollout batch steered by `verifier`: the rollout sources, the planning package if it
-    reads a plan, the verifier's own module with the sources it declares (`VerifierBase.sources`), and the
-    privileged potential when the verifier or the audit reads it."""
-    import hashlib
-    import inspect
-
-    from veritas_core.hashing import PACKAGE_ROOT
-    from veritas_core.verifiers.base import verifier_class
-
-    cls = verifier_class(verifier)
-    module = Path(inspect.getsourcefile(cls)).resolve()
-    planning = ("planning",) if cls.needs_plan else ()
-    potential = (POTENTIAL,) if cls.privileged or audit else ()
-    if module.is_relative_to(PACKAGE_ROOT):
-        own = (str(module.relative_to(PACKAGE_ROOT)),)
-        return source_hash(*STEP_SOURCES["rollouts"], *planning, *potential, *own, *cls.sources, exclude=(POTENTIAL,))
-    # a verifier registered from outside the library: its file's bytes version its batches
-    outside = hashlib.sha256(module.read_bytes()).hexdigest()[:16]
-    return source_hash(*STEP_SOURCES["rollouts"], *planning, *potential, *cls.sources, exclude=(POTENTIAL,)) + outside
-
-
-def checkpoint_id(checkpoint: str | Path) -> str:
-    """Content-addressed checkpoints live at .../<id>/pretrained_model; anything else is named by its path."""
-    path = Path(checkpoint)
-    return path.parent.name if path.name == "pretrained_model" else content_hash(str(path.resolve()))
-
-
-def batch_specs(config: ExperimentConfig, task: str, purpose: str, round_k: int, repeat: int = 0):
-    """The episodes of a batch. `repeat` k runs the same layouts with the k-th set of sampling seeds."""
-    from veritas_core.rollout import collection_episodes, evaluation_episodes
-
-    if purpose == "collect":  # new random layouts every round (round k starts at seed + 10,000 k)
-        return collection_episodes(task, config.rollout.episodes_per_task, config.rollout.seed + 10_000 * round_k,
-                                   repeat)  # fmt: skip
-    if purpose == "eval":  # the same layouts and sampling seeds for every checkpoint: paired comparisons
-        return evaluation_episodes(task, config.evaluate.episodes_per_task, config.evaluate.seed, repeat)
-    raise ValueError(f"unknown purpose {purpose!r}; purposes: {', '.join(PURPOSES)}")
-
-
-def parse_condition(condition: str) -> tuple[str, dict]:
-    """`name[:k=v,...]` -> (verifier name, overrides). `n` and `h` set N and the execution horizon; other keys
-    are verifier parameters. "base" and "steered" are the plain policy and the config's steering."""
-    import yaml
-
-    name, _, raw = condition.partition(":")
-    try:
-        overrides = {k.strip(): yaml.safe_load(v) for k, v in (p.split("=", 1) for p in raw.split(",") if p)}
-    except ValueError:
-        raise ValueError(f"condition {condition!r}: expected name[:key=value,...]") from None
-    return name, overrides
-
-
-def steer_settings(config: ExperimentConfig, checkpoint: str, condition: str, mcap_dir: str | None, meta: dict):
-    """How a condition runs: "base" = the plain policy (one sample, no plan, executed as drawn; "base:h=H" at
-    execution horizon H, the unsteered control of a horizon sweep); "steered" = the
-    config's verifier, N and horizon; "NAME[:k=v,...]" = verifier NAME (its parameters from the config when it is
-    the config's verifier, then k=v), with n=N and h=H overriding N and the horizon (e.g. "random:n=8",
-    "veritas:n=16", "steered:h=2")."""
-    from veritas_core.batch import SteerSettings
-
-    settings = SteerSettings.from_config(config, checkpoint, mcap_dir, meta)
-    name, overrides = parse_condition(condition)
-    if name == "base":
-        if set(overrides) - {"h"}:
-            raise ValueError(f"condition {condition!r}: the plain policy takes only h=H")
-        settings = replace(settings, n=1, verifier="first_sample", verifier_params={}, audit=False)
-    if "audit" in overrides:
-        settings = replace(settings, audit=bool(overrides.pop("audit")))
-    if "planner" in overrides:  # e.g. "veritas:planner=oracle": the same verifier on the privileged expert trace
-        kind = overrides.pop("planner")
-        if kind not in ("offline", "openai", "oracle"):
-            raise ValueError(f"condition {condition!r}: planner must be offline, openai or oracle, got {kind!r}")
-        settings = replace(settings, planner={**settings.planner, "kind": kind})
-    n, h = overrides.pop("n", settings.n), overrides.pop("h", settings.exec_horizon)
-    if name not in ("steered", "base"):
-        from veritas_core import verifiers  # noqa: F401 - registers the built-in verifiers
-        from veritas_core.verifiers.base import VERIFIER_REGISTRY
-
-        if name not in VERIFIER_REGISTRY:
-            raise ValueError(f"condition {condition!r}: unknown verifier {name!r}; "
-                             f"registered: {', '.join(sorted(VERIFIER_REGISTRY))}")  # fmt: skip
-        base_params = settings.verifier_params if name == settings.verifier else {}
-        settings = replace(settings, verifier=name, verifier_params={**base_params, **overrides})
-    elif overrides:
-        settings = replace(settings, verifier_params={**settings.verifier_params, **overrides})
-    if not 1 <= int(h) <= config.generator.chunk_length:
-        raise ValueError(f"condition {condition!r}: h must be in 1..{config.generator.chunk_length}")
-    return replace(settings, n=int(n), exec_horizon=int(h))
-
-
-def refuse_privileged_collection(config: ExperimentConfig, settings, purpose: str, condition: str) -> None:
-    """A privileged reference (simulator state) never collects training data unless the config allows it."""
-    if purpose == "collect" and settings.privileged and not config.flywheel.allow_privileged:
-        raise ValueError(f"condition {condition!r} reads simulator state (verifier {settings.verifier!r}, planner "
-                         f"{settings.planner.get('kind')!r}): a privileged reference never selects training data "
-                         "unless flywheel.allow_privileged is true")  # fmt: skip
+from veritas_core.steering.conditions import batch_specs, refuse_privileged_collection, steer_settings
 
 
 def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: str, condition: str, round_k: int,
@@ -177,8 +50,8 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
              root: Path, workers: int = 1, repeat: int = 0, on_progress=None) -> dict:  # fmt: skip
     """Run one batch into `<root>/store` (skipping its episodes already there); its summary. Every episode of
     every command runs here: `repeat` k samples the same layouts with the k-th seed set (see rollout.py)."""
-    from veritas_core.batch import run_batch
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.steering.batch import run_batch
 
     store = EpisodeStore(Path(root) / "store")
     batch_id = rollout_key(config, checkpoint, task, purpose, condition, round_k, repeat)
@@ -230,21 +103,10 @@ def rollout_report(config: ExperimentConfig, checkpoint: str, *, purpose: str, c
                                           sum(b["trials"] for b in batches))}  # fmt: skip
 
 
-def batch_rows(store, batch_ids: list[str], version: int | None = None) -> list[dict]:
-    """Episode rows of the given batches (without frames)."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
-    if not store.exists():
-        return []
-    table = store.episodes(version, frames=False)
-    return table.filter(pc.is_in(table.column("batch_id"), value_set=pa.array(batch_ids, pa.string()))).to_pylist()
-
-
 def select(store_root: str, store_version: int, batch_ids: list[str], rule: str, root: Path) -> dict:
     """Success filtering over the round's collection batches, pinned to a store version."""
-    from veritas_core.selection import select_episodes
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.selection import select_episodes
+    from veritas_core.data.store import EpisodeStore
 
     selection = select_episodes(EpisodeStore(store_root), rule=rule, version=store_version, batches=batch_ids)
     path = Path(root) / "selections" / f"{selection.selection_id}.json"
@@ -255,7 +117,7 @@ def select(store_root: str, store_version: int, batch_ids: list[str], rule: str,
 
 
 def load_selection(path: str | Path):
-    from veritas_core.selection import Selection
+    from veritas_core.data.selection import Selection
 
     payload = json.loads(Path(path).read_text())
     return Selection(payload["selection_id"], payload["store_version"], payload["rule"], payload["filters"],
@@ -265,7 +127,7 @@ def load_selection(path: str | Path):
 def pretraining_dataset(config: ExperimentConfig, checkpoint: str | Path) -> Path:
     """The data to mix into a fine-tune: the configured dataset, else the demonstrations at the root of the
     checkpoint's lineage (the embedded base)."""
-    from veritas_core.finetune import lineage_chain
+    from veritas_core.training.finetune import lineage_chain
 
     if config.finetune.mix_dataset is not None:
         return Path(config.finetune.mix_dataset)
@@ -278,9 +140,9 @@ def pretraining_dataset(config: ExperimentConfig, checkpoint: str | Path) -> Pat
 def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, root: Path) -> dict:
     """Selection -> D_auto as a LeRobot dataset (features from the checkpoint's encoder); mixed with pretraining
     episodes when finetune.mix_pretrain_fraction > 0. Returns the dataset to train on."""
-    from veritas_core.export import export_lerobot, mix_with_pretraining
+    from veritas_core.data.export import export_lerobot, mix_with_pretraining
+    from veritas_core.data.store import EpisodeStore
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.store import EpisodeStore
 
     selection, store_root = load_selection(selection_path)
     encoder = FeatureEncoder.load(checkpoint)
@@ -300,7 +162,7 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
 
 
 def finetune(config: ExperimentConfig, checkpoint: str, dataset: str, root: Path, on_progress=None) -> dict:
-    from veritas_core.finetune import finetune as run_finetune
+    from veritas_core.training.finetune import finetune as run_finetune
 
     f = config.finetune
     model = run_finetune(Path(checkpoint), Path(dataset), Path(root), steps=f.steps, lr=f.lr,
@@ -309,43 +171,13 @@ def finetune(config: ExperimentConfig, checkpoint: str, dataset: str, root: Path
     return {"checkpoint": str(model), "parent": str(checkpoint), "dataset": str(dataset)}
 
 
-def success_table(batches: list[dict]) -> dict[str, dict[str, dict]]:
-    """condition label -> task -> rate with interval (plus "overall"), from batch summaries."""
-    table: dict[str, dict[str, dict]] = {}
-    for b in batches:
-        table.setdefault(b["label"], {})[b["task"]] = {k: b[k] for k in ("successes", "trials", "rate",
-                                                                          "ci95_low", "ci95_high")}  # fmt: skip
-    for rows in table.values():
-        wins, trials = sum(r["successes"] for r in rows.values()), sum(r["trials"] for r in rows.values())
-        rows["overall"] = rate_with_interval(wins, trials)
-    return table
-
-
-def paired_differences(store_root: str, a: list[str], b: list[str]) -> dict[str, dict]:
-    """Per task (and overall): success(b) - success(a) over episodes paired by layout and sampling seed."""
-    from veritas_core.stats import paired_difference
-    from veritas_core.store import EpisodeStore
-
-    store = EpisodeStore(store_root)
-    left = {(r["label"], r["sample_seed"]): r for r in batch_rows(store, a)}
-    right = {(r["label"], r["sample_seed"]): r for r in batch_rows(store, b)}
-    pairs: dict[str, list] = {}
-    for key, row in left.items():
-        if key in right:
-            pairs.setdefault(row["task"], []).append((row["success"], right[key]["success"]))
-    out = {task: paired_difference(p) for task, p in pairs.items()}
-    if pairs:
-        out["overall"] = paired_difference([p for ps in pairs.values() for p in ps])
-    return out
-
-
 def train_value_baseline(config: ExperimentConfig, checkpoint: str, store_root: str, store_version: int,
                          batch_ids: list[str], root: Path) -> dict:  # fmt: skip
     """The V-GPS-style Q-function, trained with IQL on the given (collection) batches' episodes and their
     success labels; features from the checkpoint's encoder."""
+    from veritas_core.data.store import EpisodeStore
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.learned import IQLSettings, fit_from_store
-    from veritas_core.store import EpisodeStore
+    from veritas_core.verifiers.learned import IQLSettings, fit_from_store
 
     store = EpisodeStore(store_root)
     rows = batch_rows(store, batch_ids, store_version)
@@ -361,7 +193,7 @@ def train_action_scorer(config: ExperimentConfig, checkpoint: str, root: Path) -
     """The RoboMonkey-style action scorer, trained on the pretraining demonstrations (their states with
     perturbed actions ranked by distance to the demonstrated action)."""
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.learned import ScorerSettings, fit_scorer_from_dataset
+    from veritas_core.verifiers.learned import ScorerSettings, fit_scorer_from_dataset
 
     encoder = FeatureEncoder.load(checkpoint)
     if encoder is None:
@@ -386,7 +218,7 @@ def train_learned_verifier(config: ExperimentConfig, name: str, store_root: str,
                            batch_ids: list[str], root: Path) -> dict:  # fmt: skip
     """A learned verifier (`learned = True`, e.g. foresight) trained on the given batches' episodes; its model
     file named relative to the data root, as conditions name it (`foresight:model=learned/...`)."""
-    from veritas_core.store import EpisodeStore
+    from veritas_core.data.store import EpisodeStore
     from veritas_core.verifiers.base import verifier_class
 
     cls = verifier_class(name)

@@ -1,10 +1,10 @@
 """Which episodes a batch runs (layouts and sampling seeds), and the spread of the policy's N samples.
 
-Every episode, steered or not, runs through the batch runner (`veritas_core.flywheel.rollouts`: a batch id,
+Every episode, steered or not, runs through the batch runner (`veritas_core.pipeline.flywheel.rollouts`: a batch id,
 resume, a lock); these are the specs it runs and one figure computed afterwards from what the store kept.
 
 Sampling seeds follow one rule: the k-th repeat of a layout list samples with seeds k * 1,000 + i, and decision d
-of an episode with seed s draws its chunks with seed s * 100,003 + d (`veritas_core.steering`). The plain policy
+of an episode with seed s draws its chunks with seed s * 100,003 + d (`veritas_core.steering.episode`). The plain policy
 is the same episodes whether a flywheel, an experiment or `veritas spread` asks for it.
 """
 
@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from veritas_core.envs.tabletop.tasks import TASKS
-from veritas_core.steering import EpisodeSpec
+from veritas_core.steering.episode import EpisodeSpec
 
 REPEAT_STRIDE = 1_000  # sampling seeds of the k-th repeat start here: at most this many episodes per batch
 

@@ -151,3 +151,14 @@ class EpisodeStore:
 
         path = self.episodes_path if table == "episodes" else self.steps_path
         return DeltaTable(str(path), version=version).file_uris()
+
+
+def batch_rows(store, batch_ids: list[str], version: int | None = None) -> list[dict]:
+    """Episode rows of the given batches (without frames)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if not store.exists():
+        return []
+    table = store.episodes(version, frames=False)
+    return table.filter(pc.is_in(table.column("batch_id"), value_set=pa.array(batch_ids, pa.string()))).to_pylist()

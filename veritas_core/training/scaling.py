@@ -23,8 +23,8 @@ EXPERT_SEED_OFFSET = 90_000  # rollout.seed + 90,000: past 9 collection rounds (
 
 
 def _mixed(config: ExperimentConfig, dataset: Path, checkpoint: str, root: Path) -> Path:
-    from veritas_core.export import mix_with_pretraining
-    from veritas_core.flywheel import pretraining_dataset
+    from veritas_core.data.export import mix_with_pretraining
+    from veritas_core.pipeline.flywheel import pretraining_dataset
 
     fraction = config.finetune.mix_pretrain_fraction
     if fraction == 0:
@@ -35,10 +35,10 @@ def _mixed(config: ExperimentConfig, dataset: Path, checkpoint: str, root: Path)
 def auto_subsets(config: ExperimentConfig, selection_path: str, checkpoint: str, sizes: list[int],
                  root: Path) -> dict[str, dict]:  # fmt: skip
     """K -> {dataset to train on, episodes per task actually available}."""
-    from veritas_core.export import export_lerobot
-    from veritas_core.flywheel import load_selection
+    from veritas_core.data.export import export_lerobot
+    from veritas_core.data.store import EpisodeStore
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.store import EpisodeStore
+    from veritas_core.pipeline.flywheel import load_selection
 
     selection, store_root = load_selection(selection_path)
     store = EpisodeStore(store_root)
@@ -69,9 +69,9 @@ SUBSET_FILE = "veritas_subset.json"  # episodes per task in an expert subset, be
 def expert_subsets(config: ExperimentConfig, checkpoint: str, sizes: list[int], root: Path,
                    workers: int = 0, on_progress=None) -> dict[str, dict]:  # fmt: skip
     """K -> {dataset to train on, episodes per task}: the first K of max(sizes) expert demos per task."""
+    from veritas_core.data.lerobot_io import is_dataset, write_dataset
     from veritas_core.generators.demos import collect_demos
     from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.lerobot_io import is_dataset, write_dataset
     from veritas_core.staging import build_once
 
     encoder = FeatureEncoder.load(checkpoint)

@@ -14,7 +14,7 @@ from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-from veritas_core.steering import EpisodeSpec
+from veritas_core.steering.episode import EpisodeSpec
 
 
 class BatchError(RuntimeError):
@@ -69,12 +69,12 @@ def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
     import torch
 
     from veritas_core.config import PlannerConfig
+    from veritas_core.data.mcap_log import write_episode_mcap
     from veritas_core.envs.registry import make_env
     from veritas_core.generators.lerobot_adapter import LeRobotGenerator
-    from veritas_core.mcap_log import write_episode_mcap
     from veritas_core.planning.planners import make_planner
     from veritas_core.runtime_env import data_root
-    from veritas_core.steering import run_steered_episode
+    from veritas_core.steering.episode import run_steered_episode
     from veritas_core.verifiers import make_verifier
     from veritas_core.verifiers.base import verifier_class
 

@@ -164,7 +164,7 @@ def fit_from_store(store, episode_ids: list[str], encoder, root: Path, settings:
     # Not the store version: episodes are immutable, so the same ids are the same data at any later version.
     model_id = content_hash({"store": str(store.root), "episodes": ids,
                              "iql": asdict(settings), "encoder": encoder.to_dict(),
-                             "code": source_hash("learned.py", "perception")})  # fmt: skip
+                             "code": source_hash("verifiers/learned.py", "perception")})  # fmt: skip
     path = Path(root) / "learned" / f"vgps-{model_id}.pt"
     if path.is_file():
         return path
@@ -279,12 +279,12 @@ def fit_scorer_from_dataset(dataset: Path, encoder, root: Path, settings: Scorer
     """Train on a LeRobot dataset's (state + environment state, action) frames; `<root>/learned/robomonkey-<id>.pt`.
     `encoder` is the one that computed the dataset's environment states, saved so the verifier computes the same."""
 
+    from veritas_core.data.lerobot_io import read_episodes
     from veritas_core.hashing import source_hash
-    from veritas_core.lerobot_io import read_episodes
 
     dataset = Path(dataset).resolve()
     model_id = content_hash({"dataset": dataset.name, "settings": asdict(settings), "encoder": encoder.to_dict(),
-                             "code": source_hash("learned.py")})  # fmt: skip
+                             "code": source_hash("verifiers/learned.py")})  # fmt: skip
     path = Path(root) / "learned" / f"robomonkey-{model_id}.pt"
     if path.is_file():
         return path

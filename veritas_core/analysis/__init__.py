@@ -1,0 +1,2 @@
+"""Reading the runs: statistics, the failure taxonomy, the privileged audit, round and experiment reports, the
+committed results. Nothing here runs an episode."""
