@@ -269,3 +269,17 @@ def test_rollout_command_reports_success_with_intervals_and_spread(tiny_pretrain
     for entry in report["tasks"].values():
         assert entry["trials"] == 1 and 0 <= entry["ci95_low"] <= entry["rate"] <= entry["ci95_high"] <= 1
         assert entry["endpoint_spread_cm_median"] > 0
+
+
+def test_loading_checkpoints_in_threads_at_once_leaves_stdout_alone(tiny_pretrain):
+    """LeRobot's load print is silenced by swapping sys.stdout; loads racing in the flywheel's task threads used to
+    restore each other's buffer, and a `--json` flywheel printed nothing at the end."""
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+
+    before = sys.stdout
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(lambda _: LeRobotGenerator(tiny_pretrain[2].checkpoint), range(8)))
+    assert sys.stdout is before

@@ -135,3 +135,77 @@ def test_two_runs_pretraining_on_one_data_root_at_once_build_the_demos_and_check
     assert sorted(r["reused"] for r in results) == [False, True]
     assert len(list((tmp_path / "lerobot").glob("demos-*"))) == 1
     assert not list(tmp_path.rglob("*.staging"))
+
+
+@pytest.mark.parametrize(
+    "fault",
+    ["oserror", "trainer"],  # ENOSPC raised in this process (an export) / reported by lerobot-train's log tail
+)
+def test_a_full_disk_mid_build_names_the_folder_and_the_fix_and_keeps_what_was_there(tmp_path, fault):
+    import errno
+
+    from veritas_core.generators.lerobot_train import TrainingError
+    from veritas_core.staging import DiskFullError, build_once
+
+    done = lambda p: (p / "done").is_file()  # noqa: E731
+    before = tmp_path / "lerobot" / "auto-1"
+    build_once(before, lambda t: (t.mkdir(), (t / "done").write_text("whole")), complete=done)
+
+    def build(target):
+        target.mkdir()
+        (target / "part-1").write_text("half")
+        if fault == "oserror":
+            raise OSError(errno.ENOSPC, "No space left on device", str(target / "part-2"))
+        raise TrainingError("lerobot-train exited 1; last lines of train.log:\nOSError: [Errno 28] No space left")
+
+    final = tmp_path / "lerobot" / "auto-2"
+    with pytest.raises(DiskFullError, match=r"no space left on the device while building auto-2 .*free space"):
+        build_once(final, build, complete=done)
+    assert not final.exists() and not list(final.parent.glob(".auto-2.*.staging"))  # nothing half-written
+    assert (before / "done").read_text() == "whole"  # what was there before is untouched
+    build_once(final, lambda t: (t.mkdir(), (t / "done").write_text("whole")), complete=done)  # space freed: it builds
+    assert done(final)
+
+
+# One writer of the store: one episode run once, committed `commits` times under its own batch ids (a copy with a
+# fresh episode id each time), as a flywheel's batches commit.
+APPEND = """
+import copy, sys, uuid
+sys.path.insert(0, sys.argv[4])
+from decoys import ExpertAmongDecoys
+from veritas_core.data.store import EpisodeStore
+from veritas_core.envs.tabletop.env import TabletopEnv
+from veritas_core.steering.episode import EpisodeSpec, run_steered_episode
+from veritas_core.verifiers import make_verifier
+
+store, tag, commits = EpisodeStore(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+env = TabletopEnv("stack_cube", image_size=32)
+record = run_steered_episode(env, ExpertAmongDecoys(env), make_verifier("first_sample"), None,
+                             EpisodeSpec("stack_cube", 0, None, sample_seed=0), n=2, exec_horizon=8)
+for k in range(commits):
+    clone = copy.deepcopy(record)
+    clone.episode["episode_id"] = uuid.uuid4().hex[:16]
+    for row in clone.steps:
+        row["episode_id"] = clone.episode["episode_id"]
+    store.append([clone], round=0, split="train", batch_id=f"{tag}-{k}", config_hash=tag)
+print("done")
+"""
+
+
+def test_two_writers_committing_to_one_store_at_once_lose_no_commit_and_mix_no_batch(tmp_path):
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.data.store_check import check_store
+
+    tests = Path(__file__).resolve().parent
+    writers = [subprocess.Popen([sys.executable, "-c", APPEND, str(tmp_path / "store"), tag, "6", str(tests)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+               for tag in ("flywheel-a", "flywheel-b")]  # fmt: skip
+    outputs = [w.communicate(timeout=300) for w in writers]
+    assert [w.returncode for w in writers] == [0, 0], [err[-2000:] for _, err in outputs]
+    rows = EpisodeStore(tmp_path / "store").episodes(frames=False).to_pylist()
+    assert sorted(r["batch_id"] for r in rows) == sorted(f"{t}-{k}" for t in ("flywheel-a", "flywheel-b")
+                                                         for k in range(6))  # fmt: skip
+    assert all(r["batch_id"].startswith(r["config_hash"]) for r in rows)  # each under its own writer's batch
+    report = check_store(tmp_path / "store")
+    assert report.ok, report.errors()
+    assert report.versions["episodes"] == 11  # twelve commits, none lost: versions 0..11

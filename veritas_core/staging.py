@@ -12,6 +12,7 @@ the next one.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import shutil
 import tempfile
@@ -28,6 +29,21 @@ LOCKS = ".locks"  # beside the folders they guard; a lock file is never removed 
 
 class StagingError(RuntimeError):
     pass
+
+
+class DiskFullError(StagingError):
+    """The disk filled up during a build: nothing was published, and what was there before is untouched."""
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """ENOSPC raised here, or reported by a subprocess (lerobot-train's log tail) or a library that wrapped it."""
+    while exc is not None:
+        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+            return True
+        if "No space left on device" in str(exc) or "[Errno 28]" in str(exc):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 @contextlib.contextmanager
@@ -72,6 +88,15 @@ def build_once(final: Path, build: Callable[[Path], None], *, complete: Callable
             if not complete(target):
                 raise StagingError(f"building {final.name} finished without a complete result")
             target.rename(final)
+        except Exception as exc:
+            if is_disk_full(exc):
+                raise DiskFullError(
+                    f"no space left on the device while building {final.name} in {final.parent}: free space there "
+                    "(or point VERITAS_DATA_ROOT at a larger disk) and run the same command again; nothing was "
+                    f"published under {final.name}, and every dataset, checkpoint and store version written "
+                    "before is untouched"
+                ) from exc
+            raise
         finally:
             shutil.rmtree(work, ignore_errors=True)
     return True

@@ -11,7 +11,7 @@ from veritas_core.runtime_env import apply_project_env
 apply_project_env()
 
 # Importing a command module registers its commands on `app`, in this order in --help.
-from flows.cli import checks, sim, bench, policy, rollouts, data, experiment, runs  # noqa: E402, F401, I001
+from flows.cli import checks, sim, bench, policy, rollouts, data, experiment, runs, reliability  # noqa: E402, F401, I001
 from flows.cli.common import app, markdown_table  # noqa: E402
 from flows.cli.runs import _percent  # noqa: E402
 

@@ -72,6 +72,14 @@ class VLMJudge:
         return bool(word) and word[0].startswith("yes")
 
 
+def episode_key(row: dict) -> tuple:
+    """An episode's identity: its batch, layout label and sampling seed (a batch runs each pair once); the
+    storage id for an episode run outside a batch."""
+    if row.get("batch_id"):
+        return (row["batch_id"], row["label"], row["sample_seed"])
+    return ("", row["episode_id"], 0)
+
+
 def select_episodes(
     store,
     *,
@@ -110,7 +118,8 @@ def select_episodes(
             for r in rows
         }
         keep = [r for r in rows if judged[r["episode_id"]]]
-    ids = tuple(sorted(r["episode_id"] for r in keep))
+    keep = sorted(keep, key=episode_key)
+    ids = tuple(r["episode_id"] for r in keep)
     filters = {"rounds": rounds, "tasks": tasks, "split": split,
                "judge": None if judge is None else type(judge).__name__}  # fmt: skip
     if batches is not None:
@@ -118,5 +127,8 @@ def select_episodes(
     # Named by what it holds, not by the store version it was read at: episodes never change once written, so
     # the same episodes selected after another experiment appended to the store are the same selection (and
     # everything downstream of it stays cached). The version is still pinned in the Selection for reading.
-    selection_id = content_hash({"rule": rule, "filters": filters, "ids": ids})
+    # Episodes are named by what decides them, not by their storage ids (random per execution): a round resumed
+    # after a kill, whose episodes re-ran, selects the same selection as an uninterrupted run, and in the same
+    # order, so its dataset, fine-tune and checkpoint ids match too.
+    selection_id = content_hash({"rule": rule, "filters": filters, "episodes": [episode_key(r) for r in keep]})
     return Selection(selection_id, pinned, rule, filters, ids, judged)

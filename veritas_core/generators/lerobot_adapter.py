@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -56,6 +57,9 @@ def check_checkpoint(path: str | Path) -> Path:
     return path
 
 
+_QUIET_LOAD = threading.Lock()
+
+
 class LeRobotGenerator:
     """Samples action chunks from a LeRobot checkpoint (a `pretrained_model` folder)."""
 
@@ -72,8 +76,10 @@ class LeRobotGenerator:
             config = PreTrainedConfig.from_pretrained(self.checkpoint)
             config.device = device
             # LeRobot prints "Loading weights from local directory" on every load (every rollout worker): stdout
-            # must stay clean for `--json` output, and the line says nothing a user can act on.
-            with contextlib.redirect_stdout(io.StringIO()):
+            # must stay clean for `--json` output, and the line says nothing a user can act on. redirect_stdout
+            # swaps the process-wide sys.stdout, so loads in two threads at once could restore each other's
+            # buffer and leave stdout swallowed for good (a --json flywheel printed nothing): one at a time.
+            with _QUIET_LOAD, contextlib.redirect_stdout(io.StringIO()):
                 self.policy = get_policy_class(config.type).from_pretrained(self.checkpoint, config=config)
             self.preprocessor, self.postprocessor = make_pre_post_processors(
                 config, pretrained_path=str(self.checkpoint)

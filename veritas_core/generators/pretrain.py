@@ -51,6 +51,9 @@ DEMO_SOURCES = (
 )  # fmt: skip
 
 
+INFERENCE_ONLY = ("generators/lerobot_adapter.py",)
+
+
 def demo_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
     """What determines the demonstration dataset: a training-only change (steps, lr) reuses the same demos."""
     p = config.pretrain
@@ -69,7 +72,8 @@ def pretrain_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
         "chunk_length": config.generator.chunk_length,
         "seed": config.seed,
         "encoder": encoder.to_dict(),
-        "code": source_hash(*DEMO_SOURCES, "generators", "data/lerobot_io.py"),
+        # the adapter only loads checkpoints for sampling: the weights never depend on it
+        "code": source_hash(*DEMO_SOURCES, "generators", "data/lerobot_io.py", exclude=INFERENCE_ONLY),
     }
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from veritas_core.generators.pretrain import DEMO_SOURCES
+from veritas_core.generators.pretrain import DEMO_SOURCES, INFERENCE_ONLY
 from veritas_core.hashing import content_hash, source_hash
 
 # The sources each step's result depends on: results computed by other code are not reused, while an edit to,
@@ -30,6 +30,8 @@ STEP_SOURCES = {
 
 def code_version(step: str | None = None) -> str:
     """Hash of the sources behind `step` (all of the library when None or not listed)."""
+    if step == "pretrain":
+        return source_hash(*STEP_SOURCES[step], exclude=INFERENCE_ONLY)
     return source_hash(*STEP_SOURCES[step]) if step in STEP_SOURCES else source_hash(".")
 
 

@@ -1,0 +1,87 @@
+"""The kill campaign (flows/campaign.py) and the whole-root check it ends with (veritas_core/data/root_check.py).
+
+The default suite checks the root checker on real outputs and the campaign's pieces; the campaign itself (a
+reference run plus 20 killed-and-resumed runs of a two-round flywheel) is the slow test at the end."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture()
+def copied_root(tiny_pretrain, tmp_path):
+    """The tiny pretraining's demonstrations and checkpoint, copied: real LeRobot outputs to damage."""
+    source = Path(tiny_pretrain[1])
+    for folder in ("lerobot", "checkpoints"):
+        shutil.copytree(source / folder, tmp_path / folder, ignore=shutil.ignore_patterns(".*"))
+    return tmp_path
+
+
+def test_a_whole_root_check_passes_real_outputs_and_names_each_damaged_file(copied_root):
+    from veritas_core.data.root_check import check_data_root
+
+    report, store = check_data_root(copied_root)
+    assert report.ok and store["ok"], report.errors()
+    assert report.datasets >= 1 and report.checkpoints >= 1 and report.parquet_files >= 2
+
+    dataset = next(p for p in (copied_root / "lerobot").iterdir() if (p / "meta" / "info.json").is_file())
+    victim = sorted((dataset / "data").rglob("*.parquet"))[0]
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])  # a dying disk: half a file
+    (copied_root / "lerobot" / "auto-half").mkdir()  # a folder under a final name without LeRobot's meta
+    (copied_root / "lerobot" / ".auto-next.x1.staging").mkdir()  # a killed build's staging: harmless
+    weights = next((copied_root / "checkpoints").glob("*/pretrained_model/model.safetensors"))
+    weights.write_bytes(weights.read_bytes()[:100])
+    report, _ = check_data_root(copied_root)
+    named = {(f.kind, Path(f.where).name) for f in report.errors()}
+    assert ("parquet", victim.name) in named and ("incomplete_dataset", "auto-half") in named
+    assert any(kind == "checkpoint" for kind, _ in named)
+    assert [f.kind for f in report.findings if f.severity == "warning"] == ["leftover"]
+
+
+def test_check_root_command_exits_non_zero_naming_the_file(copied_root):
+    from typer.testing import CliRunner
+
+    import flows.cli as cli
+
+    good = CliRunner().invoke(cli.app, ["reliability", "check-root", "--root", str(copied_root), "--json"])
+    assert good.exit_code == 0 and json.loads(good.output)["ok"] is True
+    info = next((copied_root / "lerobot").glob("*/meta/info.json"))
+    info.write_text("{ not json")
+    bad = CliRunner().invoke(cli.app, ["reliability", "check-root", "--root", str(copied_root),
+                                       "--skip-checkpoints"])  # fmt: skip
+    assert bad.exit_code == 1 and info.parent.parent.name in bad.output and "DAMAGED" in bad.output
+
+
+def test_a_kill_is_placed_in_its_phase_and_summaries_compare_without_by_design_differences(tmp_path):
+    from flows.campaign import _differences, _relative, phase_of
+
+    assert phase_of([], [], tmp_path) == "between tasks"
+    assert phase_of(["collect-steered-stack_cube@pretrain-1"], [], tmp_path) == "collection"
+    trainer = ["python -m lerobot.scripts.lerobot_train --policy.type=veritas_flow"]
+    assert phase_of(["finetune-abc"], trainer, tmp_path) == "fine-tuning (lerobot-train)"
+    (tmp_path / "lerobot" / ".mix-1.a.staging").mkdir(parents=True)
+    assert phase_of(["materialise-1"], [], tmp_path) == "export (mixing)"
+
+    one = {"store": "/a/store", "store_version": 7, "eval": {"base": {"rate": 0.5}}, "collect": [{"resumed": 0}]}
+    other = {"store": "/b/store", "store_version": 9, "eval": {"base": {"rate": 0.5}}, "collect": [{"resumed": 2}]}
+    assert _differences(_relative(one, "/a"), _relative(other, "/b")) == []
+    other["eval"]["base"]["rate"] = 0.25
+    assert _differences(_relative(one, "/a"), _relative(other, "/b")) == [".eval.base.rate"]
+
+
+@pytest.mark.slow
+def test_twenty_kills_over_a_two_round_flywheel_lose_and_duplicate_nothing(tmp_path):
+    from flows.campaign import kill_campaign
+
+    summary = kill_campaign(tmp_path, kills=20, seed=0)
+    assert summary["kills_landed"] >= 15  # the rest finished before their kill: the run was nearly done
+    assert summary["episodes_lost"] == summary["episodes_duplicated"] == 0
+    assert summary["episodes_under_unknown_batch"] == 0 and summary["outputs_invalid"] == 0
+    assert len(summary["phases"]) >= 4  # spread over the run, not all in one step
+    assert summary["summary_equal"], summary["summary_differences"]
