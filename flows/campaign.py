@@ -13,9 +13,10 @@ the data root is checked:
 - each round's summary equals the uninterrupted run's, once paths, store versions and resume counts (which
   differ by design) are set aside.
 
-The delay is drawn from U(0, max_delay), with max_delay long enough for the reference run's longest task to
-finish inside one attempt (else a kill every time in the same step would be all the campaign measured) and short
-enough that the kills spread over the run: max(2 x flow time / kills, 1.5 x longest task).
+The delay is drawn from U(0, cap), cap = 2 x the reference run's time / kills, so that the kills spread over the
+whole run; a step longer than that could be killed every time and never finish (then the campaign would measure
+one step over and over), so each kill that lands in the same phase as the one before doubles the cap for the
+next attempt, and progress resets it.
 """
 
 from __future__ import annotations
@@ -198,9 +199,9 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
         reference_seconds = time.perf_counter() - t0
         reference = json.loads(ref.stdout)
         longest = _longest_task_seconds(since)
-        delay_cap = max_delay or max(2 * reference_seconds / max(kills, 1), 1.5 * longest)
+        delay_cap = max_delay or 2 * reference_seconds / max(kills, 1)
         on_event(f"reference run: {reference_seconds:.0f} s, longest task {longest:.0f} s; kills after U(0, "
-                 f"{delay_cap:.0f} s) once the flow has begun")  # fmt: skip
+                 f"{delay_cap:.0f} s x 2^streak) once the flow has begun")  # fmt: skip
 
         root = workdir / "campaign"
         log = workdir / "campaign.log"
@@ -211,7 +212,12 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
             deadline = time.monotonic() + attempt_timeout
             while child.poll() is None and not _attempt_flow_runs(since) and time.monotonic() < deadline:
                 time.sleep(0.2)
-            delay = rng.uniform(0, delay_cap)
+            streak = 0
+            for previous in reversed(attempts):  # kills in a row in one phase: that step needs longer
+                if not previous["killed"] or previous["phase"] != (attempts[-1]["phase"] if attempts else None):
+                    break
+                streak += 1
+            delay = rng.uniform(0, delay_cap * 2 ** max(0, streak - 1))
             end = time.monotonic() + delay
             while child.poll() is None and time.monotonic() < end:
                 time.sleep(0.05)

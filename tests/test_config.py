@@ -129,6 +129,8 @@ def test_config_hash_is_stable_and_content_sensitive(tmp_path):
     assert config_hash(a) == config_hash(b)
     assert config_hash(a) != config_hash(c)
     assert len(config_hash(a)) == 16
+    elsewhere = load_config(write(tmp_path, "name: x\nsteer: {n: 4}\nruntime: {data_root: /elsewhere}\n", "d.yaml"))
+    assert config_hash(elsewhere) == config_hash(a)  # where a run happens is not what it computes
 
 
 def test_configs_are_frozen():

@@ -85,3 +85,46 @@ def test_twenty_kills_over_a_two_round_flywheel_lose_and_duplicate_nothing(tmp_p
     assert summary["episodes_under_unknown_batch"] == 0 and summary["outputs_invalid"] == 0
     assert len(summary["phases"]) >= 4  # spread over the run, not all in one step
     assert summary["summary_equal"], summary["summary_differences"]
+
+
+@pytest.mark.slow
+def test_two_flywheels_with_different_configs_share_one_data_root_and_a_killed_one_resumes(tmp_path):
+    """Two `veritas flywheel` runs (VERITAS and the heuristic verifier) write one store at once; one is SIGKILLed
+    mid-run, the other goes on, and the killed one resumed finishes: its locks died with it."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    from flows.campaign import _command, episode_accounting
+    from veritas_core.data.root_check import check_data_root
+
+    root = tmp_path / "shared"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    configs = {"veritas": (), "heuristic": ("verifier.name=heuristic",)}
+
+    def start(overrides):
+        return subprocess.Popen(_command("configs/smoke.yaml", root, overrides), env=env, cwd=ROOT,
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+
+    runs = {name: start(o) for name, o in configs.items()}
+    time.sleep(60)  # both past pretraining's lock (one built it, the other waited and reused it)
+    os.killpg(runs["heuristic"].pid, signal.SIGKILL)
+    runs["heuristic"].wait()
+    results = {"veritas": json.loads(runs["veritas"].communicate(timeout=1200)[0])}
+    resumed = start(configs["heuristic"])
+    results["heuristic"] = json.loads(resumed.communicate(timeout=1200)[0])
+    assert runs["veritas"].returncode == 0 and resumed.returncode == 0
+    for result in results.values():
+        accounting = episode_accounting(result)
+        assert accounting["episodes_lost"] == accounting["episodes_duplicated"] == 0
+    summaries = {name: json.loads((Path(r["rounds"][0]["report"]).parent / "summary.json").read_text())
+                 for name, r in results.items()}  # fmt: skip
+    from veritas_core.data.store import EpisodeStore
+
+    rows = EpisodeStore(root / "store").episodes(frames=False).to_pylist()
+    for name, summary in summaries.items():  # every collection episode sits under its own run's batch
+        batches = {b["batch_id"] for b in summary["collect"]}
+        assert {r["verifier"] for r in rows if r["batch_id"] in batches} == {name}
+    report, store = check_data_root(root)
+    assert report.ok and store["ok"], (report.errors(), store["findings"])

@@ -333,8 +333,11 @@ class ExperimentConfig(Section):
 
 
 def config_hash(config: BaseModel) -> str:
-    """Content hash of a resolved config (or one section): the same settings give the same id."""
-    return content_hash(config.model_dump(mode="json"))
+    """Content hash of a resolved config (or one section): the same settings give the same id. An experiment's
+    `runtime` section (where the data root is, which task runner, how many torch threads) says where and how a
+    run happens, not what it computes, so the same experiment on another data root or cluster keeps its ids."""
+    exclude = {"runtime"} if isinstance(config, ExperimentConfig) else None
+    return content_hash(config.model_dump(mode="json", exclude=exclude))
 
 
 # --- loading -------------------------------------------------------------------------------------------------
