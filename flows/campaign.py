@@ -108,9 +108,11 @@ def _session_commands(session: int) -> list[str]:
 
 def phase_of(running: list[str], commands: list[str], root: Path) -> str:
     """What a kill interrupted: the running task's phase, refined by the processes and staging folders."""
-    if not running:
+    # Prefect also lists a task run for each subflow call (the flywheel's rounds): those are not steps
+    steps = [name for name in running if name.split("-")[0] in PHASES]
+    if not steps:
         return "between tasks"
-    phases = sorted({PHASES.get(name.split("-")[0], name.split("-")[0]) for name in running})
+    phases = sorted({PHASES[name.split("-")[0]] for name in steps})
     phase = " + ".join(phases)
     training = "fine-tuning" in phases or "pretraining" in phases
     if training and any("lerobot-train" in c or "lerobot_train" in c for c in commands):
@@ -181,7 +183,7 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
     rng = random.Random(seed)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    previous = {k: os.environ.get(k) for k in ("PREFECT_API_URL", "PREFECT_HOME")}
+    saved_env = {k: os.environ.get(k) for k in ("PREFECT_API_URL", "PREFECT_HOME")}
     os.environ["PREFECT_HOME"] = str(workdir / "prefect")  # the campaign's own database, not the UI's
     server = SubprocessASGIServer()
     server.start(timeout=120)
@@ -213,8 +215,8 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
             while child.poll() is None and not _attempt_flow_runs(since) and time.monotonic() < deadline:
                 time.sleep(0.2)
             streak = 0
-            for previous in reversed(attempts):  # kills in a row in one phase: that step needs longer
-                if not previous["killed"] or previous["phase"] != (attempts[-1]["phase"] if attempts else None):
+            for earlier in reversed(attempts):  # kills in a row in one phase: that step needs longer
+                if not earlier["killed"] or earlier["phase"] != attempts[-1]["phase"]:
                     break
                 streak += 1
             delay = rng.uniform(0, delay_cap * 2 ** max(0, streak - 1))
@@ -244,7 +246,7 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
         differences = _differences(comparable(reference, reference_root), comparable(result, root))
     finally:
         server.stop()
-        for key, value in previous.items():
+        for key, value in saved_env.items():
             if value is None:
                 os.environ.pop(key, None)
             else:
@@ -293,3 +295,52 @@ def markdown(summary: dict) -> str:
         f"{summary['outputs_checked']['parquet_files']} dataset Parquet files, every store version; "
         f"{summary['leftovers']} staging leftovers (harmless). {summary['seconds']:.0f} s in all.",
     ])  # fmt: skip
+
+
+def server_restart_case(workdir: Path, *, config: str = "configs/smoke.yaml", after_s: float = 30.0,
+                        down_s: float = 10.0, timeout: float = 1200.0, on_event=print) -> dict:  # fmt: skip
+    """The Prefect server a flywheel reports to stops `after_s` seconds into its flow and comes back on the same
+    port (same database) `down_s` later: does the run finish, and is its data whole?"""
+    from prefect.server.api.server import SubprocessASGIServer
+
+    from veritas_core.data.root_check import check_data_root
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    saved_env = {k: os.environ.get(k) for k in ("PREFECT_API_URL", "PREFECT_HOME")}
+    os.environ["PREFECT_HOME"] = str(workdir / "prefect")
+    server = SubprocessASGIServer()
+    server.start(timeout=120)
+    port = server.port
+    os.environ["PREFECT_API_URL"] = server.api_url
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    root = workdir / "restart"
+    try:
+        since = time.time()
+        child = _spawn(_command(config, root, ()), env, workdir / "restart.json", workdir / "restart.log")
+        deadline = time.monotonic() + timeout
+        while child.poll() is None and not _attempt_flow_runs(since) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        time.sleep(after_s)
+        running = _running_tasks(_attempt_flow_runs(since))
+        server.stop()
+        on_event(f"server stopped during {phase_of(running, [], root)}; back in {down_s:.0f} s")
+        time.sleep(down_s)
+        server = SubprocessASGIServer(port)
+        server.start(timeout=120)
+        exit_code = child.wait(timeout=timeout)
+    finally:
+        server.stop()
+        for key, value in saved_env.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+    outcome = {"exit": exit_code, "finished": exit_code == 0, "after_s": after_s, "down_s": down_s}
+    if exit_code == 0:
+        result = json.loads((workdir / "restart.json").read_text())
+        report, store = check_data_root(root, checkpoints=False)
+        outcome |= episode_accounting(result) | {"outputs_invalid": len(report.errors()) + (not store["ok"])}
+    else:
+        outcome["log_tail"] = (workdir / "restart.log").read_text(errors="replace")[-3000:]
+    return outcome

@@ -62,7 +62,8 @@ def test_a_kill_is_placed_in_its_phase_and_summaries_compare_without_by_design_d
     from flows.campaign import _differences, _relative, phase_of
 
     assert phase_of([], [], tmp_path) == "between tasks"
-    assert phase_of(["collect-steered-stack_cube@pretrain-1"], [], tmp_path) == "collection"
+    assert phase_of(["collect-steered-stack_cube@pretrain-1", "flywheel-0"], [], tmp_path) == "collection"
+    assert phase_of(["round-1"], [], tmp_path) == "between tasks"  # a subflow's task run is not a step
     trainer = ["python -m lerobot.scripts.lerobot_train --policy.type=veritas_flow"]
     assert phase_of(["finetune-abc"], trainer, tmp_path) == "fine-tuning (lerobot-train)"
     (tmp_path / "lerobot" / ".mix-1.a.staging").mkdir(parents=True)

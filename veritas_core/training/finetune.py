@@ -120,7 +120,10 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
         json.loads((dataset / "veritas_export.json").read_text()) if (dataset / "veritas_export.json").is_file() else {}
     )
     parent = lineage_of(base)
-    inputs = {"parent": str(base), "parent_id": parent.get("pretrain_id") or parent.get("finetune_id"),
+    parent_id = parent.get("pretrain_id") or parent.get("finetune_id")
+    # a checkpoint built here is named by its id, not its path: the same fine-tune on another data root (a copy,
+    # a cluster's scratch disk) keeps its id; a checkpoint from elsewhere is named by where it is
+    inputs = {"parent": parent_id or str(base), "parent_id": parent_id,
               "dataset": dataset.name, "selection_id": export.get("selection", {}).get("selection_id"),
               "steps": steps, "lr": lr, "batch_size": batch_size, "seed": seed, "stats": "base"}  # fmt: skip
     finetune_id = content_hash(inputs)
