@@ -34,7 +34,7 @@ sync: $(UV)  ## install the locked environment into .venv
 
 # pytest exits 5 when it collects nothing: that is "no tests", not a failure, so it is passed on as 0 here.
 test: sync  ## run the tests CI runs (everything not marked slow)
-	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(VENV_BIN)/python -m pytest -n $(TEST_WORKERS) $(PYTEST_ARGS); \
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(VENV_BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal $(PYTEST_ARGS); \
 	rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests"; rc=0; fi; exit $$rc
 
 test-slow: sync  ## run the slow experiments too

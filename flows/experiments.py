@@ -37,6 +37,7 @@ from tasks.steps import (
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.pipeline import versions
+from veritas_core.steering.conditions import steer_settings
 
 
 def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str],
@@ -46,7 +47,7 @@ def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str],
     labels = labels or {}
     experiment = ExperimentConfig.model_validate(config)
     for condition in conditions:
-        conditions.steer_settings(experiment, checkpoint, condition, None, {})
+        steer_settings(experiment, checkpoint, condition, None, {})
     rollouts = with_results(rollouts_task, data_root_of(config))
     workers = rollout_workers(experiment)
     futures = {c: [rollouts.submit(config, checkpoint, t, "eval", c, 0, workers) for t in experiment.sim.tasks]

@@ -129,3 +129,12 @@ def test_two_flywheels_with_different_configs_share_one_data_root_and_a_killed_o
         assert {r["verifier"] for r in rows if r["batch_id"] in batches} == {name}
     report, store = check_data_root(root)
     assert report.ok and store["ok"], (report.errors(), store["findings"])
+
+
+@pytest.mark.slow
+def test_a_flywheel_outlives_its_prefect_server_restarting(tmp_path):
+    from flows.campaign import server_restart_case
+
+    outcome = server_restart_case(tmp_path, after_s=30.0, down_s=10.0)
+    assert outcome["finished"], outcome.get("log_tail")
+    assert outcome["episodes_lost"] == outcome["episodes_duplicated"] == outcome["outputs_invalid"] == 0

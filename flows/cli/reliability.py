@@ -91,3 +91,26 @@ def check_root(
             typer.echo(f"  {f['severity']}: store {f['kind']}: {f['where']}: {f['detail']}")
         typer.echo("ok" if report.ok and store["ok"] else "DAMAGED")
     raise typer.Exit(0 if report.ok and store["ok"] else 1)
+
+
+@reliability_app.command("server-restart")
+def server_restart(
+    after: Annotated[float, typer.Option(help="seconds into the flow before the server stops")] = 30.0,
+    down: Annotated[float, typer.Option(help="seconds the server stays down")] = 10.0,
+    config: Annotated[str, typer.Option("-c", "--config", help="the flywheel's config")] = "configs/smoke.yaml",
+    json_out: JsonFlag = False,
+) -> None:
+    """Stop the Prefect server a flywheel reports to mid-flow and bring it back on the same port: does the run
+    finish with its data whole? Exit 1 if not."""
+    from flows.campaign import server_restart_case
+
+    say = (lambda line: typer.echo(line, err=True)) if json_out else typer.echo
+    with tempfile.TemporaryDirectory(prefix="veritas-restart-") as tmp:
+        outcome = server_restart_case(Path(tmp), config=config, after_s=after, down_s=down, on_event=say)
+    if json_out:
+        _print_json(outcome)
+    else:
+        typer.echo(json.dumps({k: v for k, v in outcome.items() if k != "log_tail"}, indent=1))
+        if "log_tail" in outcome:
+            typer.echo(outcome["log_tail"][-1500:])
+    raise typer.Exit(0 if outcome["finished"] and not outcome.get("episodes_lost") else 1)
