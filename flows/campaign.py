@@ -40,6 +40,14 @@ PHASES = {"pretrain": "pretraining", "collect": "collection", "select": "selecti
 VARYING = {"store_version", "resumed", "ran", "summary_id", "command", "seconds"}
 
 
+def _restore(saved_env: dict) -> None:
+    for key, value in saved_env.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
+
+
 def _command(config: str, root: Path, overrides: tuple[str, ...]) -> list[str]:
     sets = [a for o in (*overrides, f"runtime.data_root={root}") for a in ("--set", o)]
     return [sys.executable, "-m", "flows.cli", "flywheel", "-c", config, *sets, "--json"]  # the user's command
@@ -246,11 +254,7 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
         differences = _differences(comparable(reference, reference_root), comparable(result, root))
     finally:
         server.stop()
-        for key, value in saved_env.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
+        _restore(saved_env)
     invalid = [asdict_finding(f) for f in root_report.errors()] + [
         f for f in store_report["findings"] if f["severity"] == "error"
     ]
@@ -331,11 +335,7 @@ def server_restart_case(workdir: Path, *, config: str = "configs/smoke.yaml", af
         exit_code = child.wait(timeout=timeout)
     finally:
         server.stop()
-        for key, value in saved_env.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
+        _restore(saved_env)
     outcome = {"exit": exit_code, "finished": exit_code == 0, "after_s": after_s, "down_s": down_s}
     if exit_code == 0:
         result = json.loads((workdir / "restart.json").read_text())

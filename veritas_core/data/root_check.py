@@ -13,24 +13,17 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from veritas_core.data.store_check import Finding, check_store, parquet_footer_problem
+from veritas_core.data.store_check import Finding, Verdict, check_store, parquet_footer_problem
 
 
 @dataclass
-class RootReport:
+class RootReport(Verdict):
     root: str
     datasets: int = 0
     checkpoints: int = 0
     parquet_files: int = 0
     json_files: int = 0
     findings: list[Finding] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        return not any(f.severity == "error" for f in self.findings)
-
-    def errors(self) -> list[Finding]:
-        return [f for f in self.findings if f.severity == "error"]
 
     def to_dict(self) -> dict:
         return {"root": self.root, "ok": self.ok, "datasets": self.datasets, "checkpoints": self.checkpoints,

@@ -31,14 +31,10 @@ class Finding:
     fix: str = ""
 
 
-@dataclass
-class StoreReport:
-    root: str
-    versions: dict[str, int | None] = field(default_factory=dict)
-    findings: list[Finding] = field(default_factory=list)
-    episodes: int = 0
-    files_checked: int = 0
-    repaired: list[str] = field(default_factory=list)
+class Verdict:
+    """What a report of findings says: whole unless some finding is an error."""
+
+    findings: list[Finding]
 
     @property
     def ok(self) -> bool:
@@ -46,6 +42,16 @@ class StoreReport:
 
     def errors(self) -> list[Finding]:
         return [f for f in self.findings if f.severity == "error"]
+
+
+@dataclass
+class StoreReport(Verdict):
+    root: str
+    versions: dict[str, int | None] = field(default_factory=dict)
+    findings: list[Finding] = field(default_factory=list)
+    episodes: int = 0
+    files_checked: int = 0
+    repaired: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return {"root": self.root, "ok": self.ok, "versions": self.versions, "episodes": self.episodes,
