@@ -93,9 +93,12 @@ def test_rounds_experiment_and_the_generated_results_section(harness, smoke, tmp
     from veritas_core.analysis.report import RESULTS_BEGIN, RESULTS_END, replace_results_section
     from veritas_core.analysis.results import collect, render_section
 
-    result = rounds_experiment(smoke)
+    # One round: the experiment's own plumbing (labels, distillation pair, results); chaining rounds is the
+    # two-round flywheel test's (test_flows.py), and a second round here doubled this test's time.
+    result = rounds_experiment({**smoke, "flywheel": {**smoke["flywheel"], "rounds": 1}})
     labels = list(result["table"])
-    assert labels[:2] == ["round 1: base", "round 1: steered"] and "round 2: fine-tuned + steered" in labels
+    assert labels == ["round 1: base", "round 1: steered", "round 1: fine-tuned", "round 1: fine-tuned + steered"]
+    assert "round 1: fine-tuned - round 1: steered" in json.loads(Path(result["results"]).read_text())["differences"]
     root = Path(smoke["runtime"]["data_root"])
     results = tmp_path / "results"
     written = collect(root / "experiments", results, "smoke")
@@ -108,7 +111,7 @@ def test_rounds_experiment_and_the_generated_results_section(harness, smoke, tmp
     replace_results_section(readme, section)
     text = readme.read_text()
     assert "old" not in text and text.endswith("after\n")
-    for heading in ("### flywheel round 2 (smoke)", "### rounds (smoke)"):  # this test's own experiments
+    for heading in ("### flywheel round 1 (smoke)", "### rounds (smoke)"):  # this test's own experiments
         assert heading in text
     assert re.search(r"\d\.\d\d \[\d\.\d\d, \d\.\d\d\] \(\d+/\d+\)", section)  # every rate with its interval
     bare = tmp_path / "bare.md"
