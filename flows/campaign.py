@@ -13,7 +13,10 @@ the data root is checked:
 - each round's summary equals the uninterrupted run's, once paths, store versions and resume counts (which
   differ by design) are set aside.
 
-The delay is drawn from U(0, cap), cap = 2 x the reference run's time / kills, so that the kills spread over the
+The first seven attempts each wait for one phase in pipeline order (pretraining, collection, selection, export,
+fine-tuning, evaluation, report: each is then running for the first time, since everything before it is cached)
+and kill within half a second of seeing it; the rest kill at random moments. The random delay is drawn from
+U(0, cap), cap = 2 x the reference run's time / kills, so that the kills spread over the
 whole run; a step longer than that could be killed every time and never finish (then the campaign would measure
 one step over and over), so each kill that lands in the same phase as the one before doubles the cap for the
 next attempt, and progress resets it.
@@ -36,6 +39,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PHASES = {"pretrain": "pretraining", "collect": "collection", "select": "selection", "materialise": "export",
           "finetune": "fine-tuning", "eval": "evaluation", "report": "report",
           "train": "verifier training"}  # fmt: skip
+# The first attempts each wait for one of these phases and kill inside it (short phases, a second or two on the
+# smoke profile, are rarely hit at random); the rest kill at random moments.
+TARGETS = ("pretraining", "collection", "selection", "export", "fine-tuning", "evaluation", "report")
 # Keys of a round summary that differ between a killed-and-resumed run and an uninterrupted one by design.
 VARYING = {"store_version", "resumed", "ran", "summary_id", "command", "seconds"}
 
@@ -222,15 +228,27 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
             deadline = time.monotonic() + attempt_timeout
             while child.poll() is None and not _attempt_flow_runs(since) and time.monotonic() < deadline:
                 time.sleep(0.2)
-            streak = 0
-            for earlier in reversed(attempts):  # kills in a row in one phase: that step needs longer
-                if not earlier["killed"] or earlier["phase"] != attempts[-1]["phase"]:
-                    break
-                streak += 1
-            delay = rng.uniform(0, delay_cap * 2 ** max(0, streak - 1))
-            end = time.monotonic() + delay
-            while child.poll() is None and time.monotonic() < end:
-                time.sleep(0.05)
+            target = TARGETS[k] if k < len(TARGETS) else None
+            if target:  # the first attempts wait for one phase each, in pipeline order, and kill inside it
+                delay = rng.uniform(0, 0.5)
+                started = time.monotonic()
+                while child.poll() is None and time.monotonic() < deadline:
+                    phase = phase_of(_running_tasks(_attempt_flow_runs(since)), [], root)
+                    if phase.startswith(target):
+                        break
+                    time.sleep(0.1)
+                time.sleep(delay)
+                delay += time.monotonic() - started
+            else:
+                streak = 0
+                for earlier in reversed(attempts):  # kills in a row in one phase: that step needs longer
+                    if not earlier["killed"] or earlier["phase"] != attempts[-1]["phase"]:
+                        break
+                    streak += 1
+                delay = rng.uniform(0, delay_cap * 2 ** max(0, streak - 1))
+                end = time.monotonic() + delay
+                while child.poll() is None and time.monotonic() < end:
+                    time.sleep(0.05)
             if child.poll() is not None:  # finished (or failed) before its kill
                 attempts.append({"attempt": k, "delay_s": round(delay, 1), "killed": False,
                                  "exit": child.returncode, "phase": "finished first"})  # fmt: skip
@@ -241,7 +259,8 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
             phase = phase_of(_running_tasks(_attempt_flow_runs(since)), _session_commands(child.pid), root)
             os.killpg(child.pid, signal.SIGKILL)
             child.wait()
-            attempts.append({"attempt": k, "delay_s": round(delay, 1), "killed": True, "phase": phase})
+            attempts.append({"attempt": k, "delay_s": round(delay, 1), "killed": True, "phase": phase,
+                             "target": target})  # fmt: skip
             on_event(f"attempt {k}: killed after {delay:.1f} s during {phase}")
         # the final resume, to the end
         final = subprocess.run(_command(config, root, overrides), env=env, cwd=ROOT, capture_output=True,
@@ -293,8 +312,10 @@ def markdown(summary: dict) -> str:
         f"{summary['episodes_under_unknown_batch']} | {summary['outputs_invalid']} | "
         f"{'yes' if summary['summary_equal'] else 'no: ' + ', '.join(summary['summary_differences'][:5])} |",
         "",
-        f"Kills landed in: {phases}. Seed {summary['seed']}, `{summary['config']}`, delays U(0, "
-        f"{summary['max_delay_s']} s) after the flow began; checked {summary['outputs_checked']['datasets']} "
+        f"Kills landed in: {phases}. Seed {summary['seed']}, `{summary['config']}`; the first "
+        f"{min(len(TARGETS), summary['kills_tried'])} kills each waited for one phase in pipeline order, the rest "
+        f"came U(0, {summary['max_delay_s']} s) after the flow began (doubling while they repeat a phase); "
+        f"checked {summary['outputs_checked']['datasets']} "
         f"LeRobot datasets, {summary['outputs_checked']['checkpoints']} checkpoints, "
         f"{summary['outputs_checked']['parquet_files']} dataset Parquet files, every store version; "
         f"{summary['leftovers']} staging leftovers (harmless). {summary['seconds']:.0f} s in all.",
