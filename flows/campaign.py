@@ -231,14 +231,14 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
             target = TARGETS[k] if k < len(TARGETS) else None
             if target:  # the first attempts wait for one phase each, in pipeline order, and kill inside it
                 delay = rng.uniform(0, 0.5)
-                started = time.monotonic()
+                watch_from = time.monotonic()
                 while child.poll() is None and time.monotonic() < deadline:
                     phase = phase_of(_running_tasks(_attempt_flow_runs(since)), [], root)
                     if phase.startswith(target):
                         break
                     time.sleep(0.1)
                 time.sleep(delay)
-                delay += time.monotonic() - started
+                delay += time.monotonic() - watch_from
             else:
                 streak = 0
                 for earlier in reversed(attempts):  # kills in a row in one phase: that step needs longer
