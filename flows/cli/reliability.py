@@ -16,7 +16,7 @@ reliability_app = typer.Typer(help="Faults on purpose: the kill campaign and who
 app.add_typer(reliability_app, name="reliability")
 
 REPO = Path(__file__).resolve().parents[2]
-KILLS_RESULT = REPO / "results" / "reliability-kills.json"
+KILLS_RESULT = REPO / "results" / "reliability" / "kills.json"
 PAGE = REPO / "docs" / "reliability.md"
 BEGIN, END = "<!-- kill-campaign:begin (veritas reliability page) -->", "<!-- kill-campaign:end -->"
 
@@ -28,7 +28,7 @@ def kills(
     config: Annotated[str, typer.Option("-c", "--config", help="the flywheel's config")] = "configs/smoke.yaml",
     workdir: Annotated[Path | None, typer.Option(help="where the two data roots go (default: a temp folder)")] = None,
     max_delay: Annotated[float | None, typer.Option(help="delay cap in seconds (default: from the reference)")] = None,
-    out: Annotated[Path | None, typer.Option(help="write the summary here (results/reliability-kills.json)")] = None,
+    out: Annotated[Path | None, typer.Option(help="write the summary here (results/reliability/kills.json)")] = None,
     json_out: JsonFlag = False,
 ) -> None:
     """Kill a two-round flywheel `--kills` times at seeded random moments, resume it each time, then check the
