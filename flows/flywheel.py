@@ -36,7 +36,6 @@ from tasks.steps import (
 from veritas_core.analysis import comparison
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
-from veritas_core.data.store import EpisodeStore
 from veritas_core.data.store_check import require_whole_store
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline import versions
@@ -74,9 +73,9 @@ def artifact_key(*parts: object) -> str:
 
 @flow(name="flywheel-round", flow_run_name="round-{round_k}")
 def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "",
-                   history: list[str] | None = None) -> dict:  # fmt: skip
-    """One round. `history`: the collection batches of the rounds before, the data a learned verifier is
-    retrained on (with a plain-policy bootstrap batch in round 1)."""
+                   history: list[list] | None = None) -> dict:  # fmt: skip
+    """One round. `history`: [batch id, store version] of the collection batches of the rounds before, the data
+    a learned verifier is retrained on (with a plain-policy bootstrap batch in round 1)."""
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     rollouts, select, materialise, finetune, report = (
@@ -93,10 +92,13 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     history = list(history or [])
     if verifier_class(experiment.verifier.name).learned:
         if not history:
-            history = [b["batch_id"] for b in (f.result() for f in batches(checkpoint, "collect", "base", round_k))]
-        store_root = str(root / "store")
-        learned = with_results(train_verifier_task, root)(config, experiment.verifier.name, store_root,
-                                                           EpisodeStore(store_root).version(), history)  # fmt: skip
+            bootstrap = [f.result() for f in batches(checkpoint, "collect", "base", round_k)]
+            history = [[b["batch_id"], b["store_version"]] for b in bootstrap]
+        # read at the version the batches were committed in, not the latest (which a rerun's later commits move):
+        # the same history is the same cached model
+        learned = with_results(train_verifier_task, root)(config, experiment.verifier.name, str(root / "store"),
+                                                           max(v for _, v in history),
+                                                           [batch for batch, _ in history])  # fmt: skip
         steered = f"steered:model={learned['model']}"
 
     # Phase 1: steered rollouts with the current generator, then success filtering into D_auto
@@ -147,7 +149,7 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     atomic_write_bytes(root / "experiments" / "flywheel" / f"latest-{experiment.name}.json",
                        json.dumps(pointer).encode())  # fmt: skip
     return {"round": round_k, "checkpoint": tuned, "report": written["report"], "summary": summary,
-            "history": history + [b["batch_id"] for b in collected]}  # fmt: skip
+            "history": history + [[b["batch_id"], b["store_version"]] for b in collected]}  # fmt: skip
 
 
 def table_rows(table: dict[str, dict[str, dict]]) -> list[dict]:

@@ -67,13 +67,17 @@ def artifact_keys() -> set[str]:
 
 
 def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain):
+    """The whole chain twice over, steered by a learned verifier (foresight), which the flywheel retrains every
+    round on the grown store; then the same call again, every task Cached."""
     import logging
 
     from flows.flywheel import flywheel
     from veritas_core.data.store import EpisodeStore
     from veritas_core.training.finetune import lineage_chain
 
-    config = tiny_flywheel(tiny_pretrain[1])  # the session data root, where the tiny base is already trained
+    config = tiny_flywheel(
+        tiny_pretrain[1], verifier={"name": "foresight"}, experiments={"foresight_steps": 20}
+    )  # the session data root: the tiny base is there
     records: list[logging.LogRecord] = []
     handler = logging.Handler(logging.INFO)
     handler.emit = records.append  # Prefect's run loggers do not propagate to the root logger
@@ -89,6 +93,13 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert "successes [" in said and "episodes kept by all" in said and "D_auto: " in said
     assert "-> checkpoint ft-" in said and "round 2 report " in said
     assert len(result["rounds"]) == 2
+    summaries = [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in result["rounds"]]
+    models = [s["learned_verifier"] for s in summaries]
+    assert all(m["verifier"] == "foresight" and m["model"].startswith("learned/foresight-") for m in models)
+    # round 1 learns from the plain policy's bootstrap episodes; round 2 also from round 1's steered ones
+    assert models[0]["episodes"] == 2 * 2 and models[1]["episodes"] == 2 * 2 * 2
+    assert models[0]["model"] != models[1]["model"]
+    assert all(b["verifier"] == "foresight" for s in summaries for b in s["collect"])
     chain = lineage_chain(Path(result["checkpoint"]))
     assert [c["kind"] for c in chain] == ["finetune", "finetune", "pretrain"]  # round 2 fine-tuned round 1's
     report = Path(result["rounds"][1]["report"])
@@ -103,7 +114,6 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert mixed["pretraining_episodes"] >= 1  # finetune.mix_pretrain_fraction reached the training data
     episodes = EpisodeStore(Path(config["runtime"]["data_root"]) / "store").episodes().to_pylist()
     # Batches are content-addressed (another test's identical batch is the same episodes), so count by batch id.
-    summaries = [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in result["rounds"]]
     collected = {b["batch_id"] for s in summaries for b in s["collect"]}
     train = [(e["batch_id"], e["label"], e["sample_seed"]) for e in episodes if e["batch_id"] in collected]
     assert len(collected) == 2 * 2 and len(train) == len(set(train)) == 2 * 2 * 2  # 2 rounds x 2 tasks x 2 episodes
@@ -119,21 +129,6 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert {state for _, state in states} == {"Cached"}, [s for s in states if s[1] != "Cached"]
     assert len(EpisodeStore(Path(config["runtime"]["data_root"]) / "store").episodes()) == count  # nothing re-ran
     assert seconds < 60
-
-
-def test_a_learned_verifier_is_retrained_every_round_on_the_grown_store(harness, tiny_pretrain):
-    from flows.flywheel import flywheel
-
-    config = tiny_flywheel(tiny_pretrain[1], verifier={"name": "foresight"},
-                           experiments={"foresight_steps": 20}, flywheel={"evaluate_steered": False})  # fmt: skip
-    result = flywheel(config)
-    summaries = [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in result["rounds"]]
-    models = [s["learned_verifier"] for s in summaries]
-    assert all(m["verifier"] == "foresight" and m["model"].startswith("learned/foresight-") for m in models)
-    # round 1 learns from the plain policy's bootstrap episodes; round 2 also from round 1's steered ones
-    assert models[0]["episodes"] == 2 * 2 and models[1]["episodes"] == 2 * 2 * 2
-    assert models[0]["model"] != models[1]["model"]
-    assert all(b["verifier"] == "foresight" for s in summaries for b in s["collect"])
 
 
 KILL_DURING_ROLLOUTS = """
