@@ -235,7 +235,7 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
                 while child.poll() is None and time.monotonic() < deadline:
                     phase = phase_of(_running_tasks(_attempt_flow_runs(since)), [], root)
                     # a phase shorter than the polling interval can be missed: kill in the first phase after it
-                    if any(phase.startswith(p) for p in TARGETS[TARGETS.index(target):]):
+                    if any(phase.startswith(p) for p in TARGETS[TARGETS.index(target) :]):
                         break
                     time.sleep(0.1)
                 time.sleep(delay)

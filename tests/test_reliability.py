@@ -138,3 +138,14 @@ def test_a_flywheel_outlives_its_prefect_server_restarting(tmp_path):
     outcome = server_restart_case(tmp_path, after_s=30.0, down_s=10.0)
     assert outcome["finished"], outcome.get("log_tail")
     assert outcome["episodes_lost"] == outcome["episodes_duplicated"] == outcome["outputs_invalid"] == 0
+
+
+def test_the_reliability_page_shows_the_committed_campaign_summary():
+    """docs/reliability.md's campaign table is markdown(results/reliability/kills.json): no count typed by hand."""
+    from flows.campaign import markdown
+    from flows.cli.reliability import BEGIN, END
+
+    page = (ROOT / "docs" / "reliability.md").read_text()
+    summary = json.loads((ROOT / "results" / "reliability" / "kills.json").read_text())
+    assert page.split(BEGIN, 1)[1].split(END, 1)[0] == f"\n{markdown(summary)}\n"
+    assert summary["kills_tried"] >= 20 and summary["episodes_lost"] == summary["episodes_duplicated"] == 0
