@@ -31,6 +31,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
+from dataclasses import asdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -146,9 +147,14 @@ def _relative(value, root: str):
     return value
 
 
+def round_summaries(result: dict) -> list[dict]:
+    """The summary.json of each round of a `veritas flywheel --json` result."""
+    return [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in result["rounds"]]
+
+
 def comparable(result: dict, root: Path) -> list[dict]:
     """Each round's summary with this root's paths and the by-design differences set aside."""
-    summaries = [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in result["rounds"]]
+    summaries = round_summaries(result)
     return [_relative(s, str(root)) for s in summaries]
 
 
@@ -164,7 +170,7 @@ def episode_accounting(result: dict) -> dict:
     """Against the final summaries: every batch's episodes once, none lost, none under an unnamed batch."""
     from veritas_core.data.store import EpisodeStore
 
-    summaries = [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in result["rounds"]]
+    summaries = round_summaries(result)
     batches = {b["batch_id"]: b["trials"] for s in summaries for b in [*s["collect"], *s["eval_batches"]]}
     rows = EpisodeStore(summaries[0]["store"]).episodes(frames=False).to_pylist()
     keys = Counter((r["batch_id"], r["label"], r["sample_seed"]) for r in rows)
@@ -275,7 +281,7 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
     finally:
         server.stop()
         _restore(saved_env)
-    invalid = [asdict_finding(f) for f in root_report.errors()] + [
+    invalid = [asdict(f) for f in root_report.errors()] + [
         f for f in store_report["findings"] if f["severity"] == "error"
     ]
     killed = [a for a in attempts if a["killed"]]
@@ -292,12 +298,6 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
         "reference_seconds": round(reference_seconds, 1), "max_delay_s": round(delay_cap, 1),
         "seconds": round(time.perf_counter() - started, 1), "attempts": attempts,
     }  # fmt: skip
-
-
-def asdict_finding(finding) -> dict:
-    from dataclasses import asdict
-
-    return asdict(finding)
 
 
 def markdown(summary: dict) -> str:

@@ -97,7 +97,7 @@ def test_two_flywheels_with_different_configs_share_one_data_root_and_a_killed_o
     import subprocess
     import time
 
-    from flows.campaign import _command, episode_accounting
+    from flows.campaign import _command, episode_accounting, round_summaries
     from veritas_core.data.root_check import check_data_root
 
     root = tmp_path / "shared"
@@ -119,8 +119,7 @@ def test_two_flywheels_with_different_configs_share_one_data_root_and_a_killed_o
     for result in results.values():
         accounting = episode_accounting(result)
         assert accounting["episodes_lost"] == accounting["episodes_duplicated"] == 0
-    summaries = {name: json.loads((Path(r["rounds"][0]["report"]).parent / "summary.json").read_text())
-                 for name, r in results.items()}  # fmt: skip
+    summaries = {name: round_summaries(r)[0] for name, r in results.items()}
     from veritas_core.data.store import EpisodeStore
 
     rows = EpisodeStore(root / "store").episodes(frames=False).to_pylist()
