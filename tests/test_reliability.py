@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from pathlib import Path
 
 import pytest
@@ -139,12 +140,104 @@ def test_a_flywheel_outlives_its_prefect_server_restarting(tmp_path):
     assert outcome["episodes_lost"] == outcome["episodes_duplicated"] == outcome["outputs_invalid"] == 0
 
 
-def test_the_reliability_page_shows_the_committed_campaign_summary():
-    """docs/reliability.md's campaign table is markdown(results/reliability/kills.json): no count typed by hand."""
-    from flows.campaign import markdown
-    from flows.cli.reliability import BEGIN, END
+def test_the_reliability_page_shows_the_committed_campaign_summaries():
+    """docs/reliability.md's generated tables are markdown() of results/reliability/*.json: no count typed by
+    hand, and the committed campaigns met their targets."""
+    from flows import campaign, faults
+    from flows.cli.reliability import BEGIN, END, SUMMARY_BEGIN, SUMMARY_END
 
     page = (ROOT / "docs" / "reliability.md").read_text()
-    summary = json.loads((ROOT / "results" / "reliability" / "kills.json").read_text())
-    assert page.split(BEGIN, 1)[1].split(END, 1)[0] == f"\n{markdown(summary)}\n"
-    assert summary["kills_tried"] >= 20 and summary["episodes_lost"] == summary["episodes_duplicated"] == 0
+    found = {name: json.loads((ROOT / "results" / "reliability" / f"{name}.json").read_text())
+             for name in ("kills", "damage", "outages", "fuzz")}  # fmt: skip
+    assert page.split(BEGIN, 1)[1].split(END, 1)[0] == f"\n{campaign.markdown(found['kills'])}\n"
+    assert page.split(SUMMARY_BEGIN, 1)[1].split(SUMMARY_END, 1)[0] == f"\n{faults.markdown(**found)}\n"
+    kills, damage, outages, fuzz = found.values()
+    assert kills["kills_tried"] >= 20 and kills["episodes_lost"] == kills["episodes_duplicated"] == 0
+    assert damage["undetected"] == [] and damage["episodes_lost"] == 0
+    assert outages["runs_finished"] == outages["cases_tried"] >= 3 and fuzz["crashes"] == 0
+
+
+@pytest.fixture()
+def small_root(tiny_pretrain, tmp_path):
+    """A data root of its own to damage: three commits of a store with MCAP logs (a deleted log entry in the
+    middle is a gap), and the tiny pretraining's demonstrations and checkpoint."""
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.steering.batch import SteerSettings, run_batch
+    from veritas_core.steering.specs import collection_episodes
+
+    root = tmp_path / "root"
+    source = Path(tiny_pretrain[1])
+    for folder in ("lerobot", "checkpoints"):
+        shutil.copytree(source / folder, root / folder, ignore=shutil.ignore_patterns(".*"))
+    store = EpisodeStore(root / "store")
+    settings = SteerSettings(str(tiny_pretrain[2].checkpoint), 2, 4, "first_sample", {}, {"kind": "offline"},
+                             mcap_dir=str(root / "mcap"), meta={"round": 0, "split": "train"})  # fmt: skip
+    for commit in range(3):
+        run_batch(settings, collection_episodes("stack_cube", 1, 600_000 + 10 * commit), store, workers=0)
+    return root
+
+
+def test_every_damage_case_is_detected_naming_the_file_and_no_committed_episode_is_lost(small_root, tmp_path):
+    """`veritas reliability damage`'s cases on a small root (lerobot-train on a full disk is the campaign's:
+    test_staging injects it here)."""
+    from flows.faults import DAMAGE_CASES, damage_cases
+
+    cases = [name for name in DAMAGE_CASES if name != "full disk during lerobot-train"]
+    summary = damage_cases(small_root, tmp_path / "work", cases=cases, on_event=lambda line: None)
+    by_case = {c["case"]: c for c in summary["cases"]}
+    assert summary["cases_tried"] == len(cases) and summary["undetected"] == [], summary["cases"]
+    assert summary["episodes_lost"] == 0
+    # the two truncated store files: restored to the last intact version, the lost commit's episodes named
+    for table in ("episodes", "steps"):
+        case = by_case[f"truncated {table}-table Parquet file"]
+        assert case["repaired"] and case["set_aside_named"] == 1 and case["episodes_after"] == 2, case
+        assert case["victim_kept"]  # set aside, never deleted
+    assert by_case["full disk during an export"]["repaired"] and by_case["full disk during an export"][
+        "earlier_untouched"]  # fmt: skip
+    assert "PREFECT_TASKS_REFRESH_CACHE" in by_case["truncated model.safetensors"]["fix"]
+    # the root is left as it was given
+    from veritas_core.data.root_check import check_data_root
+
+    report, store = check_data_root(small_root)
+    assert report.ok and store["ok"] and store["episodes"] == 3
+
+
+def test_the_http_planner_through_a_dying_endpoint_marks_plan_errors_and_recovers(tiny_pretrain, tmp_path):
+    """The stand-in endpoint answers as the offline planner does; down (connection refused) and then answering
+    500s, the batch's episodes in the outage run unsteered with plan_error and every episode commits."""
+    from dataclasses import replace
+
+    from test_steering import tiny_settings
+
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.planning.planners import OfflinePlanner, PlanningFrame
+    from veritas_core.planning.stand_in_endpoint import StandInEndpoint
+    from veritas_core.steering.batch import run_batch
+    from veritas_core.steering.specs import collection_episodes
+
+    with StandInEndpoint() as vlm:
+        planner = {"kind": "openai", "base_url": vlm.base_url, "model": "offline-stand-in", "max_retries": 0,
+                   "cache": False, "timeout_s": 5.0}  # fmt: skip
+        settings = replace(tiny_settings(tiny_pretrain, tmp_path), planner=planner)
+        store = EpisodeStore(tmp_path / "store")
+        run_batch(settings, collection_episodes("carrot_on_plate", 1, 800_000), store, workers=0)
+        vlm.die_for(2.0)
+        run_batch(settings, collection_episodes("carrot_on_plate", 1, 800_001), store, workers=0)
+        time.sleep(2.5)
+        vlm.fail_for(60.0, 500, after_calls=2)  # the next episode is planned, then every call fails
+        run_batch(settings, collection_episodes("carrot_on_plate", 2, 800_002), store, workers=0)
+    rows = sorted(store.episodes(frames=False).to_pylist(), key=lambda r: r["seed"])
+    errors = [r["plan_error"] for r in rows]
+    assert errors[0] is None and "Connection refused" in errors[1] and errors[2] is None, errors
+    assert errors[3].startswith("VLM endpoint failed") and "HTTP 500" in errors[3]
+    assert vlm.failed >= 1 and len(vlm.refused_from) == 1
+    # what the endpoint drew is what the offline planner draws from the same first frame
+    from veritas_core.envs.tabletop.env import TabletopEnv
+
+    env = TabletopEnv("carrot_on_plate", image_size=settings.image_size)
+    obs = env.reset(seed=rows[0]["seed"])
+    offline = OfflinePlanner().plan(PlanningFrame(obs.rgb, env.instruction, env.camera, obs.ee_pos))
+    env.close()
+    served = json.loads(rows[0]["plan_json"])
+    assert served["planner"] == "openai" and not served["stand_in"]  # to the client it is an endpoint like any
+    assert [w["uv"] for w in served["trace"]["waypoints"]] == [list(w.uv) for w in offline.trace.waypoints]

@@ -16,9 +16,20 @@ reliability_app = typer.Typer(help="Faults on purpose: the kill campaign and who
 app.add_typer(reliability_app, name="reliability")
 
 REPO = Path(__file__).resolve().parents[2]
-KILLS_RESULT = REPO / "results" / "reliability" / "kills.json"
+RESULTS = REPO / "results" / "reliability"
+KILLS_RESULT = RESULTS / "kills.json"
 PAGE = REPO / "docs" / "reliability.md"
 BEGIN, END = "<!-- kill-campaign:begin (veritas reliability page) -->", "<!-- kill-campaign:end -->"
+SUMMARY_BEGIN, SUMMARY_END = "<!-- fault-summary:begin (veritas reliability page) -->", "<!-- fault-summary:end -->"
+
+
+def _write_summary(summary: dict, out: Path | None, json_out: bool) -> None:
+    from veritas_core.atomic_io import atomic_write_bytes
+
+    if out:
+        atomic_write_bytes(out, (json.dumps(summary, indent=1) + "\n").encode())
+    if json_out:
+        _print_json(summary)
 
 
 @reliability_app.command("kills")
@@ -50,20 +61,112 @@ def kills(
     raise typer.Exit(1 if bad or summary["episodes_under_unknown_batch"] else 0)
 
 
+@reliability_app.command("damage")
+def damage(
+    root: Annotated[
+        Path | None,
+        typer.Option(
+            help="where the one-round flywheel of --config builds the root that "
+            "is damaged and restored case by case (default: a temp folder)"
+        ),
+    ] = None,
+    config: Annotated[str, typer.Option("-c", "--config", help="the root's flywheel")] = "configs/smoke.yaml",
+    out: Annotated[Path | None, typer.Option(help="write the summary here (results/reliability/damage.json)")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """Damage a flywheel's files one case at a time (truncated Parquet in each table, a deleted Delta log entry,
+    a truncated MCAP, dataset Parquet, info.json and weights, a full disk during an export and lerobot-train),
+    check, repair where safe. Exit 1 if a case goes undetected or a committed episode is lost."""
+    import subprocess
+
+    from flows.campaign import _command
+    from flows.faults import damage_cases, markdown
+
+    say = (lambda line: typer.echo(line, err=True)) if json_out else typer.echo
+    with tempfile.TemporaryDirectory(prefix="veritas-damage-") as tmp:
+        root = root or Path(tmp) / "root"
+        command = _command(config, root, ("flywheel.rounds=1",))  # builds the root, or finds it built
+        say(f"building a data root: one round of {config} in {root}")
+        built = subprocess.run(command, cwd=REPO, capture_output=True)
+        if built.returncode != 0:
+            typer.echo(built.stderr.decode(errors="replace")[-2000:], err=True)
+            raise typer.Exit(1)
+        summary = damage_cases(root, Path(tmp) / "work", rerun=command, on_event=say)
+    _write_summary(summary, out, json_out)
+    if not json_out:
+        typer.echo(markdown(None, summary, None, None))
+    raise typer.Exit(1 if summary["undetected"] or summary["episodes_lost"] else 0)
+
+
+@reliability_app.command("outages")
+def outages(
+    config: Annotated[str, typer.Option("-c", "--config", help="the flywheel's config")] = "configs/smoke.yaml",
+    outage: Annotated[float, typer.Option(help="seconds the endpoint answers HTTP 500")] = 60.0,
+    down: Annotated[float, typer.Option(help="seconds the endpoint's listener is down")] = 20.0,
+    server_restart: Annotated[bool, typer.Option(help="also restart the Prefect server mid-flow")] = True,
+    out: Annotated[Path | None, typer.Option(help="write the summary here (results/reliability/outages.json)")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """Two-round flywheels whose VLM endpoint (a local stand-in serving the offline planner's answers) dies and
+    comes back, or answers HTTP 500 for a minute, mid-collection, and whose Prefect server restarts mid-flow.
+    Exit 1 unless every run finishes with its episodes whole."""
+    from flows.faults import markdown, outage_cases
+
+    say = (lambda line: typer.echo(line, err=True)) if json_out else typer.echo
+    with tempfile.TemporaryDirectory(prefix="veritas-outages-") as tmp:
+        summary = outage_cases(Path(tmp), config=config, outage_s=outage, down_s=down, server_restart=server_restart,
+                               on_event=say)  # fmt: skip
+    _write_summary(summary, out, json_out)
+    if not json_out:
+        typer.echo(markdown(None, None, summary, None))
+    failed = summary["runs_finished"] < summary["cases_tried"] or summary["episodes_lost"]
+    raise typer.Exit(1 if failed else 0)
+
+
+@reliability_app.command("fuzz")
+def fuzz(
+    examples: Annotated[int, typer.Option(min=1, help="fuzzed configs to try")] = 1000,
+    seed: Annotated[int, typer.Option(help="hypothesis seed")] = 0,
+    out: Annotated[Path | None, typer.Option(help="write the summary here (results/reliability/fuzz.json)")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """Fuzz the config schema (hypothesis): each config must be rejected naming its dotted key, or accepted and
+    usable by what runs first. Exit 1 on any crash."""
+    from flows.faults import fuzz_configs, markdown
+
+    with tempfile.TemporaryDirectory(prefix="veritas-fuzz-") as tmp:
+        summary = fuzz_configs(Path(tmp), examples=examples, seed=seed)
+    _write_summary(summary, out, json_out)
+    if not json_out:
+        typer.echo(markdown(None, None, None, summary))
+        for crash in summary["crash_examples"]:
+            typer.echo(f"  crash: {crash['key']} = {crash['value']}: {crash['error']}")
+    raise typer.Exit(1 if summary["crashes"] else 0)
+
+
+def _replace_block(text: str, begin: str, end: str, body: str) -> str:
+    if begin not in text or end not in text:
+        typer.echo(f"error: {PAGE} has no {begin} ... {end} markers", err=True)
+        raise typer.Exit(1)
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{begin}\n{body}\n{end}{tail}"
+
+
 @reliability_app.command("page")
-def page(result: Annotated[Path, typer.Option(help="the campaign summary")] = KILLS_RESULT) -> None:
-    """Rewrite the kill campaign's table in docs/reliability.md from its committed summary."""
-    from flows.campaign import markdown
+def page(results: Annotated[Path, typer.Option(help="folder of the campaigns' summaries")] = RESULTS) -> None:
+    """Rewrite docs/reliability.md's generated tables from the committed summaries (kills, damage, outages,
+    fuzz: those present)."""
+    from flows import campaign, faults
     from veritas_core.atomic_io import atomic_write_bytes
 
-    summary = json.loads(result.read_text())
+    found = {name: json.loads((results / f"{name}.json").read_text()) if (results / f"{name}.json").is_file()
+             else None for name in ("kills", "damage", "outages", "fuzz")}  # fmt: skip
     text = PAGE.read_text()
-    if BEGIN not in text or END not in text:
-        typer.echo(f"error: {PAGE} has no kill-campaign markers", err=True)
-        raise typer.Exit(1)
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    atomic_write_bytes(PAGE, f"{head}{BEGIN}\n{markdown(summary)}\n{END}{tail}".encode())
+    text = _replace_block(text, SUMMARY_BEGIN, SUMMARY_END, faults.markdown(**found))
+    if found["kills"]:
+        text = _replace_block(text, BEGIN, END, campaign.markdown(found["kills"]))
+    atomic_write_bytes(PAGE, text.encode())
     typer.echo(f"wrote {PAGE.relative_to(REPO)}")
 
 

@@ -31,6 +31,13 @@ class RootReport(Verdict):
                 "findings": [asdict(f) for f in self.findings]}  # fmt: skip
 
 
+# Prefect caches a step's result, not its folder: a rerun would take the cached path without looking, so the fix
+# asks for a refresh; the library steps find every folder that is still there by its id and rebuild only this one.
+REFRESH = "then run the command that built it again with PREFECT_TASKS_REFRESH_CACHE=true"
+REBUILD_DATASET = f"delete the dataset folder, {REFRESH}"
+REBUILD_CHECKPOINT = f"delete the checkpoint folder, {REFRESH}"
+
+
 def _final_names(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if not p.name.startswith(".")) if folder.is_dir() else []
 
@@ -53,7 +60,7 @@ def check_datasets(root: Path, report: RootReport) -> None:
         if not is_dataset(dataset):
             report.findings.append(Finding("error", "incomplete_dataset", str(dataset),
                                            "no LeRobot meta/info.json under a final dataset name",
-                                           "delete the folder; the step that builds it rebuilds it"))  # fmt: skip
+                                           REBUILD_DATASET))  # fmt: skip
             continue
         for parquet in sorted(dataset.rglob("*.parquet")):
             report.parquet_files += 1
@@ -65,7 +72,7 @@ def check_datasets(root: Path, report: RootReport) -> None:
                         "parquet",
                         str(parquet),
                         problem,
-                        "delete the dataset folder; the step that builds it rebuilds it",
+                        REBUILD_DATASET,
                     )
                 )
         try:
@@ -77,7 +84,7 @@ def check_datasets(root: Path, report: RootReport) -> None:
                     "lerobot_dataset",
                     str(dataset),
                     f"LeRobotDataset: {exc}",
-                    "delete the dataset folder; the step that builds it rebuilds it",
+                    REBUILD_DATASET,
                 )
             )
 
@@ -98,7 +105,7 @@ def check_checkpoints(root: Path, report: RootReport) -> None:
                     "checkpoint",
                     str(checkpoint),
                     str(exc),
-                    "delete the folder; pretraining or fine-tuning rebuilds it",
+                    REBUILD_CHECKPOINT,
                 )
             )
 

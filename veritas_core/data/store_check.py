@@ -52,11 +52,12 @@ class StoreReport(Verdict):
     episodes: int = 0
     files_checked: int = 0
     repaired: list[str] = field(default_factory=list)
+    set_aside: list[str] = field(default_factory=list)  # episode ids a repair took out of the latest view
 
     def to_dict(self) -> dict:
         return {"root": self.root, "ok": self.ok, "versions": self.versions, "episodes": self.episodes,
                 "files_checked": self.files_checked, "findings": [asdict(f) for f in self.findings],
-                "repaired": self.repaired}  # fmt: skip
+                "repaired": self.repaired, "set_aside": self.set_aside}  # fmt: skip
 
 
 def parquet_footer_problem(path: Path) -> str | None:
@@ -110,7 +111,8 @@ def _check_table(table: Path, report: StoreReport, footers: dict[Path, str | Non
         report.findings.append(Finding(
             "error", "log_gap", str(table / "_delta_log" / f"{missing:020d}.json"),
             f"{name} version {missing} is missing from the log: it and every later version cannot be read",
-            "veritas store check --repair restores the last readable version"))  # fmt: skip
+            "no safe repair (versions after a gap cannot be replayed): restore the store folder from a "
+            "backup"))  # fmt: skip
     gap = min(expected - set(versions), default=None)  # versions from a gap on cannot be replayed
     last_intact = None
     for version in versions if every_version else versions[-1:]:
@@ -179,7 +181,9 @@ def check_store(root: str | Path, *, mcap: bool = True, every_version: bool = Tr
             problem = mcap_problem(Path(row["mcap_path"]))
             if problem:
                 report.findings.append(Finding("error", "mcap", row["mcap_path"],
-                                               f"episode {row['episode_id']}: {problem}"))  # fmt: skip
+                                               f"episode {row['episode_id']}: {problem}",
+                                               "the episode's rows and steps are whole (training reads those); "
+                                               "its inspection log is lost: restore it from a backup"))  # fmt: skip
     return report
 
 
@@ -206,7 +210,7 @@ def repair_store(root: str | Path) -> StoreReport:
 
     root = Path(root)
     before = check_store(root, mcap=False)
-    done, restored_steps = [], None
+    done, restored_steps, set_aside, restored_episodes = [], None, [], False
     # steps first: an episodes version is consistent only with the steps versions its rows were written against
     for name in ("steps", "episodes"):
         table = root / name
@@ -228,12 +232,31 @@ def repair_store(root: str | Path) -> StoreReport:
             continue
         if name == "steps":
             restored_steps = target
+        else:
+            restored_episodes = True
+        set_aside += dropped
         note = f"; episodes taken out of the latest view: {', '.join(dropped)}" if dropped else ""
         done.append(f"{name}: restored version {target} as a new commit (versions {target + 1}..{latest} set "
                     f"aside, their files left on disk){note}")  # fmt: skip
+    unlisted = _steps_without_rows(root) - set(set_aside) if restored_episodes else set()
+    if unlisted:  # rows in a damaged file cannot be read back, but their episodes' steps name them
+        set_aside += sorted(unlisted)
+        done.append(f"episodes whose rows were in the damaged file, named by their kept steps: "
+                    f"{', '.join(sorted(unlisted))}")  # fmt: skip
     after = check_store(root)
     after.repaired = done or ([] if before.ok else ["nothing safe to do: see the findings"])
+    after.set_aside = set_aside
     return after
+
+
+def _steps_without_rows(root: Path) -> set[str]:
+    from deltalake import DeltaTable
+
+    def ids(name: str) -> set[str]:
+        table = DeltaTable(str(root / name)).to_pyarrow_table(columns=["episode_id"], engine="datafusion")
+        return set(table.column("episode_id").to_pylist())
+
+    return ids("steps") - ids("episodes")
 
 
 def _last_version_within(root: Path, version: int, steps_version: int) -> int | None:

@@ -36,6 +36,8 @@ def code_version(step: str | None = None) -> str:
 
 
 POTENTIAL = "envs/tabletop/potential.py"
+# Serves plans over HTTP for the outage cases; no batch imports it, so its edits re-run none.
+STAND_IN_ENDPOINT = "planning/stand_in_endpoint.py"
 
 
 def rollout_code(verifier: str, audit: bool = False) -> str:
@@ -52,12 +54,13 @@ def rollout_code(verifier: str, audit: bool = False) -> str:
     module = Path(inspect.getsourcefile(cls)).resolve()
     planning = ("planning",) if cls.needs_plan else ()
     potential = (POTENTIAL,) if cls.privileged or audit else ()
+    left_out = (POTENTIAL, STAND_IN_ENDPOINT)  # the potential is in `potential` when it counts
     if module.is_relative_to(PACKAGE_ROOT):
         own = (str(module.relative_to(PACKAGE_ROOT)),)
-        return source_hash(*STEP_SOURCES["rollouts"], *planning, *potential, *own, *cls.sources, exclude=(POTENTIAL,))
+        return source_hash(*STEP_SOURCES["rollouts"], *planning, *potential, *own, *cls.sources, exclude=left_out)
     # a verifier registered from outside the library: its file's bytes version its batches
     outside = hashlib.sha256(module.read_bytes()).hexdigest()[:16]
-    return source_hash(*STEP_SOURCES["rollouts"], *planning, *potential, *cls.sources, exclude=(POTENTIAL,)) + outside
+    return source_hash(*STEP_SOURCES["rollouts"], *planning, *potential, *cls.sources, exclude=left_out) + outside
 
 
 def checkpoint_id(checkpoint: str | Path) -> str:
