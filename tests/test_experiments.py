@@ -88,6 +88,10 @@ def test_n_and_horizon_sweeps_run_as_conditions(harness, smoke):
     assert {r["exec_horizon"] for r in rows if r["split"] == "eval"} >= {2, 4}
 
 
+# The two experiments below are slow (make test-slow): each chains collection, export, lerobot-train and
+# evaluation, which the flywheel tests (tests/test_flows.py) run by default; what is theirs alone is a few lines
+# of labelling and subsets, and together they cost three minutes of a ten-minute suite.
+@pytest.mark.slow
 def test_rounds_experiment_and_the_generated_results_section(harness, smoke, tmp_path):
     from flows.experiments import rounds_experiment
     from veritas_core.analysis.report import RESULTS_BEGIN, RESULTS_END, replace_results_section
@@ -137,6 +141,7 @@ def test_a_bad_condition_is_refused_before_anything_runs(smoke):
     assert (plain.n, plain.exec_horizon, plain.verifier) == (1, 8, "first_sample")
 
 
+@pytest.mark.slow  # see test_rounds_experiment_and_the_generated_results_section
 def test_data_scaling_fine_tunes_on_auto_and_expert_data_of_equal_size(harness, smoke):
     from flows.experiments import data_scaling
     from veritas_core.training.finetune import lineage_chain

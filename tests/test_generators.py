@@ -283,3 +283,19 @@ def test_loading_checkpoints_in_threads_at_once_leaves_stdout_alone(tiny_pretrai
     with ThreadPoolExecutor(4) as pool:
         list(pool.map(lambda _: LeRobotGenerator(tiny_pretrain[2].checkpoint), range(8)))
     assert sys.stdout is before
+
+
+def test_a_checkpoint_trained_on_other_features_is_refused_at_load_naming_them(tiny_pretrain, tmp_path):
+    """Another robot's state, another encoder's scene features, a sensor this suite lacks: refused before the
+    weights load (whose error would name no feature), not at the first forward pass."""
+    other = shutil.copytree(tiny_pretrain[2].checkpoint, tmp_path / "other")
+    config = json.loads((other / "config.json").read_text())
+    config["input_features"]["observation.state"]["shape"] = [14]
+    config["input_features"]["observation.environment_state"]["shape"] = [99]
+    config["input_features"]["observation.wrist_force"] = {"type": "STATE", "shape": [6]}
+    (other / "config.json").write_text(json.dumps(config))
+    with pytest.raises(CheckpointError) as err:
+        LeRobotGenerator(other)
+    message = str(err.value)
+    assert "observation.state has shape (14,)" in message and "observation.environment_state has shape (99,)" in message
+    assert "observation.wrist_force" in message and str(other) in message

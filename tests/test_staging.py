@@ -118,6 +118,7 @@ print(json.dumps({"checkpoint": str(result.checkpoint), "reused": result.reused}
 """
 
 
+@pytest.mark.slow  # two pretrainings from nothing (a minute); the per-name lock is the three-process test's
 def test_two_runs_pretraining_on_one_data_root_at_once_build_the_demos_and_checkpoint_once(tmp_path):
     """What a flywheel and `veritas experiment run` started together on one data root do first: before,
     the second died on FileExistsError when the first published the demonstrations."""
@@ -209,3 +210,45 @@ def test_two_writers_committing_to_one_store_at_once_lose_no_commit_and_mix_no_b
     report = check_store(tmp_path / "store")
     assert report.ok, report.errors()
     assert report.versions["episodes"] == 11  # twelve commits, none lost: versions 0..11
+
+
+def test_threads_creating_one_fresh_store_at_once_all_commit(tmp_path):
+    """Conditions of an experiment run in threads and commit to one store: on a fresh store they used to race to
+    write version 0, and all but one failed with "Protocol changed since last commit"."""
+    import copy
+    import threading
+    import uuid
+
+    from decoys import ExpertAmongDecoys
+
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.data.store_check import check_store
+    from veritas_core.envs.tabletop.env import TabletopEnv
+    from veritas_core.steering.episode import EpisodeSpec, run_steered_episode
+    from veritas_core.verifiers import make_verifier
+
+    env = TabletopEnv("stack_cube", image_size=32)
+    record = run_steered_episode(env, ExpertAmongDecoys(env), make_verifier("first_sample"), None,
+                                 EpisodeSpec("stack_cube", 0, None, sample_seed=0), n=2, exec_horizon=8)  # fmt: skip
+    env.close()
+    store, start, errors = EpisodeStore(tmp_path / "store"), threading.Barrier(4), []
+
+    def writer(k: int) -> None:
+        clone = copy.deepcopy(record)
+        clone.episode["episode_id"] = uuid.uuid4().hex[:16]
+        for row in clone.steps:
+            row["episode_id"] = clone.episode["episode_id"]
+        start.wait()
+        try:
+            store.append([clone], batch_id=f"condition-{k}", round=0, split="eval")
+        except Exception as exc:  # the assertion below reports it
+            errors.append(repr(exc))
+
+    threads = [threading.Thread(target=writer, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert sorted(store.episodes(frames=False).column("batch_id").to_pylist()) == [f"condition-{k}" for k in range(4)]
+    assert check_store(tmp_path / "store").ok

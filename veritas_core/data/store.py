@@ -91,10 +91,19 @@ class EpisodeStore:
     def append(self, records: list, **columns) -> int:
         """Commit whole episodes (`steering.EpisodeRecord`s); `columns` fill episode fields the records lack
         (round, split, config_hash, checkpoint_id, ...). Returns the new store version."""
-        from deltalake import DeltaTable, write_deltalake
+        from veritas_core.staging import exclusive
 
         if not records:
             raise StoreError("nothing to append")
+        # One append at a time across threads and processes: two writers creating a fresh store at once both
+        # write version 0 and one fails ("Protocol changed since last commit"), and between an append and the
+        # version read after it another writer's commit could land and be recorded as this one's.
+        with exclusive(self.root / ".locks" / "append.lock"):
+            return self._append(records, columns)
+
+    def _append(self, records: list, columns: dict) -> int:
+        from deltalake import DeltaTable, write_deltalake
+
         steps = [row for r in records for row in r.steps]
         # schema_mode="merge": a store written before a column was added takes the new column (older rows: null)
         write_deltalake(str(self.steps_path), pa.Table.from_pylist(steps, schema=STEP_SCHEMA), mode="append",

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from veritas_core.envs.base import Observation
+from veritas_core.envs.base import ACTION_DIM, STATE_DIM, Observation
 from veritas_core.generators.base import ChunkBatch, check_finite
 from veritas_core.generators.features import FeatureEncoder
 
@@ -60,6 +60,33 @@ def check_checkpoint(path: str | Path) -> Path:
 _QUIET_LOAD = threading.Lock()
 
 
+def check_features(checkpoint: Path, config, encoder: FeatureEncoder | None) -> None:
+    """A policy trained on other inputs or outputs than this suite gives (another robot's state, another
+    encoder's scene features, extra sensors) fails here, at load, naming the feature: not at its first forward
+    pass deep inside torch, an hour into a flywheel."""
+
+    def shape(feature) -> tuple:
+        return tuple(int(d) for d in feature.shape)
+
+    problems = []
+    inputs = dict(config.input_features)
+    if OBS_STATE in inputs and shape(inputs[OBS_STATE]) != (STATE_DIM,):
+        problems.append(f"{OBS_STATE} has shape {shape(inputs[OBS_STATE])}; this suite's state is ({STATE_DIM},)")
+    if OBS_ENV_STATE in inputs and encoder is not None and shape(inputs[OBS_ENV_STATE]) != (encoder.dim,):
+        problems.append(f"{OBS_ENV_STATE} has shape {shape(inputs[OBS_ENV_STATE])}; its veritas_encoder.json "
+                        f"computes ({encoder.dim},)")  # fmt: skip
+    unknown = sorted(set(inputs) - {OBS_STATE, OBS_ENV_STATE, *config.image_features})
+    if unknown:
+        problems.append(f"inputs this suite does not provide: {', '.join(unknown)}")
+    action = config.action_feature
+    if action is None or shape(action) != (ACTION_DIM,):
+        given = shape(action) if action else None
+        problems.append(f"action has shape {given}; this suite's robot takes ({ACTION_DIM},)")
+    if problems:
+        raise CheckpointError(f"the checkpoint {checkpoint} ({config.type}) was trained on other features: "
+                              + "; ".join(problems))  # fmt: skip
+
+
 class LeRobotGenerator:
     """Samples action chunks from a LeRobot checkpoint (a `pretrained_model` folder)."""
 
@@ -74,6 +101,11 @@ class LeRobotGenerator:
             raise ValueError(f"noise_scale must be > 0, got {noise_scale}")
         try:
             config = PreTrainedConfig.from_pretrained(self.checkpoint)
+        except Exception as exc:
+            raise CheckpointError(f"could not read the LeRobot config of {self.checkpoint}: {exc}") from exc
+        self.encoder = FeatureEncoder.load(self.checkpoint)
+        check_features(self.checkpoint, config, self.encoder)  # before the weights: their error names no feature
+        try:
             config.device = device
             # LeRobot prints "Loading weights from local directory" on every load (every rollout worker): stdout
             # must stay clean for `--json` output, and the line says nothing a user can act on. redirect_stdout
@@ -89,7 +121,6 @@ class LeRobotGenerator:
         self.policy.eval()
         self.config = config
         self.noise_scale = noise_scale
-        self.encoder = FeatureEncoder.load(self.checkpoint)
         self.chunk_length = int(getattr(config, "n_action_steps", None) or config.chunk_size)
         self.n_obs_steps = int(getattr(config, "n_obs_steps", 1))
         self._history: deque[dict[str, torch.Tensor]] = deque(maxlen=self.n_obs_steps)
