@@ -256,3 +256,29 @@ def test_experts_reach_98_percent_on_fixed_and_100_random_layouts():
     for task, entry in report["tasks"].items():
         assert entry["fixed"]["rate"] >= 0.98, (task, entry["fixed_failures"])
         assert entry["random"]["rate"] >= 0.98, (task, entry["random_failures"])
+
+
+def test_envs_in_threads_of_one_process_render_at_once():
+    """Rollouts of several tasks run in threads of one process (Prefect's thread runner): their renders take
+    turns (a process-wide GL lock); concurrent EGL rendering from threads once crashed a CI run."""
+    import threading
+
+    from veritas_core.envs.tabletop.env import TabletopEnv
+
+    frames, start = {}, threading.Barrier(4)
+
+    def run(k: int) -> None:
+        env = TabletopEnv(("stack_cube", "carrot_on_plate")[k % 2], image_size=64)
+        env.reset(layout=k)
+        start.wait()
+        frames[k] = [env.render() for _ in range(15)]
+        env.close()
+
+    threads = [threading.Thread(target=run, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(frames) == [0, 1, 2, 3]
+    for shots in frames.values():  # the same scene rendered 15 times: the same picture each time
+        assert all(np.array_equal(shots[0], shot) for shot in shots) and shots[0].std() > 0

@@ -9,6 +9,7 @@ finger position actuators are commanded to the gripper value. The episode always
 from __future__ import annotations
 
 import copy
+import threading
 import time
 from dataclasses import dataclass
 
@@ -40,6 +41,10 @@ MAX_ROTATION = 0.25  # radians per control step
 MAX_TILT = 0.6  # roll and pitch stay within this of pointing straight down
 TCP_BOUNDS = np.array([[0.05, -0.45, TCP_TO_TIP + 0.003], [0.80, 0.45, 0.35]])  # the tips never dig into the table
 HOME_TCP = np.array([0.30, 0.0, 0.16])
+# One GL call at a time per process: rollouts of several tasks run in threads of one process (Prefect's thread
+# task runner), and EGL rendering from several threads at once crashed it (a segfault inside mjr_render, seen
+# in CI). A frame here is a few milliseconds, so the wait is short; processes (rollout workers) are unaffected.
+_GL_LOCK = threading.Lock()
 INTERPOLATION_STAGES = 10
 SETTLE_STEPS = 100  # physics steps at reset so objects come to rest before t = 0
 # Beyond these the simulation has blown up (a flung object is caught by LOST_BELOW_Z instead).
@@ -252,10 +257,11 @@ class TabletopEnv:
         self._warnings = self._warning_counts()  # only warnings raised after the restore end an episode
 
     def close(self) -> None:
-        for renderer in (self._renderer, self._depth_renderer):
-            if renderer is not None:
-                renderer.close()
-        self._renderer = self._depth_renderer = None
+        with _GL_LOCK:
+            for renderer in (self._renderer, self._depth_renderer):
+                if renderer is not None:
+                    renderer.close()
+            self._renderer = self._depth_renderer = None
 
     # --- observation and rendering ---------------------------------------------------------------------------
 
@@ -278,17 +284,19 @@ class TabletopEnv:
         return np.concatenate([d.site_xpos[self._tcp], rpy, [opening]])
 
     def render(self, scene_option: mujoco.MjvOption | None = None) -> np.ndarray:
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
-        self._renderer.update_scene(self.data, camera=CAMERA_NAME, scene_option=scene_option)
-        return self._renderer.render()
+        with _GL_LOCK:
+            if self._renderer is None:
+                self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+            self._renderer.update_scene(self.data, camera=CAMERA_NAME, scene_option=scene_option)
+            return self._renderer.render()
 
     def render_depth_map(self) -> np.ndarray:
-        if self._depth_renderer is None:
-            self._depth_renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
-            self._depth_renderer.enable_depth_rendering()
-        self._depth_renderer.update_scene(self.data, camera=CAMERA_NAME)
-        return self._depth_renderer.render().astype(np.float32)
+        with _GL_LOCK:
+            if self._depth_renderer is None:
+                self._depth_renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+                self._depth_renderer.enable_depth_rendering()
+            self._depth_renderer.update_scene(self.data, camera=CAMERA_NAME)
+            return self._depth_renderer.render().astype(np.float32)
 
     def render_marker(self, position: np.ndarray) -> np.ndarray:
         """Render only the calibration marker (a 6 mm sphere, geom group 4) at a world point, on black.
