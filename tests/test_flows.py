@@ -35,8 +35,10 @@ def tiny_flywheel(data_root: Path, **overrides) -> dict:
     return ExperimentConfig.model_validate(config).model_dump(mode="json")
 
 
-def task_run_states(flow_run_ids: list) -> list[tuple[str, str]]:
-    """(task name, state name) of every task run under the given flow runs (and their subflows)."""
+def task_run_states(flow_run_ids: list, settle_s: float = 30.0) -> list[tuple[str, str]]:
+    """(task name, state name) of every task run under the given flow runs (and their subflows), once the server
+    has recorded their final states: Prefect reports task states as events that the server records a moment
+    later, so a query right after the flow can still read a finished task as Running (a CI run did)."""
     import asyncio
 
     from prefect.client.orchestration import get_client
@@ -51,7 +53,12 @@ def task_run_states(flow_run_ids: list) -> list[tuple[str, str]]:
             runs = await client.read_task_runs(flow_run_filter=FlowRunFilter(id={"any_": ids}))
             return [(r.name, r.state.name) for r in runs if not r.name.startswith("flywheel-round")]
 
-    return asyncio.run(fetch())
+    deadline = time.monotonic() + settle_s
+    states = asyncio.run(fetch())
+    while any(state in ("Running", "Pending", "Scheduled") for _, state in states) and time.monotonic() < deadline:
+        time.sleep(0.5)
+        states = asyncio.run(fetch())
+    return states
 
 
 def artifact_keys() -> set[str]:
