@@ -249,8 +249,7 @@ def _full_disk_case(root: Path, workdir: Path, step: str) -> dict:
         outputs = disk / ("lerobot" if step == "export" else "checkpoints")
         published = [p.name for p in outputs.iterdir() if not p.name.startswith(".")] if outputs.is_dir() else []
         untouched = is_dataset(earlier)
-        if filler is not None:
-            filler.unlink()
+        filler.unlink()
         rebuilt = build(disk)
         return {"detected": "no space left" in message and "free space" in message, "message": message[:300],
                 "published_half": [p for p in published if p != earlier.name],
@@ -294,15 +293,22 @@ def _injected_full_disk(disk: Path, attempt, step: str) -> dict:
 
         patch = mock.patch.object(train, "run_lerobot_train", failing)
 
+    class Freed:
+        """What `attempt` removes to free the space: here, the injection."""
+
+        @staticmethod
+        def unlink() -> None:
+            with contextlib.suppress(RuntimeError):  # already stopped
+                patch.stop()
+
     def fill(_disk):
         patch.start()
-        return None
+        return Freed
 
     try:
         result = attempt(disk, fill)
     finally:
-        with contextlib.suppress(RuntimeError):
-            patch.stop()
+        Freed.unlink()
     return result
 
 
