@@ -47,12 +47,45 @@ TARGETS = ("pretraining", "collection", "selection", "export", "fine-tuning", "e
 VARYING = {"store_version", "resumed", "ran", "summary_id", "command", "seconds"}
 
 
-def _restore(saved_env: dict) -> None:
-    for key, value in saved_env.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
+class CampaignServer:
+    """A Prefect server and database of the campaign's own (not the UI's), for this process's queries and every
+    run it starts (`env`); `stop()` and `start()` again keep the port and the database (the restart case)."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.home = Path(workdir) / "prefect"
+        self.port: int | None = None
+        self._server = None
+        self._saved = {k: os.environ.get(k) for k in ("PREFECT_API_URL", "PREFECT_HOME")}
+
+    def start(self) -> None:
+        from prefect.server.api.server import SubprocessASGIServer
+
+        os.environ["PREFECT_HOME"] = str(self.home)
+        self._server = SubprocessASGIServer(self.port) if self.port else SubprocessASGIServer()
+        self._server.start(timeout=120)
+        self.port = self._server.port
+        os.environ["PREFECT_API_URL"] = self._server.api_url
+
+    def stop(self) -> None:
+        if self._server is not None:
+            self._server.stop()
+            self._server = None
+
+    @property
+    def env(self) -> dict:
+        return {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+    def __enter__(self) -> CampaignServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+        for key, value in self._saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def _command(config: str, root: Path, overrides: tuple[str, ...]) -> list[str]:
@@ -196,21 +229,14 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
     """Run the campaign in `workdir` (two fresh data roots: reference/ and campaign/); its summary."""
     import random
 
-    from prefect.server.api.server import SubprocessASGIServer
-
     from veritas_core.data.root_check import check_data_root
 
     rng = random.Random(seed)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    saved_env = {k: os.environ.get(k) for k in ("PREFECT_API_URL", "PREFECT_HOME")}
-    os.environ["PREFECT_HOME"] = str(workdir / "prefect")  # the campaign's own database, not the UI's
-    server = SubprocessASGIServer()
-    server.start(timeout=120)
-    os.environ["PREFECT_API_URL"] = server.api_url  # this process's queries and every attempt's runs
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     started = time.perf_counter()
-    try:
+    with CampaignServer(workdir) as server:
+        env = server.env
         reference_root = workdir / "reference"
         since = time.time()
         t0 = time.perf_counter()
@@ -278,9 +304,6 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
         accounting = episode_accounting(result)
         root_report, store_report = check_data_root(root)
         differences = _differences(comparable(reference, reference_root), comparable(result, root))
-    finally:
-        server.stop()
-        _restore(saved_env)
     invalid = [asdict(f) for f in root_report.errors()] + [
         f for f in store_report["findings"] if f["severity"] == "error"
     ]
@@ -327,23 +350,14 @@ def server_restart_case(workdir: Path, *, config: str = "configs/smoke.yaml", af
                         down_s: float = 10.0, timeout: float = 1200.0, on_event=print) -> dict:  # fmt: skip
     """The Prefect server a flywheel reports to stops `after_s` seconds into its flow and comes back on the same
     port (same database) `down_s` later: does the run finish, and is its data whole?"""
-    from prefect.server.api.server import SubprocessASGIServer
-
     from veritas_core.data.root_check import check_data_root
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    saved_env = {k: os.environ.get(k) for k in ("PREFECT_API_URL", "PREFECT_HOME")}
-    os.environ["PREFECT_HOME"] = str(workdir / "prefect")
-    server = SubprocessASGIServer()
-    server.start(timeout=120)
-    port = server.port
-    os.environ["PREFECT_API_URL"] = server.api_url
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     root = workdir / "restart"
-    try:
+    with CampaignServer(workdir) as server:
         since = time.time()
-        child = _spawn(_command(config, root, ()), env, workdir / "restart.json", workdir / "restart.log")
+        child = _spawn(_command(config, root, ()), server.env, workdir / "restart.json", workdir / "restart.log")
         deadline = time.monotonic() + timeout
         while child.poll() is None and not _attempt_flow_runs(since) and time.monotonic() < deadline:
             time.sleep(0.2)
@@ -352,12 +366,8 @@ def server_restart_case(workdir: Path, *, config: str = "configs/smoke.yaml", af
         server.stop()
         on_event(f"server stopped during {phase_of(running, [], root)}; back in {down_s:.0f} s")
         time.sleep(down_s)
-        server = SubprocessASGIServer(port)
-        server.start(timeout=120)
+        server.start()  # the same port and database
         exit_code = child.wait(timeout=timeout)
-    finally:
-        server.stop()
-        _restore(saved_env)
     outcome = {"exit": exit_code, "finished": exit_code == 0, "after_s": after_s, "down_s": down_s}
     if exit_code == 0:
         result = json.loads((workdir / "restart.json").read_text())

@@ -28,7 +28,14 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from flows.campaign import ROOT, _command, _restore, episode_accounting, round_summaries, server_restart_case
+from flows.campaign import (
+    ROOT,
+    CampaignServer,
+    _command,
+    episode_accounting,
+    round_summaries,
+    server_restart_case,
+)
 
 # --- damage -----------------------------------------------------------------------------------------------------
 
@@ -382,23 +389,6 @@ def _without_paths(value, names: dict[str, str]):
 # --- outside services --------------------------------------------------------------------------------------------
 
 
-@contextlib.contextmanager
-def campaign_prefect_server(workdir: Path):
-    """A Prefect server (and database) of the campaign's own; yields the environment its runs get."""
-    from prefect.server.api.server import SubprocessASGIServer
-
-    saved_env = {k: os.environ.get(k) for k in ("PREFECT_API_URL", "PREFECT_HOME")}
-    os.environ["PREFECT_HOME"] = str(Path(workdir) / "prefect")
-    server = SubprocessASGIServer()
-    server.start(timeout=120)
-    os.environ["PREFECT_API_URL"] = server.api_url
-    try:
-        yield {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    finally:
-        server.stop()
-        _restore(saved_env)
-
-
 def _planned_apart(result: dict) -> dict:
     """Episodes without a plan in the store, and as the round reports count them."""
     from veritas_core.data.store import EpisodeStore
@@ -420,13 +410,13 @@ def _vlm_outage_case(workdir: Path, name: str, fault, *, config: str, overrides:
     from veritas_core.planning.stand_in_endpoint import StandInEndpoint
 
     root = workdir / name.replace(" ", "-")
-    with StandInEndpoint() as vlm, campaign_prefect_server(workdir / f"prefect-{root.name}") as env:
+    with StandInEndpoint() as vlm, CampaignServer(workdir / f"prefect-{root.name}") as server:
         planner = ("planner.kind=openai", f"planner.base_url={vlm.base_url}", "planner.model=offline-stand-in",
                    "planner.cache=false", "planner.max_retries=1", "planner.timeout_s=5")  # fmt: skip
         fault(vlm)
         t0 = time.perf_counter()
-        run = subprocess.run(_command(config, root, (*overrides, *planner)), env=env, cwd=ROOT, capture_output=True,
-                             timeout=timeout)  # fmt: skip
+        run = subprocess.run(_command(config, root, (*overrides, *planner)), env=server.env, cwd=ROOT,
+                             capture_output=True, timeout=timeout)  # fmt: skip
         outcome = {"case": name, "finished": run.returncode == 0, "exit": run.returncode,
                    "seconds": round(time.perf_counter() - t0, 1), "requests_answered": vlm.answered,
                    "requests_failed": vlm.failed, "listener_down": len(vlm.refused_from)}  # fmt: skip

@@ -11,10 +11,7 @@ import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-
-def completion(text: str) -> dict:
-    return {"id": "x", "object": "chat.completion", "choices": [{"index": 0, "message": {"role": "assistant",
-            "content": text}, "finish_reason": "stop"}]}  # fmt: skip
+from veritas_core.planning.stand_in_endpoint import completion  # noqa: F401  the tests' replies, as the stand-in's
 
 
 class ChatServer:
