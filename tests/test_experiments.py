@@ -224,6 +224,15 @@ def test_the_headline_figures_come_from_the_n8_verifier_comparison(tmp_path):
     (tmp_path / "verifiers-paper-n5.json").write_text(json.dumps(summary))  # the paper's N = 5: its own figures
     names = [f["figure"] for f in headline(tmp_path)]
     assert names.count("base_success") == 1 and {"steering_gain.best.n5", "efficiency.best.n5"} <= set(names)
+    # the specialist profile is the paper's N = 8 comparison (no taxonomy in it here: no wrong-object share)
+    assert {"base_success.specialist", "steering_gain.veritas.n8.specialist"} <= set(names)
+    assert "wrong_object_share.specialist" not in names
+    specialist = summary | {"table": {"base": {"overall": {"rate": 0.6, "ci95_low": 0.5, "ci95_high": 0.7,
+                                                           "trials": 200}}}}  # fmt: skip
+    (tmp_path / "verifiers-specialist.json").write_text(json.dumps(specialist))  # its own run comes first
+    figures = {f["figure"]: f for f in headline(tmp_path)}
+    assert figures["base_success.specialist"]["value"] == 0.6 and figures["base_success"]["value"] == 0.45
+    (tmp_path / "verifiers-specialist.json").unlink()
     generalist = summary | {"failures": {"base": {"overall": {"success": 90, "wrong_object": 22, "not_placed": 88}}}}
     (tmp_path / "verifiers-generalist.json").write_text(json.dumps(generalist))  # a base-policy profile
     profile = {f["figure"]: f for f in headline(tmp_path) if f["figure"].endswith(".generalist")}
@@ -239,6 +248,13 @@ def test_the_headline_figures_come_from_the_n8_verifier_comparison(tmp_path):
     assert profile["finetune_gain.round1.generalist"] == 0.08 and profile["finetune_gain.round3.generalist"] == 0.12
     assert profile["distillation_gap.generalist"] == -0.02
     (tmp_path / "rounds-generalist.json").unlink()
+    one_round = rounds | {"conditions": labels[:3],
+                          "differences": {"round 1: fine-tuned - round 1: base": diff(0.08),
+                                          "round 1: fine-tuned - round 1: steered": diff(0)}}  # fmt: skip
+    (tmp_path / "rounds-specialist.json").write_text(json.dumps(one_round))  # one round: no distillation gap
+    names = [f["figure"] for f in headline(tmp_path) if f["figure"].endswith(".specialist")]
+    assert names.count("finetune_gain.round1.specialist") == 1 and "distillation_gap.specialist" not in names
+    (tmp_path / "rounds-specialist.json").unlink()
     section = render_section(tmp_path)
     assert "oracle_lookahead (privileged)" in section and "| foresight | 0.35 |" in section
 

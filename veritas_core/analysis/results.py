@@ -120,13 +120,16 @@ HEADLINE_COMPARISONS = {"n8": "verifiers-paper-n8", "n5": "verifiers-paper-n5"}
 
 
 # Base-policy profiles (the generalist, the specialist) with the N = 8 verifier comparison and the rounds of each.
-PROFILE_COMPARISONS = {"generalist": "verifiers-generalist"}
-PROFILE_ROUNDS = {"generalist": "rounds-generalist", "specialist": "rounds-paper"}
+# The specialist is the quickstart/paper base policy: its own comparison (base, VERITAS, the oracle at N = 8 on
+# the current code) when run, else the paper profile's N = 8 comparison. The first summary present is read.
+PROFILE_COMPARISONS = {"generalist": ("verifiers-generalist",),
+                       "specialist": ("verifiers-specialist", "verifiers-paper-n8")}  # fmt: skip
+PROFILE_ROUNDS = {"generalist": ("rounds-generalist",), "specialist": ("rounds-specialist", "rounds-paper")}
 
 
 def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISONS,
-             profiles: dict[str, str] = PROFILE_COMPARISONS,
-             rounds: dict[str, str] = PROFILE_ROUNDS) -> list[dict]:  # fmt: skip
+             profiles: dict[str, tuple[str, ...]] = PROFILE_COMPARISONS,
+             rounds: dict[str, tuple[str, ...]] = PROFILE_ROUNDS) -> list[dict]:  # fmt: skip
     """The headline figures (fractions) from the verifier comparisons `results/<name>.json`: the plain policy's
     success (from the first comparison present), then per comparison the gains of veritas, of every privileged
     reference and of the best non-privileged verifier (its name in "verifier"), its efficiency, Kendall tau with
@@ -138,14 +141,14 @@ def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISO
         path = Path(results_dir) / f"{comparison}.json"
         if path.is_file():
             figures += _comparison_figures(json.loads(path.read_text()), suffix, with_base=not figures)
-    for profile, comparison in profiles.items():
-        path = Path(results_dir) / f"{comparison}.json"
-        if path.is_file():
-            figures += _profile_figures(json.loads(path.read_text()), profile)
-    for profile, name in rounds.items():
-        path = Path(results_dir) / f"{name}.json"
-        if path.is_file():
-            figures += _rounds_figures(json.loads(path.read_text()), profile)
+    for profile, candidates in profiles.items():
+        present = [p for c in candidates if (p := Path(results_dir) / f"{c}.json").is_file()]
+        if present:
+            figures += _profile_figures(json.loads(present[0].read_text()), profile)
+    for profile, candidates in rounds.items():
+        present = [p for c in candidates if (p := Path(results_dir) / f"{c}.json").is_file()]
+        if present:
+            figures += _rounds_figures(json.loads(present[0].read_text()), profile)
     return figures
 
 
@@ -154,12 +157,13 @@ def _rounds_figures(r: dict, profile: str) -> list[dict]:
     base) and `distillation_gap.P` (the last round's unsteered policy minus round 1's steered one)."""
     figures, reference = [], r["conditions"][0]
     rounds = sorted({int(c.split(":")[0].split()[1]) for c in r["conditions"] if c.startswith("round ")})
-    for k in (1, rounds[-1] if rounds else None):
-        d = _diff(r, f"round {k}: fine-tuned", reference) if k else None
+    for k in sorted({1, rounds[-1]}) if rounds else ():
+        d = _diff(r, f"round {k}: fine-tuned", reference)
         if d:
             figures.append(_figure(f"finetune_gain.round{k}.{profile}", d["mean"], d["ci95_low"], d["ci95_high"],
                                    d["pairs"], r["command"]))  # fmt: skip
-    d = _diff(r, f"round {rounds[-1]}: fine-tuned", "round 1: steered") if rounds else None
+    # distillation compares a later round's policy with round 1's steering: nothing to say after one round
+    d = _diff(r, f"round {rounds[-1]}: fine-tuned", "round 1: steered") if rounds and rounds[-1] > 1 else None
     if d:
         figures.append(_figure(f"distillation_gap.{profile}", d["mean"], d["ci95_low"], d["ci95_high"], d["pairs"],
                                r["command"]))  # fmt: skip
@@ -352,7 +356,7 @@ def plot_overall(results_dir: Path, out: Path, conditions: tuple[str, ...] = ("b
     if not files:
         return None
     summaries = [json.loads(f.read_text()) for f in files]
-    fig, ax = plt.subplots(figsize=(7.5, 3.2))
+    fig, ax = plt.subplots(figsize=(max(7.5, 1.9 * len(summaries)), 3.2))  # room for each checkpoint's name
     width = 0.8 / len(conditions)
     for j, condition in enumerate(conditions):
         xs, rates, errors = [], [], [[], []]
@@ -367,7 +371,9 @@ def plot_overall(results_dir: Path, out: Path, conditions: tuple[str, ...] = ("b
         privileged = condition in PRIVILEGED
         ax.bar(xs, rates, width, yerr=errors, capsize=2, label=condition + (" (privileged)" if privileged else ""),
                hatch="//" if privileged else None, edgecolor="black", linewidth=0.5)  # fmt: skip
-    ax.set_xticks(range(len(summaries)), [f"{s['config']}\n{s['checkpoint']}" for s in summaries], fontsize=7)
+    # "pretrain-<id>" on two lines: one line of config and checkpoint per group overlapped its neighbours
+    names = [f"{s['config']}\n" + (s["checkpoint"] or "").replace("-", "\n", 1) for s in summaries]
+    ax.set_xticks(range(len(summaries)), names, fontsize=7)
     ax.set_ylabel("success, all 4 tasks")
     ax.set_ylim(0, 1)
     ax.legend(fontsize=7, ncol=2, loc="upper left")
