@@ -210,22 +210,24 @@ def data_scaling(config: dict, checkpoint: str | None = None, command: str = "")
                                                  sizes)  # fmt: skip
     demo_workers = experiment.rollout.workers if experiment.runtime.task_runner == "process" else 0
     expert = with_results(expert_subsets_task, root)(config, checkpoint, sizes, demo_workers)
-    tuned = {}
+    tuned, labels = {}, {}
     for k in sizes:
         for source, subsets in (("auto", auto), ("expert", expert)):
             if subsets[str(k)]["dataset"]:
                 got = min(subsets[str(k)]["per_task"].values(), default=0)
-                label = f"{source} K={k}" + ("" if got >= k else f" (only {got} for some task)")
+                label = labels[source, k] = f"{source} K={k}" + ("" if got >= k else f" (only {got} for some task)")
                 tuned[label] = finetune(config, checkpoint, subsets[str(k)]["dataset"])["checkpoint"]
     evaluated = evaluate_conditions(config, checkpoint, ["base"])
     for label, ckpt in tuned.items():
         evaluated += [b | {"label": label} for b in evaluate_conditions(config, ckpt, ["base"])]
     description = (f"Fine-tuned on K trajectories per task (K = {', '.join(map(str, sizes))}): autonomous "
-                   f"verified successes ({selection['episodes']} kept of {per_task} steered episodes on each of "
+                   f"verified successes ({selection['episodes']} kept of {per_task} steered episodes per task on "
                    f"{len(experiment.sim.tasks)} tasks, {experiment.verifier.name}, N = {experiment.steer.n}) versus "
                    "scripted-expert demonstrations; each evaluated unsteered. "
                    f"Pretraining mix {experiment.finetune.mix_pretrain_fraction}.")  # fmt: skip
-    return report_experiment(config, "data-scaling", checkpoint, evaluated, description, command)
+    # the comparison the experiment is for: autonomous against scripted data at each K, on the same layouts
+    pairs = [[labels["auto", k], labels["expert", k]] for k in sizes if {("auto", k), ("expert", k)} <= set(labels)]
+    return report_experiment(config, "data-scaling", checkpoint, evaluated, description, command, pairs=pairs)
 
 
 EXPERIMENTS = {"verifiers": verifier_comparison, "n-sweep": n_sweep, "horizon-sweep": horizon_sweep,
