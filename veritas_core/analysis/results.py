@@ -142,14 +142,18 @@ def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISO
         if path.is_file():
             figures += _comparison_figures(json.loads(path.read_text()), suffix, with_base=not figures)
     for profile, candidates in profiles.items():
-        present = [p for c in candidates if (p := Path(results_dir) / f"{c}.json").is_file()]
-        if present:
-            figures += _profile_figures(json.loads(present[0].read_text()), profile)
+        if summary := _first_summary(results_dir, candidates):
+            figures += _profile_figures(summary, profile)
     for profile, candidates in rounds.items():
-        present = [p for c in candidates if (p := Path(results_dir) / f"{c}.json").is_file()]
-        if present:
-            figures += _rounds_figures(json.loads(present[0].read_text()), profile)
+        if summary := _first_summary(results_dir, candidates):
+            figures += _rounds_figures(summary, profile)
     return figures
+
+
+def _first_summary(results_dir: Path, names: tuple[str, ...]) -> dict | None:
+    """The first of `results/<name>.json` that exists, read."""
+    path = next((p for n in names if (p := Path(results_dir) / f"{n}.json").is_file()), None)
+    return json.loads(path.read_text()) if path else None
 
 
 def _rounds_figures(r: dict, profile: str) -> list[dict]:
