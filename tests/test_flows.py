@@ -38,7 +38,8 @@ def tiny_flywheel(data_root: Path, **overrides) -> dict:
 def task_run_states(flow_run_ids: list, settle_s: float = 30.0) -> list[tuple[str, str]]:
     """(task name, state name) of every task run under the given flow runs (and their subflows), once the server
     has recorded their final states: Prefect reports task states as events that the server records a moment
-    later, so a query right after the flow can still read a finished task as Running (a CI run did)."""
+    later, so a query right after the flow can still read a finished task as Running, or as a run with no state
+    recorded yet (CI runs did both)."""
     import asyncio
 
     from prefect.client.orchestration import get_client
@@ -51,7 +52,12 @@ def task_run_states(flow_run_ids: list, settle_s: float = 30.0) -> list[tuple[st
             )
             ids = [*flow_run_ids, *(c.id for c in children)]
             runs = await client.read_task_runs(flow_run_filter=FlowRunFilter(id={"any_": ids}))
-            return [(r.name, r.state.name) for r in runs if not r.name.startswith("flywheel-round")]
+            # a run whose first state event is not recorded yet has state None: read it as not settled
+            return [
+                (r.name, r.state.name if r.state is not None else "Pending")
+                for r in runs
+                if not r.name.startswith("flywheel-round")
+            ]
 
     deadline = time.monotonic() + settle_s
     states = asyncio.run(fetch())
