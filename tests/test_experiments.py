@@ -73,6 +73,25 @@ def test_length_matched_calibration_sees_no_signal_in_scores_that_ignore_the_chu
     assert sum(b["episodes"] for b in result["bins"]) == 40
 
 
+def test_a_paired_interval_does_not_depend_on_the_order_the_store_returns_episodes():
+    import random
+
+    from veritas_core.analysis.comparison import differences_of_rows
+
+    rng = random.Random(3)
+    a = [{"task": t, "label": f"{t}/random/{i}", "sample_seed": 0, "success": rng.random() < 0.3}
+         for t in ("spoon", "carrot") for i in range(40)]  # fmt: skip
+    b = [{**r, "success": rng.random() < 0.5} for r in a]
+    b.append({"task": "spoon", "label": "spoon/random/99", "sample_seed": 0, "success": True})  # unpaired: ignored
+    first = differences_of_rows(a, b)
+    shuffled_a, shuffled_b = a[::-1], b[:]
+    rng.shuffle(shuffled_b)
+    assert differences_of_rows(shuffled_a, shuffled_b) == first
+    assert first["overall"]["pairs"] == 80 and first["spoon"]["pairs"] == 40
+    wins = sum(r["success"] for r in b[:80]) - sum(r["success"] for r in a)
+    assert first["overall"]["mean"] == pytest.approx(wins / 80)
+
+
 def test_n_and_horizon_sweeps_run_as_conditions(harness, smoke):
     from flows.experiments import horizon_sweep, n_sweep
     from veritas_core.data.store import EpisodeStore

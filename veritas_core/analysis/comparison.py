@@ -25,12 +25,23 @@ def success_table(batches: list[dict]) -> dict[str, dict[str, dict]]:
 def paired_differences(store_root: str, a: list[str], b: list[str]) -> dict[str, dict]:
     """Per task (and overall): success(b) - success(a) over episodes paired by layout and sampling seed."""
     store = EpisodeStore(store_root)
-    left = {(r["label"], r["sample_seed"]): r for r in batch_rows(store, a)}
-    right = {(r["label"], r["sample_seed"]): r for r in batch_rows(store, b)}
+    return differences_of_rows(batch_rows(store, a), batch_rows(store, b))
+
+
+def differences_of_rows(a_rows: list[dict], b_rows: list[dict]) -> dict[str, dict]:
+    """paired_differences over episode rows already read. Pairs are taken in (task, layout, seed) order, not the
+    store's row order: the bootstrap resamples pair indices, so the order is part of the interval, and a store
+    that grew other batches in between (or a comparison of more conditions) must give the same interval."""
+
+    def key(r: dict) -> tuple:
+        return r["task"], r["label"], r["sample_seed"]
+
+    right = {key(r): r for r in b_rows}
     pairs: dict[str, list] = {}
-    for key, row in left.items():
-        if key in right:
-            pairs.setdefault(row["task"], []).append((row["success"], right[key]["success"]))
+    for row in sorted(a_rows, key=key):
+        match = right.get(key(row))
+        if match is not None:
+            pairs.setdefault(row["task"], []).append((row["success"], match["success"]))
     out = {task: paired_difference(p) for task, p in pairs.items()}
     if pairs:
         out["overall"] = paired_difference([p for ps in pairs.values() for p in ps])
