@@ -36,10 +36,10 @@ def differences_of_rows(a_rows: list[dict], b_rows: list[dict]) -> dict[str, dic
     def key(r: dict) -> tuple:
         return r["task"], r["label"], r["sample_seed"]
 
-    right = {key(r): r for r in b_rows}
+    left, right = {key(r): r for r in a_rows}, {key(r): r for r in b_rows}
     pairs: dict[str, list] = {}
-    for row in sorted(a_rows, key=key):
-        match = right.get(key(row))
+    for k in sorted(left):
+        row, match = left[k], right.get(k)
         if match is not None:
             pairs.setdefault(row["task"], []).append((row["success"], match["success"]))
     out = {task: paired_difference(p) for task, p in pairs.items()}
