@@ -26,7 +26,8 @@ def _timed(fn, *args) -> float:
     return time.perf_counter() - start
 
 
-LEARNED = ("vgps", "robomonkey", "foresight")  # they need a model file: networks of the default size, barely trained
+# they need a model file: networks of the default size, barely trained
+LEARNED = ("vgps", "robomonkey", "foresight", "counterfactual")
 
 
 def _learned(name: str, camera, folder: Path):
@@ -53,6 +54,18 @@ def _learned(name: str, camera, folder: Path):
         model, _ = train_foresight(samples, settings)
         path = save_learned_file(folder / "foresight.pt", {"model": model.state_dict(), "camera": camera.to_dict(),
                                                            "k": settings.k}, {"bench": True})  # fmt: skip
+        return make_verifier(name, model=str(path))
+    if name == "counterfactual":  # the default ensemble (5 members of 256 x 256), one step of training
+        from veritas_core.verifiers.counterfactual import GRASP, CounterfactualSettings, Decisions, train_counterfactual
+        from veritas_core.verifiers.foresight import feature_dim, save_learned_file
+
+        settings = CounterfactualSettings(steps=1)
+        width = feature_dim(settings.k) + GRASP
+        data = Decisions(rng.normal(size=(8, 8, width)), rng.normal(size=(8, 8)), np.ones((8, 8), bool),
+                         np.array([str(i % 2) for i in range(8)], dtype=object))  # fmt: skip
+        model, _ = train_counterfactual(data, settings)
+        path = save_learned_file(folder / "counterfactual.pt", {"model": model.state_dict(), "camera":
+                                 camera.to_dict(), "k": settings.k}, {"bench": True})  # fmt: skip
         return make_verifier(name, model=str(path))
     if name == "vgps":
         model, _ = train_iql(s, a, np.zeros(64), s, np.ones(64), IQLSettings(steps=1))

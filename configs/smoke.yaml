@@ -33,6 +33,7 @@ experiments:
   vgps_steps: 100
   robomonkey_steps: 100
   foresight_steps: 50
+  counterfactual: true
   robomonkey_k: 4
   data_sizes: [1, 2]
   scaling_collect_per_task: 3

@@ -27,6 +27,7 @@ from tasks.steps import (
     expert_subsets_task,
     finetune_task,
     pretrain_task,
+    replay_audit_task,
     rollouts_task,
     select_task,
     train_robomonkey_task,
@@ -52,21 +53,34 @@ def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str],
     workers = rollout_workers(experiment)
     futures = {c: [rollouts.submit(config, checkpoint, t, "eval", c, 0, workers) for t in experiment.sim.tasks]
                for c in conditions}  # fmt: skip
-    return [b | {"label": labels.get(c, c)} for c, fs in futures.items() for b in (f.result() for f in fs)]
+    return [
+        b | {"label": labels.get(c, default_label(c))} for c, fs in futures.items() for b in (f.result() for f in fs)
+    ]
+
+
+def default_label(condition: str) -> str:
+    """A condition's name in tables: the condition, less an `audit=false` that only saves the audit's cost (a
+    comparison that audits its conditions can leave the audit off where its rank agreement is not needed)."""
+    name, _, options = condition.partition(":")
+    kept = [o for o in options.split(",") if o and o.replace(" ", "") != "audit=false"]
+    return name + (":" + ",".join(kept) if kept else "")
 
 
 def report_experiment(config: dict, name: str, checkpoint: str, evaluated: list[dict], description: str,
-                      command: str, calibrate: bool = False, pairs: list[list[str]] | None = None) -> dict:  # fmt: skip
+                      command: str, calibrate: bool = False, pairs: list[list[str]] | None = None,
+                      extra: dict | None = None) -> dict:  # fmt: skip
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     meta = {"config_name": experiment.name, "config_hash": config_hash(experiment),
             "code_version": versions.code_version(),
             "checkpoint": checkpoint, "episodes_per_task": experiment.evaluate.episodes_per_task,
-            "eval_seed": experiment.evaluate.seed, "description": description, "calibrate": calibrate,
+            "eval_seed": experiment.evaluate.seed, "split": experiment.evaluate.split,
+            "description": description, "calibrate": calibrate,
             "planner": experiment.planner.kind + (" (VLM stand-in)" if experiment.planner.kind == "offline" else ""),
             "command": command or f"veritas experiment run {name} -c CONFIG (config {experiment.name})"}  # fmt: skip
     if pairs:  # extra paired differences (a - b) besides each condition against the reference
         meta["pairs"] = [list(p) for p in pairs]
+    meta.update(extra or {})  # e.g. the audit's input ablations
     written = with_results(experiment_report_task, root)(config, name, evaluated, meta)
     results = json.loads(Path(written["results"]).read_text())
     latest = root / "experiments" / name / f"latest-{experiment.name}.json"
@@ -90,6 +104,18 @@ def collection_batches(config: dict, checkpoint: str) -> list[dict]:
     rollouts = with_results(rollouts_task, data_root_of(config))
     workers = rollout_workers(experiment)
     futures = [rollouts.submit(config, checkpoint, t, "collect", "base", 0, workers) for t in experiment.sim.tasks]
+    return [f.result() for f in futures]
+
+
+def audited_collection_batches(config: dict, checkpoint: str) -> list[dict]:
+    """The counterfactual student's data: the plain policy on the collection layouts, drawing the config's N
+    candidates at every decision (it executes the first: the plain policy's own sample) with the audit on, so the
+    privileged lookahead's potential of every candidate is logged as its label. Collection layouts only."""
+    experiment = ExperimentConfig.model_validate(config)
+    rollouts = with_results(rollouts_task, data_root_of(config))
+    workers = rollout_workers(experiment)
+    condition = f"first_sample:n={experiment.steer.n},audit=true"
+    futures = [rollouts.submit(config, checkpoint, t, "collect", condition, 0, workers) for t in experiment.sim.tasks]
     return [f.result() for f in futures]
 
 
@@ -121,9 +147,18 @@ def verifier_comparison(config: dict, checkpoint: str | None = None, command: st
         ids = [b["batch_id"] for b in batches]
     if extra.foresight:  # the learned object-centric forecast, trained on the plain policy's collection episodes
         model = with_results(train_verifier_task, root)(config, "foresight", store, version, ids)["model"]
-        condition = f"foresight:model={model}"
+        condition = f"foresight:model={model}" + ("" if extra.foresight_audit else ",audit=false")
         conditions.append(condition)
         labels[condition] = "foresight"
+    if extra.counterfactual:  # the student of the lookahead's outcomes (simulator labels), per selection rule
+        audited_batches = audited_collection_batches(config, checkpoint)
+        labelled = (audited_batches[0]["store"], max(b["store_version"] for b in audited_batches),
+                    [b["batch_id"] for b in audited_batches])  # fmt: skip
+        trained = with_results(train_verifier_task, root)(config, "counterfactual", *labelled)
+        for i, rule in enumerate(extra.counterfactual_rules):  # the first rule audited, the others need not be
+            condition = f"counterfactual:model={trained['model']},rule={rule}" + (",audit=false" if i else "")
+            conditions.append(condition)
+            labels[condition] = "counterfactual" + ("" if rule == "conservative" else f" ({rule})")
     if extra.vgps:  # the learned V-GPS baseline, on the same episodes
         vgps = with_results(train_vgps_task, root)(config, checkpoint, store, version, ids)
         condition = f"vgps:model={relative_to_root(vgps['model'], config)},beta={extra.vgps_beta}"
@@ -137,7 +172,33 @@ def verifier_comparison(config: dict, checkpoint: str | None = None, command: st
     evaluated = evaluate_conditions(config, checkpoint, conditions, labels)
     description = (f"Verifier comparison at N = {experiment.steer.n}, H_exec = {experiment.steer.exec_horizon}: "
                    f"{', '.join(labels.get(c, c) for c in conditions)}.")  # fmt: skip
-    return report_experiment(config, "verifiers", checkpoint, evaluated, description, command, calibrate=True)
+    ablations = {}
+    if extra.counterfactual and extra.audit:
+        ablations["ablations"] = input_ablations(config, labelled, evaluated, model if extra.foresight else None)
+    return report_experiment(config, "verifiers", checkpoint, evaluated, description, command, calibrate=True,
+                             extra=ablations)  # fmt: skip
+
+
+def input_ablations(config: dict, labelled: tuple, evaluated: list[dict], foresight: str | None) -> dict:
+    """The audit's input ablations: the student retrained without each input group of
+    experiments.counterfactual_ablations, the full student, and foresight (own-log labels, the same inputs bar the
+    grasp group), all replayed with rule argmax on the same decisions, the audited evaluation episodes of the
+    student's first rule."""
+    experiment = ExperimentConfig.model_validate(config)
+    root = data_root_of(config)
+    train, replay = with_results(train_verifier_task, root), with_results(replay_audit_task, root)
+    rule = experiment.experiments.counterfactual_rules[0]
+    first = "counterfactual" + ("" if rule == "conservative" else f" ({rule})")
+    on = [b for b in evaluated if b["label"] == first]
+    decisions = (on[0]["store"], max(b["store_version"] for b in on), [b["batch_id"] for b in on])
+    out = {"decisions_of": first, "rule": "argmax", "inputs": {}}
+    for inputs in ("full", *experiment.experiments.counterfactual_ablations):
+        model = train(config, "counterfactual", *labelled, options=None if inputs == "full" else {"inputs": inputs})
+        out["inputs"][f"counterfactual inputs={inputs}"] = replay(
+            config, *decisions, "counterfactual", {"model": model["model"], "rule": "argmax"})  # fmt: skip
+    if foresight:
+        out["inputs"]["foresight"] = replay(config, *decisions, "foresight", {"model": foresight})
+    return out
 
 
 def _sweep(config: dict, checkpoint: str | None, command: str, name: str, conditions: list[str],

@@ -88,11 +88,16 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
 
     # A learned verifier (foresight) is retrained every round on every collection episode so far: the flywheel
     # improves the verifier as well as the policy. Round 1 has only the plain policy's own episodes to learn from.
-    steered, learned = "steered", None
+    steered, learned, collect = "steered", None, "steered"
     history = list(history or [])
-    if verifier_class(experiment.verifier.name).learned:
+    verifier = verifier_class(experiment.verifier.name)
+    if verifier.learned:
+        # A verifier trained on simulator labels (counterfactual) learns from audited episodes: its bootstrap draws
+        # N candidates and executes the plain policy's own, and its collection is audited too, so every round
+        # adds labels (the audit never changes a choice).
+        plain = f"first_sample:n={experiment.steer.n},audit=true" if verifier.sim_labels else "base"
         if not history:
-            bootstrap = [f.result() for f in batches(checkpoint, "collect", "base", round_k)]
+            bootstrap = [f.result() for f in batches(checkpoint, "collect", plain, round_k)]
             history = [[b["batch_id"], b["store_version"]] for b in bootstrap]
         # read at the version the batches were committed in, not the latest (which a rerun's later commits move):
         # the same history is the same cached model
@@ -100,9 +105,10 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
                                                            max(v for _, v in history),
                                                            [batch for batch, _ in history])  # fmt: skip
         steered = f"steered:model={learned['model']}"
+        collect = steered + (",audit=true" if verifier.sim_labels else "")
 
     # Phase 1: steered rollouts with the current generator, then success filtering into D_auto
-    collected = [f.result() for f in batches(checkpoint, "collect", steered, round_k)]
+    collected = [f.result() for f in batches(checkpoint, "collect", collect, round_k)]
     store = collected[0]["store"]
     selection = select(config, store, max(b["store_version"] for b in collected), [b["batch_id"] for b in collected])
     dataset, tuned = None, checkpoint
@@ -137,7 +143,7 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         "collect": collected, "selection": selection, "eval": comparison.success_table(evaluated),
         "eval_batches": evaluated, "differences": differences,
         "eval_episodes_per_task": experiment.evaluate.episodes_per_task, "eval_seed": experiment.evaluate.seed,
-        "checkpoint_in": checkpoint, "checkpoint_out": tuned,
+        "split": experiment.evaluate.split, "checkpoint_in": checkpoint, "checkpoint_out": tuned,
         "dataset": dataset or {"auto": "none (no verified successes: not fine-tuned)", "dataset": "none"},
         "store": store, "store_version": max(b["store_version"] for b in collected + evaluated),
         "mcap_dir": str(root / "mcap"), "command": command, "learned_verifier": learned,

@@ -27,7 +27,8 @@ from veritas_core.steering import conditions
 HOW_NOT_WHAT = ("workers",)
 # Task name -> the library step whose sources version its results (veritas_core.pipeline.versions.STEP_SOURCES).
 TASK_STEP = {"experiment-report": "report", "train-vgps": "learned", "train-robomonkey": "learned",
-             "train-verifier": "learned", "auto-subsets": "scaling", "expert-subsets": "scaling"}  # fmt: skip
+             "train-verifier": "learned", "replay-audit": "learned", "auto-subsets": "scaling",
+             "expert-subsets": "scaling"}  # fmt: skip
 
 
 def content_key(context, parameters: dict) -> str:
@@ -196,12 +197,24 @@ def train_vgps_task(config: dict, checkpoint: str, store: str, store_version: in
 
 
 @task(name="train-verifier", **CACHED)
-def train_verifier_task(config: dict, verifier: str, store: str, store_version: int, batch_ids: list[str]) -> dict:
-    """A learned verifier (foresight) trained on the batches' episodes: its model path, relative to the data root."""
+def train_verifier_task(config: dict, verifier: str, store: str, store_version: int, batch_ids: list[str],
+                        options: dict | None = None) -> dict:  # fmt: skip
+    """A learned verifier (foresight, counterfactual) trained on the batches' episodes: its model path, relative to
+    the data root. `options`: its fit's options (the counterfactual's `inputs`)."""
     model = flywheel.train_learned_verifier(_config(config), verifier, store, store_version, sorted(batch_ids),
-                                            data_root_of(config))  # fmt: skip
+                                            data_root_of(config), options)  # fmt: skip
     say(f"{verifier} trained on {len(batch_ids)} batches at store v{store_version}: {model['model']}")
     return model
+
+
+@task(name="replay-audit", **CACHED)
+def replay_audit_task(config: dict, store: str, store_version: int, batch_ids: list[str], verifier: str,
+                      params: dict) -> dict:  # fmt: skip
+    """A verifier's rank agreement with the lookahead, replayed on the logged decisions of audited batches."""
+    metrics = flywheel.replay_audit(_config(config), store, store_version, sorted(batch_ids), verifier, params,
+                                    data_root_of(config))  # fmt: skip
+    say(f"{verifier} {params} replayed on {metrics['decisions']} decisions: tau {metrics['kendall_tau']}")
+    return metrics
 
 
 @task(name="train-robomonkey", **CACHED)

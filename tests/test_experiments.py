@@ -33,19 +33,26 @@ def test_verifier_comparison_reports_success_differences_and_calibration(harness
     result = verifier_comparison(smoke, command="veritas experiment run verifiers -c configs/smoke.yaml")
     table = result["table"]
     steered = ["veritas", "veritas:preset=informative", "vlm_constraints", "heuristic", "random", "oracle_lookahead",
-               "foresight", "vgps", "robomonkey"]  # fmt: skip
+               "foresight", "counterfactual", "counterfactual (argmax)", "vgps", "robomonkey"]  # fmt: skip
     assert list(table) == ["base", *steered]
     assert all(table[c][t]["trials"] == 2 for c in table for t in ("stack_cube", "carrot_on_plate"))
     results = json.loads(Path(result["results"]).read_text())
     assert set(results["differences"]) == {f"{c} - base" for c in list(table)[1:]}
     assert set(results["calibration"]) == set(steered)
     # every steered condition was audited against the privileged lookahead, and set against its gain
-    assert set(results["audit"]) == set(steered)
+    assert set(results["audit"]) == set(steered) - {"counterfactual (argmax)"}  # a second rule is not audited
+    ablations = results["ablations"]
+    assert ablations["decisions_of"] == "counterfactual" and set(ablations["inputs"]) == {
+        "counterfactual inputs=full", "counterfactual inputs=foresight", "counterfactual inputs=no_shape",
+        "counterfactual inputs=no_jaws", "foresight"}  # fmt: skip
+    assert len({a["decisions"] for a in ablations["inputs"].values()}) == 1  # every one on the same decisions
     assert all(a["overall"]["decisions"] > 0 for a in results["audit"].values())
     assert set(results["efficiency"]) == set(steered) - {"oracle_lookahead"}
     foresight = next(b for b in results["batches"] if b["label"] == "foresight")
     assert foresight["verifier"] == "foresight"
     assert str(smoke["runtime"]["data_root"]) not in results["description"]  # models named relative to the root
+    student = next(b for b in results["batches"] if b["label"] == "counterfactual")
+    assert student["verifier"] == "counterfactual" and student["sim_labels"] and not student["privileged"]
     vgps = next(b for b in results["batches"] if b["label"] == "vgps")
     assert vgps["verifier"] == "vgps"
     metas = [json.loads(p.read_text()) for p in (Path(smoke["runtime"]["data_root"]) / "learned").glob("vgps-*.json")]
@@ -276,6 +283,34 @@ def test_the_headline_figures_come_from_the_n8_verifier_comparison(tmp_path):
     (tmp_path / "rounds-specialist.json").unlink()
     section = render_section(tmp_path)
     assert "oracle_lookahead (privileged)" in section and "| foresight | 0.35 |" in section
+
+    # the final comparison on the test split takes the plain names; the development figures move to NAME.dev
+    test = summary | {"split": "test", "config": "specialist-test",
+                      "conditions": ["base", "foresight", "counterfactual", "oracle_lookahead"],
+                      "sim_labels": ["counterfactual"], "table": {**summary["table"], "counterfactual": {
+                          "overall": rate(126, 200)}},
+                      "differences": {"foresight - base": diff(0.10), "counterfactual - base": diff(0.18),
+                                      "oracle_lookahead - base": diff(0.30)}}  # fmt: skip
+    (tmp_path / "verifiers-specialist-test.json").write_text(json.dumps(test))
+    sweep = summary | {
+        "experiment": "n-sweep", "split": "test", "conditions": ["base", "steered:n=16", "steered:n=32"],
+        "condition_settings": {"steered:n=16": {"n": 16, "verifier": "counterfactual"},
+                               "steered:n=32": {"n": 32, "verifier": "counterfactual"}},
+        "differences": {"steered:n=16 - base": diff(0.17), "steered:n=32 - base": diff(0.16)},
+        "table": {"base": {"overall": rate(90, 200)}, "steered:n=16": {"overall": rate(124, 200)},
+                  "steered:n=32": {"overall": rate(122, 200)}}, "audit": {}, "efficiency": {}, "calibration": {},
+    }  # fmt: skip
+    (tmp_path / "n-sweep-specialist-test.json").write_text(json.dumps(sweep))
+    figures = {f["figure"]: f for f in headline(tmp_path)}
+    assert figures["steering_gain.best.n8"]["split"] == "test" and figures["steering_gain.best.n8"]["value"] == 0.18
+    assert figures["steering_gain.best.n8"]["verifier"] == "counterfactual"
+    dev = figures["steering_gain.best.n8.dev"]
+    assert dev["split"] == "dev" and dev["value"] == 0.1 and dev["verifier"] == "foresight"
+    assert figures["steering_gain.student.n8"]["value"] == 0.18
+    assert figures["steering_gain.foresight.n8"]["value"] == 0.1
+    assert figures["steering_gain.best.n16"]["value"] == 0.17 and figures["steering_gain.best.n32"]["value"] == 0.16
+    assert all(f["split"] in ("dev", "test") for f in figures.values())
+    assert "counterfactual (sim labels)" in render_section(tmp_path)
 
 
 def test_every_episode_ends_in_exactly_one_kind():

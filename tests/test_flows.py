@@ -144,6 +144,28 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert seconds < 60
 
 
+def test_a_flywheel_collecting_with_the_counterfactual_student_audits_what_it_learns_from(harness, tiny_pretrain):
+    """A verifier trained on simulator labels collects: its bootstrap draws N candidates and runs the plain
+    policy's own, audited; its steered collection is audited too, so the next round has more labels."""
+    from flows.flywheel import flywheel
+    from veritas_core.data.store import EpisodeStore
+
+    config = tiny_flywheel(tiny_pretrain[1], verifier={"name": "counterfactual"}, flywheel={"rounds": 1},
+                           experiments={"foresight_steps": 20})  # fmt: skip
+    result = flywheel(config)
+    summary = json.loads((Path(result["rounds"][0]["report"]).parent / "summary.json").read_text())
+    model = summary["learned_verifier"]
+    assert model["verifier"] == "counterfactual" and model["model"].startswith("learned/counterfactual-")
+    assert all(b["verifier"] == "counterfactual" and b["sim_labels"] for b in summary["collect"])
+    store = EpisodeStore(Path(config["runtime"]["data_root"]) / "store")
+    collected = [b["batch_id"] for b in summary["collect"]]
+    ids = [e["episode_id"] for e in store.episodes().to_pylist() if e["batch_id"] in collected]
+    steps = store.steps(ids, columns=["candidates", "oracle"]).to_pylist()
+    assert steps and all(len(s["oracle"]) == 2 for s in steps)  # every collected decision carries its labels
+    meta = json.loads((Path(config["runtime"]["data_root"]) / model["model"]).with_suffix(".json").read_text())
+    assert meta["episodes"] == 2 * 2 and meta["decisions"] > 0  # learned from the audited bootstrap
+
+
 KILL_DURING_ROLLOUTS = """
 import json, sys
 from veritas_core.runtime_env import apply_project_env

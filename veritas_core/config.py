@@ -226,6 +226,11 @@ class EvaluateConfig(Section):
     episodes_per_task: int = Field(24, ge=1)
     # Far from the collection seeds so that evaluation layouts never repeat training layouts.
     seed: int = Field(1_000_000, ge=0)
+    split: Literal["dev", "test"] = Field(
+        "dev",
+        description="dev: the fixed layouts then random ones from `seed` (what verifiers were developed "
+        "on); test: random layouts from 9,000,000 only, shared with no other split, for the final comparison",
+    )
 
 
 class FlywheelConfig(Section):
@@ -265,6 +270,18 @@ class ExperimentsConfig(Section):
     foresight: bool = Field(True, description="add the learned foresight verifier to the verifier comparison, "
                             "trained on the plain policy's collection episodes")  # fmt: skip
     foresight_steps: int = Field(3000, ge=1, description="foresight model gradient steps")
+    foresight_audit: bool = Field(True, description="audit foresight's condition too (its rank agreement on its "
+                                  "own decisions; the input ablations replay it on the student's)")  # fmt: skip
+    counterfactual: bool = Field(False, description="add the counterfactual student (trained on the lookahead's "
+                                 "potentials of audited plain-policy episodes on collection layouts: simulator "
+                                 "labels) to the verifier comparison, once per rule in its rules")  # fmt: skip
+    counterfactual_rules: tuple[Literal["argmax", "lcb", "worst", "conservative"], ...] = Field(
+        ("conservative", "argmax"), min_length=1, description="the student's selection rules compared")  # fmt: skip
+    counterfactual_ablations: tuple[Literal["foresight", "no_shape", "no_jaws"], ...] = Field(
+        ("foresight", "no_shape", "no_jaws"), description="input sets the student is retrained without (foresight: "
+        "no grasp group, foresight's inputs exactly; no_shape: no extents or axes; no_jaws: no object-in-jaws "
+        "features), each replayed on the student's own audited decisions beside foresight: the audit's ablations",
+    )  # fmt: skip
     audit: bool = Field(True, description="audit every steered condition of the verifier comparison against the "
                         "privileged lookahead (rank agreement, efficiency); sim only")  # fmt: skip
     robomonkey: bool = Field(True, description="add the RoboMonkey-style baseline to the verifier comparison")

@@ -104,8 +104,8 @@ def round_markdown(summary: dict, plot: Path | None, overlays: list[Path], out_d
     sel = summary["selection"]
     lines += ["", f"Selection `{sel['selection_id']}` ({sel['rule']}, store version {sel['store_version']}): "
               f"{sel['episodes']} episodes -> D_auto.", ""]  # fmt: skip
-    lines += ["## Evaluation", "", f"{summary['eval_episodes_per_task']} evaluation layouts per task (the fixed "
-              f"layouts first, then random from seed {summary['eval_seed']}), sampling seed 0.", ""]  # fmt: skip
+    lines += ["## Evaluation", "", f"{summary['eval_episodes_per_task']} evaluation layouts per task "
+              f"({layouts_of(summary)}), sampling seed 0.", ""]  # fmt: skip
     if summary["eval"]:
         lines += table_markdown(summary["eval"], summary.get("differences"))
     if plot is not None:
@@ -185,13 +185,20 @@ def table_markdown(table: dict[str, dict[str, dict]], differences: dict[str, dic
     return lines
 
 
+def layouts_of(summary: dict) -> str:
+    """Which evaluation layouts a summary's figures come from, in words."""
+    if summary.get("split") == "test":
+        return "test split: random layouts from seed 9,000,000, none shared with the development split"
+    return f"development split: the fixed layouts first, then random from seed {summary['eval_seed']}"
+
+
 def write_experiment_report(summary: dict, out_dir: Path) -> dict:
     """An experiment's report.md, success.png (and reliability.png with calibration), results.json."""
     out_dir = Path(out_dir)
     lines = [f"# Experiment `{summary['experiment']}`: {summary['config_name']}", "", summary["description"], "",
              f"Checkpoint `{summary['checkpoint']}`; config hash `{summary['config_hash']}`, code "
-             f"`{summary['code_version']}`; {summary['episodes_per_task']} evaluation layouts per task (the fixed "
-             f"layouts first, then random from seed {summary['eval_seed']}), sampling seed 0; success is the "
+             f"`{summary['code_version']}`; {summary['episodes_per_task']} evaluation layouts per task "
+             f"({layouts_of(summary)}), sampling seed 0; success is the "
              "simulator's at the final step; 95% Clopper-Pearson intervals. Planner: "
              f"{summary['planner']}.", ""]  # fmt: skip
     lines += table_markdown(summary["table"], summary.get("differences"))

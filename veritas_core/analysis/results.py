@@ -47,7 +47,9 @@ def summarise_experiment(results: dict) -> dict:
     conditions = list(results["table"])
     batches = results.get("batches", [])
     privileged = sorted({b["label"] for b in batches if _is_privileged(b)})
-    settings = {b["label"]: {"verifier": b.get("verifier"), "n": b.get("n")} for b in batches}
+    settings = {b["label"]: {"verifier": b.get("verifier"), "n": b.get("n"), "sim_labels": bool(b.get("sim_labels"))}
+                for b in batches}  # fmt: skip
+    sim_labelled = sorted({b["label"] for b in batches if b.get("sim_labels")})
     calibration = {label: {"matched": c.get("matched"), "all_decisions": c.get("auroc"), "episodes": c["episodes"]}
                    for label, c in (results.get("calibration") or {}).items()}  # fmt: skip
     return {
@@ -55,11 +57,25 @@ def summarise_experiment(results: dict) -> dict:
         "code_version": results["code_version"], "command": results["command"], "description": results["description"],
         "checkpoint": _checkpoint_name(results.get("checkpoint")), "planner": results["planner"],
         "episodes_per_task": results["episodes_per_task"], "eval_seed": results["eval_seed"], "sampling_seed": 0,
+        "split": results.get("split", "dev"),
         "conditions": conditions, "condition_settings": settings, "privileged": privileged,
+        "sim_labels": sim_labelled,
         "table": _rates(results["table"]), "differences": results.get("differences", {}),
         "calibration": calibration, "audit": results.get("audit", {}), "efficiency": results.get("efficiency", {}),
         "failures": results.get("failures", {}),
+        **({"ablations": _ablations(results["ablations"])} if results.get("ablations") else {}),
     }  # fmt: skip
+
+
+ABLATION_KEYS = ("decisions", "kendall_tau", "kendall_tau_ci95", "argmax_agreement", "argmax_agreement_random",
+                 "stage_deciding_decisions", "stage_pick_rate", "stage_pick_rate_random", "stage_pair_accuracy",
+                 "regret")  # fmt: skip
+
+
+def _ablations(ablations: dict) -> dict:
+    """The audit's input ablations without their model paths: per verifier and input set, its replayed metrics."""
+    inputs = {label: {k: m.get(k) for k in ABLATION_KEYS} for label, m in ablations["inputs"].items()}
+    return {"decisions_of": ablations["decisions_of"], "rule": ablations["rule"], "inputs": inputs}
 
 
 def summarise_round(summary: dict) -> dict:
@@ -69,7 +85,7 @@ def summarise_round(summary: dict) -> dict:
         "code_version": summary["code_version"], "command": summary.get("command") or "veritas flywheel",
         "round": summary["round"], "planner": summary["planner"], "verifier": summary["verifier"], "n": summary["n"],
         "exec_horizon": summary["exec_horizon"], "episodes_per_task": summary["eval_episodes_per_task"],
-        "eval_seed": summary["eval_seed"], "sampling_seed": 0,
+        "eval_seed": summary["eval_seed"], "sampling_seed": 0, "split": summary.get("split", "dev"),
         "collected": sum(b["trials"] for b in summary["collect"]), "kept": summary["selection"]["episodes"],
         "selection_rule": summary["selection"]["rule"], "checkpoint_in": _checkpoint_name(summary["checkpoint_in"]),
         "checkpoint_out": _checkpoint_name(summary["checkpoint_out"]),
@@ -127,9 +143,36 @@ PROFILE_COMPARISONS = {"generalist": ("verifiers-generalist",),
 PROFILE_ROUNDS = {"generalist": ("rounds-generalist",), "specialist": ("rounds-specialist", "rounds-paper")}
 
 
+# The final comparisons, run once on the test split (evaluate.split: test), by the suffix their figures carry:
+# they take the plain names (steering_gain.best.n8, ...) and the development figures of the same names move to
+# NAME.dev. Each figure says its split.
+TEST_COMPARISONS = {"n8": "verifiers-specialist-test", "n8.generalist": "verifiers-generalist-test"}
+TEST_SWEEPS = {"": "n-sweep-specialist-test", ".generalist": "n-sweep-generalist-test"}
+# rounds whose collector is the best non-privileged verifier (flywheel with it as verifier.name)
+BEST_ROUNDS = {"best.generalist": ("rounds-generalist-best",), "best.specialist": ("rounds-specialist-best",)}
+# the two learned routes on the same inputs: simulator labels (counterfactual) and own-log labels (foresight)
+ROUTES = {"student": "counterfactual", "foresight": "foresight"}
+
+
 def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISONS,
              profiles: dict[str, tuple[str, ...]] = PROFILE_COMPARISONS,
              rounds: dict[str, tuple[str, ...]] = PROFILE_ROUNDS) -> list[dict]:  # fmt: skip
+    """Every headline figure, each with its `split` (dev or test); see `_headline`. A test-split figure takes its
+    plain name, and a development figure of the same name is kept as NAME.dev."""
+    figures = _headline(results_dir, comparisons, profiles, rounds)
+    tested = {f["figure"] for f in figures if f["split"] == "test"}
+    for f in figures:
+        if f["split"] != "test" and f["figure"] in tested:
+            f["figure"] += ".dev"
+    return figures
+
+
+def _split_of(summary: dict, figures: list[dict]) -> list[dict]:
+    return [f | {"split": summary.get("split", "dev")} for f in figures]
+
+
+def _headline(results_dir: Path, comparisons: dict[str, str], profiles: dict[str, tuple[str, ...]],
+              rounds: dict[str, tuple[str, ...]]) -> list[dict]:  # fmt: skip
     """The headline figures (fractions) from the verifier comparisons `results/<name>.json`: the plain policy's
     success (from the first comparison present), then per comparison the gains of veritas, of every privileged
     reference and of the best non-privileged verifier (its name in "verifier"), its efficiency, Kendall tau with
@@ -138,15 +181,47 @@ def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISO
     rounds experiment its fine-tuning gains and distillation gap (`_rounds_figures`)."""
     figures: list[dict] = []
     for suffix, comparison in comparisons.items():
-        path = Path(results_dir) / f"{comparison}.json"
-        if path.is_file():
-            figures += _comparison_figures(json.loads(path.read_text()), suffix, with_base=not figures)
+        if r := _first_summary(results_dir, (comparison,)):
+            figures += _split_of(r, _comparison_figures(r, suffix, with_base=not figures))
     for profile, candidates in profiles.items():
         if summary := _first_summary(results_dir, candidates):
-            figures += _profile_figures(summary, profile)
+            figures += _split_of(summary, _profile_figures(summary, profile))
     for profile, candidates in rounds.items():
         if summary := _first_summary(results_dir, candidates):
-            figures += _rounds_figures(summary, profile)
+            figures += _split_of(summary, _rounds_figures(summary, profile))
+    for suffix, comparison in TEST_COMPARISONS.items():
+        if r := _first_summary(results_dir, (comparison,)):
+            figures += _split_of(r, _comparison_figures(r, suffix, with_base=False) + _route_figures(r, suffix))
+    for suffix, sweep in TEST_SWEEPS.items():
+        if r := _first_summary(results_dir, (sweep,)):
+            figures += _split_of(r, _sweep_figures(r, suffix))
+    for profile, candidates in BEST_ROUNDS.items():
+        if summary := _first_summary(results_dir, candidates):
+            figures += _split_of(summary, _rounds_figures(summary, profile))
+    return figures
+
+
+def _route_figures(r: dict, suffix: str) -> list[dict]:
+    """`steering_gain.student.SUFFIX` and `steering_gain.foresight.SUFFIX`: the learned verifier on simulator
+    labels and the one on its own logs, the same inputs, in one comparison."""
+    figures = []
+    for route, label in ROUTES.items():
+        if d := _diff(r, label):
+            figures.append(_figure(f"steering_gain.{route}.{suffix}", d["mean"], d["ci95_low"], d["ci95_high"],
+                                   d["pairs"], r["command"], verifier=label))  # fmt: skip
+    return figures
+
+
+def _sweep_figures(r: dict, suffix: str) -> list[dict]:
+    """`steering_gain.best.nN` (N > 1) of an N sweep of the best verifier (`steered:n=N` against the plain
+    policy); the N = 8 figure comes from the comparison, not from here."""
+    figures = []
+    for c in r["conditions"]:
+        n = (r.get("condition_settings", {}).get(c) or {}).get("n")
+        if c != "base" and n in (16, 32) and (d := _diff(r, c)):
+            figures.append(_figure(f"steering_gain.best.n{n}{suffix}", d["mean"], d["ci95_low"], d["ci95_high"],
+                                   d["pairs"], r["command"], verifier=(r.get("condition_settings", {}).get(c) or {})
+                                   .get("verifier")))  # fmt: skip
     return figures
 
 
@@ -248,7 +323,11 @@ def fmt_diff(d: dict | None) -> str:
 
 
 def _label(result: dict, c: str) -> str:
-    return f"{c} (privileged)" if c in result["privileged"] else c
+    """A condition as tables name it: privileged references (simulator state at run time) and verifiers trained
+    on simulator labels (none at run time) say so."""
+    if c in result["privileged"]:
+        return f"{c} (privileged)"
+    return f"{c} (sim labels)" if c in result.get("sim_labels", ()) else c
 
 
 def _table(result: dict) -> list[str]:
@@ -292,6 +371,27 @@ def _audit_table(result: dict) -> list[str]:
     return lines
 
 
+def _ablation_table(result: dict) -> list[str]:
+    """The audit's input ablations: each verifier replayed on the same audited decisions."""
+    ablations = result.get("ablations")
+    if not ablations:
+        return []
+
+    def num(v, digits=2):
+        return "-" if v is None else f"{v:.{digits}f}"
+
+    lines = ["", f"Input ablations, replayed offline on the {ablations['decisions_of']} condition's audited decisions "
+             f"(every verifier the same decisions, rule {ablations['rule']}; random choice in brackets):", "",
+             "| verifier (inputs) | Kendall tau | argmax = oracle's | best stage at stage-deciding decisions | "
+             "stage pairs ordered right | regret |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for label, a in ablations["inputs"].items():
+        lines.append(f"| {label} | {num(a['kendall_tau'])} | {num(a['argmax_agreement'])} "
+                     f"({num(a['argmax_agreement_random'])}) | {num(a['stage_pick_rate'])} "
+                     f"({num(a['stage_pick_rate_random'])}, {a['stage_deciding_decisions']} decisions) | "
+                     f"{num(a['stage_pair_accuracy'])} | {num(a['regret'], 3)} |")  # fmt: skip
+    return lines
+
+
 def _failure_table(result: dict) -> list[str]:
     """Episodes by how they ended, per condition, over all tasks (veritas_core/analysis/taxonomy.py)."""
     from veritas_core.analysis.taxonomy import KINDS
@@ -327,7 +427,8 @@ def render_section(results_dir: Path) -> str:
     lines = ["Generated by `veritas experiment results` from `results/*.json` (the summaries of the latest runs, "
              "committed); each block names the command that produced it. Success is the simulator's at the final "
              "step; rates carry 95% Clopper-Pearson intervals, differences paired 95% bootstrap intervals; "
-             "sampling seed 0. Conditions marked (privileged) read simulator state: references, never defaults.",
+             "sampling seed 0. Conditions marked (privileged) read simulator state: references, never defaults; "
+             "(sim labels): learned from the simulator's labels, reading no simulator state when they score.",
              ""]  # fmt: skip
     for r in results:
         if r["experiment"] == "flywheel":
@@ -338,9 +439,9 @@ def render_section(results_dir: Path) -> str:
                       ""]  # fmt: skip
         else:
             lines += [f"### {r['experiment']} ({r['config']})", "", r["description"],
-                      f"{r['episodes_per_task']} evaluation layouts per task, checkpoint `{r['checkpoint']}`; planner: "
-                      f"{r['planner']}.", ""]  # fmt: skip
-        lines += _table(r) + _audit_table(r) + _failure_table(r) + _calibration_lines(r)
+                      f"{r['episodes_per_task']} evaluation layouts per task ({r.get('split', 'dev')} split), "
+                      f"checkpoint `{r['checkpoint']}`; planner: {r['planner']}.", ""]  # fmt: skip
+        lines += _table(r) + _audit_table(r) + _ablation_table(r) + _failure_table(r) + _calibration_lines(r)
         lines += ["", f"Command: `{r['command']}` (config hash `{r['config_hash']}`, code `{r['code_version']}`).", ""]
     if not results:
         lines.append("No results yet: run `veritas experiment run NAME -c CONFIG`, then `veritas experiment results`.")

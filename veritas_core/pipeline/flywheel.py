@@ -27,6 +27,7 @@ from veritas_core.hashing import content_hash
 from veritas_core.pipeline.versions import checkpoint_id, rollout_code
 from veritas_core.staging import exclusive
 from veritas_core.steering.conditions import batch_specs, refuse_privileged_collection, steer_settings
+from veritas_core.verifiers.base import verifier_class
 
 
 def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: str, condition: str, round_k: int,
@@ -55,7 +56,7 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
 
     store = EpisodeStore(Path(root) / "store")
     batch_id = rollout_key(config, checkpoint, task, purpose, condition, round_k, repeat)
-    split = "train" if purpose == "collect" else "eval"
+    split = "train" if purpose == "collect" else ("test" if config.evaluate.split == "test" else "eval")
     meta = {"config_hash": config_hash(config), "checkpoint_id": checkpoint_id(checkpoint), "round": round_k,
             "split": split, "batch_id": batch_id}  # fmt: skip
     settings = replace(steer_settings(config, str(checkpoint), condition, str(Path(root) / "mcap"), meta),
@@ -78,6 +79,7 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
             "checkpoint": str(checkpoint), "store": str(store.root), "store_version": store.version(),
             "n": settings.n, "exec_horizon": settings.exec_horizon, "verifier": settings.verifier,
             "privileged": settings.privileged, "repeat": repeat,
+            "sim_labels": verifier_class(settings.verifier).sim_labels,
             "resumed": len(done), "ran": len(todo),
             # episodes whose plan failed (a rejected reply, an endpoint down): they ran unsteered, counted apart
             "plan_errors": sum(1 for r in rows if r.get("plan_error")),
@@ -215,9 +217,10 @@ def verifier_camera(config: ExperimentConfig):
 
 
 def train_learned_verifier(config: ExperimentConfig, name: str, store_root: str, store_version: int,
-                           batch_ids: list[str], root: Path) -> dict:  # fmt: skip
+                           batch_ids: list[str], root: Path, options: dict | None = None) -> dict:  # fmt: skip
     """A learned verifier (`learned = True`, e.g. foresight) trained on the given batches' episodes; its model
-    file named relative to the data root, as conditions name it (`foresight:model=learned/...`)."""
+    file named relative to the data root, as conditions name it (`foresight:model=learned/...`). `options` go to
+    its `fit` (the counterfactual student's `inputs`)."""
     from veritas_core.data.store import EpisodeStore
     from veritas_core.verifiers.base import verifier_class
 
@@ -229,6 +232,29 @@ def train_learned_verifier(config: ExperimentConfig, name: str, store_root: str,
     if not rows:
         raise ValueError(f"no episodes to train {name!r} on in batches {batch_ids}")
     path = cls.fit(store, [r["episode_id"] for r in rows], Path(root), camera=verifier_camera(config),
-                   k=config.steer.exec_horizon, steps=config.experiments.foresight_steps, seed=config.seed)  # fmt: skip
+                   k=config.steer.exec_horizon, steps=config.experiments.foresight_steps, seed=config.seed,
+                   **(options or {}))  # fmt: skip
     return {"model": str(Path(path).resolve().relative_to(Path(root).resolve())), "episodes": len(rows),
-            "successes": sum(r["success"] for r in rows), "verifier": name}  # fmt: skip
+            "successes": sum(r["success"] for r in rows), "verifier": name, **(options or {})}  # fmt: skip
+
+
+def replay_audit(config: ExperimentConfig, store_root: str, store_version: int, batch_ids: list[str], verifier: str,
+                 params: dict, root: Path) -> dict:  # fmt: skip
+    """A verifier replayed offline on the logged candidates of audited batches (the same decisions for every
+    verifier asked): its rank agreement with the lookahead (veritas_core.analysis.audit.audit_metrics, overall),
+    which is how input ablations and the two learned routes are compared on equal decisions."""
+    from veritas_core.analysis.audit import audit_metrics, replay_scores
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.planning.planners import make_planner
+    from veritas_core.steering.batch import resolve_model_path
+    from veritas_core.verifiers import make_verifier
+
+    store = EpisodeStore(store_root)
+    rows = batch_rows(store, batch_ids, store_version)
+    camera = verifier_camera(config)
+    resolved = resolve_model_path(params, Path(root))
+    planner = make_planner(config.planner, cache_dir=Path(root) / "vlm_cache") if verifier_class(verifier).needs_plan \
+        else None  # fmt: skip
+    replayed = replay_scores(store, [r["episode_id"] for r in rows], lambda: make_verifier(verifier, **resolved),
+                             lambda task: camera, planner, store_version)  # fmt: skip
+    return {"verifier": verifier, "params": params, **audit_metrics(replayed)}

@@ -22,7 +22,8 @@ STEP_SOURCES = {
                     "perception"),
     "finetune": ("training/finetune.py", "generators"),
     "learned": ("verifiers/learned.py", "perception", "generators/features.py", "data/export.py",
-                "data/lerobot_io.py", "verifiers/foresight.py"),
+                "data/lerobot_io.py", "verifiers/foresight.py", "verifiers/counterfactual.py",
+                "analysis/audit.py"),
     "scaling": ("training/scaling.py", "data/export.py", "data/lerobot_io.py", "envs", "generators", "perception"),
     "report": ("analysis", "pipeline", "steering/conditions.py", "planning/overlay.py"),
 }  # fmt: skip

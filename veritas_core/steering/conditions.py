@@ -12,12 +12,14 @@ PURPOSES = ("collect", "eval")
 
 def batch_specs(config: ExperimentConfig, task: str, purpose: str, round_k: int, repeat: int = 0):
     """The episodes of a batch. `repeat` k runs the same layouts with the k-th set of sampling seeds."""
-    from veritas_core.steering.specs import collection_episodes, evaluation_episodes
+    from veritas_core.steering.specs import collection_episodes, evaluation_episodes, test_split_episodes
 
     if purpose == "collect":  # new random layouts every round (round k starts at seed + 10,000 k)
         return collection_episodes(task, config.rollout.episodes_per_task, config.rollout.seed + 10_000 * round_k,
                                    repeat)  # fmt: skip
     if purpose == "eval":  # the same layouts and sampling seeds for every checkpoint: paired comparisons
+        if config.evaluate.split == "test":
+            return test_split_episodes(task, config.evaluate.episodes_per_task, repeat)
         return evaluation_episodes(task, config.evaluate.episodes_per_task, config.evaluate.seed, repeat)
     raise ValueError(f"unknown purpose {purpose!r}; purposes: {', '.join(PURPOSES)}")
 

@@ -15,7 +15,10 @@ import numpy as np
 from veritas_core.envs.tabletop.tasks import TASKS
 from veritas_core.steering.episode import EpisodeSpec
 
-REPEAT_STRIDE = 1_000  # sampling seeds of the k-th repeat start here: at most this many episodes per batch
+REPEAT_STRIDE = 1_000
+# The test split's layouts: random, from a seed range no other split, collection or demonstration uses, and none of
+# the fixed layouts (which every development evaluation starts with).
+TEST_SPLIT_SEED = 9_000_000  # sampling seeds of the k-th repeat start here: at most this many episodes per batch
 
 
 def _sample_seed(repeat: int, i: int) -> int:
@@ -37,6 +40,11 @@ def evaluation_episodes(task: str, count: int, first_seed: int, repeat: int = 0)
     specs += [EpisodeSpec(task, None, first_seed + i, _sample_seed(repeat, n_fixed + i))
               for i in range(count - n_fixed)]  # fmt: skip
     return specs
+
+
+def test_split_episodes(task: str, count: int, repeat: int = 0) -> list[EpisodeSpec]:
+    """The test split: `count` random layouts from TEST_SPLIT_SEED, no fixed layouts."""
+    return [EpisodeSpec(task, None, TEST_SPLIT_SEED + i, _sample_seed(repeat, i)) for i in range(count)]
 
 
 def chunk_spread(chunks: np.ndarray) -> tuple[float, float]:

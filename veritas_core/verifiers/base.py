@@ -14,6 +14,9 @@ defaults):
   simulation, never a default, and refused as a rule that selects training data unless a config asks for it.
 - `learned`: it is trained on the episode store first (`fit(store, episode_ids, root, ...) -> model file`), and
   built with `model=<that file>`; the flywheel retrains it every round on the grown store.
+- `sim_labels`: a learned verifier whose labels come from the simulator (the privileged lookahead's outcome of
+  every candidate, on collection layouts only): it reads no simulator state when it scores, but only a team with a
+  simulator of its cell can train it; shown beside its name in every table.
 - `trace_complete`: after an episode, whether its plan was followed to the end (None: it keeps no trace).
 """
 
@@ -71,6 +74,7 @@ class Verifier(Protocol):
     proposes: bool
     privileged: bool
     learned: bool
+    sim_labels: bool
 
     def reset(self, instruction: str, first_frame: np.ndarray | None, plan: Plan | None,
               camera: PinholeCamera | None, state: np.ndarray) -> None: ...  # fmt: skip
@@ -93,6 +97,7 @@ class VerifierBase:
     proposes = False
     privileged = False
     learned = False
+    sim_labels = False
     # the verifier section's own fields it takes as parameters (verifier.alpha, verifier.tau), before verifier.params
     config_params: tuple[str, ...] = ()
     # library sources (relative to veritas_core/) besides its own module that decide how it scores: part of the
