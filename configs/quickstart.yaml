@@ -1,7 +1,7 @@
 # The embedded default, small but real: what `make demo` runs on a laptop CPU.
 # Every key not written here takes the default documented in veritas_core/config.py (`veritas config show` prints all).
 name: quickstart
-description: Embedded MuJoCo suite, small pretrained policy, offline trace planner (a VLM stand-in), 1 flywheel round.
+description: Embedded MuJoCo suite, small pretrained policy, the counterfactual student steering (VERITAS one --set away), 1 flywheel round.
 seed: 0
 sim:
   image_size: 128
@@ -17,7 +17,11 @@ generator:
 planner:
   kind: offline          # stand-in for the VLM: colour detection + calibration, never the simulator's state
 verifier:
-  name: veritas
+  # The counterfactual student (veritas_core/verifiers/counterfactual.py): learned from the simulator's outcome of
+  # every candidate on collection layouts, it reads camera detections, proprioception and actions only when it
+  # scores. The round first runs the plain policy audited (its training data), then collects steered by it.
+  # The paper's pixel-trace verifier is one --set away: --set verifier.name=veritas (alpha and tau are its keys).
+  name: counterfactual
   alpha: 0.5
   tau: 20.0
 steer:
@@ -35,3 +39,5 @@ evaluate:
 flywheel:
   rounds: 1
   selection_rule: sim_success
+experiments:
+  foresight_steps: 1000  # gradient steps of the learned verifier the round trains (per ensemble member)

@@ -269,7 +269,8 @@ class ExperimentsConfig(Section):
     vgps_beta: float = Field(0.0, ge=0, description="0 = argmax Q; > 0 = sample from softmax(Q / beta)")
     foresight: bool = Field(True, description="add the learned foresight verifier to the verifier comparison, "
                             "trained on the plain policy's collection episodes")  # fmt: skip
-    foresight_steps: int = Field(3000, ge=1, description="foresight model gradient steps")
+    foresight_steps: int = Field(3000, ge=1, description="gradient steps of a learned verifier trained on the store "
+                                 "(foresight; each member of the counterfactual ensemble)")  # fmt: skip
     foresight_audit: bool = Field(True, description="audit foresight's condition too (its rank agreement on its "
                                   "own decisions; the input ablations replay it on the student's)")  # fmt: skip
     counterfactual: bool = Field(False, description="add the counterfactual student (trained on the lookahead's "
