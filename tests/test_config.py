@@ -93,7 +93,7 @@ def test_a_verifier_parameter_the_verifier_does_not_take_is_refused(tmp_path):
     path = write(tmp_path, "name: x\n")
     with pytest.raises(ConfigError, match=r"verifier 'veritas' has no parameter 'gripper_aware' \(params: form"):
         load_config(path, ["verifier.params.gripper_aware=true"])
-    with pytest.raises(ConfigError, match=r"unknown verifier 'veritass'; registered: first_sample"):
+    with pytest.raises(ConfigError, match=r"unknown verifier 'veritass'; registered: counterfactual, first_sample"):
         load_config(path, ["verifier.name=veritass"])
 
 

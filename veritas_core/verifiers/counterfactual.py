@@ -148,24 +148,14 @@ class Ensemble:
         self.nets = [nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                                    nn.Linear(hidden, 1)) for _ in range(members)]  # fmt: skip
         self._torch = torch
-        self._stacked = None  # the members' weights for inference (`predict`), stacked on first use
 
     def standardise(self, x: np.ndarray) -> np.ndarray:
         return ((np.asarray(x, np.float32) - self.mean) / self.std) * self.keep
 
     def predict(self, x: np.ndarray) -> np.ndarray:
-        """(members, N) scores. Inference runs on the members' weights stacked into three batched matmuls in
-        numpy: measured 2x faster than calling the torch modules one by one at N = 8 (0.9 ms against 1.9)."""
-        if self._stacked is None:
-            layers = [[net[i] for net in self.nets] for i in (0, 2, 4)]
-            self._stacked = [(np.stack([m.weight.detach().numpy().T for m in ms]),
-                              np.stack([m.bias.detach().numpy() for m in ms])[:, None]) for ms in layers]  # fmt: skip
-        h = self.standardise(x)[None]
-        for i, (w, b) in enumerate(self._stacked):
-            h = np.matmul(h, w) + b
-            if i < 2:
-                np.maximum(h, 0.0, out=h)
-        return h[..., 0].astype(float)
+        with self._torch.no_grad():
+            z = self._torch.as_tensor(self.standardise(x))
+            return np.stack([net(z).squeeze(-1).numpy() for net in self.nets]).astype(float)
 
     def state_dict(self) -> dict:
         return {"nets": [net.state_dict() for net in self.nets], "mean": self.mean, "std": self.std,
@@ -177,7 +167,6 @@ class Ensemble:
                     np.flatnonzero(np.asarray(payload["keep"]) == 0))  # fmt: skip
         for net, state in zip(model.nets, payload["nets"], strict=True):
             net.load_state_dict(state)
-        model._stacked = None
         return model
 
 
