@@ -322,3 +322,53 @@ def test_finetune_refuses_bad_inputs_before_any_work_naming_the_file(tiny_pretra
 
     message = attempt(good_ckpt, dataset_with("other-encoder", other_encoder))
     assert "observation.environment_state has shape [3]" in message
+
+
+def test_a_camera_policy_that_plain_lerobot_train_made_from_an_export_is_steered_here(tiny_pretrain, tiny_store,
+                                                                                      tmp_path):  # fmt: skip
+    """The round trip as a user runs it: export with video, LeRobot's own diffusion policy (camera + state +
+    environment state) trained by lerobot-train on it, then loaded, sampled N at once and steered for an episode.
+    Its environment-state input is rebuilt from the encoder spec the dataset carries in its meta, found through
+    the dataset root lerobot-train recorded; a checkpoint whose dataset is gone fails at load, naming where it
+    looked."""
+    import shutil
+
+    from veritas_core.data.export import export_lerobot
+    from veritas_core.data.lerobot_io import IMAGE_KEY
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.generators.features import ENCODER_FILE, FeatureEncoder
+    from veritas_core.generators.lerobot_adapter import CheckpointError, LeRobotGenerator, find_encoder
+    from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
+    from veritas_core.steering.batch import SteerSettings, run_batch
+    from veritas_core.steering.specs import collection_episodes
+
+    root, store = tiny_store
+    encoder = FeatureEncoder.load(tiny_pretrain[2].checkpoint)
+    path = export_lerobot(store, every_episode(store), encoder, root, images="video")
+    policy = {"type": "diffusion", "n_obs_steps": "1", "horizon": "16", "n_action_steps": "8",
+              "drop_n_last_frames": "8", "down_dims": "[32,64]", "noise_scheduler_type": "DDIM",
+              "num_inference_steps": "4", "pretrained_backbone_weights": "null"}  # fmt: skip
+    run = TrainRun(path, f"local/{path.name}", tmp_path / "train", steps=2, batch_size=2, lr=1e-4, num_workers=0,
+                   policy_args=policy)  # fmt: skip
+    model = run_lerobot_train(run, tmp_path / "train.log")
+    assert not (model / ENCODER_FILE).exists()  # plain lerobot-train: nothing of ours beside the weights
+    found, looked = find_encoder(model)
+    assert found.to_dict() == encoder.to_dict() and looked[-1] == str(path / "veritas_export.json")
+    generator = LeRobotGenerator(model)
+    assert IMAGE_KEY in generator.config.image_features and generator.encoder.to_dict() == encoder.to_dict()
+    runs = EpisodeStore(tmp_path / "store")
+    settings = SteerSettings(str(model), n=4, exec_horizon=4, verifier="veritas", verifier_params={},
+                             planner={"kind": "offline"}, meta={"round": 0, "split": "eval"})  # fmt: skip
+    run_batch(settings, collection_episodes("stack_cube", 1, 700_000), runs, workers=0)
+    episode = runs.episodes().to_pylist()[0]
+    assert episode["length"] > 0 and runs.steps().num_rows == episode["length"]
+
+    moved = tmp_path / "moved" / "pretrained_model"
+    shutil.copytree(model, moved)
+    train_config = json.loads((moved / "train_config.json").read_text())
+    gone = tmp_path / "deleted-dataset"  # the dataset it was trained on is gone: nothing says how to compute its inputs
+    train_config["dataset"]["root"] = str(gone)
+    (moved / "train_config.json").write_text(json.dumps(train_config))
+    with pytest.raises(CheckpointError, match=r"no veritas_encoder\.json") as err:
+        LeRobotGenerator(moved)
+    assert str(gone / "veritas_export.json") in str(err.value)

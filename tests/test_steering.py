@@ -245,6 +245,21 @@ def test_a_killed_worker_leaves_no_partial_episode_and_the_next_batch_commits(ti
     assert version == before + 1 and whole_episodes_only(store)
 
 
+def test_a_worker_failure_reaches_the_caller_with_its_message(tiny_pretrain, tmp_path):
+    """A bare type name ("CheckpointError") leaves a user nothing to act on: the message comes through the pool."""
+    from dataclasses import replace
+
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.steering.batch import BatchError, run_batch
+    from veritas_core.steering.specs import collection_episodes
+
+    missing = tmp_path / "no-such-checkpoint"
+    settings = replace(tiny_settings(tiny_pretrain, tmp_path, verifier="first_sample"), checkpoint=str(missing))
+    with pytest.raises(BatchError, match="CheckpointError: checkpoint folder not found") as err:
+        run_batch(settings, collection_episodes("stack_cube", 2, 500_000), EpisodeStore(tmp_path / "s"), workers=1)
+    assert str(missing) in str(err.value) and err.value.committed == 0
+
+
 def test_rollout_command_runs_a_steered_batch_into_the_store(tiny_pretrain, tmp_path):
     from conftest import TINY
     from typer.testing import CliRunner

@@ -8,13 +8,18 @@ diversity knob): with DDIM or Euler sampling the chunks are then a deterministic
 Other policies are seeded through
 torch's RNG inside a forked RNG scope, so sampling never disturbs the caller's random state.
 
-Checkpoints load from safetensors only; a missing or unreadable file is a `CheckpointError` naming it.
+Checkpoints load from safetensors only; a missing or unreadable file is a `CheckpointError` naming it. A policy
+trained by plain `lerobot-train` on a dataset this project exported (ACT, diffusion, a VLA) has no encoder file of
+ours beside it: `find_encoder` follows the dataset root its train_config.json records to the spec the export
+carries. This lookup lives here, not in features.py: the adapter is inference-only, so it never re-keys a
+pretrained checkpoint (generators.pretrain.INFERENCE_ONLY).
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import json
 import threading
 import time
 from collections import deque
@@ -24,13 +29,17 @@ import numpy as np
 import torch
 
 from veritas_core.envs.base import ACTION_DIM, STATE_DIM, Observation
+from veritas_core.envs.camera import PinholeCamera
 from veritas_core.generators.base import ChunkBatch, check_finite
-from veritas_core.generators.features import FeatureEncoder
+from veritas_core.generators.features import ENCODER_FILE, VERSION, FeatureEncoder
 
 OBS_STATE = "observation.state"
 OBS_ENV_STATE = "observation.environment_state"
 REQUIRED_FILES = ("config.json", "model.safetensors")
 
+
+# Where a dataset carries the encoder spec (and the export's lineage file, which has held it since exports began).
+DATASET_ENCODER_FILES = (f"meta/{ENCODER_FILE}", ("veritas_export.json", "encoder"))
 
 # Policy types whose sampler is a deterministic function of an initial noise given as `noise=`.
 NOISE_DRIVEN = ("diffusion", "veritas_flow")
@@ -58,6 +67,44 @@ def check_checkpoint(path: str | Path) -> Path:
 
 
 _QUIET_LOAD = threading.Lock()
+
+
+def find_encoder(checkpoint: Path) -> tuple[FeatureEncoder | None, list[str]]:
+    """The encoder a checkpoint reads, and where it was looked for: beside the checkpoint (ours, every fine-tune
+    of ours), else in the dataset it was trained on, which lerobot-train records as dataset.root in the
+    checkpoint's train_config.json. None where neither has one (a policy that reads raw observations only)."""
+    checkpoint = Path(checkpoint)
+    looked = [str(checkpoint / ENCODER_FILE)]
+    if (checkpoint / ENCODER_FILE).is_file():
+        return FeatureEncoder.load(checkpoint), looked
+    train_config = checkpoint / "train_config.json"
+    looked.append(str(train_config))
+    try:
+        root = json.loads(train_config.read_text())["dataset"]["root"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None, looked
+    if not root:  # a hub dataset: nothing of ours to find
+        return None, looked
+    for entry in DATASET_ENCODER_FILES:
+        relative, key = entry if isinstance(entry, tuple) else (entry, None)
+        path = Path(root) / relative
+        looked.append(str(path))
+        if not path.is_file():
+            continue
+        payload = json.loads(path.read_text())
+        payload = payload.get(key) if key else payload
+        if payload is not None:
+            return encoder_from_spec(payload, path), looked
+    return None, looked
+
+
+def encoder_from_spec(payload: dict, source: Path) -> FeatureEncoder:
+    """A FeatureEncoder from its saved dict (`FeatureEncoder.to_dict`), checked for the version this code reads."""
+    if payload.get("version") != VERSION or "camera" not in payload:
+        raise CheckpointError(f"{source} holds a feature encoder of version {payload.get('version')}; this code "
+                              f"reads version {VERSION}: export the dataset again")  # fmt: skip
+    return FeatureEncoder(camera=PinholeCamera.from_dict(payload["camera"]), instruction_dim=payload["instruction_dim"],
+                          kind=payload.get("kind", "grounded"))  # fmt: skip
 
 
 def check_features(checkpoint: Path, config, encoder: FeatureEncoder | None) -> None:
@@ -103,7 +150,13 @@ class LeRobotGenerator:
             config = PreTrainedConfig.from_pretrained(self.checkpoint)
         except Exception as exc:
             raise CheckpointError(f"could not read the LeRobot config of {self.checkpoint}: {exc}") from exc
-        self.encoder = FeatureEncoder.load(self.checkpoint)
+        self.encoder, looked = find_encoder(self.checkpoint)
+        if OBS_ENV_STATE in config.input_features and self.encoder is None:
+            raise CheckpointError(
+                f"{self.checkpoint} takes {OBS_ENV_STATE} but no veritas_encoder.json says how to compute it "
+                f"(looked at: {'; '.join(looked)}): train it on a dataset this project exported, or copy the "
+                "veritas_encoder.json of the checkpoint that collected that dataset beside it"
+            )
         check_features(self.checkpoint, config, self.encoder)  # before the weights: their error names no feature
         try:
             config.device = device
@@ -138,10 +191,6 @@ class LeRobotGenerator:
         frame: dict = {OBS_STATE: torch.as_tensor(observation.state, dtype=torch.float32), "task": instruction}
         features = self.config.input_features
         if OBS_ENV_STATE in features:
-            if self.encoder is None:
-                raise CheckpointError(
-                    f"{self.checkpoint} takes {OBS_ENV_STATE} but has no veritas_encoder.json to compute it"
-                )
             env_state = self.encoder.environment_state(observation.rgb, instruction, observation.ee_pos)
             frame[OBS_ENV_STATE] = torch.as_tensor(env_state)
         for key in self.config.image_features:

@@ -124,6 +124,13 @@ def split_jobs(specs: list[EpisodeSpec], per_job: int) -> list[list[EpisodeSpec]
     return jobs
 
 
+def failure_reason(exc: BaseException, limit: int = 600) -> str:
+    """A worker's exception as type and message: the type alone ("CheckpointError") gives a user nothing to act on."""
+    message = str(exc).strip()
+    reason = f"{type(exc).__name__}: {message}" if message else type(exc).__name__
+    return reason if len(reason) <= limit else reason[: limit - 3] + "..."
+
+
 def run_batch(
     settings: SteerSettings,
     specs: list[EpisodeSpec],
@@ -161,10 +168,16 @@ def run_batch(
             try:
                 records = future.result()
             except Exception as exc:  # a killed or crashed worker: its job's episodes are lost whole
-                failures.append(f"{futures[future][0].label} (+{len(futures[future]) - 1}): {type(exc).__name__}")
+                failures.append((futures[future], failure_reason(exc)))
                 continue
             commit(records)
     if failures:
-        raise BatchError(f"{len(failures)} of {len(jobs)} jobs did not finish: {'; '.join(failures[:5])}; "
+        # Each distinct reason once, with the jobs it stopped: a checkpoint that cannot load fails every job alike.
+        reasons: dict[str, list[str]] = {}
+        for job, reason in failures:
+            reasons.setdefault(reason, []).append(f"{job[0].label} (+{len(job) - 1})")
+        told = "; ".join(f"{', '.join(labels[:3])}{' ...' if len(labels) > 3 else ''}: {reason}"
+                         for reason, labels in list(reasons.items())[:3])  # fmt: skip
+        raise BatchError(f"{len(failures)} of {len(jobs)} jobs did not finish: {told}; "
                          f"{done} episodes committed (store version {version})", version, done)  # fmt: skip
     return version, rows

@@ -147,9 +147,13 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
         target.mkdir()
         model = run_lerobot_train(run, target / "train.log", threads=threads, on_progress=on_progress)
         shutil.move(str(model), target / "pretrained_model")
-        for extra in ("veritas_encoder.json",):
-            if (base / extra).is_file():
-                shutil.copy2(base / extra, target / "pretrained_model" / extra)
+        # Beside the tuned checkpoint, wherever the base's was found (beside it, or in the dataset a plain
+        # lerobot-train run recorded): the dataset view this one trained on is gone once the build ends.
+        from veritas_core.generators.lerobot_adapter import find_encoder
+
+        encoder = find_encoder(base)[0]
+        if encoder is not None:
+            encoder.save(target / "pretrained_model")
         lineage = {"kind": "finetune", "finetune_id": finetune_id, "parent": str(base), "parent_lineage": parent,
                    "dataset": str(dataset), "dataset_id": dataset.name, "selection": export.get("selection"),
                    "store": export.get("store"), "config_hash": config_hash, "inputs": inputs,
