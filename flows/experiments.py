@@ -20,6 +20,7 @@ from prefect import flow
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
 from flows.flywheel import artifact_key, flywheel, rollout_workers, table_rows, task_runner
+from flows.naming import named_after
 from tasks.steps import (
     auto_subsets_task,
     data_root_of,
@@ -132,7 +133,7 @@ def audited(config: dict) -> dict:
     return {**config, "verifier": {**config.get("verifier", {}), "audit": True}}
 
 
-@flow(name="experiment-verifiers")
+@flow(name="experiment-verifiers", flow_run_name=named_after("experiment-verifiers"))
 def verifier_comparison(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
@@ -209,7 +210,7 @@ def _sweep(config: dict, checkpoint: str | None, command: str, name: str, condit
     return report_experiment(config, name, checkpoint, evaluated, description, command, pairs=pairs)
 
 
-@flow(name="experiment-n-sweep")
+@flow(name="experiment-n-sweep", flow_run_name=named_after("experiment-n-sweep"))
 def n_sweep(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     experiment = ExperimentConfig.model_validate(config)
     values = experiment.experiments.n_values
@@ -218,7 +219,7 @@ def n_sweep(config: dict, checkpoint: str | None = None, command: str = "") -> d
     return _sweep(config, checkpoint, command, "n-sweep", conditions, description)
 
 
-@flow(name="experiment-horizon-sweep")
+@flow(name="experiment-horizon-sweep", flow_run_name=named_after("experiment-horizon-sweep"))
 def horizon_sweep(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     experiment = ExperimentConfig.model_validate(config)
     values = experiment.experiments.horizons
@@ -233,7 +234,7 @@ def horizon_sweep(config: dict, checkpoint: str | None = None, command: str = ""
     return _sweep(config, checkpoint, command, "horizon-sweep", conditions, description, pairs)
 
 
-@flow(name="experiment-rounds")
+@flow(name="experiment-rounds", flow_run_name=named_after("experiment-rounds"))
 def rounds_experiment(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     """The flywheel's rounds side by side: per round, base / steered / fine-tuned / fine-tuned + steered."""
     experiment = ExperimentConfig.model_validate(config)
@@ -250,7 +251,7 @@ def rounds_experiment(config: dict, checkpoint: str | None = None, command: str 
     return report_experiment(config, "rounds", result["checkpoint"], evaluated, description, command, pairs=pairs)
 
 
-@flow(name="experiment-data-scaling")
+@flow(name="experiment-data-scaling", flow_run_name=named_after("experiment-data-scaling"))
 def data_scaling(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     """Fine-tune on K autonomous verified trajectories per task versus K scripted-expert ones, K in
     experiments.data_sizes; evaluate every checkpoint unsteered on the same layouts."""

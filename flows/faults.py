@@ -22,6 +22,7 @@ import errno
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import time
@@ -128,16 +129,19 @@ def _root_case(root: Path, damage, *, reader=None, rerun: list[str] | None = Non
 
 
 def _apply_fix(root: Path, folder: Path, rerun: list[str]) -> dict:
-    """The fix a dataset or checkpoint finding names: delete the folder, rerun with the cache refreshed."""
+    """The fix a dataset or checkpoint finding names: delete the folder, rerun the command as it was (no flag:
+    the cached step whose output it was rebuilds it). Which steps ran again, not Cached, is read from the log."""
     from veritas_core.data.root_check import check_data_root
 
     before = len(_store_ids(root / "store"))
     shutil.rmtree(folder)
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "PREFECT_TASKS_REFRESH_CACHE": "true"}
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     run = subprocess.run(rerun, env=env, cwd=ROOT, capture_output=True, timeout=1800)
+    log = (run.stdout + run.stderr).decode(errors="replace")
+    ran = sorted(set(re.findall(r"Task run '([^']+)' - Finished in state Completed\(\)", log)))
     report, store = check_data_root(root)
     after = len(_store_ids(root / "store"))
-    return {"repairable": True, "repair": "deleted the folder, reran with PREFECT_TASKS_REFRESH_CACHE=true",
+    return {"repairable": True, "repair": "deleted the folder, reran the same command", "steps_rerun": ran,
             "repaired": run.returncode == 0 and folder.is_dir() and report.ok and store["ok"] and after == before,
             "rerun_exit": run.returncode, "rebuilt": folder.is_dir(), "episodes_before": before,
             "episodes_after": after, "episodes_lost": max(0, before - after),
@@ -680,7 +684,9 @@ def markdown(kills: dict | None, damage: dict | None, outages: dict | None, fuzz
                 repaired = (f"yes: `--repair` restored the last intact version; {c['set_aside_named']} episode(s) "
                             "set aside by name")  # fmt: skip
             else:
-                repaired = "yes: folder deleted, flywheel rerun with the cache refreshed"
+                ran = sorted({name.split("-")[0] for name in c.get("steps_rerun", [])})
+                repaired = ("yes: folder deleted, the same flywheel command rerun"
+                            + (f" (not cached: {', '.join(ran)})" if ran else ""))  # fmt: skip
             lines.append(f"| {c['case']} | `{c['file']}` | {'yes' if c['detected'] else 'NO'} | {repaired} | "
                          f"{c['seconds']} |")  # fmt: skip
         out.append("\n".join(lines))

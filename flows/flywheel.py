@@ -22,6 +22,7 @@ from pathlib import Path
 from prefect import flow
 from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
 
+from flows.naming import named_after
 from tasks.steps import (
     data_root_of,
     finetune_task,
@@ -71,7 +72,7 @@ def artifact_key(*parts: object) -> str:
     return "".join(c if c.isalnum() else "-" for c in text).strip("-")
 
 
-@flow(name="flywheel-round", flow_run_name="round-{round_k}")
+@flow(name="flywheel-round", flow_run_name=named_after("flywheel"))
 def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "",
                    history: list[list] | None = None) -> dict:  # fmt: skip
     """One round. `history`: [batch id, store version] of the collection batches of the rounds before, the data
@@ -190,7 +191,7 @@ def publish(summary: dict, written: dict, round_k: int) -> None:
                                  link=Path(path).resolve().as_uri(), link_text=f"{what}: {path}")  # fmt: skip
 
 
-@flow(name="flywheel")
+@flow(name="flywheel", flow_run_name=named_after("flywheel"))
 def flywheel(config: dict, command: str = "") -> dict:
     """R rounds of Algorithm 1; each round's generator is the previous round's checkpoint."""
     experiment = ExperimentConfig.model_validate(config)
@@ -213,12 +214,12 @@ def flywheel_deployment(experiment: ExperimentConfig, cron: str, name: str | Non
                                   description=experiment.description or None)  # fmt: skip
 
 
-@flow(name="pretrain")
+@flow(name="pretrain", flow_run_name=named_after("pretrain"))
 def pretrain_flow(config: dict) -> str:
     return with_results(pretrain_task, data_root_of(config))(config)
 
 
-@flow(name="evaluate")
+@flow(name="evaluate", flow_run_name=named_after("evaluate"))
 def evaluate_flow(config: dict, checkpoint: str | None = None) -> dict:
     """Any checkpoint (default: the base), unsteered and steered, on the evaluation layouts."""
     experiment = ExperimentConfig.model_validate(config)

@@ -6,6 +6,12 @@ so a second run of the same flywheel finds every result and shows every task `Ca
 config or the code recomputes. Results are persisted under `<data root>/prefect-results` (with_results below) so
 the cache holds across processes. The library steps are idempotent on their own as well (a dataset or checkpoint
 built before is found by its id), so a lost Prefect database costs minutes, not results.
+
+A cache hit hands on paths, and Prefect caches the path, not the folder: so before a hit is used, `verified`
+checks the outputs the cached result names (the folder is there and passes the quick half of `veritas reliability
+check-root`: finalized LeRobot meta and Parquet footers; a checkpoint's config and safetensors header). A missing
+or damaged output makes that one step run again, which rebuilds it under the same content-addressed name; every
+other step stays Cached, and the next run finds the old record valid again.
 """
 
 from __future__ import annotations
@@ -39,7 +45,70 @@ def content_key(context, parameters: dict) -> str:
     return f"{context.task.name}-{content_hash({'inputs': inputs, 'code': versions.code_version(step)})}"
 
 
-CACHED = {"cache_key_fn": content_key, "persist_result": True,
+def _outputs(task: str, result, root: Path) -> list[tuple[str, Path]]:
+    """(kind, path) of the folders and files a step's cached result names, kind "dataset", "checkpoint" or
+    "file". Only what the step itself built: its inputs (a parent checkpoint, the store) are other steps'."""
+    if task == "pretrain":
+        return [("checkpoint", Path(result))]
+    if task == "finetune":
+        return [("checkpoint", Path(result["checkpoint"]))]
+    if task == "materialise":
+        return [("dataset", Path(result[k])) for k in ("auto", "dataset", "with_images") if result.get(k)]
+    if task in ("auto-subsets", "expert-subsets"):
+        return [("dataset", Path(v[k])) for v in result.values() for k in ("dataset", "expert") if v.get(k)]
+    if task == "select":
+        return [("file", Path(result["path"]))]
+    if task in ("train-verifier", "train-vgps", "train-robomonkey"):
+        model = Path(result["model"])
+        return [("file", model if model.is_absolute() else Path(root) / model)]
+    if task in ("report", "experiment-report"):
+        return [("file", Path(result["report"]))]
+    return []
+
+
+def output_problem(task: str, result, root: Path) -> str | None:
+    """What is wrong with the outputs a cached result of `task` names, or None (see the module docstring)."""
+    from veritas_core.data.root_check import checkpoint_problem, dataset_problem
+
+    for kind, path in _outputs(task, result, root):
+        if kind == "dataset":
+            problem = dataset_problem(path)
+        elif kind == "checkpoint":
+            problem = checkpoint_problem(path)
+        else:
+            problem = None if path.is_file() and path.stat().st_size > 0 else f"{path} is missing or empty"
+        if problem:
+            return problem
+    return None
+
+
+def verified(key_fn):
+    """`key_fn`, but a cached result whose outputs are gone or damaged is not used: the key is withheld (None), so
+    Prefect runs the step, which rebuilds the output at the same content-addressed path."""
+
+    def key(context, parameters: dict) -> str | None:
+        base = key_fn(context, parameters)
+        store = context.result_store
+        try:
+            if base is None or not store.exists(base):
+                return base
+            result = store.read(base).result
+        except Exception:  # an unreadable record is Prefect's to handle: it recomputes
+            return base
+        try:
+            problem = output_problem(context.task.name, result, data_root_of(parameters["config"]))
+        except (KeyError, TypeError, AttributeError):  # a result of another shape: nothing this check knows
+            return base
+        if problem is None:
+            return base
+        with contextlib.suppress(Exception):  # the warning is for the log; never let it stop the rebuild
+            get_run_logger().warning(f"the cached result's output is not usable ({problem}): building it again")
+        return None
+
+    return key
+
+
+CACHED = {"cache_key_fn": verified(content_key), "persist_result": True,
           "cache_expiration": timedelta(days=365)}  # fmt: skip
 
 

@@ -9,6 +9,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 apply_project_env()
 
+from flows.shutdown import end_with_signals  # noqa: E402
+
+# A suite stopped by SIGTERM unwinds like one stopped by Ctrl-C: the harness's Prefect server stops with it.
+end_with_signals(KeyboardInterrupt)
 
 import pytest  # noqa: E402
 

@@ -67,6 +67,24 @@ def task_run_states(flow_run_ids: list, settle_s: float = 30.0) -> list[tuple[st
     return states
 
 
+def flow_run_names(flow_run_id) -> list[str]:
+    """The names of a flow run and of its subflow runs, as the UI's run list shows them."""
+    import asyncio
+
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterParentFlowRunId
+
+    async def fetch():
+        async with get_client() as client:
+            top = await client.read_flow_run(flow_run_id)
+            children = await client.read_flow_runs(
+                flow_run_filter=FlowRunFilter(parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=[flow_run_id]))
+            )
+            return [top.name, *sorted(c.name for c in children)]
+
+    return asyncio.run(fetch())
+
+
 def artifact_keys() -> set[str]:
     import asyncio
 
@@ -106,6 +124,9 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert "successes [" in said and "episodes kept by all" in said and "D_auto: " in said
     assert "-> checkpoint ft-" in said and "round 2 report " in said
     assert len(result["rounds"]) == 2
+    # named after what they run, not Prefect's random pair: the run list reads without opening a run
+    assert flow_run_names(first.state_details.flow_run_id) == ["flywheel-tiny", "flywheel-tiny-round-1",
+                                                              "flywheel-tiny-round-2"]  # fmt: skip
     summaries = [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in result["rounds"]]
     models = [s["learned_verifier"] for s in summaries]
     assert all(m["verifier"] == "foresight" and m["model"].startswith("learned/foresight-") for m in models)
@@ -142,6 +163,21 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert {state for _, state in states} == {"Cached"}, [s for s in states if s[1] != "Cached"]
     assert len(EpisodeStore(Path(config["runtime"]["data_root"]) / "store").episodes()) == count  # nothing re-ran
     assert seconds < 60
+
+    # A deleted dataset and a deleted checkpoint (to free disk, or because a check found them damaged): the next
+    # ordinary run rebuilds those two, and only them, with no flag; every other step is Cached.
+    import shutil
+
+    from veritas_core.data.lerobot_io import is_dataset
+    from veritas_core.generators.pretrain import has_weights
+
+    auto, tuned = Path(summaries[0]["dataset"]["auto"]), Path(result["checkpoint"]).parent
+    shutil.rmtree(auto)
+    shutil.rmtree(tuned)
+    third = flywheel(config, return_state=True)
+    assert third.result() == result and is_dataset(auto) and has_weights(tuned)
+    states = task_run_states([third.state_details.flow_run_id])
+    assert sorted(name.split("-")[0] for name, state in states if state != "Cached") == ["finetune", "materialise"]
 
 
 def test_a_flywheel_collecting_with_the_counterfactual_student_audits_what_it_learns_from(harness, tiny_pretrain):
@@ -254,3 +290,38 @@ def test_schedule_validates_the_cron_and_needs_a_server(tmp_path, monkeypatch):
     deployment = flywheel_deployment(ExperimentConfig.model_validate(TINY), "0 2 * * *")
     assert deployment.name == "tiny-flywheel" and deployment.schedules[0].schedule.cron == "0 2 * * *"
     assert deployment.parameters["config"]["name"] == "tiny" and deployment.entrypoint.endswith(":flywheel")
+
+
+def test_a_command_stopped_by_sigterm_stops_the_prefect_server_it_started(tmp_path):
+    """Issue: an orphaned uvicorn still serving 90 minutes after its `make test` was stopped. Here a process that
+    imports the CLI starts Prefect's temporary server as a flow run would, gets SIGTERM, and takes the server
+    with it."""
+    script = (
+        "import sys, time\n"
+        "import flows.cli\n"
+        "from prefect.server.api.server import SubprocessASGIServer\n"
+        "server = SubprocessASGIServer()\n"
+        "server.start(timeout=120)\n"
+        "print(server.server_process.pid, flush=True)\n"
+        "time.sleep(300)\n"
+    )
+    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect")}
+    process = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        server_pid = int(process.stdout.readline())
+        os.kill(server_pid, 0)  # it is up
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=60) == 128 + signal.SIGTERM
+    finally:
+        if process.poll() is None:
+            process.kill()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.kill(server_pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.2)
+    else:
+        os.kill(server_pid, signal.SIGKILL)
+        raise AssertionError(f"the Prefect server {server_pid} outlived the process that started it")

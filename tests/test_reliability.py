@@ -194,7 +194,8 @@ def test_every_damage_case_is_detected_naming_the_file_and_no_committed_episode_
         assert case["victim_kept"]  # set aside, never deleted
     assert by_case["full disk during an export"]["repaired"] and by_case["full disk during an export"][
         "earlier_untouched"]  # fmt: skip
-    assert "PREFECT_TASKS_REFRESH_CACHE" in by_case["truncated model.safetensors"]["fix"]
+    fix = by_case["truncated model.safetensors"]["fix"]
+    assert "run the command that built it again" in fix and "PREFECT" not in fix  # an ordinary rerun, no flag
     # the root is left as it was given
     from veritas_core.data.root_check import check_data_root
 

@@ -6,9 +6,11 @@ commands import what they need inside their body so that `veritas --help` stays 
 
 from __future__ import annotations
 
+from flows.shutdown import end_with_signals
 from veritas_core.runtime_env import apply_project_env
 
 apply_project_env()
+end_with_signals()  # SIGTERM unwinds the command: the Prefect server it started stops with it
 
 # Importing a command module registers its commands on `app`, in this order in --help.
 from flows.cli import checks, sim, bench, policy, rollouts, data, experiment, runs, reliability  # noqa: E402, F401, I001

@@ -31,11 +31,11 @@ class RootReport(Verdict):
                 "findings": [asdict(f) for f in self.findings]}  # fmt: skip
 
 
-# Prefect caches a step's result, not its folder: a rerun would take the cached path without looking, so the fix
-# asks for a refresh; the library steps find every folder that is still there by its id and rebuild only this one.
-REFRESH = "then run the command that built it again with PREFECT_TASKS_REFRESH_CACHE=true"
-REBUILD_DATASET = f"delete the dataset folder, {REFRESH}"
-REBUILD_CHECKPOINT = f"delete the checkpoint folder, {REFRESH}"
+# A cached step checks its output before handing it on (tasks/steps.py, `verified`) and rebuilds a missing or
+# damaged one, and only it: the other steps find theirs by id. So the fix is an ordinary rerun.
+RERUN = "then run the command that built it again: that step rebuilds it, every other step stays cached"
+REBUILD_DATASET = f"delete the dataset folder, {RERUN}"
+REBUILD_CHECKPOINT = f"delete the checkpoint folder, {RERUN}"
 
 
 def _final_names(folder: Path) -> list[Path]:
@@ -46,6 +46,36 @@ def _leftovers(folder: Path, report: RootReport) -> None:
     for p in sorted(folder.glob(".*.staging")) + sorted(folder.glob(".*.tmp")):
         report.findings.append(Finding("warning", "leftover", str(p), "a killed build's staging or temporary file",
                                        "harmless: the next build of that name replaces it"))  # fmt: skip
+
+
+def dataset_problem(path: str | Path) -> str | None:
+    """What is wrong with a LeRobot dataset folder at a glance, or None: missing, not finalized, or a Parquet file
+    without its footer (what a killed or truncated write leaves). check_datasets runs this and also opens the
+    dataset with LeRobot; a cached step runs only this, which reads footers, not data."""
+    path = Path(path)
+    from veritas_core.data.lerobot_io import is_dataset
+
+    if not path.is_dir():
+        return f"{path} does not exist"
+    if not is_dataset(path):
+        return f"{path} has no finalized LeRobot meta (meta/info.json and the episodes table)"
+    for parquet in sorted(path.rglob("*.parquet")):
+        problem = parquet_footer_problem(parquet)
+        if problem:
+            return f"{parquet}: {problem}"
+    return None
+
+
+def checkpoint_problem(path: str | Path) -> str | None:
+    """What is wrong with a `pretrained_model` folder at a glance, or None: missing, its config or weights file
+    missing, or the weights not a readable safetensors file (its header is read, not the tensors)."""
+    from veritas_core.generators.lerobot_adapter import CheckpointError, check_checkpoint
+
+    try:
+        check_checkpoint(path)
+    except CheckpointError as exc:
+        return str(exc)
+    return None
 
 
 def check_datasets(root: Path, report: RootReport) -> None:
