@@ -1,7 +1,7 @@
 """Effective control rate of steered rollouts: environment steps per second with everything included (worker
 start-up, checkpoint loading, planning, sampling, verifying, physics, rendering, MCAP and store commits), at N = 1
 and N = 8, for 1 and 2 spawned workers, on the same layouts. Conditions run one after another; the 2/1 worker
-ratio is reported per N."""
+ratio is reported per N, and the steered (N = 8) over plain (N = 1) ratio per worker count."""
 
 from __future__ import annotations
 
@@ -40,5 +40,8 @@ def run(checkpoint: str, episodes: int = 8, task: str = "carrot_on_plate", exec_
                                                "seconds_in": parts}  # fmt: skip
     for n in (1, 8):
         results[f"n{n}_ratio_2w_over_1w"] = results[f"n{n}_w2"]["steps_per_s"] / results[f"n{n}_w1"]["steps_per_s"]
+    for workers in (1, 2):  # what steering costs the control rate, measured beside the plain policy
+        results[f"w{workers}_ratio_steered_over_plain"] = (results[f"n8_w{workers}"]["steps_per_s"]
+                                                           / results[f"n1_w{workers}"]["steps_per_s"])  # fmt: skip
     return {"benchmark": "steer", "checkpoint": checkpoint, "task": task, "exec_horizon": exec_horizon,
             "verifier": verifier, "params": params or {}, "results": results}  # fmt: skip

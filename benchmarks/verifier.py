@@ -2,7 +2,11 @@
 N = 1024 under 0.5 ms; the paper reports under 1 ms at N = 5), and every registered verifier at N = 8.
 
 Inputs are a real first frame and the offline planner's plan on the embedded suite, with random chunks; the N
-values and verifiers are interleaved round by round so machine noise hits them alike; medians are reported.
+values and verifiers are interleaved round by round so machine noise hits them alike; medians are reported. So that
+a figure can be checked on another machine, each comes with ratios measured in the same rounds: VERITAS N = 1024
+over N = 5, and every verifier at N = 8 over one env step (physics and camera frame) and over one generator call
+sampling the 8 chunks (when a checkpoint is given). Absolute times moved 2-3x between two 2-core boxes; ratios
+of work measured side by side move far less.
 """
 
 from __future__ import annotations
@@ -77,7 +81,7 @@ def _learned(name: str, camera, folder: Path):
     return make_verifier(name, model=str(path))
 
 
-def run(rounds: int = 50, task: str = "carrot_on_plate") -> dict:
+def run(rounds: int = 50, task: str = "carrot_on_plate", checkpoint: str | None = None) -> dict:
     from veritas_core.envs.tabletop.env import TabletopEnv
     from veritas_core.planning.planners import OfflinePlanner, PlanningFrame
     from veritas_core.planning.repair import validate_trace
@@ -116,18 +120,57 @@ def run(rounds: int = 50, task: str = "carrot_on_plate") -> dict:
         v.reset(env.instruction, obs.rgb, plan10, env.camera, obs.state)
         others[name] = v
     batch8 = chunks(8)
+    generator = None
+    if checkpoint is not None:
+        import torch
+
+        from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+
+        torch.set_num_threads(1)
+        generator = LeRobotGenerator(checkpoint)
+        generator.sample(obs, env.instruction, 8, seed=0)  # warm-up: first calls allocate
+    # the units the ratios are in: one env step (a small action, physics and the camera frame) in a second env, so
+    # the scored env stays at its first frame; and one generator call sampling the same N = 8
+    stepper = TabletopEnv(task, image_size=128)
+    stepper.reset(layout=0)
+    still = np.zeros(7)
+    still[6] = 1.0
+    over = [False]
+
+    def env_step() -> None:
+        if over[0]:
+            stepper.reset(layout=0)
+        over[0] = bool(stepper.step(still).done)
+
     for n in VERITAS_N:  # warm-up
         veritas.score(context, batches[n])
     veritas_s: dict[int, list[float]] = {n: [] for n in VERITAS_N}
     others_s: dict[str, list[float]] = {name: [] for name in others}
-    for _ in range(rounds):
+    step_s: list[float] = []
+    generator_s: list[float] = []
+    for r in range(rounds):
         for n in VERITAS_N:
             veritas_s[n].append(_timed(veritas.score, context, batches[n]))
         for name, v in others.items():
             others_s[name].append(_timed(v.score, context, batch8))
+        step_s.append(_timed(env_step))
+        if generator is not None:
+            generator.reset()
+            generator_s.append(_timed(generator.sample, obs, env.instruction, 8, r))
     env.close()
+    stepper.close()
     scratch.cleanup()
     veritas_latency = {f"n_{n}": summarize_seconds(s) for n, s in veritas_s.items()}
+    at_n8 = {name: summarize_seconds(s) for name, s in others_s.items()}
+    env_step = summarize_seconds(step_s)
+    ratios = {
+        "veritas_n1024_over_n5": veritas_latency["n_1024"]["median_ms"] / veritas_latency["n_5"]["median_ms"],
+        "n8_over_env_step": {k: v["median_ms"] / env_step["median_ms"] for k, v in at_n8.items()},
+        "n8_over_veritas_n8": {k: v["median_ms"] / at_n8["veritas"]["median_ms"] for k, v in at_n8.items()},
+    }
+    generator_call = summarize_seconds(generator_s) if generator_s else None
+    if generator_call:
+        ratios["n8_over_generator_n8"] = {k: v["median_ms"] / generator_call["median_ms"] for k, v in at_n8.items()}
     return {
         "benchmark": "verifier",
         "horizon": HORIZON,
@@ -136,5 +179,9 @@ def run(rounds: int = 50, task: str = "carrot_on_plate") -> dict:
         "veritas": veritas_latency,
         "veritas_n1024_goal_ms": 0.5,
         "veritas_n1024_meets_goal": veritas_latency["n_1024"]["median_ms"] < 0.5,
-        "all_at_n8": {name: summarize_seconds(s) for name, s in others_s.items()},
+        "all_at_n8": at_n8,
+        "env_step": env_step,
+        "generator_n8": generator_call,
+        "checkpoint": checkpoint,
+        "ratios": ratios,
     }

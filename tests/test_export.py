@@ -372,3 +372,19 @@ def test_a_camera_policy_that_plain_lerobot_train_made_from_an_export_is_steered
     with pytest.raises(CheckpointError, match=r"no veritas_encoder\.json") as err:
         LeRobotGenerator(moved)
     assert str(gone / "veritas_export.json") in str(err.value)
+
+
+def test_bench_export_measures_what_frames_cost_beside_a_frameless_dataset(tiny_pretrain, tiny_store):
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    root, store = tiny_store
+    args = ["bench", "export", "--store", str(store.root), "--checkpoint", str(tiny_pretrain[2].checkpoint),
+            "--episodes", "2", "--reads", "5", "--json"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert set(report["modes"]) == {"none", "image", "video"} and report["modes"]["none"]["episodes"] == 2
+    assert len({m["frames"] for m in report["modes"].values()}) == 1  # the same frames, three ways
+    assert report["ratios_over_none"]["image"]["disk"] > 1 and report["ratios_over_none"]["video"]["disk"] > 1

@@ -253,6 +253,21 @@ def test_bench_generator_reports_latency_and_ratio(tiny_pretrain):
     )
 
 
+def test_bench_verifier_measures_each_verifier_against_a_generator_call(tiny_pretrain):
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    args = ["bench", "verifier", "--checkpoint", str(tiny_pretrain[2].checkpoint), "--rounds", "2", "--json"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    over_call = report["ratios"]["n8_over_generator_n8"]
+    assert over_call["veritas"] == pytest.approx(
+        report["all_at_n8"]["veritas"]["median_ms"] / report["generator_n8"]["median_ms"]
+    )
+
+
 def test_rollout_command_reports_success_with_intervals_and_spread(tiny_pretrain, tmp_path):
     from typer.testing import CliRunner
 

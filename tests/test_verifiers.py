@@ -318,11 +318,16 @@ def test_bench_verifier_reports_every_verifier():
 
     from flows.cli import app
 
-    result = CliRunner().invoke(app, ["bench", "verifier", "--rounds", "2", "--json"])
+    result = CliRunner().invoke(app, ["bench", "verifier", "--rounds", "2", "--no-generator", "--json"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     assert set(report["veritas"]) == {"n_5", "n_64", "n_1024"} and report["waypoints"] == 10
     assert set(report["all_at_n8"]) == set(VERIFIER_REGISTRY)  # every registered verifier, privileged included
+    # ratios measured in the same rounds, the figures another machine can check
+    ratios = report["ratios"]
+    assert ratios["veritas_n1024_over_n5"] > 1 and report["env_step"]["median_ms"] > 0
+    assert set(ratios["n8_over_env_step"]) == set(VERIFIER_REGISTRY) and ratios["n8_over_veritas_n8"]["veritas"] == 1
+    assert "n8_over_generator_n8" not in ratios and report["generator_n8"] is None
 
 
 # --- options that keep the trace informative ----------------------------------------------------------------------

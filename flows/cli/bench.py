@@ -89,19 +89,35 @@ def bench_generator(
 @bench_app.command("verifier")
 def bench_verifier(
     rounds: Annotated[int, typer.Option(help="interleaved rounds")] = 50,
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="generator whose N = 8 call is a ratio's unit (default: the quickstart's base)")
+    ] = None,
+    no_generator: Annotated[bool, typer.Option("--no-generator", help="leave the generator-call ratio out")] = False,
     json_out: JsonFlag = False,
 ) -> None:
-    """Verifier scoring latency: VERITAS at N = 5, 64, 1024 (H = 8, 10 waypoints) and every verifier at N = 8."""
+    """Verifier scoring latency: VERITAS at N = 5, 64, 1024 (H = 8, 10 waypoints) and every verifier at N = 8, with
+    ratios measured in the same rounds (N = 1024 / N = 5; each verifier over one env step, one generator call)."""
     from benchmarks import verifier
 
-    result = verifier.run(rounds=rounds)
+    if checkpoint is None and not no_generator:
+        from veritas_core.generators import resolve_checkpoint
+
+        checkpoint = resolve_checkpoint(_load_or_exit(Path("configs/quickstart.yaml"), None))
+    result = verifier.run(rounds=rounds, checkpoint=None if no_generator else str(checkpoint))
     if json_out:
         _print_json(result)
         return
-    rows = [("veritas", key.removeprefix("n_"), *_timing_cells(s, 3)) for key, s in result["veritas"].items()]
-    rows += [(name, "8", *_timing_cells(s, 3)) for name, s in result["all_at_n8"].items()]
+    ratios = result["ratios"]
+    rows = [("veritas", key.removeprefix("n_"), *_timing_cells(s, 3), "", "") for key, s in result["veritas"].items()]
+    rows += [(name, "8", *_timing_cells(s, 3), f"{ratios['n8_over_env_step'][name]:.3g}",
+              f"{ratios['n8_over_generator_n8'][name]:.3g}" if "n8_over_generator_n8" in ratios else "-")
+             for name, s in result["all_at_n8"].items()]  # fmt: skip
     _print_table(f"verifier scoring, H={result['horizon']}, {result['waypoints']} waypoints",
-                 ("verifier", "N", "median ms", "q1-q3 ms"), rows)  # fmt: skip
+                 ("verifier", "N", "median ms", "q1-q3 ms", "/ env step", "/ generator N=8 call"), rows)  # fmt: skip
+    typer.echo(f"VERITAS N=1024 / N=5: {ratios['veritas_n1024_over_n5']:.2f}x; env step "
+               f"{result['env_step']['median_ms']:.2f} ms"
+               + (f", generator N=8 call {result['generator_n8']['median_ms']:.1f} ms" if result["generator_n8"]
+                  else ""))  # fmt: skip
     verdict = "meets" if result["veritas_n1024_meets_goal"] else "misses"
     typer.echo(f"VERITAS at N=1024 {verdict} the 0.5 ms goal")
 
@@ -137,6 +153,38 @@ def bench_steer(
             if "ratio" not in key]  # fmt: skip
     _print_table("steered rollouts, effective control rate",
                  ("N", "workers", "episodes", "env steps/s (wall, start-up included)", "in-episode steps/s/worker"),
+                 rows)  # fmt: skip
+
+
+@bench_app.command("export")
+def bench_export(
+    store: Annotated[Path | None, typer.Option(help="episode store to export from (default: the data root's)")] = None,
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="whose encoder computes the features (default: quickstart's)")
+    ] = None,
+    episodes: Annotated[int, typer.Option(help="episodes exported, drawn at random")] = 8,
+    reads: Annotated[int, typer.Option(help="random single-frame reads per dataset")] = 200,
+    json_out: JsonFlag = False,
+) -> None:
+    """What frames cost a LeRobot dataset: no frames, PNG in Parquet, AV1 video; export time, disk per episode,
+    one training read, and the ratios to the frameless dataset, measured in one run."""
+    from benchmarks import export
+    from veritas_core.generators import resolve_checkpoint
+
+    experiment = _load_or_exit(Path("configs/quickstart.yaml"), None)
+    result = export.run(str(store or experiment.data_root / "store"), str(checkpoint or resolve_checkpoint(experiment)),
+                        episodes=episodes, reads=reads)  # fmt: skip
+    if json_out:
+        _print_json(result)
+        return
+    rows = []
+    for mode, r in result["modes"].items():
+        ratio = result["ratios_over_none"].get(mode)
+        against = f"{ratio['export']:.1f}x / {ratio['disk']:.1f}x / {ratio['read']:.1f}x" if ratio else "1x"
+        rows.append((mode, f"{r['export_ms_per_frame']:.2f}", f"{r['disk_kb_per_episode']:.0f}",
+                     f"{r['read']['median_ms']:.2f}", against))  # fmt: skip
+    _print_table(f"{result['modes']['none']['episodes']} episodes, {result['modes']['none']['frames']} frames",
+                 ("frames as", "export ms/frame", "disk KB/episode", "one read ms", "export / disk / read vs none"),
                  rows)  # fmt: skip
 
 
