@@ -50,6 +50,38 @@ def tiny_diffusion(data_root, tiny_pretrain):
     return config, data_root, pretrain(config, workers=0, root=data_root)
 
 
+# LeRobot's diffusion policy reading the camera, trained by plain lerobot-train on a video export of a few tiny
+# episodes, as a user would train one: no veritas_encoder.json beside it.
+CAMERA_DIFFUSION = {"type": "diffusion", "n_obs_steps": "1", "horizon": "16", "n_action_steps": "8",
+                    "drop_n_last_frames": "8", "down_dims": "[32,64]", "noise_scheduler_type": "DDIM",
+                    "num_inference_steps": "4", "pretrained_backbone_weights": "null"}  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def tiny_camera_diffusion(data_root, tiny_pretrain):
+    """(its pretrained_model folder, the video export it trained on)."""
+    from veritas_core.data.export import export_lerobot
+    from veritas_core.data.selection import Selection
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
+    from veritas_core.steering.batch import SteerSettings, run_batch
+    from veritas_core.steering.specs import collection_episodes
+
+    root = data_root / "camera-source"
+    store = EpisodeStore(root / "store")
+    settings = SteerSettings(str(tiny_pretrain[2].checkpoint), 2, 4, "first_sample", {}, {"kind": "offline"},
+                             meta={"round": 0, "split": "train"})  # fmt: skip
+    run_batch(settings, collection_episodes("stack_cube", 1, 800_000) + collection_episodes("carrot_on_plate", 1,
+              800_000), store, workers=0)  # fmt: skip
+    ids = tuple(sorted(store.episodes().column("episode_id").to_pylist()))
+    selection = Selection(f"camera-{len(ids)}", store.version(), "all", {}, ids)
+    export = export_lerobot(store, selection, FeatureEncoder.load(tiny_pretrain[2].checkpoint), root, images="video")
+    run = TrainRun(export, f"local/{export.name}", root / "train", steps=2, batch_size=2, lr=1e-4, num_workers=0,
+                   policy_args=CAMERA_DIFFUSION)  # fmt: skip
+    return run_lerobot_train(run, root / "train.log"), export
+
+
 @pytest.fixture(scope="session")
 def harness():
     """One temporary Prefect server (and database) for every flow test."""

@@ -324,36 +324,28 @@ def test_finetune_refuses_bad_inputs_before_any_work_naming_the_file(tiny_pretra
     assert "observation.environment_state has shape [3]" in message
 
 
-def test_a_camera_policy_that_plain_lerobot_train_made_from_an_export_is_steered_here(tiny_pretrain, tiny_store,
+def test_a_camera_policy_that_plain_lerobot_train_made_from_an_export_is_steered_here(tiny_pretrain,
+                                                                                      tiny_camera_diffusion,
                                                                                       tmp_path):  # fmt: skip
     """The round trip as a user runs it: export with video, LeRobot's own diffusion policy (camera + state +
-    environment state) trained by lerobot-train on it, then loaded, sampled N at once and steered for an episode.
-    Its environment-state input is rebuilt from the encoder spec the dataset carries in its meta, found through
-    the dataset root lerobot-train recorded; a checkpoint whose dataset is gone fails at load, naming where it
+    environment state) trained by lerobot-train on it (conftest), then loaded, sampled N at once and steered for
+    an episode. Its environment-state input is rebuilt from the encoder spec the export carries, found through the
+    dataset root lerobot-train recorded; a checkpoint whose dataset is gone fails at load, naming where it
     looked."""
     import shutil
 
-    from veritas_core.data.export import export_lerobot
     from veritas_core.data.lerobot_io import IMAGE_KEY
     from veritas_core.data.store import EpisodeStore
     from veritas_core.generators.features import ENCODER_FILE, FeatureEncoder
     from veritas_core.generators.lerobot_adapter import CheckpointError, LeRobotGenerator, find_encoder
-    from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
     from veritas_core.steering.batch import SteerSettings, run_batch
     from veritas_core.steering.specs import collection_episodes
 
-    root, store = tiny_store
+    model, export = tiny_camera_diffusion
     encoder = FeatureEncoder.load(tiny_pretrain[2].checkpoint)
-    path = export_lerobot(store, every_episode(store), encoder, root, images="video")
-    policy = {"type": "diffusion", "n_obs_steps": "1", "horizon": "16", "n_action_steps": "8",
-              "drop_n_last_frames": "8", "down_dims": "[32,64]", "noise_scheduler_type": "DDIM",
-              "num_inference_steps": "4", "pretrained_backbone_weights": "null"}  # fmt: skip
-    run = TrainRun(path, f"local/{path.name}", tmp_path / "train", steps=2, batch_size=2, lr=1e-4, num_workers=0,
-                   policy_args=policy)  # fmt: skip
-    model = run_lerobot_train(run, tmp_path / "train.log")
     assert not (model / ENCODER_FILE).exists()  # plain lerobot-train: nothing of ours beside the weights
     found, looked = find_encoder(model)
-    assert found.to_dict() == encoder.to_dict() and looked[-1] == str(path / "veritas_export.json")
+    assert found.to_dict() == encoder.to_dict() and looked[-1] == str(export / "veritas_export.json")
     generator = LeRobotGenerator(model)
     assert IMAGE_KEY in generator.config.image_features and generator.encoder.to_dict() == encoder.to_dict()
     runs = EpisodeStore(tmp_path / "store")
@@ -379,7 +371,7 @@ def test_bench_export_measures_what_frames_cost_beside_a_frameless_dataset(tiny_
 
     from flows.cli import app
 
-    root, store = tiny_store
+    _, store = tiny_store
     args = ["bench", "export", "--store", str(store.root), "--checkpoint", str(tiny_pretrain[2].checkpoint),
             "--episodes", "2", "--reads", "5", "--json"]  # fmt: skip
     result = CliRunner().invoke(app, args)

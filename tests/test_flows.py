@@ -211,6 +211,33 @@ flywheel(json.loads(sys.argv[1]))
 """
 
 
+def test_a_flywheel_round_fine_tunes_a_camera_policy_on_its_own_frames(harness, tiny_pretrain, tiny_camera_diffusion):
+    """A policy not built here (LeRobot's diffusion, reading the camera, trained by plain lerobot-train) through
+    the same flow: sampled N at once and steered, its D_auto exported with the frames it reads, fine-tuned by
+    lerobot-train, and the fine-tuned policy evaluated."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from flows.flywheel import flywheel
+    from veritas_core.data.lerobot_io import IMAGE_KEY
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+    from veritas_core.pipeline.flywheel import checkpoint_cameras
+    from veritas_core.training.finetune import lineage_chain
+
+    model, _ = tiny_camera_diffusion
+    config = tiny_flywheel(tiny_pretrain[1], generator={"kind": "lerobot", "checkpoint": str(model)},
+                           flywheel={"rounds": 1}, finetune={"mix_pretrain_fraction": 0.0})  # fmt: skip
+    result = flywheel(config)
+    summary = json.loads((Path(result["rounds"][0]["report"]).parent / "summary.json").read_text())
+    trained_on = Path(summary["dataset"]["dataset"])
+    assert trained_on.name.endswith("-video") and trained_on == Path(summary["dataset"]["with_images"])
+    assert IMAGE_KEY in LeRobotDataset(f"local/{trained_on.name}", root=trained_on).meta.camera_keys
+    tuned = Path(result["checkpoint"])
+    assert checkpoint_cameras(tuned) == [IMAGE_KEY] and LeRobotGenerator(tuned).encoder is not None
+    assert [c["kind"] for c in lineage_chain(tuned)] == ["finetune", "external"]  # its parent was not built here
+    assert set(summary["eval"]) >= {"base", "fine-tuned"}  # the fine-tuned camera policy, evaluated by the same flow
+    assert summary["eval"]["fine-tuned"]["overall"]["trials"] == 2 * 2  # 2 tasks x 2 episodes
+
+
 def test_a_flywheel_killed_during_rollouts_resumes_without_duplicates(harness, tiny_pretrain, tmp_path):
     from prefect.settings import PREFECT_API_URL
 

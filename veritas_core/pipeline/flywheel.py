@@ -139,24 +139,46 @@ def pretraining_dataset(config: ExperimentConfig, checkpoint: str | Path) -> Pat
     return Path(root["dataset"])
 
 
+def checkpoint_cameras(checkpoint: str | Path) -> list[str]:
+    """The camera inputs a LeRobot checkpoint reads (its config's VISUAL input features), read without loading it."""
+    config = json.loads((Path(checkpoint) / "config.json").read_text())
+    return sorted(k for k, f in (config.get("input_features") or {}).items() if (f or {}).get("type") == "VISUAL")
+
+
 def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, root: Path) -> dict:
     """Selection -> D_auto as a LeRobot dataset (features from the checkpoint's encoder); mixed with pretraining
-    episodes when finetune.mix_pretrain_fraction > 0. Returns the dataset to train on."""
+    episodes when finetune.mix_pretrain_fraction > 0. Returns the dataset to train on: for a policy that reads the
+    camera (ACT, diffusion with images, a VLA), the export with its frames as video."""
     from veritas_core.data.export import export_lerobot, mix_with_pretraining
+    from veritas_core.data.lerobot_io import IMAGE_KEY
     from veritas_core.data.store import EpisodeStore
-    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.generators.lerobot_adapter import find_encoder
 
     selection, store_root = load_selection(selection_path)
-    encoder = FeatureEncoder.load(checkpoint)
+    encoder, looked = find_encoder(Path(checkpoint))
+    if encoder is None:
+        raise ValueError(f"{checkpoint}: no veritas_encoder.json to compute D_auto's features (looked at: "
+                         f"{'; '.join(looked)})")  # fmt: skip
+    cameras = checkpoint_cameras(checkpoint)
+    unknown = [c for c in cameras if c != IMAGE_KEY]
+    if unknown:
+        raise ValueError(f"{checkpoint} reads cameras this suite does not record ({', '.join(unknown)}); the store "
+                         f"keeps {IMAGE_KEY}")  # fmt: skip
     labels = config.flywheel.action_labels
-    auto = export_lerobot(EpisodeStore(store_root), selection, encoder, Path(root), actions=labels)
+    store = EpisodeStore(store_root)
+    auto = export_lerobot(store, selection, encoder, Path(root), actions=labels)
     result = {"auto": str(auto), "dataset": str(auto), "episodes": len(selection.episode_ids)}
-    if config.flywheel.export_images != "none":
-        images = export_lerobot(EpisodeStore(store_root), selection, encoder, Path(root),
-                                images=config.flywheel.export_images, actions=labels)  # fmt: skip
-        result["with_images"] = str(images)
+    images = "video" if cameras and config.flywheel.export_images == "none" else config.flywheel.export_images
+    if images != "none":
+        result["with_images"] = str(export_lerobot(store, selection, encoder, Path(root), images=images,
+                                                   actions=labels))  # fmt: skip
+    if cameras:
+        result["dataset"] = result["with_images"]
     fraction = config.finetune.mix_pretrain_fraction
     if fraction > 0:
+        if cameras:
+            raise ValueError(f"finetune.mix_pretrain_fraction={fraction}: mixing carries no camera frames, and "
+                             f"{checkpoint} reads {IMAGE_KEY}; set finetune.mix_pretrain_fraction=0")  # fmt: skip
         mixed = mix_with_pretraining(auto, pretraining_dataset(config, checkpoint), fraction, Path(root),
                                      seed=config.seed)  # fmt: skip
         result["dataset"] = str(mixed)

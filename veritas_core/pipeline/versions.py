@@ -3,6 +3,7 @@ verifier, and a checkpoint's id."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from veritas_core.generators.pretrain import DEMO_SOURCES, INFERENCE_ONLY
@@ -64,7 +65,15 @@ def rollout_code(verifier: str, audit: bool = False) -> str:
     return source_hash(*STEP_SOURCES["rollouts"], *planning, *potential, *cls.sources, exclude=left_out) + outside
 
 
+# The folder names this project gives the checkpoints it builds: a kind and a content hash.
+OWN_CHECKPOINT = re.compile(r"^(pretrain|ft)-[0-9a-f]{16}$")
+
+
 def checkpoint_id(checkpoint: str | Path) -> str:
-    """Content-addressed checkpoints live at .../<id>/pretrained_model; anything else is named by its path."""
+    """Content-addressed checkpoints live at .../<kind>-<hash>/pretrained_model; anything else is named by a hash
+    of its resolved path. (lerobot-train's own layout, .../checkpoints/last/pretrained_model, would otherwise name
+    every user's checkpoint "last", and their rollout batches would share one cache key.)"""
     path = Path(checkpoint)
-    return path.parent.name if path.name == "pretrained_model" else content_hash(str(path.resolve()))
+    if path.name == "pretrained_model" and OWN_CHECKPOINT.match(path.parent.name):
+        return path.parent.name
+    return content_hash(str(path.resolve()))
