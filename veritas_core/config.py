@@ -241,7 +241,10 @@ class FlywheelConfig(Section):
         "sim_success", description="which episodes become D_auto; all = unfiltered (a baseline)"
     )
     export_images: Literal["none", "image", "video"] = Field(
-        "none", description="camera frames in the exported datasets (the embedded policy reads none)"
+        "video",
+        description="D_auto's copy with the camera frames, for the LeRobot policies that read a camera "
+        "(ACT, diffusion, VLAs): video (AV1), image (PNG in the Parquet files) or none. The embedded policy, which "
+        "reads no frames, fine-tunes on the frameless copy; a policy that reads the camera, on this one",
     )
     action_labels: Literal["executed", "denoised"] = Field(
         "denoised",
