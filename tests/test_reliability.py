@@ -60,7 +60,7 @@ def test_check_root_command_exits_non_zero_naming_the_file(copied_root):
 
 
 def test_a_kill_is_placed_in_its_phase_and_summaries_compare_without_by_design_differences(tmp_path):
-    from flows.campaign import _differences, _relative, phase_of
+    from flows.campaigns.kills import _differences, _relative, phase_of
 
     assert phase_of([], [], tmp_path) == "between tasks"
     assert phase_of(["collect-steered-stack_cube@pretrain-1", "flywheel-0"], [], tmp_path) == "collection"
@@ -79,7 +79,7 @@ def test_a_kill_is_placed_in_its_phase_and_summaries_compare_without_by_design_d
 
 @pytest.mark.slow
 def test_twenty_kills_over_a_two_round_flywheel_lose_and_duplicate_nothing(tmp_path):
-    from flows.campaign import kill_campaign
+    from flows.campaigns.kills import kill_campaign
 
     summary = kill_campaign(tmp_path, kills=20, seed=0)
     assert summary["kills_landed"] >= 15  # the rest finished before their kill: the run was nearly done
@@ -98,7 +98,7 @@ def test_two_flywheels_with_different_configs_share_one_data_root_and_a_killed_o
     import subprocess
     import time
 
-    from flows.campaign import _command, episode_accounting, round_summaries
+    from flows.campaigns.kills import _command, episode_accounting, round_summaries
     from veritas_core.data.root_check import check_data_root
 
     root = tmp_path / "shared"
@@ -133,7 +133,7 @@ def test_two_flywheels_with_different_configs_share_one_data_root_and_a_killed_o
 
 @pytest.mark.slow
 def test_a_flywheel_outlives_its_prefect_server_restarting(tmp_path):
-    from flows.campaign import server_restart_case
+    from flows.campaigns.kills import server_restart_case
 
     outcome = server_restart_case(tmp_path, after_s=30.0, down_s=10.0)
     assert outcome["finished"], outcome.get("log_tail")
@@ -143,7 +143,8 @@ def test_a_flywheel_outlives_its_prefect_server_restarting(tmp_path):
 def test_the_reliability_page_shows_the_committed_campaign_summaries():
     """docs/reliability.md's generated tables are markdown() of results/reliability/*.json: no count typed by
     hand, and the committed campaigns met their targets."""
-    from flows import campaign, faults
+    from flows.campaigns import faults
+    from flows.campaigns import kills as campaign
     from flows.cli.reliability import BEGIN, END, SUMMARY_BEGIN, SUMMARY_END
 
     page = (ROOT / "docs" / "reliability.md").read_text()
@@ -180,7 +181,7 @@ def small_root(tiny_pretrain, tmp_path):
 def test_every_damage_case_is_detected_naming_the_file_and_no_committed_episode_is_lost(small_root, tmp_path):
     """`veritas reliability damage`'s cases on a small root (lerobot-train on a full disk is the campaign's:
     test_staging injects it here)."""
-    from flows.faults import DAMAGE_CASES, damage_cases
+    from flows.campaigns.faults import DAMAGE_CASES, damage_cases
 
     cases = [name for name in DAMAGE_CASES if name != "full disk during lerobot-train"]
     summary = damage_cases(small_root, tmp_path / "work", cases=cases, on_event=lambda line: None)

@@ -44,7 +44,7 @@ def kills(
 ) -> None:
     """Kill a two-round flywheel `--kills` times at seeded random moments, resume it each time, then check the
     store, datasets, checkpoints and summaries against an uninterrupted run. Exit 1 on any loss or damage."""
-    from flows.campaign import kill_campaign, markdown
+    from flows.campaigns.kills import kill_campaign, markdown
     from veritas_core.atomic_io import atomic_write_bytes
 
     say = (lambda line: typer.echo(line, err=True)) if json_out else typer.echo
@@ -79,8 +79,8 @@ def damage(
     check, repair where safe. Exit 1 if a case goes undetected or a committed episode is lost."""
     import subprocess
 
-    from flows.campaign import _command
-    from flows.faults import damage_cases, markdown
+    from flows.campaigns.faults import damage_cases, markdown
+    from flows.campaigns.kills import _command
 
     say = (lambda line: typer.echo(line, err=True)) if json_out else typer.echo
     with tempfile.TemporaryDirectory(prefix="veritas-damage-") as tmp:
@@ -110,7 +110,7 @@ def outages(
     """Two-round flywheels whose VLM endpoint (a local stand-in serving the offline planner's answers) dies and
     comes back, or answers HTTP 500 for a minute, mid-collection, and whose Prefect server restarts mid-flow.
     Exit 1 unless every run finishes with its episodes whole."""
-    from flows.faults import markdown, outage_cases
+    from flows.campaigns.faults import markdown, outage_cases
 
     say = (lambda line: typer.echo(line, err=True)) if json_out else typer.echo
     with tempfile.TemporaryDirectory(prefix="veritas-outages-") as tmp:
@@ -132,7 +132,7 @@ def fuzz(
 ) -> None:
     """Fuzz the config schema (hypothesis): each config must be rejected naming its dotted key, or accepted and
     usable by what runs first. Exit 1 on any crash."""
-    from flows.faults import fuzz_configs, markdown
+    from flows.campaigns.faults import fuzz_configs, markdown
 
     with tempfile.TemporaryDirectory(prefix="veritas-fuzz-") as tmp:
         summary = fuzz_configs(Path(tmp), examples=examples, seed=seed)
@@ -157,7 +157,8 @@ def _replace_block(text: str, begin: str, end: str, body: str) -> str:
 def page(results: Annotated[Path, typer.Option(help="folder of the campaigns' summaries")] = RESULTS) -> None:
     """Rewrite docs/reliability.md's generated tables from the committed summaries (kills, damage, outages,
     fuzz: those present)."""
-    from flows import campaign, faults
+    from flows.campaigns import faults
+    from flows.campaigns import kills as campaign
     from veritas_core.atomic_io import atomic_write_bytes
 
     found = {name: json.loads((results / f"{name}.json").read_text()) if (results / f"{name}.json").is_file()
@@ -205,7 +206,7 @@ def server_restart(
 ) -> None:
     """Stop the Prefect server a flywheel reports to mid-flow and bring it back on the same port: does the run
     finish with its data whole? Exit 1 if not."""
-    from flows.campaign import server_restart_case
+    from flows.campaigns.kills import server_restart_case
 
     say = (lambda line: typer.echo(line, err=True)) if json_out else typer.echo
     with tempfile.TemporaryDirectory(prefix="veritas-restart-") as tmp:

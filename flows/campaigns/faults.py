@@ -29,7 +29,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from flows.campaign import (
+from flows.campaigns.kills import (
     ROOT,
     CampaignServer,
     _command,

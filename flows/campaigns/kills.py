@@ -34,7 +34,7 @@ from collections import Counter
 from dataclasses import asdict
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # Task-run name prefix -> phase (task names: tasks/steps.py)
 PHASES = {"pretrain": "pretraining", "collect": "collection", "select": "selection", "materialise": "export",
