@@ -224,8 +224,11 @@ def test_a_flywheel_round_fine_tunes_a_camera_policy_on_its_own_frames(harness, 
     from veritas_core.training.finetune import lineage_chain
 
     model, _ = tiny_camera_diffusion
+    # one task, one episode each, no steered evaluation: the chain, not the statistics (the suite's time budget)
     config = tiny_flywheel(tiny_pretrain[1], generator={"kind": "lerobot", "checkpoint": str(model)},
-                           flywheel={"rounds": 1}, finetune={"mix_pretrain_fraction": 0.0})  # fmt: skip
+                           sim={"tasks": ["stack_cube"]}, rollout={"episodes_per_task": 1},
+                           evaluate={"episodes_per_task": 1}, flywheel={"rounds": 1, "evaluate_steered": False},
+                           finetune={"mix_pretrain_fraction": 0.0})  # fmt: skip
     result = flywheel(config)
     summary = json.loads((Path(result["rounds"][0]["report"]).parent / "summary.json").read_text())
     trained_on = Path(summary["dataset"]["dataset"])
@@ -235,7 +238,7 @@ def test_a_flywheel_round_fine_tunes_a_camera_policy_on_its_own_frames(harness, 
     assert checkpoint_cameras(tuned) == [IMAGE_KEY] and LeRobotGenerator(tuned).encoder is not None
     assert [c["kind"] for c in lineage_chain(tuned)] == ["finetune", "external"]  # its parent was not built here
     assert set(summary["eval"]) >= {"base", "fine-tuned"}  # the fine-tuned camera policy, evaluated by the same flow
-    assert summary["eval"]["fine-tuned"]["overall"]["trials"] == 2 * 2  # 2 tasks x 2 episodes
+    assert summary["eval"]["fine-tuned"]["overall"]["trials"] == 1
 
 
 def test_a_flywheel_killed_during_rollouts_resumes_without_duplicates(harness, tiny_pretrain, tmp_path):

@@ -55,6 +55,47 @@ def test_imports_run_one_way_between_the_packages():
     assert not offenders
 
 
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _runtime_imports(path: Path, modules: set[str]) -> set[str]:
+    """The veritas_core modules `path` imports when it runs, lazily or not; imports under TYPE_CHECKING are not."""
+    tree = ast.parse(path.read_text())
+    typing_only = {id(sub) for node in ast.walk(tree)
+                   if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
+                   for sub in ast.walk(node)}  # fmt: skip
+    found = set()
+    for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("veritas_core"):
+            found |= {f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module
+                      for a in node.names}  # fmt: skip
+        elif isinstance(node, ast.Import):
+            found |= {a.name for a in node.names if a.name.startswith("veritas_core")}
+    return found & modules
+
+
+# Loops left, each inside code that keys the pretrained checkpoints (generators.pretrain.pretrain_inputs hashes
+# envs/ and generators/): untying them re-keys the shipped base, so they go with the next change that must
+# re-pretrain anyway. Nothing may be added to this list.
+KNOWN_LOOPS = {
+    ("veritas_core.envs.registry", "veritas_core.envs.tabletop"),  # the suite registers itself; registry builds it
+    ("veritas_core.envs.tabletop.corpus", "veritas_core.envs.tabletop.tasks"),  # shared names of the scene's objects
+    ("veritas_core.generators.pretrain", "veritas_core.shipped"),  # pretrain installs a shipped base, lazily
+}
+
+
+def test_no_two_modules_import_each_other():
+    modules = {_module_name(p) for p in (ROOT / "veritas_core").rglob("*.py")}
+    edges = {_module_name(p): _runtime_imports(p, modules) - {_module_name(p)}
+             for p in (ROOT / "veritas_core").rglob("*.py")}  # fmt: skip
+    loops = {tuple(sorted((a, b))) for a, targets in edges.items() for b in targets if a in edges.get(b, ())}
+    assert loops <= KNOWN_LOOPS, sorted(loops - KNOWN_LOOPS)
+
+
 def test_the_library_has_few_flat_modules_beside_its_packages():
     """The tree reads like the pipeline: the flat modules left are the shared utilities."""
     flat = {p.stem for p in (ROOT / "veritas_core").glob("*.py")} - {"__init__"}

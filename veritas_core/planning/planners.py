@@ -249,10 +249,8 @@ def make_planner(config, cache_dir: str | Path | None = None) -> Planner:
     """The planner a `PlannerConfig` names."""
     if config.kind == "offline":
         return OfflinePlanner()
-    if config.kind == "oracle":
-        from veritas_core.planning.oracle import OraclePlanner
-
-        return OraclePlanner()
+    if config.kind == "oracle":  # registered by planning/oracle.py, which the package imports
+        return PLANNER_REGISTRY["oracle"]()
     if config.kind == "openai":
         client = ChatCompletionsClient(
             config.base_url, config.model, api_key_env=config.api_key_env, timeout_s=config.timeout_s,

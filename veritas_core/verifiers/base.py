@@ -144,9 +144,9 @@ def register_verifier(name: str):
 
 
 def verifier_class(name: str) -> type:
-    """The class registered as `name` (its capability flags, without building it)."""
-    from veritas_core import verifiers  # noqa: F401 - registers the built-in verifiers
-
+    """The class registered as `name` (its capability flags, without building it). The registry is full by the
+    time this runs: importing this module runs the package's __init__ first, which imports every built-in
+    verifier, and each registers itself."""
     if name not in VERIFIER_REGISTRY:
         raise ValueError(f"unknown verifier {name!r}; registered: {', '.join(sorted(VERIFIER_REGISTRY))}")
     return VERIFIER_REGISTRY[name]
@@ -154,8 +154,6 @@ def verifier_class(name: str) -> type:
 
 def make_verifier(name: str, **params: Any) -> Verifier:
     """The verifier registered as `name`, built with `params` (the config's verifier section)."""
-    from veritas_core import verifiers  # noqa: F401 - registers the built-in verifiers
-
     if name not in VERIFIER_REGISTRY:
         raise ValueError(f"unknown verifier {name!r}; registered: {', '.join(sorted(VERIFIER_REGISTRY))}")
     try:
