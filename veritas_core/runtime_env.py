@@ -49,6 +49,9 @@ def project_env_defaults() -> dict[str, str]:
         "MPLCONFIGDIR": str(state / "matplotlib"),
         # Offscreen rendering with Mesa (llvmpipe on CPU); unset, MuJoCo tries GLFW and fails without a display.
         "MUJOCO_GL": "egl",
+        # The AV1 encoder behind video exports prints about 20 banner lines per episode (400 in one demo round):
+        # errors only.
+        "SVT_LOG": "1",
     }
 
 
