@@ -247,7 +247,9 @@ def rounds_experiment(config: dict, checkpoint: str | None = None, command: str 
     last = experiment.flywheel.rounds
     description = f"{last} flywheel rounds; round k's base is round k-1's fine-tuned checkpoint."
     # distillation: the last round's policy unsteered against round 1's steered policy, on the same episodes
-    pairs = [[f"round {last}: fine-tuned", "round 1: steered"]]
+    # (only where round 1 was evaluated steered: flywheel.evaluate_steered=false leaves it out)
+    labels = {b["label"] for b in evaluated}
+    pairs = [p for p in [[f"round {last}: fine-tuned", "round 1: steered"]] if set(p) <= labels]
     return report_experiment(config, "rounds", result["checkpoint"], evaluated, description, command, pairs=pairs)
 
 
