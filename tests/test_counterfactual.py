@@ -102,6 +102,16 @@ def test_the_student_learns_the_lookaheads_ranking_and_needs_audited_episodes(au
     m = audit_metrics(replayed)
     assert m["kendall_tau"] > 0.3 and m["argmax_agreement"] > m["argmax_agreement_random"] + 0.2, m
 
+    # the selection rules replayed on the same held-out decisions from the store: the student's picks hold part
+    # of what the candidates hold, and adaptive N draws no more than N
+    from veritas_core.analysis.selection_replay import replay_store
+
+    replay = replay_store(store, held_out, str(path), n_values=(2, 4))
+    assert replay["decisions"] == len(replayed) and replay["members"] == 5
+    at4 = replay["by_n"]["4"]
+    assert at4["oracle_gain"] > 0 and at4["rules"]["argmax"]["efficiency"] > 0.2, at4
+    assert at4["rules"]["adaptive:2"]["drawn"] <= 4 and at4["rules"]["argmax"]["drawn"] == 4
+
     # episodes that were not audited carry no labels: a clear error, not a model trained on nothing
     from veritas_core.data.store import EpisodeStore
     from veritas_core.steering.episode import EpisodeSpec, run_steered_episode

@@ -152,3 +152,62 @@ def experiment_results(
     plotted = plot_overall(results, picture) or "none (no verifier comparison)"
     typer.echo(f"{results}: {len(written)} summaries refreshed, {headline}; {doc}: results section regenerated "
                f"({section.count('### ')} experiments); picture {plotted}")  # fmt: skip
+
+
+def _cell(value: float | None, interval, digits: int) -> str:
+    text = "-" if value is None else f"{value:.{digits}f}"
+    if interval and interval[0] is not None:
+        text += f" [{interval[0]:.{digits}f}, {interval[1]:.{digits}f}]"
+    return text
+
+
+@experiment_app.command("replay-selection")
+def experiment_replay_selection(
+    config: ConfigPath,
+    model: Annotated[str, typer.Option(help="the counterfactual model as conditions name it (learned/...pt)")],
+    set_: SetOption = None,
+    checkpoint: Annotated[str | None, typer.Option(help="only episodes of this checkpoint id")] = None,
+    split: Annotated[str | None, typer.Option(help="only this split: test, or eval (the development layouts)")] = None,
+    batch: Annotated[list[str] | None, typer.Option(help="only these batch ids (repeatable)")] = None,
+    n: Annotated[list[int] | None, typer.Option(help="candidate counts to replay (repeatable; default 2 4 8)")] = None,
+    out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/)")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """Selection rules (argmax, lcb, worst, conservative, soft best-of-N, adaptive N) replayed offline on the
+    audited decisions a counterfactual model steered: each rule's potential gain over the policy's own sample,
+    harm, and candidates drawn (veritas_core/analysis/selection_replay.py). Decision-level, not success."""
+    import sys
+
+    from veritas_core.analysis.selection_replay import replay_store, steered_episodes
+    from veritas_core.data.store import EpisodeStore
+
+    experiment = _load_or_exit(config, set_)
+    store = EpisodeStore(experiment.data_root / "store")
+    version = store.version()
+    episodes = steered_episodes(store, model, checkpoint, split, batch, version)
+    try:
+        report = replay_store(store, episodes, str(experiment.data_root / model), version,
+                              n_values=tuple(n or (2, 4, 8)))  # fmt: skip
+    except (ValueError, FileNotFoundError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    report = {"experiment": "selection-replay", "config": experiment.name, "checkpoint": checkpoint,
+              "split": split, "batches": sorted(batch or []), "store_version": version, "model_path": model,
+              "command": "veritas experiment replay-selection " + " ".join(sys.argv[3:]), **report}  # fmt: skip
+    if out:
+        from veritas_core.atomic_io import atomic_write_bytes
+
+        atomic_write_bytes(out, json.dumps(report, indent=1).encode())
+    if json_out:
+        _print_json(report)
+        return
+    for count, entry in report["by_n"].items():
+        table = Table(title=f"n = {count}: {entry['decisions']} decisions of {entry['episodes']} episodes, "
+                            f"oracle gain {entry['oracle_gain']:.3f}")  # fmt: skip
+        for column in ("rule", "gain [95% CI]", "efficiency [95% CI]", "harm", "stage up", "stage down", "drawn"):
+            table.add_column(column)
+        for rule, m in entry["rules"].items():
+            table.add_row(rule, _cell(m["gain"], m["gain_ci95"], 3), _cell(m["efficiency"], m["efficiency_ci95"], 2),
+                          f"{m['harm']:.3f}", f"{m['stage_up']:.3f}", f"{m['stage_down']:.3f}",
+                          f"{m['drawn']:.1f}")  # fmt: skip
+        _show(table)
