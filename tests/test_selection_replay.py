@@ -61,3 +61,16 @@ def test_calibration_of_an_exact_ensemble_is_right_whenever_every_member_agrees(
     table = calibration(scores, potentials)
     assert [row["vote"] for row in table] == [1.0]  # exact members always agree
     assert table[0]["better"] == 1.0 and table[0]["worse"] == 0.0
+
+
+def test_a_trace_that_reads_the_outcome_lifts_a_noisy_student_and_alone_finds_everything():
+    from veritas_core.analysis.selection_replay import trace_combination
+
+    scores, potentials, episodes = decisions(200, 8, 5, noise=2.0, seed=2)
+    exact = [p.copy() for p in potentials]
+    out = trace_combination(scores, exact, potentials, episodes, weights=(0.0, 1.0, float("inf")))
+    assert out["trace alone"]["efficiency"] == pytest.approx(1.0) and out["trace alone"]["kendall_tau"] == 1.0
+    assert out["w=0"]["efficiency"] < out["w=1"]["efficiency"] < 1.0
+    # w = 0 is the student's own argmax
+    assert out["w=0"]["gain"] == pytest.approx(replay_rules(scores, potentials, episodes, ("argmax",), (8,))["8"]
+                                               ["rules"]["argmax"]["gain"])  # fmt: skip

@@ -170,6 +170,8 @@ def experiment_replay_selection(
     split: Annotated[str | None, typer.Option(help="only this split: test, or eval (the development layouts)")] = None,
     batch: Annotated[list[str] | None, typer.Option(help="only these batch ids (repeatable)")] = None,
     n: Annotated[list[int] | None, typer.Option(help="candidate counts to replay (repeatable; default 2 4 8)")] = None,
+    trace: Annotated[bool, typer.Option(help="also the paper's trace score combined with the student's")] = False,
+    trace_preset: Annotated[str | None, typer.Option(help="the trace's VERITAS preset (e.g. informative)")] = None,
     out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/)")] = None,
     json_out: JsonFlag = False,
 ) -> None:
@@ -178,7 +180,7 @@ def experiment_replay_selection(
     harm, and candidates drawn (veritas_core/analysis/selection_replay.py). Decision-level, not success."""
     import sys
 
-    from veritas_core.analysis.selection_replay import replay_store, steered_episodes
+    from veritas_core.analysis.selection_replay import replay_store, steered_episodes, trace_scores
     from veritas_core.data.store import EpisodeStore
 
     experiment = _load_or_exit(config, set_)
@@ -186,12 +188,20 @@ def experiment_replay_selection(
     version = store.version()
     episodes = steered_episodes(store, model, checkpoint, split, batch, version)
     try:
+        traced = None
+        if trace:  # the paper form, planned by the config's planner (the offline stand-in by default)
+            from veritas_core.pipeline.flywheel import verifier_camera
+            from veritas_core.planning.planners import make_planner
+
+            planner = make_planner(experiment.planner, cache_dir=experiment.data_root / "vlm_cache")
+            traced = trace_scores(store, episodes, version, verifier_camera(experiment), planner, trace_preset)
         report = replay_store(store, episodes, str(experiment.data_root / model), version,
-                              n_values=tuple(n or (2, 4, 8)))  # fmt: skip
+                              n_values=tuple(n or (2, 4, 8)), trace=traced)  # fmt: skip
     except (ValueError, FileNotFoundError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
     report = {"experiment": "selection-replay", "config": experiment.name, "checkpoint": checkpoint,
+              "trace_verifier": ("veritas" + (f":preset={trace_preset}" if trace_preset else "")) if trace else None,
               "split": split, "batches": sorted(batch or []), "store_version": version, "model_path": model,
               "command": "veritas experiment replay-selection " + " ".join(sys.argv[3:]), **report}  # fmt: skip
     if out:
@@ -210,4 +220,14 @@ def experiment_replay_selection(
             table.add_row(rule, _cell(m["gain"], m["gain_ci95"], 3), _cell(m["efficiency"], m["efficiency_ci95"], 2),
                           f"{m['harm']:.3f}", f"{m['stage_up']:.3f}", f"{m['stage_down']:.3f}",
                           f"{m['drawn']:.1f}")  # fmt: skip
+        _show(table)
+    if report["trace"]:
+        table = Table(title=f"student + w x trace (argmax), {report['trace']['decisions']} decisions at n = N")
+        for column in ("combination", "gain [95% CI]", "efficiency [95% CI]", "harm", "kendall tau"):
+            table.add_column(column)
+        for label, m in report["trace"].items():
+            if label != "decisions":
+                table.add_row(label, _cell(m["gain"], m["gain_ci95"], 3),
+                              _cell(m["efficiency"], m["efficiency_ci95"], 2), f"{m['harm']:.3f}",
+                              f"{m['kendall_tau']:.3f}")  # fmt: skip
         _show(table)

@@ -29,6 +29,11 @@ Rules (`RULE_GRID`; the first four are the counterfactual verifier's own, verita
   candidate is confidently better) draw the rest and apply it again. Spends less where the first draws already
   hold a sure improvement.
 
+The trace combined with a predicted outcome (`trace`, item 4 of the steering issue): the paper's VERITAS score of
+each candidate (its pixel trace, replayed with the offline planner on the logged frames) added to the student's
+ensemble mean, each standardised within the decision, at weights w (score = student + w * trace; w = inf is the
+trace alone), picked by argmax, with its rank agreement (Kendall tau-b) with the lookahead.
+
 Calibration (`calibration`): for the candidate with the best ensemble mean, the share of members that score it
 above candidate 0 (a vote in 0..1), against the share of those decisions where the lookahead finds it better
 (and worse). A calibrated vote of 0.8 is right about 80% of the time.
@@ -40,7 +45,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from veritas_core.analysis.audit import stage_of
+from veritas_core.analysis.audit import kendall_tau_b, stage_of
 from veritas_core.verifiers.counterfactual import select_scores
 
 # The grid replayed by default; fixed before any replay was run, and reported whole (no rule is chosen on it).
@@ -134,6 +139,47 @@ def calibration(members: list[np.ndarray], potentials: list[np.ndarray]) -> list
              "worse": float(np.mean([w for _, w in v]))} for vote, v in sorted(by_vote.items())]  # fmt: skip
 
 
+TRACE_WEIGHTS = (0.0, 0.25, 0.5, 1.0, 2.0, float("inf"))
+
+
+def _standardised(x: np.ndarray) -> np.ndarray:
+    spread = x.std()
+    return (x - x.mean()) / spread if spread > 0 else np.zeros_like(x)
+
+
+def trace_combination(members: list[np.ndarray], trace: list[np.ndarray], potentials: list[np.ndarray],
+                      episodes: list[str], weights: tuple[float, ...] = TRACE_WEIGHTS) -> dict:  # fmt: skip
+    """Per weight w: argmax of standardised student mean + w * standardised trace score (w = inf: the trace alone),
+    its gain, efficiency and harm as in `replay_rules`, and its mean tau-b with the potentials."""
+    episode_of = np.array(episodes, dtype=object)
+    oracle_gain = np.array([p.max() - p[0] for p in potentials])
+    out = {}
+    for w in weights:
+        gains, harms, taus = [], [], []
+        for m, t, p in zip(members, trace, potentials, strict=True):
+            student, path = _standardised(m.mean(axis=0)), _standardised(np.asarray(t, dtype=float))
+            combined = path if np.isinf(w) else student + w * path
+            chosen = int(np.argmax(combined))
+            gains.append(p[chosen] - p[0])
+            harms.append(p[chosen] < p[0] - 1e-9)
+            if np.ptp(p) > 0:
+                taus.append(kendall_tau_b(combined, p) if np.ptp(combined) > 0 else 0.0)
+        gains_a = np.array(gains)
+        out["trace alone" if np.isinf(w) else f"w={w:g}"] = {
+            "gain": float(gains_a.mean()), "gain_ci95": _ratio_interval(episode_of, gains_a, np.ones(len(gains))),
+            "efficiency": float(gains_a.sum() / oracle_gain.sum()) if oracle_gain.sum() > 0 else None,
+            "efficiency_ci95": _ratio_interval(episode_of, gains_a, oracle_gain),
+            "harm": float(np.mean(harms)), "kendall_tau": float(np.mean([t for t in taus if t is not None])),
+        }  # fmt: skip
+    return out
+
+
+def decision_keys(store, episode_ids: list[str], version: int | None = None) -> list[tuple[str, int]]:
+    """(episode id, decision) of each decision `store_decisions` returns, in its order (the same filter)."""
+    steps = store.steps(list(episode_ids), version, columns=["decision", "candidates", "oracle"])
+    return [(r["episode_id"], r["decision"]) for r in steps.to_pylist() if r["candidates"] is not None and r["oracle"]]
+
+
 def ensemble_scores(model, decisions) -> list[np.ndarray]:
     """The ensemble's (M, N_i) scores of every decision of a `Decisions` (padding left out)."""
     d, width, features = decisions.x.shape
@@ -142,8 +188,11 @@ def ensemble_scores(model, decisions) -> list[np.ndarray]:
 
 
 def replay_store(store, episode_ids: list[str], model_path: str, version: int | None = None,
-                 rules: tuple[str, ...] = RULE_GRID, n_values: tuple[int, ...] = (2, 4, 8)) -> dict:  # fmt: skip
-    """The replay on the audited decisions of `episode_ids`, scored by the counterfactual model at `model_path`."""
+                 rules: tuple[str, ...] = RULE_GRID, n_values: tuple[int, ...] = (2, 4, 8),
+                 trace=None) -> dict:  # fmt: skip
+    """The replay on the audited decisions of `episode_ids`, scored by the counterfactual model at `model_path`.
+    `trace`: {(episode id, decision): the trace verifier's scores of its candidates} (`trace_scores`) to measure
+    the trace combined with the student (`trace_combination`)."""
     from veritas_core.verifiers.counterfactual import load_counterfactual, store_decisions
 
     model, camera, k, meta = load_counterfactual(model_path)
@@ -153,11 +202,33 @@ def replay_store(store, episode_ids: list[str], model_path: str, version: int | 
     members = ensemble_scores(model, decisions)
     potentials = [decisions.potential[i, decisions.mask[i]] for i in range(len(decisions))]
     episodes = list(decisions.episode)
+    combined = None
+    if trace is not None:
+        keys = decision_keys(store, episode_ids, version)
+        if len(keys) != len(decisions) or [e for e, _ in keys] != episodes:
+            raise ValueError("the trace replay and the student's decisions disagree on which decisions exist")
+        kept = [i for i, key in enumerate(keys) if key in trace]  # an episode whose plan was rejected has none
+        combined = {"decisions": len(kept), **trace_combination([members[i] for i in kept],
+                                                                [trace[keys[i]] for i in kept],
+                                                                [potentials[i] for i in kept],
+                                                                [episodes[i] for i in kept])}  # fmt: skip
     return {"model": meta.get("model_id"), "trained_on_episodes": meta.get("episodes"),
             "decisions": len(decisions), "episodes": len(set(episodes)), "members": int(members[0].shape[0]),
             "spread": SPREAD, "margin": MARGIN, "rules": list(rules),
             "by_n": replay_rules(members, potentials, episodes, rules, n_values),
-            "calibration": calibration(members, potentials)}  # fmt: skip
+            "calibration": calibration(members, potentials), "trace": combined}  # fmt: skip
+
+
+def trace_scores(store, episode_ids: list[str], version: int | None, camera, planner,
+                 preset: str | None = None) -> dict[tuple[str, int], np.ndarray]:  # fmt: skip
+    """VERITAS (the paper form, or a preset such as `informative`) replayed on the logged decisions: its scores
+    per decision."""
+    from veritas_core.analysis.audit import replay_scores
+    from veritas_core.verifiers import make_verifier
+
+    make = lambda: make_verifier("veritas", preset=preset)  # noqa: E731
+    rows = replay_scores(store, episode_ids, make, lambda task: camera, planner, version)
+    return {(r["episode_id"], r["decision"]): np.asarray(r["scores"], dtype=float) for r in rows}
 
 
 def steered_episodes(store, model: str, checkpoint: str | None = None, split: str | None = None,
