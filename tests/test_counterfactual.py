@@ -132,3 +132,21 @@ def test_the_student_learns_the_lookaheads_ranking_and_needs_audited_episodes(au
         cls.fit(plain, [record.episode["episode_id"]], tmp_path, camera=env.camera, k=2, steps=10)
     with pytest.raises(ValueError, match="needs model="):
         make_verifier("counterfactual")
+
+
+def test_the_input_ceiling_replays_episodes_exactly_and_trains_a_privileged_student_beside_the_student(audited_store):
+    """The PRIVILEGED reference re-simulates audited episodes from their logged actions (exactly: MuJoCo is
+    deterministic) to read the scene state at each decision, and scores both students on the same decisions."""
+    from veritas_core.analysis.input_ceiling import input_ceiling, resimulate
+    from veritas_core.analysis.selection_replay import decision_keys
+
+    env, store, ids = audited_store
+    states, fidelity = resimulate(store, ids[:2])
+    assert set(fidelity) == set(ids[:2]) and max(fidelity.values()) == 0.0
+    assert set(states) == set(decision_keys(store, ids[:2]))
+    out = input_ceiling(store, ids[:4], ids[4:], env.camera, steps=30)
+    assert out["privileged"] and out["fidelity_test_max"] == 0.0 and out["test_episodes"] == 1
+    assert len(out["students"]) == 3
+    for figures in out["students"].values():
+        assert -1.0 <= figures["kendall_tau"] <= 1.0 and figures["decisions"] == out["test_decisions"]
+        assert figures["argmax"]["drawn"] == 4

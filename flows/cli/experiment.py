@@ -231,3 +231,53 @@ def experiment_replay_selection(
                               _cell(m["efficiency"], m["efficiency_ci95"], 2), f"{m['harm']:.3f}",
                               f"{m['kendall_tau']:.3f}")  # fmt: skip
         _show(table)
+
+
+@experiment_app.command("input-ceiling")
+def experiment_input_ceiling(
+    config: ConfigPath,
+    checkpoint: Annotated[str, typer.Option(help="checkpoint id whose audited episodes are used")],
+    model: Annotated[str, typer.Option(help="held-out decisions: the audited episodes this model steered")],
+    test_split: Annotated[str, typer.Option(help="split of the held-out episodes")] = "test",
+    set_: SetOption = None,
+    steps: Annotated[int, typer.Option(help="gradient steps per ensemble member")] = 2000,
+    out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/)")] = None,
+) -> None:
+    """PRIVILEGED reference: the counterfactual student retrained with the simulator's scene state appended to
+    its inputs (re-simulated from the logged actions), against the student, on the same held-out decisions: which
+    link holds its ranking (veritas_core/analysis/input_ceiling.py). Trained on the checkpoint's audited plain
+    collection episodes (round 0), as the verifier comparison trains the student."""
+    import sys
+
+    from veritas_core.analysis.input_ceiling import input_ceiling
+    from veritas_core.analysis.selection_replay import steered_episodes
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.pipeline.flywheel import verifier_camera
+
+    experiment = _load_or_exit(config, set_)
+    store = EpisodeStore(experiment.data_root / "store")
+    version = store.version()
+    rows = store.episodes(version, frames=False).select(
+        ["episode_id", "checkpoint_id", "verifier", "n", "split", "audit_s", "round"]).to_pylist()  # fmt: skip
+    train = [r["episode_id"] for r in rows if r["checkpoint_id"] == checkpoint and r["split"] == "train"
+             and r["verifier"] == "first_sample" and r["round"] == 0 and (r["audit_s"] or 0) > 0]  # fmt: skip
+    test = steered_episodes(store, model, checkpoint, test_split, None, version)
+    if not train or not test:
+        typer.echo(f"error: {len(train)} audited collection and {len(test)} held-out episodes found", err=True)
+        raise typer.Exit(1)
+    report = input_ceiling(store, train, test, verifier_camera(experiment), version, steps=steps)
+    report = {"experiment": "input-ceiling", "config": experiment.name, "checkpoint": checkpoint,
+              "held_out": {"model": model, "split": test_split}, "store_version": version,
+              "command": "veritas experiment input-ceiling " + " ".join(sys.argv[3:]), **report}  # fmt: skip
+    if out:
+        from veritas_core.atomic_io import atomic_write_bytes
+
+        atomic_write_bytes(out, json.dumps(report, indent=1).encode())
+    table = Table(title=f"PRIVILEGED reference: {report['test_decisions']} held-out decisions, argmax at N")
+    for column in ("student", "kendall tau", "efficiency [95% CI]", "harm", "conservative: efficiency"):
+        table.add_column(column)
+    for name, m in report["students"].items():
+        a, c = m["argmax"], m["conservative"]
+        table.add_row(name, f"{m['kendall_tau']:.3f}", _cell(a["efficiency"], a["efficiency_ci95"], 2),
+                      f"{a['harm']:.3f}", _cell(c["efficiency"], c["efficiency_ci95"], 2))  # fmt: skip
+    _show(table)
