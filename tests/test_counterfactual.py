@@ -150,3 +150,12 @@ def test_the_input_ceiling_replays_episodes_exactly_and_trains_a_privileged_stud
     for figures in out["students"].values():
         assert -1.0 <= figures["kendall_tau"] <= 1.0 and figures["decisions"] == out["test_decisions"]
         assert figures["argmax"]["drawn"] == 4
+
+
+def test_label_scaling_trains_one_student_per_label_set_and_scores_all_on_the_same_decisions(audited_store):
+    from veritas_core.analysis.selection_replay import label_scaling
+
+    env, store, ids = audited_store
+    out = label_scaling(store, {"two": ids[:2], "four": ids[:4]}, ids[4:], env.camera, steps=30)
+    assert [m["train_episodes"] for m in out["students"].values()] == [2, 4] and out["test_episodes"] == 1
+    assert {m["decisions"] for m in out["students"].values()} == {out["test_decisions"]}

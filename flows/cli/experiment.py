@@ -239,6 +239,7 @@ def experiment_input_ceiling(
     checkpoint: Annotated[str, typer.Option(help="checkpoint id whose audited episodes are used")],
     model: Annotated[str, typer.Option(help="held-out decisions: the audited episodes this model steered")],
     test_split: Annotated[str, typer.Option(help="split of the held-out episodes")] = "test",
+    batch: Annotated[list[str] | None, typer.Option(help="only these held-out batch ids (repeatable)")] = None,
     set_: SetOption = None,
     steps: Annotated[int, typer.Option(help="gradient steps per ensemble member")] = 2000,
     out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/)")] = None,
@@ -261,13 +262,14 @@ def experiment_input_ceiling(
         ["episode_id", "checkpoint_id", "verifier", "n", "split", "audit_s", "round"]).to_pylist()  # fmt: skip
     train = [r["episode_id"] for r in rows if r["checkpoint_id"] == checkpoint and r["split"] == "train"
              and r["verifier"] == "first_sample" and r["round"] == 0 and (r["audit_s"] or 0) > 0]  # fmt: skip
-    test = steered_episodes(store, model, checkpoint, test_split, None, version)
+    test = steered_episodes(store, model, checkpoint, test_split, batch, version)
     if not train or not test:
         typer.echo(f"error: {len(train)} audited collection and {len(test)} held-out episodes found", err=True)
         raise typer.Exit(1)
     report = input_ceiling(store, train, test, verifier_camera(experiment), version, steps=steps)
     report = {"experiment": "input-ceiling", "config": experiment.name, "checkpoint": checkpoint,
-              "held_out": {"model": model, "split": test_split}, "store_version": version,
+              "held_out": {"model": model, "split": test_split, "batches": sorted(batch or [])},
+              "store_version": version,
               "command": "veritas experiment input-ceiling " + " ".join(sys.argv[3:]), **report}  # fmt: skip
     if out:
         from veritas_core.atomic_io import atomic_write_bytes
@@ -280,4 +282,64 @@ def experiment_input_ceiling(
         a, c = m["argmax"], m["conservative"]
         table.add_row(name, f"{m['kendall_tau']:.3f}", _cell(a["efficiency"], a["efficiency_ci95"], 2),
                       f"{a['harm']:.3f}", _cell(c["efficiency"], c["efficiency_ci95"], 2))  # fmt: skip
+    _show(table)
+
+
+def _audited_collection(rows: list[dict], checkpoint: str, spec: str) -> list[str]:
+    """Episode ids of `ROUND:VERIFIER[+ROUND:VERIFIER...]`, audited collection episodes of `checkpoint`; a trailing
+    `/2` keeps every other episode (half the labels)."""
+    spec, half = (spec[:-2], True) if spec.endswith("/2") else (spec, False)
+    ids = []
+    for part in spec.split("+"):
+        round_k, _, verifier = part.partition(":")
+        ids += sorted(r["episode_id"] for r in rows
+                      if r["checkpoint_id"] == checkpoint and r["split"] == "train" and r["round"] == int(round_k)
+                      and r["verifier"] == verifier and (r["audit_s"] or 0) > 0)  # fmt: skip
+    return ids[::2] if half else ids
+
+
+@experiment_app.command("label-scaling")
+def experiment_label_scaling(
+    config: ConfigPath,
+    checkpoint: Annotated[str, typer.Option(help="checkpoint id whose audited collection episodes are used")],
+    train: Annotated[list[str], typer.Option(help="NAME=ROUND:VERIFIER[+ROUND:VERIFIER][/2] (repeatable)")],
+    test: Annotated[str, typer.Option(help="held-out ROUND:VERIFIER (other collection layouts)")] = "0:first_sample",
+    set_: SetOption = None,
+    out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/)")] = None,
+) -> None:
+    """The counterfactual student trained on growing sets of simulator labels (audited collection episodes of the
+    flywheel's rounds), all scored on the same held-out collection decisions of another round's layouts: does more
+    labelled data lift its ranking? Collection layouts only (veritas_core/analysis/selection_replay.py)."""
+    import sys
+
+    from veritas_core.analysis.selection_replay import label_scaling
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.pipeline.flywheel import verifier_camera
+
+    experiment = _load_or_exit(config, set_)
+    store = EpisodeStore(experiment.data_root / "store")
+    version = store.version()
+    rows = store.episodes(version, frames=False).select(
+        ["episode_id", "checkpoint_id", "verifier", "split", "audit_s", "round"]).to_pylist()  # fmt: skip
+    sets = {name: _audited_collection(rows, checkpoint, spec) for name, _, spec in (t.partition("=") for t in train)}
+    held_out = _audited_collection(rows, checkpoint, test)
+    empty = [name for name, ids in sets.items() if not ids] + ([] if held_out else ["--test"])
+    if empty:
+        typer.echo(f"error: no audited collection episodes for {', '.join(empty)}", err=True)
+        raise typer.Exit(1)
+    report = label_scaling(store, sets, held_out, verifier_camera(experiment), version)
+    report = {"experiment": "label-scaling", "config": experiment.name, "checkpoint": checkpoint, "train": train,
+              "test": test, "store_version": version,
+              "command": "veritas experiment label-scaling " + " ".join(sys.argv[3:]), **report}  # fmt: skip
+    if out:
+        from veritas_core.atomic_io import atomic_write_bytes
+
+        atomic_write_bytes(out, json.dumps(report, indent=1).encode())
+    table = Table(title=f"student by labels: {report['test_decisions']} held-out decisions ({test}), argmax at N")
+    for column in ("trained on", "episodes", "kendall tau", "efficiency [95% CI]", "harm"):
+        table.add_column(column)
+    for name, m in report["students"].items():
+        a = m["argmax"]
+        table.add_row(name, str(m["train_episodes"]), f"{m['kendall_tau']:.3f}",
+                      _cell(a["efficiency"], a["efficiency_ci95"], 2), f"{a['harm']:.3f}")  # fmt: skip
     _show(table)

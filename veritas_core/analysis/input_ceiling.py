@@ -19,8 +19,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from veritas_core.analysis.audit import kendall_tau_b
-from veritas_core.analysis.selection_replay import ensemble_scores, replay_rules
+from veritas_core.analysis.selection_replay import ranking_figures, subset
 
 STAGES = ("failed", "reach", "grasped", "released", "success")
 
@@ -81,25 +80,6 @@ def with_scene_state(decisions, keys: list[tuple[str, int]], states: dict):
     extra = np.stack([states[k] for k in keys])
     tiled = np.broadcast_to(extra[:, None, :], (*decisions.x.shape[:2], extra.shape[1]))
     return replace(decisions, x=np.concatenate([decisions.x, tiled], axis=-1))
-
-
-def subset(decisions, episodes: set[str]):
-    keep = np.array([e in episodes for e in decisions.episode])
-    return replace(decisions, x=decisions.x[keep], potential=decisions.potential[keep], mask=decisions.mask[keep],
-                   episode=decisions.episode[keep])  # fmt: skip
-
-
-def ranking_figures(model, decisions) -> dict:
-    """Argmax and conservative replayed at the full N, and the mean tau-b of the ensemble mean with the potentials
-    over decisions where the potentials differ."""
-    members = ensemble_scores(model, decisions)
-    potentials = [decisions.potential[i, decisions.mask[i]] for i in range(len(decisions))]
-    n = max(len(p) for p in potentials)
-    replay = replay_rules(members, potentials, list(decisions.episode), ("argmax", "conservative"), (n,))[str(n)]
-    taus = [kendall_tau_b(m.mean(axis=0), p) if np.ptp(m.mean(axis=0)) > 0 else 0.0
-            for m, p in zip(members, potentials, strict=True) if np.ptp(p) > 0]  # fmt: skip
-    return {"kendall_tau": float(np.mean([t for t in taus if t is not None])), "decisions": len(decisions),
-            **{rule: replay["rules"][rule] for rule in ("argmax", "conservative")}}  # fmt: skip
 
 
 def input_ceiling(store, train_ids: list[str], test_ids: list[str], camera, version: int | None = None,

@@ -42,6 +42,7 @@ above candidate 0 (a vote in 0..1), against the share of those decisions where t
 from __future__ import annotations
 
 from collections import defaultdict
+from dataclasses import replace
 
 import numpy as np
 
@@ -241,3 +242,40 @@ def steered_episodes(store, model: str, checkpoint: str | None = None, split: st
             if model in (r["verifier_params"] or "") and (r["audit_s"] or 0) > 0
             and (checkpoint is None or r["checkpoint_id"] == checkpoint) and (split is None or r["split"] == split)
             and (not batches or r["batch_id"] in batches)]  # fmt: skip
+
+
+def subset(decisions, episodes: set[str]):
+    """The decisions of some episodes only."""
+    keep = np.array([e in episodes for e in decisions.episode])
+    return replace(decisions, x=decisions.x[keep], potential=decisions.potential[keep], mask=decisions.mask[keep],
+                   episode=decisions.episode[keep])  # fmt: skip
+
+
+def ranking_figures(model, decisions) -> dict:
+    """A model's ranking of held-out decisions: argmax and conservative replayed at the full N, and the mean tau-b
+    of the ensemble mean with the potentials over decisions where the potentials differ."""
+    members = ensemble_scores(model, decisions)
+    potentials = [decisions.potential[i, decisions.mask[i]] for i in range(len(decisions))]
+    n = max(len(p) for p in potentials)
+    replay = replay_rules(members, potentials, list(decisions.episode), ("argmax", "conservative"), (n,))[str(n)]
+    taus = [kendall_tau_b(m.mean(axis=0), p) if np.ptp(m.mean(axis=0)) > 0 else 0.0
+            for m, p in zip(members, potentials, strict=True) if np.ptp(p) > 0]  # fmt: skip
+    return {"kendall_tau": float(np.mean([t for t in taus if t is not None])), "decisions": len(decisions),
+            **{rule: replay["rules"][rule] for rule in ("argmax", "conservative")}}  # fmt: skip
+
+
+def label_scaling(store, train_sets: dict[str, list[str]], test_ids: list[str], camera, version: int | None = None,
+                  steps: int = 2000, seed: int = 0) -> dict:  # fmt: skip
+    """The counterfactual student trained on each of `train_sets` (name -> audited episode ids), all scored on the
+    same held-out audited decisions: does it rank better with more simulator labels?"""
+    from veritas_core.verifiers.counterfactual import CounterfactualSettings, store_decisions, train_counterfactual
+
+    settings = CounterfactualSettings(steps=steps, seed=seed)
+    test = store_decisions(store, test_ids, camera, settings.k, version)
+    out = {"test_decisions": len(test), "test_episodes": len(set(test.episode)), "students": {}}
+    for name, ids in train_sets.items():
+        data = store_decisions(store, ids, camera, settings.k, version)
+        model, _ = train_counterfactual(data, settings)
+        out["students"][name] = {"train_episodes": len(set(data.episode)), "train_decisions": len(data),
+                                 **ranking_figures(model, test)}  # fmt: skip
+    return out
