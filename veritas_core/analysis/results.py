@@ -148,8 +148,10 @@ PROFILE_ROUNDS = {"generalist": ("rounds-generalist",), "specialist": ("rounds-s
 # NAME.dev. Each figure says its split.
 TEST_COMPARISONS = {"n8": "verifiers-specialist-test", "n8.generalist": "verifiers-generalist-test"}
 TEST_SWEEPS = {"": "n-sweep-specialist-test", ".generalist": "n-sweep-generalist-test"}
-# rounds whose collector is the best non-privileged verifier (flywheel with it as verifier.name)
-BEST_ROUNDS = {"best.generalist": ("rounds-generalist-best",), "best.specialist": ("rounds-specialist-best",)}
+# rounds whose collector is the best non-privileged verifier (flywheel with it as verifier.name; the generalist's
+# was run as `--set name=generalist-rounds-student`, the counterfactual student collecting)
+BEST_ROUNDS = {"best.generalist": ("rounds-generalist-best", "rounds-generalist-rounds-student"),
+               "best.specialist": ("rounds-specialist-best",)}  # fmt: skip
 # the two learned routes on the same inputs: simulator labels (counterfactual) and own-log labels (foresight)
 ROUTES = {"student": "counterfactual", "foresight": "foresight"}
 
