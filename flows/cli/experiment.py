@@ -178,6 +178,7 @@ def experiment_replay_selection(
     """Selection rules (argmax, lcb, worst, conservative, soft best-of-N, adaptive N) replayed offline on the
     audited decisions a counterfactual model steered: each rule's potential gain over the policy's own sample,
     harm, and candidates drawn (veritas_core/analysis/selection_replay.py). Decision-level, not success."""
+    import shlex
     import sys
 
     from veritas_core.analysis.selection_replay import replay_store, steered_episodes, trace_scores
@@ -203,7 +204,7 @@ def experiment_replay_selection(
     report = {"experiment": "selection-replay", "config": experiment.name, "checkpoint": checkpoint,
               "trace_verifier": ("veritas" + (f":preset={trace_preset}" if trace_preset else "")) if trace else None,
               "split": split, "batches": sorted(batch or []), "store_version": version, "model_path": model,
-              "command": "veritas experiment replay-selection " + " ".join(sys.argv[3:]), **report}  # fmt: skip
+              "command": "veritas experiment replay-selection " + shlex.join(sys.argv[3:]), **report}  # fmt: skip
     if out:
         from veritas_core.atomic_io import atomic_write_bytes
 
@@ -248,6 +249,7 @@ def experiment_input_ceiling(
     its inputs (re-simulated from the logged actions), against the student, on the same held-out decisions: which
     link holds its ranking (veritas_core/analysis/input_ceiling.py). Trained on the checkpoint's audited plain
     collection episodes (round 0), as the verifier comparison trains the student."""
+    import shlex
     import sys
 
     from veritas_core.analysis.input_ceiling import input_ceiling
@@ -270,7 +272,7 @@ def experiment_input_ceiling(
     report = {"experiment": "input-ceiling", "config": experiment.name, "checkpoint": checkpoint,
               "held_out": {"model": model, "split": test_split, "batches": sorted(batch or [])},
               "store_version": version,
-              "command": "veritas experiment input-ceiling " + " ".join(sys.argv[3:]), **report}  # fmt: skip
+              "command": "veritas experiment input-ceiling " + shlex.join(sys.argv[3:]), **report}  # fmt: skip
     if out:
         from veritas_core.atomic_io import atomic_write_bytes
 
@@ -310,6 +312,7 @@ def experiment_label_scaling(
     """The counterfactual student trained on growing sets of simulator labels (audited collection episodes of the
     flywheel's rounds), all scored on the same held-out collection decisions of another round's layouts: does more
     labelled data lift its ranking? Collection layouts only (veritas_core/analysis/selection_replay.py)."""
+    import shlex
     import sys
 
     from veritas_core.analysis.selection_replay import label_scaling
@@ -330,7 +333,7 @@ def experiment_label_scaling(
     report = label_scaling(store, sets, held_out, verifier_camera(experiment), version)
     report = {"experiment": "label-scaling", "config": experiment.name, "checkpoint": checkpoint, "train": train,
               "test": test, "store_version": version,
-              "command": "veritas experiment label-scaling " + " ".join(sys.argv[3:]), **report}  # fmt: skip
+              "command": "veritas experiment label-scaling " + shlex.join(sys.argv[3:]), **report}  # fmt: skip
     if out:
         from veritas_core.atomic_io import atomic_write_bytes
 
