@@ -304,7 +304,9 @@ def _audited_collection(rows: list[dict], checkpoint: str, spec: str) -> list[st
 def experiment_label_scaling(
     config: ConfigPath,
     checkpoint: Annotated[str, typer.Option(help="checkpoint id whose audited collection episodes are used")],
-    train: Annotated[list[str], typer.Option(help="NAME=ROUND:VERIFIER[+ROUND:VERIFIER][/2] (repeatable)")],
+    train: Annotated[
+        list[str], typer.Option(help="NAME=ROUND:VERIFIER, several joined by +, a trailing /2 for half (repeatable)")
+    ],
     test: Annotated[str, typer.Option(help="held-out ROUND:VERIFIER (other collection layouts)")] = "0:first_sample",
     set_: SetOption = None,
     out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/)")] = None,
