@@ -154,6 +154,22 @@ def experiment_results(
                f"({section.count('### ')} experiments); picture {plotted}")  # fmt: skip
 
 
+def _replay_report(name: str, experiment, version: int | None, out: Path | None, report: dict,
+                   command: str | None = None, **meta) -> dict:  # fmt: skip
+    """A replay's summary: what it is, the config, the store version and the command as typed (shell-quoted, so it
+    runs as recorded), then `meta` and the report; written atomically to `out` when given."""
+    import shlex
+    import sys
+
+    report = {"experiment": name, "config": experiment.name, **meta, "store_version": version,
+              "command": f"veritas experiment {command or name} " + shlex.join(sys.argv[3:]), **report}  # fmt: skip
+    if out:
+        from veritas_core.atomic_io import atomic_write_bytes
+
+        atomic_write_bytes(out, json.dumps(report, indent=1).encode())
+    return report
+
+
 def _cell(value: float | None, interval, digits: int) -> str:
     text = "-" if value is None else f"{value:.{digits}f}"
     if interval and interval[0] is not None:
@@ -178,9 +194,6 @@ def experiment_replay_selection(
     """Selection rules (argmax, lcb, worst, conservative, soft best-of-N, adaptive N) replayed offline on the
     audited decisions a counterfactual model steered: each rule's potential gain over the policy's own sample,
     harm, and candidates drawn (veritas_core/analysis/selection_replay.py). Decision-level, not success."""
-    import shlex
-    import sys
-
     from veritas_core.analysis.selection_replay import replay_store, steered_episodes, trace_scores
     from veritas_core.data.store import EpisodeStore
 
@@ -201,14 +214,11 @@ def experiment_replay_selection(
     except (ValueError, FileNotFoundError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    report = {"experiment": "selection-replay", "config": experiment.name, "checkpoint": checkpoint,
-              "trace_verifier": ("veritas" + (f":preset={trace_preset}" if trace_preset else "")) if trace else None,
-              "split": split, "batches": sorted(batch or []), "store_version": version, "model_path": model,
-              "command": "veritas experiment replay-selection " + shlex.join(sys.argv[3:]), **report}  # fmt: skip
-    if out:
-        from veritas_core.atomic_io import atomic_write_bytes
-
-        atomic_write_bytes(out, json.dumps(report, indent=1).encode())
+    report = _replay_report("selection-replay", experiment, version, out, report, "replay-selection",
+                            checkpoint=checkpoint,
+                            trace_verifier=("veritas" + (f":preset={trace_preset}" if trace_preset else ""))
+                            if trace else None, split=split, batches=sorted(batch or []),
+                            model_path=model)  # fmt: skip
     if json_out:
         _print_json(report)
         return
@@ -249,9 +259,6 @@ def experiment_input_ceiling(
     its inputs (re-simulated from the logged actions), against the student, on the same held-out decisions: which
     link holds its ranking (veritas_core/analysis/input_ceiling.py). Trained on the checkpoint's audited plain
     collection episodes (round 0), as the verifier comparison trains the student."""
-    import shlex
-    import sys
-
     from veritas_core.analysis.input_ceiling import input_ceiling
     from veritas_core.analysis.selection_replay import steered_episodes
     from veritas_core.data.store import EpisodeStore
@@ -262,21 +269,14 @@ def experiment_input_ceiling(
     version = store.version()
     rows = store.episodes(version, frames=False).select(
         ["episode_id", "checkpoint_id", "verifier", "n", "split", "audit_s", "round"]).to_pylist()  # fmt: skip
-    train = [r["episode_id"] for r in rows if r["checkpoint_id"] == checkpoint and r["split"] == "train"
-             and r["verifier"] == "first_sample" and r["round"] == 0 and (r["audit_s"] or 0) > 0]  # fmt: skip
+    train = _audited_collection(rows, checkpoint, "0:first_sample")
     test = steered_episodes(store, model, checkpoint, test_split, batch, version)
     if not train or not test:
         typer.echo(f"error: {len(train)} audited collection and {len(test)} held-out episodes found", err=True)
         raise typer.Exit(1)
     report = input_ceiling(store, train, test, verifier_camera(experiment), version, steps=steps)
-    report = {"experiment": "input-ceiling", "config": experiment.name, "checkpoint": checkpoint,
-              "held_out": {"model": model, "split": test_split, "batches": sorted(batch or [])},
-              "store_version": version,
-              "command": "veritas experiment input-ceiling " + shlex.join(sys.argv[3:]), **report}  # fmt: skip
-    if out:
-        from veritas_core.atomic_io import atomic_write_bytes
-
-        atomic_write_bytes(out, json.dumps(report, indent=1).encode())
+    report = _replay_report("input-ceiling", experiment, version, out, report, checkpoint=checkpoint,
+                            held_out={"model": model, "split": test_split, "batches": sorted(batch or [])})  # fmt: skip
     table = Table(title=f"PRIVILEGED reference: {report['test_decisions']} held-out decisions, argmax at N")
     for column in ("student", "kendall tau", "efficiency [95% CI]", "harm", "conservative: efficiency"):
         table.add_column(column)
@@ -314,9 +314,6 @@ def experiment_label_scaling(
     """The counterfactual student trained on growing sets of simulator labels (audited collection episodes of the
     flywheel's rounds), all scored on the same held-out collection decisions of another round's layouts: does more
     labelled data lift its ranking? Collection layouts only (veritas_core/analysis/selection_replay.py)."""
-    import shlex
-    import sys
-
     from veritas_core.analysis.selection_replay import label_scaling
     from veritas_core.data.store import EpisodeStore
     from veritas_core.pipeline.flywheel import verifier_camera
@@ -333,13 +330,8 @@ def experiment_label_scaling(
         typer.echo(f"error: no audited collection episodes for {', '.join(empty)}", err=True)
         raise typer.Exit(1)
     report = label_scaling(store, sets, held_out, verifier_camera(experiment), version)
-    report = {"experiment": "label-scaling", "config": experiment.name, "checkpoint": checkpoint, "train": train,
-              "test": test, "store_version": version,
-              "command": "veritas experiment label-scaling " + shlex.join(sys.argv[3:]), **report}  # fmt: skip
-    if out:
-        from veritas_core.atomic_io import atomic_write_bytes
-
-        atomic_write_bytes(out, json.dumps(report, indent=1).encode())
+    report = _replay_report("label-scaling", experiment, version, out, report, checkpoint=checkpoint,
+                            train=train, test=test)  # fmt: skip
     table = Table(title=f"student by labels: {report['test_decisions']} held-out decisions ({test}), argmax at N")
     for column in ("trained on", "episodes", "kendall tau", "efficiency [95% CI]", "harm"):
         table.add_column(column)

@@ -88,6 +88,13 @@ def _ratio_interval(episodes: np.ndarray, top: np.ndarray, bottom: np.ndarray, r
     return float(low), float(high)
 
 
+def _pick_figures(gains: np.ndarray, oracle_gain: np.ndarray, episode_of: np.ndarray) -> dict:
+    """Mean gain of the picks over candidate 0 and its share of the oracle's, each with its episode interval."""
+    return {"gain": float(gains.mean()), "gain_ci95": _ratio_interval(episode_of, gains, np.ones(len(gains))),
+            "efficiency": float(gains.sum() / oracle_gain.sum()) if oracle_gain.sum() > 0 else None,
+            "efficiency_ci95": _ratio_interval(episode_of, gains, oracle_gain)}  # fmt: skip
+
+
 def replay_rules(members: list[np.ndarray], potentials: list[np.ndarray], episodes: list[str],
                  rules: tuple[str, ...] = RULE_GRID, n_values: tuple[int, ...] = (2, 4, 8)) -> dict:  # fmt: skip
     """members[i]: decision i's (M, N_i) ensemble scores; potentials[i]: its (N_i,) lookahead potentials (finite);
@@ -111,15 +118,9 @@ def replay_rules(members: list[np.ndarray], potentials: list[np.ndarray], episod
                 ups.append(float(w @ (stages > stages[0])))
                 downs.append(float(w @ (stages < stages[0])))
                 drawn.append(spent)
-            gains_a = np.array(gains)
-            ones = np.ones(len(rows))
-            per_rule[rule] = {
-                "gain": float(gains_a.mean()), "gain_ci95": _ratio_interval(episode_of, gains_a, ones),
-                "efficiency": float(gains_a.sum() / oracle_gain.sum()) if oracle_gain.sum() > 0 else None,
-                "efficiency_ci95": _ratio_interval(episode_of, gains_a, oracle_gain),
-                "harm": float(np.mean(harms)), "stage_up": float(np.mean(ups)), "stage_down": float(np.mean(downs)),
-                "drawn": float(np.mean(drawn)),
-            }  # fmt: skip
+            per_rule[rule] = {**_pick_figures(np.array(gains), oracle_gain, episode_of), "harm": float(np.mean(harms)),
+                              "stage_up": float(np.mean(ups)), "stage_down": float(np.mean(downs)),
+                              "drawn": float(np.mean(drawn))}  # fmt: skip
         out[str(n)] = {"decisions": len(rows), "episodes": len(set(episode_of)),
                        "oracle_gain": float(oracle_gain.mean()), "rules": per_rule}  # fmt: skip
     return out
@@ -165,12 +166,9 @@ def trace_combination(members: list[np.ndarray], trace: list[np.ndarray], potent
             harms.append(p[chosen] < p[0] - 1e-9)
             if np.ptp(p) > 0:
                 taus.append(kendall_tau_b(combined, p) if np.ptp(combined) > 0 else 0.0)
-        gains_a = np.array(gains)
         out["trace alone" if np.isinf(w) else f"w={w:g}"] = {
-            "gain": float(gains_a.mean()), "gain_ci95": _ratio_interval(episode_of, gains_a, np.ones(len(gains))),
-            "efficiency": float(gains_a.sum() / oracle_gain.sum()) if oracle_gain.sum() > 0 else None,
-            "efficiency_ci95": _ratio_interval(episode_of, gains_a, oracle_gain),
-            "harm": float(np.mean(harms)), "kendall_tau": float(np.mean([t for t in taus if t is not None])),
+            **_pick_figures(np.array(gains), oracle_gain, episode_of), "harm": float(np.mean(harms)),
+            "kendall_tau": float(np.mean([t for t in taus if t is not None])),
         }  # fmt: skip
     return out
 
