@@ -236,3 +236,16 @@ def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root):
     batch = LeRobotGenerator(result.checkpoint).sample(obs, env.instruction, 4, seed=0)
     env.close()
     assert batch.actions.shape == (4, 8, 7) and np.all(np.isfinite(batch.actions))
+
+    # Fine-tuning labels the instructions of the data it trains on (D_auto holds the evaluation tasks' own, which
+    # the corpus rarely uses), keeps the labels beside the tuned weights and points the config at them
+    from veritas_core.training.finetune import finetune, grounding_labels
+
+    tuned = finetune(result.checkpoint, result.dataset, data_root, steps=2, lr=1e-4, batch_size=4)
+    tuned_config = json.loads((tuned / "config.json").read_text())
+    assert tuned_config["grounding_labels_path"] == str(tuned / "veritas_grounding.json")
+    assert set(json.loads((tuned / "veritas_grounding.json").read_text())) == set(instructions)
+    assert "grounding_loss:" in (tuned.parent / "train.log").read_text()
+    eggplant = grounding_labels(["put eggplant into yellow basket", "dance"])
+    assert {k: [SCENE_CLASSES[i] for i in v] for k, v in eggplant.items()} == {
+        "put eggplant into yellow basket": ["eggplant", "basket"]}

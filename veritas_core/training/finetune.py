@@ -101,6 +101,48 @@ def _finetune_run_class():
     return FinetuneRun
 
 
+def grounding_labels(instructions) -> dict[str, list[int]]:
+    """[source slot, target slot] for each of `instructions` that phrases one of the suite's tasks (an evaluation
+    task's own instruction or any corpus phrasing), from the task definitions, as pretraining labels its demos.
+
+    Why fine-tuning needs its own: the base checkpoint's labels file holds the corpus's phrasings only, and the
+    generalist's corpus rarely uses an evaluation task's own instruction, which is all D_auto holds. Its frames then
+    train the slot attention with the flow loss alone, and the grounding the corpus taught erodes round by round
+    (the student-collecting rounds: wrong-object endings 3 -> 24 of 200; none on the one task whose instruction
+    the corpus file held)."""
+    from veritas_core.envs.tabletop.corpus import CORPUS, phrasings
+    from veritas_core.generators.features import SCENE_CLASSES
+
+    known: dict[str, list[int]] = {}
+    for name, spec in CORPUS.items():
+        slots = [SCENE_CLASSES.index(spec.source), SCENE_CLASSES.index(spec.target)]
+        for text in phrasings(name):
+            known.setdefault(text, slots)
+    return {text: known[text] for text in instructions if text in known}
+
+
+def _trains_grounding(config: dict) -> bool:
+    return config.get("type") == "veritas_flow" and bool(config.get("grounding_loss_weight"))
+
+
+def _write_grounding_labels(config: dict, view: Path) -> dict[str, str]:
+    """For a veritas_flow checkpoint trained with the grounding loss: the labels of the dataset's own
+    instructions written into the view's meta, and the policy argument that points the loss at them."""
+    if not _trains_grounding(config):
+        return {}
+    import pyarrow.parquet as pq
+
+    from veritas_core.generators.demos import GROUNDING_FILE
+
+    instructions = pq.read_table(view / "meta" / "tasks.parquet").column("task").to_pylist()
+    labels = grounding_labels(instructions)
+    if not labels:
+        return {}
+    path = view / "meta" / GROUNDING_FILE
+    path.write_text(json.dumps(labels, indent=1, sort_keys=True))
+    return {"grounding_labels_path": str(path)}
+
+
 def lineage_of(checkpoint: Path) -> dict:
     path = Path(checkpoint) / LINEAGE_FILE
     return json.loads(path.read_text()) if path.is_file() else {"kind": "external", "checkpoint": str(checkpoint)}
@@ -126,6 +168,9 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
     inputs = {"parent": parent_id or str(base), "parent_id": parent_id,
               "dataset": dataset.name, "selection_id": export.get("selection", {}).get("selection_id"),
               "steps": steps, "lr": lr, "batch_size": batch_size, "seed": seed, "stats": "base"}  # fmt: skip
+    base_config = json.loads((base / "config.json").read_text())
+    if _trains_grounding(base_config):  # never reuse a tune made without its data's labels; others keep their ids
+        inputs["grounding_labels"] = "dataset instructions"
     finetune_id = content_hash(inputs)
     final = Path(root) / "checkpoints" / f"ft-{finetune_id}"
 
@@ -140,13 +185,22 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
             if feature in base_stats:
                 stats[feature] = base_stats[feature]
         (view / "meta" / "stats.json").write_text(json.dumps(stats))
-        config = json.loads((base / "config.json").read_text())
-        plugin = FLOW_PLUGIN if config.get("type") == "veritas_flow" else None
+        plugin = FLOW_PLUGIN if base_config.get("type") == "veritas_flow" else None
+        grounding = _write_grounding_labels(base_config, view)
         run = FinetuneRun(view, f"local/{dataset.name}", work / "train", steps=steps, batch_size=batch_size, lr=lr,
-                          seed=seed, init_from=base, plugin=plugin)  # fmt: skip
+                          seed=seed, init_from=base, plugin=plugin, policy_args=grounding)  # fmt: skip
         target.mkdir()
         model = run_lerobot_train(run, target / "train.log", threads=threads, on_progress=on_progress)
         shutil.move(str(model), target / "pretrained_model")
+        if grounding:  # the view goes with the build: the labels stay beside the weights, where the next round's
+            # fine-tune (or a user's lerobot-train from this checkpoint) finds them
+            from veritas_core.generators.demos import GROUNDING_FILE
+
+            kept = final / "pretrained_model" / GROUNDING_FILE
+            shutil.copy(grounding["grounding_labels_path"], target / "pretrained_model" / GROUNDING_FILE)
+            saved = json.loads((target / "pretrained_model" / "config.json").read_text())
+            saved["grounding_labels_path"] = str(kept)
+            atomic_write_bytes(target / "pretrained_model" / "config.json", json.dumps(saved, indent=4).encode())
         # Beside the tuned checkpoint, wherever the base's was found (beside it, or in the dataset a plain
         # lerobot-train run recorded): the dataset view this one trained on is gone once the build ends.
         from veritas_core.generators.lerobot_adapter import find_encoder
