@@ -248,4 +248,5 @@ def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root):
     assert "grounding_loss:" in (tuned.parent / "train.log").read_text()
     eggplant = grounding_labels(["put eggplant into yellow basket", "dance"])
     assert {k: [SCENE_CLASSES[i] for i in v] for k, v in eggplant.items()} == {
-        "put eggplant into yellow basket": ["eggplant", "basket"]}
+        "put eggplant into yellow basket": ["eggplant", "basket"]
+    }
