@@ -6,14 +6,52 @@ SIGTERM and SIGHUP actions end the interpreter without running either, which lef
 90 minutes after a `make test` stopped by SIGTERM. Turned into an exception, the signal unwinds the process
 instead: context managers exit, atexit hooks run, children stop. SIGINT already raises KeyboardInterrupt.
 SIGKILL cannot be caught; the server then stays up, as any child of a killed process does.
+
+Unwinding is not enough while tasks are in flight: Prefect runs them in worker threads, and the interpreter joins
+every such thread before its atexit hooks run, so a flywheel told to stop kept collecting until its rollout tasks
+finished (minutes), server and all. So a signal also starts a grace period; if the process is still there when it
+ends, its child processes are told to stop (rollout workers commit whole episodes only, so nothing committed is
+lost, and a rerun resumes), the atexit hooks run (the server stops) and the process exits.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
+import os
 import signal
 import threading
+import time
+from pathlib import Path
 
 SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+GRACE_S = 15.0  # for in-flight work to unwind by itself before it is stopped
+
+
+def _children() -> list[int]:
+    """This process's direct children (Linux /proc; none found elsewhere): multiprocessing workers and the
+    subprocesses it started alike (a lerobot-train run, the Prefect server)."""
+    me, found = os.getpid(), []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if fields and int(fields[1]) == me:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _finish_after(grace_s: float, code: int) -> None:
+    def finish() -> None:
+        time.sleep(grace_s)
+        for pid in _children():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGTERM)
+        atexit._run_exitfuncs()
+        os._exit(code)
+
+    threading.Thread(target=finish, name="veritas-shutdown", daemon=True).start()
 
 
 def end_with_signals(exception: type[BaseException] = SystemExit) -> None:
@@ -25,6 +63,7 @@ def end_with_signals(exception: type[BaseException] = SystemExit) -> None:
 
     def unwind(signum, frame):
         signal.signal(signum, signal.SIG_DFL)
+        _finish_after(GRACE_S, 128 + signum)
         if exception is SystemExit:
             raise SystemExit(128 + signum)
         raise exception()

@@ -323,35 +323,45 @@ def test_schedule_validates_the_cron_and_needs_a_server(tmp_path, monkeypatch):
 
 
 def test_a_command_stopped_by_sigterm_stops_the_prefect_server_it_started(tmp_path):
-    """Issue: an orphaned uvicorn still serving 90 minutes after its `make test` was stopped. Here a process that
-    imports the CLI starts Prefect's temporary server as a flow run would, gets SIGTERM, and takes the server
-    with it."""
+    """Issue: an orphaned uvicorn still serving 90 minutes after its `make test` was stopped; and a flywheel told
+    to stop that went on collecting until its in-flight rollout tasks ended. Here a process that imports the CLI
+    starts Prefect's temporary server as a flow run would, a worker process and a thread that will not end soon,
+    gets SIGTERM, and ends within its grace period, taking the server and the worker with it."""
     script = (
-        "import sys, time\n"
-        "import flows.cli\n"
+        "import multiprocessing, sys, threading, time\n"
+        "import flows.cli, flows.shutdown\n"
         "from prefect.server.api.server import SubprocessASGIServer\n"
-        "server = SubprocessASGIServer()\n"
-        "server.start(timeout=120)\n"
-        "print(server.server_process.pid, flush=True)\n"
-        "time.sleep(300)\n"
+        "flows.shutdown.GRACE_S = 1.0\n"
+        "if __name__ == '__main__':\n"
+        "    server = SubprocessASGIServer()\n"
+        "    server.start(timeout=120)\n"
+        "    worker = multiprocessing.get_context('spawn').Process(target=time.sleep, args=(300,))\n"
+        "    worker.start()\n"
+        "    threading.Thread(target=time.sleep, args=(300,)).start()  # a task in flight: joined at exit\n"
+        "    print(server.server_process.pid, worker.pid, flush=True)\n"
+        "    time.sleep(300)\n"
     )
     env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect")}
     process = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
     try:
-        server_pid = int(process.stdout.readline())
+        server_pid, worker_pid = map(int, process.stdout.readline().split())
         os.kill(server_pid, 0)  # it is up
         process.send_signal(signal.SIGTERM)
-        assert process.wait(timeout=60) == 128 + signal.SIGTERM
+        assert process.wait(timeout=60) == 128 + signal.SIGTERM  # not after the in-flight thread's 300 s
     finally:
         if process.poll() is None:
             process.kill()
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:
-        try:
-            os.kill(server_pid, 0)
-        except ProcessLookupError:
-            break
-        time.sleep(0.2)
-    else:
-        os.kill(server_pid, signal.SIGKILL)
-        raise AssertionError(f"the Prefect server {server_pid} outlived the process that started it")
+    for pid, what in ((server_pid, "the Prefect server"), (worker_pid, "a worker process")):
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                os.kill(pid, 0)
+                with open(f"/proc/{pid}/stat") as stat:  # a zombie awaiting init's reap has ended
+                    if stat.read().rsplit(")", 1)[1].split()[0] == "Z":
+                        break
+            except (ProcessLookupError, FileNotFoundError):
+                break
+            time.sleep(0.2)
+        else:
+            os.kill(pid, signal.SIGKILL)
+            raise AssertionError(f"{what} ({pid}) outlived the process that started it")
