@@ -122,7 +122,9 @@ def grounding_labels(instructions) -> dict[str, list[int]]:
 
 
 def _trains_grounding(config: dict) -> bool:
-    return config.get("type") == "veritas_flow" and bool(config.get("grounding_loss_weight"))
+    """A veritas_flow scene policy (scene_tokens > 0) with the grounding loss on: the only one that reads labels."""
+    return (config.get("type") == "veritas_flow" and bool(config.get("scene_tokens"))
+            and bool(config.get("grounding_loss_weight")))  # fmt: skip
 
 
 def _write_grounding_labels(config: dict, view: Path) -> dict[str, str]:
