@@ -203,7 +203,7 @@ def test_the_grounding_loss_ignores_a_label_on_an_object_out_of_view(tmp_path):
     assert alone["grounding_loss"] < 10  # only the in-view target's label counts
 
 
-def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root):
+def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root, tiny_pretrain):
     from veritas_core.config import ExperimentConfig
     from veritas_core.generators.features import SCENE_CLASSES
     from veritas_core.generators.lerobot_adapter import LeRobotGenerator
@@ -246,6 +246,24 @@ def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root):
     assert tuned_config["grounding_labels_path"] == str(tuned / "veritas_grounding.json")
     assert set(json.loads((tuned / "veritas_grounding.json").read_text())) == set(instructions)
     assert "grounding_loss:" in (tuned.parent / "train.log").read_text()
+    # The slot attention read back on a logged episode's frames (veritas experiment grounding-check)
+    from veritas_core.analysis.grounding_check import attention_check
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.steering.batch import SteerSettings, run_batch
+    from veritas_core.steering.specs import collection_episodes
+
+    store = EpisodeStore(data_root / "grounding-store")
+    settings = SteerSettings(str(result.checkpoint), 1, 8, "first_sample", {}, {"kind": "offline"},
+                             meta={"round": 0, "split": "train"})  # fmt: skip
+    run_batch(settings, collection_episodes("carrot_on_plate", 1, 900_000), store, workers=0)
+    episodes = store.episodes(frames=False).to_pylist()
+    check = attention_check(store, episodes, {"base": result.checkpoint, "tuned": tuned}, decisions=3)
+    read = {name: sum(g["decisions"] for g in groups.values()) for name, groups in check["attention"].items()}
+    assert read == {"base": 3, "tuned": 3} and check["checkpoints"]["base"] == result.checkpoint.parent.name
+    assert all(0 <= g["source_right"] <= 1 and 0 < g["mean_source_weight"] <= 1
+               for groups in check["attention"].values() for g in groups.values() if g["decisions"])  # fmt: skip
+    with pytest.raises(ValueError, match="no slot attention"):
+        attention_check(store, episodes, {"specialist": tiny_pretrain[2].checkpoint})
     eggplant = grounding_labels(["put eggplant into yellow basket", "dance"])
     assert {k: [SCENE_CLASSES[i] for i in v] for k, v in eggplant.items()} == {
         "put eggplant into yellow basket": ["eggplant", "basket"]

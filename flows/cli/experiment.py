@@ -340,3 +340,61 @@ def experiment_label_scaling(
         table.add_row(name, str(m["train_episodes"]), f"{m['kendall_tau']:.3f}",
                       _cell(a["efficiency"], a["efficiency_ci95"], 2), f"{a['harm']:.3f}")  # fmt: skip
     _show(table)
+
+
+@experiment_app.command("grounding-check")
+def experiment_grounding_check(
+    config: ConfigPath,
+    summary: Annotated[Path, typer.Option(help="a flywheel round's summary.json (in its report folder)")],
+    label: Annotated[str, typer.Option(help="whose evaluation episodes: a condition label of that round")] = (
+        "fine-tuned"
+    ),
+    decisions: Annotated[int, typer.Option(min=1, help="decisions read per episode, from its start")] = 6,
+    set_: SetOption = None,
+    out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/audit/)")] = None,
+) -> None:
+    """Which objects a round's base and fine-tuned scene policies attend to on the logged frames of its evaluation
+    episodes, by how the episodes ended: a wrong-object ending with the named object attended is a motion failure,
+    not a grounding one (veritas_core/analysis/grounding_check.py). Reads no simulator state."""
+    from veritas_core.analysis.grounding_check import attention_check
+    from veritas_core.data.store import EpisodeStore
+
+    experiment = _load_or_exit(config, set_)
+    try:
+        round_summary = json.loads(Path(summary).read_text())
+        batches = round_summary["eval_batches"]
+        checkpoints = {
+            "base": Path(round_summary["checkpoint_in"]),
+            "fine-tuned": Path(round_summary["checkpoint_out"]),
+        }
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        typer.echo(f"error: {summary} is not a flywheel round's summary.json ({exc!r})", err=True)
+        raise typer.Exit(1) from None
+    ids = {b["batch_id"] for b in batches if b.get("label") == label}
+    if not ids:
+        labels = sorted({b.get("label") for b in batches})
+        typer.echo(f"error: no evaluation batches labelled {label!r} in {summary}; labels: {', '.join(labels)}",
+                   err=True)  # fmt: skip
+        raise typer.Exit(1)
+    store = EpisodeStore(experiment.data_root / "store")
+    version = store.version()
+    episodes = [e for e in store.episodes(version, frames=False).to_pylist() if e["batch_id"] in ids]
+    try:
+        report = attention_check(store, episodes, checkpoints, decisions=decisions)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    report = _replay_report("grounding-check", experiment, version, out, report, label=label)
+    table = Table(title=f"slot attention on {report['episodes']} logged episodes ({label}), first {decisions} "
+                        f"decisions each")  # fmt: skip
+    for column in ("checkpoint", "episodes ended", "episodes", "decisions", "source right", "target right",
+                   "mean weight on the source"):  # fmt: skip
+        table.add_column(column)
+    for name, groups in report["attention"].items():
+        for group, m in groups.items():
+            cells = [m[k] for k in ("source_right", "target_right", "mean_source_weight")]
+            table.add_row(name, group.replace("_", " "), str(m["episodes"]), str(m["decisions"]),
+                          *("-" if v is None else f"{v:.3f}" for v in cells))  # fmt: skip
+    _show(table)
+    console.print(f"wrong-object endings that never grasped the source: {report['wrong_object_never_grasped']}",
+                  highlight=False)  # fmt: skip

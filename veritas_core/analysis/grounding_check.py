@@ -1,0 +1,90 @@
+"""Which objects a scene policy attends to on logged frames: is a wrong-object ending a grounding failure (the
+instruction's object not picked) or a motion failure (picked, and the arm goes elsewhere)?
+
+veritas_flow's scene encoder (pretrain.observation: scene) picks, for each role (what to move, where to put it), a
+softmax over the detector's object slots; that choice is all of its grounding. Here it is read back on the frames a
+rollout logged (the store keeps each step's camera frame and proprioception), at the first steps of each episode's
+decisions, for any checkpoints on the same frames, grouped by how the episode ended. Reads no simulator state.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from veritas_core.analysis.taxonomy import failure_kind
+
+
+def slot_attention(generator, rgb: np.ndarray, state: np.ndarray, instruction: str) -> np.ndarray:
+    """(2, slots) attention weights of the source and target roles of a scene policy on one frame."""
+    import torch
+
+    from veritas_core.envs.base import Observation
+
+    policy = generator.policy
+    if getattr(policy, "scene", None) is None:
+        raise ValueError(f"{generator.checkpoint} has no slot attention: only a veritas_flow scene policy "
+                         "(pretrain.observation: scene) picks objects by slot")  # fmt: skip
+    observation = Observation(0, np.asarray(state, dtype=np.float32), {}, rgb)
+    with torch.no_grad():
+        batch = generator.preprocessor(generator._frame(observation, instruction))
+        _, logits = policy._condition_and_slot_logits(batch)
+    return logits[0].softmax(-1).numpy()
+
+
+def attention_check(store, episodes: list[dict], checkpoints: dict[str, Path], *, decisions: int = 6) -> dict:
+    """For each checkpoint: at the first step of each of the first `decisions` decisions of each episode, does the
+    source role's top slot name the task's source (and the target role's its target)? Grouped by the episode's
+    ending (`wrong_object` or any other), with the mean weight on the right source slot."""
+    from PIL import Image
+
+    from veritas_core.envs.tabletop.corpus import task_spec
+    from veritas_core.generators.features import SCENE_CLASSES
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+
+    generators = {name: LeRobotGenerator(path) for name, path in checkpoints.items()}
+    counts: dict[str, dict[str, dict[str, float]]] = {
+        name: {g: {"decisions": 0, "source_right": 0, "target_right": 0, "source_weight": 0.0}
+               for g in ("wrong_object", "other")} for name in generators
+    }  # fmt: skip
+    for episode in episodes:
+        group = "wrong_object" if failure_kind(episode) == "wrong_object" else "other"
+        spec = task_spec(episode["task"])
+        source, target = SCENE_CLASSES.index(spec.source), SCENE_CLASSES.index(spec.target)
+        firsts: dict[int, dict] = {}
+        steps = store.steps([episode["episode_id"]], columns=["decision", "state", "frame_png"]).to_pylist()
+        for step in steps:
+            firsts.setdefault(step["decision"], step)
+        frames = [
+            (np.asarray(Image.open(io.BytesIO(s["frame_png"])).convert("RGB")), s["state"])
+            for s in list(firsts.values())[:decisions]
+        ]
+        for name, generator in generators.items():
+            c = counts[name][group]
+            for rgb, state in frames:
+                weights = slot_attention(generator, rgb, state, episode["instruction"])
+                c["decisions"] += 1
+                c["source_right"] += int(weights[0].argmax() == source)
+                c["target_right"] += int(weights[1].argmax() == target)
+                c["source_weight"] += float(weights[0, source])
+    ended = ["wrong_object" if failure_kind(e) == "wrong_object" else "other" for e in episodes]
+    report = {}
+    for name, groups in counts.items():
+        report[name] = {}
+        for group, c in groups.items():
+            n = c["decisions"]
+            report[name][group] = {
+                "episodes": ended.count(group),
+                "decisions": n,
+                "source_right": c["source_right"] / n if n else None,
+                "target_right": c["target_right"] / n if n else None,
+                "mean_source_weight": c["source_weight"] / n if n else None,
+            }
+    from veritas_core.pipeline.versions import checkpoint_id
+
+    never_grasped = [e for e, g in zip(episodes, ended, strict=True) if g == "wrong_object" and not e.get("grasped")]
+    return {"checkpoints": {k: checkpoint_id(v) for k, v in checkpoints.items()}, "episodes": len(episodes),
+            "decisions_per_episode": decisions, "attention": report,
+            "wrong_object_never_grasped": len(never_grasped)}  # fmt: skip
