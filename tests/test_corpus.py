@@ -259,7 +259,7 @@ def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root, tiny
     episodes = store.episodes(frames=False).to_pylist()
     check = attention_check(store, episodes, {"base": result.checkpoint, "tuned": tuned}, decisions=3)
     read = {name: sum(g["decisions"] for g in groups.values()) for name, groups in check["attention"].items()}
-    assert read == {"base": 3, "tuned": 3} and check["checkpoints"]["base"] == result.checkpoint.parent.name
+    assert read == {"base": 3, "tuned": 3}
     assert all(0 <= g["source_right"] <= 1 and 0 < g["mean_source_weight"] <= 1
                for groups in check["attention"].values() for g in groups.values() if g["decisions"])  # fmt: skip
     with pytest.raises(ValueError, match="no slot attention"):

@@ -98,8 +98,10 @@ def artifact_keys() -> set[str]:
 
 
 def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain):
-    """The whole chain twice over, steered by a learned verifier (foresight), which the flywheel retrains every
-    round on the grown store; then the same call again, every task Cached."""
+    """The whole chain twice over, steered by a learned verifier, which the flywheel retrains every round on the
+    grown store: the counterfactual student, trained on simulator labels, so its bootstrap (the plain policy's own
+    sample among N audited candidates) and its steered collection are audited for the next round's labels (foresight
+    collects through the same train-verifier task). Then the same call again, every task Cached."""
     import logging
 
     from flows.flywheel import flywheel
@@ -107,7 +109,7 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     from veritas_core.training.finetune import lineage_chain
 
     config = tiny_flywheel(
-        tiny_pretrain[1], verifier={"name": "foresight"}, experiments={"foresight_steps": 20}
+        tiny_pretrain[1], verifier={"name": "counterfactual"}, experiments={"foresight_steps": 20}
     )  # the session data root: the tiny base is there
     records: list[logging.LogRecord] = []
     handler = logging.Handler(logging.INFO)
@@ -129,17 +131,19 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
                                                               "flywheel-tiny-round-2"]  # fmt: skip
     summaries = [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in result["rounds"]]
     models = [s["learned_verifier"] for s in summaries]
-    assert all(m["verifier"] == "foresight" and m["model"].startswith("learned/foresight-") for m in models)
-    # round 1 learns from the plain policy's bootstrap episodes; round 2 also from round 1's steered ones
+    assert all(m["verifier"] == "counterfactual" and m["model"].startswith("learned/counterfactual-") for m in models)
+    # round 1 learns from the plain policy's audited bootstrap episodes; round 2 also from round 1's steered ones
     assert models[0]["episodes"] == 2 * 2 and models[1]["episodes"] == 2 * 2 * 2
     assert models[0]["model"] != models[1]["model"]
-    assert all(b["verifier"] == "foresight" for s in summaries for b in s["collect"])
+    assert all(b["verifier"] == "counterfactual" and b["sim_labels"] for s in summaries for b in s["collect"])
+    meta = json.loads((Path(config["runtime"]["data_root"]) / models[0]["model"]).with_suffix(".json").read_text())
+    assert meta["episodes"] == 2 * 2 and meta["decisions"] > 0
     chain = lineage_chain(Path(result["checkpoint"]))
     assert [c["kind"] for c in chain] == ["finetune", "finetune", "pretrain"]  # round 2 fine-tuned round 1's
     report = Path(result["rounds"][1]["report"])
     text = report.read_text()
     assert "fine-tuned + steered" in text and "![success per task" in text and "(VLM stand-in)" in text
-    assert (report.parent / "success.png").stat().st_size > 1000 and list((report.parent / "overlays").glob("*.png"))
+    assert (report.parent / "success.png").stat().st_size > 1000  # the student reads no plan: no trace overlays
     keys = artifact_keys()
     for k in (1, 2):  # per round in the UI: the table, the report, and links to where things are
         assert {f"tiny-round-{k}-success", f"tiny-round-{k}-report", f"tiny-round-{k}-checkpoint-link",
@@ -151,6 +155,9 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     collected = {b["batch_id"] for s in summaries for b in s["collect"]}
     train = [(e["batch_id"], e["label"], e["sample_seed"]) for e in episodes if e["batch_id"] in collected]
     assert len(collected) == 2 * 2 and len(train) == len(set(train)) == 2 * 2 * 2  # 2 rounds x 2 tasks x 2 episodes
+    ids = [e["episode_id"] for e in episodes if e["batch_id"] in collected]
+    steps = EpisodeStore(Path(config["runtime"]["data_root"]) / "store").steps(ids, columns=["oracle"]).to_pylist()
+    assert steps and all(len(s["oracle"]) == 2 for s in steps)  # every collected decision carries its N labels
     count = len(episodes)
 
     start = time.perf_counter()
@@ -178,28 +185,6 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert third.result() == result and is_dataset(auto) and has_weights(tuned)
     states = task_run_states([third.state_details.flow_run_id])
     assert sorted(name.split("-")[0] for name, state in states if state != "Cached") == ["finetune", "materialise"]
-
-
-def test_a_flywheel_collecting_with_the_counterfactual_student_audits_what_it_learns_from(harness, tiny_pretrain):
-    """A verifier trained on simulator labels collects: its bootstrap draws N candidates and runs the plain
-    policy's own, audited; its steered collection is audited too, so the next round has more labels."""
-    from flows.flywheel import flywheel
-    from veritas_core.data.store import EpisodeStore
-
-    config = tiny_flywheel(tiny_pretrain[1], verifier={"name": "counterfactual"}, flywheel={"rounds": 1},
-                           experiments={"foresight_steps": 20})  # fmt: skip
-    result = flywheel(config)
-    summary = json.loads((Path(result["rounds"][0]["report"]).parent / "summary.json").read_text())
-    model = summary["learned_verifier"]
-    assert model["verifier"] == "counterfactual" and model["model"].startswith("learned/counterfactual-")
-    assert all(b["verifier"] == "counterfactual" and b["sim_labels"] for b in summary["collect"])
-    store = EpisodeStore(Path(config["runtime"]["data_root"]) / "store")
-    collected = [b["batch_id"] for b in summary["collect"]]
-    ids = [e["episode_id"] for e in store.episodes().to_pylist() if e["batch_id"] in collected]
-    steps = store.steps(ids, columns=["candidates", "oracle"]).to_pylist()
-    assert steps and all(len(s["oracle"]) == 2 for s in steps)  # every collected decision carries its labels
-    meta = json.loads((Path(config["runtime"]["data_root"]) / model["model"]).with_suffix(".json").read_text())
-    assert meta["episodes"] == 2 * 2 and meta["decisions"] > 0  # learned from the audited bootstrap
 
 
 KILL_DURING_ROLLOUTS = """
@@ -248,8 +233,10 @@ def test_a_flywheel_killed_during_rollouts_resumes_without_duplicates(harness, t
     from veritas_core.data.store import EpisodeStore
 
     checkpoint = str(tiny_pretrain[2].checkpoint)
+    # what is resumed is the collection: the rest of the round is the two-round test's, so evaluated lightly here
     config = tiny_flywheel(tmp_path, generator={"kind": "lerobot", "checkpoint": checkpoint},
-                           rollout={"episodes_per_task": 4}, flywheel={"rounds": 1},
+                           rollout={"episodes_per_task": 4}, evaluate={"episodes_per_task": 1},
+                           flywheel={"rounds": 1, "evaluate_steered": False},
                            finetune={"mix_pretrain_fraction": 0.0})  # fmt: skip
     store = EpisodeStore(tmp_path / "store")
     env = {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value(), "PYTHONPATH": str(ROOT)}
@@ -274,6 +261,8 @@ def test_a_flywheel_killed_during_rollouts_resumes_without_duplicates(harness, t
     summary = json.loads((Path(result["rounds"][0]["report"]).parent / "summary.json").read_text())
     assert sum(b["resumed"] for b in summary["collect"]) >= 2  # the killed run's episodes were kept, not re-run
     assert sum(b["trials"] for b in summary["collect"]) == 8
+    report = Path(result["rounds"][0]["report"])  # VERITAS collected (the default): its plans drawn on the frames
+    assert "## Trace overlays" in report.read_text() and list((report.parent / "overlays").glob("*.png"))
 
 
 def test_rollouts_fan_out_on_a_dask_cluster_bound_to_localhost(harness, tiny_pretrain, tmp_path, monkeypatch):

@@ -103,15 +103,22 @@ def test_the_library_has_few_flat_modules_beside_its_packages():
                     "shipped", "staging"}  # fmt: skip
 
 
-def test_importing_every_veritas_core_module_does_not_load_prefect():
+def test_importing_every_veritas_core_module_loads_no_prefect_and_lerobot_leaves_the_root_logger_alone():
+    """One interpreter for both import checks (each costs a LeRobot-sized import): the library never imports
+    Prefect; and a LeRobot import that logs would otherwise install Python's default root handler, and `make demo`
+    printed every Prefect task log as `INFO:prefect.task_runs:...`."""
     modules = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts) for p in (ROOT / "veritas_core").rglob("*.py"))
     code = (
-        "import importlib, sys\n"
+        "from veritas_core.runtime_env import apply_project_env; apply_project_env()\n"
+        "import importlib, logging, sys\n"
         f"for m in {modules!r}: importlib.import_module(m.removesuffix('.__init__'))\n"
         "print('prefect' in sys.modules)\n"
+        "import lerobot.policies.factory\n"
+        "print(sum(type(h) is logging.StreamHandler for h in logging.getLogger().handlers))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
-    assert out.stdout.strip() == "False"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-2:] == ["False", "0"]
 
 
 def test_datasets_folder_is_data_not_a_package_and_hf_datasets_wins():
@@ -156,17 +163,3 @@ def test_a_fresh_checkout_gets_its_prefect_home(tmp_path):
 def test_python_version_is_pinned_for_pyenv_and_uv():
     assert (ROOT / ".python-version").read_text().strip() == "3.12.1"
     assert sys.version_info[:2] == (3, 12)
-
-
-def test_importing_lerobot_leaves_the_root_logger_to_prefect():
-    """A LeRobot import that logs would otherwise install Python's default root handler, and `make demo` printed
-    every Prefect task log as `INFO:prefect.task_runs:...`."""
-    import subprocess
-    import sys
-
-    probe = ("from veritas_core.runtime_env import apply_project_env; apply_project_env(); import logging; "
-             "import lerobot.policies.factory; "
-             "print(sum(type(h) is logging.StreamHandler for h in logging.getLogger().handlers))")  # fmt: skip
-    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert done.stdout.strip().splitlines()[-1] == "0"

@@ -384,7 +384,10 @@ def experiment_grounding_check(
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    report = _replay_report("grounding-check", experiment, version, out, report, label=label)
+    from veritas_core.pipeline.versions import checkpoint_id
+
+    report = _replay_report("grounding-check", experiment, version, out, report, label=label,
+                            checkpoints={k: checkpoint_id(v) for k, v in checkpoints.items()})  # fmt: skip
     table = Table(title=f"slot attention on {report['episodes']} logged episodes ({label}), first {decisions} "
                         f"decisions each")  # fmt: skip
     for column in ("checkpoint", "episodes ended", "episodes", "decisions", "source right", "target right",

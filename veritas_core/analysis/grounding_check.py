@@ -82,9 +82,7 @@ def attention_check(store, episodes: list[dict], checkpoints: dict[str, Path], *
                 "target_right": c["target_right"] / n if n else None,
                 "mean_source_weight": c["source_weight"] / n if n else None,
             }
-    from veritas_core.pipeline.versions import checkpoint_id
-
     never_grasped = [e for e, g in zip(episodes, ended, strict=True) if g == "wrong_object" and not e.get("grasped")]
-    return {"checkpoints": {k: checkpoint_id(v) for k, v in checkpoints.items()}, "episodes": len(episodes),
+    return {"episodes": len(episodes),
             "decisions_per_episode": decisions, "attention": report,
             "wrong_object_never_grasped": len(never_grasped)}  # fmt: skip

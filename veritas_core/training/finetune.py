@@ -25,6 +25,9 @@ from veritas_core.staging import build_once
 LINEAGE_FILE = "veritas_lineage.json"
 FLOW_PLUGIN = "veritas_core.generators.flow_policy"
 POLICY_FEATURES = ("observation.state", "observation.environment_state", "action")
+# A loader process overlaps LeRobot's per-sample reads with the update (see TrainRun), but starting one costs
+# about 16 s here: a 2-step fine-tune took 36 s with it and 19 s without. Runs shorter than this go without.
+LOADER_MIN_STEPS = 200
 
 
 class FinetuneInputError(ValueError):
@@ -190,7 +193,8 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
         plugin = FLOW_PLUGIN if base_config.get("type") == "veritas_flow" else None
         grounding = _write_grounding_labels(base_config, view)
         run = FinetuneRun(view, f"local/{dataset.name}", work / "train", steps=steps, batch_size=batch_size, lr=lr,
-                          seed=seed, init_from=base, plugin=plugin, policy_args=grounding)  # fmt: skip
+                          seed=seed, init_from=base, plugin=plugin, policy_args=grounding,
+                          num_workers=1 if steps >= LOADER_MIN_STEPS else 0)  # fmt: skip
         target.mkdir()
         model = run_lerobot_train(run, target / "train.log", threads=threads, on_progress=on_progress)
         shutil.move(str(model), target / "pretrained_model")
