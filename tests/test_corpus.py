@@ -262,6 +262,11 @@ def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root, tiny
     assert read == {"base": 3, "tuned": 3}
     assert all(0 <= g["source_right"] <= 1 and 0 < g["mean_source_weight"] <= 1
                for groups in check["attention"].values() for g in groups.values() if g["decisions"])  # fmt: skip
+    from veritas_core.analysis.grounding_check import reach_check
+
+    reach = reach_check(store, episodes)
+    assert sum(g["episodes"] for g in reach.values()) == 1  # the source is in view at the start
+    assert all(g["median_closest_to_source_px"] >= 0 and 0 <= g["reached_source"] <= 1 for g in reach.values())
     with pytest.raises(ValueError, match="no slot attention"):
         attention_check(store, episodes, {"specialist": tiny_pretrain[2].checkpoint})
     eggplant = grounding_labels(["put eggplant into yellow basket", "dance"])

@@ -354,9 +354,10 @@ def experiment_grounding_check(
     out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/audit/)")] = None,
 ) -> None:
     """Which objects a round's base and fine-tuned scene policies attend to on the logged frames of its evaluation
-    episodes, by how the episodes ended: a wrong-object ending with the named object attended is a motion failure,
-    not a grounding one (veritas_core/analysis/grounding_check.py). Reads no simulator state."""
-    from veritas_core.analysis.grounding_check import attention_check
+    episodes, and how close each condition's arm came to the source and to a distractor, by how the episodes
+    ended: a wrong-object ending with the named object attended and reached is a failed grasp among distractors,
+    not a grounding failure (veritas_core/analysis/grounding_check.py). Reads no simulator state."""
+    from veritas_core.analysis.grounding_check import attention_check, reach_check
     from veritas_core.data.store import EpisodeStore
 
     experiment = _load_or_exit(config, set_)
@@ -384,6 +385,12 @@ def experiment_grounding_check(
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
+    rows = store.episodes(version, frames=False).to_pylist()
+    by_label = {b.get("label"): set() for b in batches}
+    for b in batches:
+        by_label[b.get("label")].add(b["batch_id"])
+    report["reach"] = {name: reach_check(store, [e for e in rows if e["batch_id"] in ids])
+                       for name, ids in by_label.items()}  # fmt: skip
     from veritas_core.pipeline.versions import checkpoint_id
 
     report = _replay_report("grounding-check", experiment, version, out, report, label=label,
@@ -401,3 +408,13 @@ def experiment_grounding_check(
     _show(table)
     console.print(f"wrong-object endings that never grasped the source: {report['wrong_object_never_grasped']}",
                   highlight=False)  # fmt: skip
+    reach = Table(title="where the arm went: the end effector's pixel path against the first frame's detections")
+    for column in ("episodes of", "episodes ended", "episodes", "closest to the source (px, median)",
+                   "closest to a distractor (px, median)", "reached the source"):  # fmt: skip
+        reach.add_column(column)
+    for name, groups in report["reach"].items():
+        for group, m in groups.items():
+            distractor = m["median_closest_to_distractor_px"]
+            reach.add_row(name, group.replace("_", " "), str(m["episodes"]), f"{m['median_closest_to_source_px']:.1f}",
+                          "-" if distractor is None else f"{distractor:.1f}", f"{m['reached_source']:.2f}")  # fmt: skip
+    _show(reach)

@@ -1,10 +1,12 @@
-"""Which objects a scene policy attends to on logged frames: is a wrong-object ending a grounding failure (the
-instruction's object not picked) or a motion failure (picked, and the arm goes elsewhere)?
+"""Which objects a scene policy attends to on logged frames, and where its arm went: is a wrong-object ending a
+grounding failure (the instruction's object not picked) or a motion failure (picked, and the arm goes elsewhere)?
 
 veritas_flow's scene encoder (pretrain.observation: scene) picks, for each role (what to move, where to put it), a
 softmax over the detector's object slots; that choice is all of its grounding. Here it is read back on the frames a
 rollout logged (the store keeps each step's camera frame and proprioception), at the first steps of each episode's
-decisions, for any checkpoints on the same frames, grouped by how the episode ended. Reads no simulator state.
+decisions, for any checkpoints on the same frames, grouped by how the episode ended. Where the arm went is read
+from the same log: the end effector's pixel path (proprioception through the camera model) against the objects
+the detector finds in the episode's first frame. Reads no simulator state.
 """
 
 from __future__ import annotations
@@ -15,6 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from veritas_core.analysis.taxonomy import failure_kind
+
+# Within this many pixels of the source's centroid (128 px frames: about 2 cm at the table's centre), the path
+# counts as having reached it.
+REACHED_PX = 4.0
 
 
 def slot_attention(generator, rgb: np.ndarray, state: np.ndarray, instruction: str) -> np.ndarray:
@@ -86,3 +92,46 @@ def attention_check(store, episodes: list[dict], checkpoints: dict[str, Path], *
     return {"episodes": len(episodes),
             "decisions_per_episode": decisions, "attention": report,
             "wrong_object_never_grasped": len(never_grasped)}  # fmt: skip
+
+
+def reach_check(store, episodes: list[dict]) -> dict:
+    """How close the end effector's pixel path came to the task's source, and to the nearest distractor (an object
+    in view that is neither source nor target), as found by the detector in the episode's first frame; per ending
+    (`wrong_object` or any other): median closest approach in pixels, and the share of episodes that came within
+    REACHED_PX of the source."""
+    from PIL import Image
+
+    from veritas_core.envs.tabletop.corpus import task_spec
+    from veritas_core.perception.color_detector import detect_objects
+
+    per_group: dict[str, dict[str, list[float]]] = {}
+    for episode in episodes:
+        group = "wrong_object" if failure_kind(episode) == "wrong_object" else "other"
+        spec = task_spec(episode["task"])
+        steps = store.steps([episode["episode_id"]], columns=["t", "ee_px", "frame_png"]).to_pylist()
+        if not steps:
+            continue
+        first = min(steps, key=lambda s: s["t"])
+        detections = detect_objects(np.asarray(Image.open(io.BytesIO(first["frame_png"])).convert("RGB")))
+        path = np.array([s["ee_px"] for s in steps], dtype=float).reshape(len(steps), -1)[:, :2]
+
+        def closest(name: str, path=path, detections=detections) -> float:
+            return float(np.nanmin(np.linalg.norm(path - detections[name].centroid, axis=1)))
+
+        source = detections.get(spec.source)
+        if source is None or not source.visible:
+            continue
+        others = [n for n, d in detections.items() if d.visible and n not in (spec.source, spec.target)]
+        g = per_group.setdefault(group, {"source_px": [], "distractor_px": []})
+        g["source_px"].append(closest(spec.source))
+        if others:
+            g["distractor_px"].append(min(closest(n) for n in others))
+    return {
+        group: {
+            "episodes": len(g["source_px"]),
+            "median_closest_to_source_px": float(np.median(g["source_px"])),
+            "median_closest_to_distractor_px": float(np.median(g["distractor_px"])) if g["distractor_px"] else None,
+            "reached_source": float(np.mean(np.array(g["source_px"]) <= REACHED_PX)),
+        }
+        for group, g in per_group.items()
+    }
