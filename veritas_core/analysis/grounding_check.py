@@ -23,6 +23,19 @@ from veritas_core.analysis.taxonomy import failure_kind
 REACHED_PX = 4.0
 
 
+def _steps_of(store, episodes: list[dict], columns: list[str], chunk: int = 50):
+    """(episode, its step rows in t order) for each episode, read `chunk` episodes per store call: a call scans
+    the steps table once (about a second here), so one per episode made a 200-episode check take minutes."""
+    for start in range(0, len(episodes), chunk):
+        part = episodes[start : start + chunk]
+        rows = store.steps([e["episode_id"] for e in part], columns=columns).to_pylist()
+        by_episode: dict[str, list[dict]] = {}
+        for row in rows:
+            by_episode.setdefault(row["episode_id"], []).append(row)
+        for episode in part:
+            yield episode, by_episode.get(episode["episode_id"], [])
+
+
 def slot_attention(generator, rgb: np.ndarray, state: np.ndarray, instruction: str) -> np.ndarray:
     """(2, slots) attention weights of the source and target roles of a scene policy on one frame."""
     import torch
@@ -55,12 +68,11 @@ def attention_check(store, episodes: list[dict], checkpoints: dict[str, Path], *
         name: {g: {"decisions": 0, "source_right": 0, "target_right": 0, "source_weight": 0.0}
                for g in ("wrong_object", "other")} for name in generators
     }  # fmt: skip
-    for episode in episodes:
+    for episode, steps in _steps_of(store, episodes, ["decision", "state", "frame_png"]):
         group = "wrong_object" if failure_kind(episode) == "wrong_object" else "other"
         spec = task_spec(episode["task"])
         source, target = SCENE_CLASSES.index(spec.source), SCENE_CLASSES.index(spec.target)
         firsts: dict[int, dict] = {}
-        steps = store.steps([episode["episode_id"]], columns=["decision", "state", "frame_png"]).to_pylist()
         for step in steps:
             firsts.setdefault(step["decision"], step)
         frames = [
@@ -105,13 +117,12 @@ def reach_check(store, episodes: list[dict]) -> dict:
     from veritas_core.perception.color_detector import detect_objects
 
     per_group: dict[str, dict[str, list[float]]] = {}
-    for episode in episodes:
+    for episode, steps in _steps_of(store, episodes, ["ee_px", "frame_png"]):
         group = "wrong_object" if failure_kind(episode) == "wrong_object" else "other"
         spec = task_spec(episode["task"])
-        steps = store.steps([episode["episode_id"]], columns=["t", "ee_px", "frame_png"]).to_pylist()
         if not steps:
             continue
-        first = min(steps, key=lambda s: s["t"])
+        first = steps[0]  # t order
         detections = detect_objects(np.asarray(Image.open(io.BytesIO(first["frame_png"])).convert("RGB")))
         path = np.array([s["ee_px"] for s in steps], dtype=float).reshape(len(steps), -1)[:, :2]
 
