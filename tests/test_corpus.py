@@ -267,6 +267,10 @@ def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root, tiny
     reach = reach_check(store, episodes)
     assert sum(g["episodes"] for g in reach.values()) == 1  # the source is in view at the start
     assert all(g["median_closest_to_source_px"] >= 0 and 0 <= g["reached_source"] <= 1 for g in reach.values())
+    from veritas_core.analysis.grounding_check import clutter_check
+
+    clutter = clutter_check(store, episodes)
+    assert clutter["near"]["episodes"] + clutter["far"]["episodes"] == 1
     with pytest.raises(ValueError, match="no slot attention"):
         attention_check(store, episodes, {"specialist": tiny_pretrain[2].checkpoint})
     eggplant = grounding_labels(["put eggplant into yellow basket", "dance"])

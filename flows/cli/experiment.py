@@ -357,7 +357,7 @@ def experiment_grounding_check(
     episodes, and how close each condition's arm came to the source and to a distractor, by how the episodes
     ended: a wrong-object ending with the named object attended and reached is a failed grasp among distractors,
     not a grounding failure (veritas_core/analysis/grounding_check.py). Reads no simulator state."""
-    from veritas_core.analysis.grounding_check import attention_check, reach_check
+    from veritas_core.analysis.grounding_check import attention_check, clutter_check, reach_check
     from veritas_core.data.store import EpisodeStore
 
     experiment = _load_or_exit(config, set_)
@@ -391,6 +391,8 @@ def experiment_grounding_check(
         by_label[b.get("label")].add(b["batch_id"])
     report["reach"] = {name: reach_check(store, [e for e in rows if e["batch_id"] in ids])
                        for name, ids in by_label.items()}  # fmt: skip
+    report["clutter"] = {name: clutter_check(store, [e for e in rows if e["batch_id"] in ids])
+                         for name, ids in by_label.items()}  # fmt: skip
     from veritas_core.pipeline.versions import checkpoint_id
 
     report = _replay_report("grounding-check", experiment, version, out, report, label=label,
@@ -418,3 +420,13 @@ def experiment_grounding_check(
             reach.add_row(name, group.replace("_", " "), str(m["episodes"]), f"{m['median_closest_to_source_px']:.1f}",
                           "-" if distractor is None else f"{distractor:.1f}", f"{m['reached_source']:.2f}")  # fmt: skip
     _show(reach)
+    clutter = Table(title="the source beside a distractor at the start (detector, first frame) or not")
+    for column in ("episodes of", "source", "episodes", "grasped [95% CI]", "success", "wrong object"):
+        clutter.add_column(column)
+    for name, split in report["clutter"].items():
+        for where in ("near", "far"):
+            m = split[where]
+            clutter.add_row(name, f"{where} (<= {split['threshold_px']:.0f} px)" if where == "near" else where,
+                            str(m["episodes"]), _cell(m["grasped"], m["grasped_ci95"], 2),
+                            "-" if m["success"] is None else f"{m['success']:.2f}", str(m["wrong_object"]))  # fmt: skip
+    _show(clutter)

@@ -21,6 +21,9 @@ from veritas_core.analysis.taxonomy import failure_kind
 # Within this many pixels of the source's centroid (128 px frames: about 2 cm at the table's centre), the path
 # counts as having reached it.
 REACHED_PX = 4.0
+# A source with a distractor's centroid this close in the first frame (about 6 cm at the table's centre) sits in
+# clutter: the jaws closing on it can catch the distractor.
+CLUTTER_PX = 12.0
 
 
 def _steps_of(store, episodes: list[dict], columns: list[str], chunk: int = 50):
@@ -146,3 +149,42 @@ def reach_check(store, episodes: list[dict]) -> dict:
         }
         for group, g in per_group.items()
     }
+
+
+def clutter_check(store, episodes: list[dict]) -> dict:
+    """Grasp and success rates of episodes whose source starts beside a distractor (a distractor's centroid within
+    CLUTTER_PX of the source's in the first frame, by the detector) and of the rest; 95% Clopper-Pearson intervals."""
+    from PIL import Image
+
+    from veritas_core.analysis.stats import clopper_pearson
+    from veritas_core.envs.tabletop.corpus import task_spec
+    from veritas_core.perception.color_detector import detect_objects
+
+    split: dict[str, list[dict]] = {"near": [], "far": []}
+    for start in range(0, len(episodes), 50):  # the first frames only: one step row per episode
+        part = episodes[start : start + 50]
+        rows = store.steps([e["episode_id"] for e in part], columns=["frame_png"]).to_pylist()
+        first: dict[str, dict] = {}
+        for row in rows:
+            first.setdefault(row["episode_id"], row)
+        for episode in part:
+            if episode["episode_id"] not in first:
+                continue
+            spec = task_spec(episode["task"])
+            frame = np.asarray(Image.open(io.BytesIO(first[episode["episode_id"]]["frame_png"])).convert("RGB"))
+            detections = detect_objects(frame)
+            source = detections.get(spec.source)
+            if source is None or not source.visible:
+                continue
+            gaps = [float(np.linalg.norm(d.centroid - source.centroid)) for n, d in detections.items()
+                    if d.visible and n not in (spec.source, spec.target)]  # fmt: skip
+            split["near" if gaps and min(gaps) <= CLUTTER_PX else "far"].append(episode)
+    out = {"threshold_px": CLUTTER_PX}
+    for name, rows in split.items():
+        n = len(rows)
+        grasped, succeeded = sum(bool(r.get("grasped")) for r in rows), sum(bool(r["success"]) for r in rows)
+        out[name] = {"episodes": n, "grasped": grasped / n if n else None,
+                     "grasped_ci95": list(clopper_pearson(grasped, n)) if n else None,
+                     "success": succeeded / n if n else None,
+                     "wrong_object": sum(failure_kind(r) == "wrong_object" for r in rows)}  # fmt: skip
+    return out
