@@ -355,8 +355,8 @@ def experiment_grounding_check(
 ) -> None:
     """Which objects a round's base and fine-tuned scene policies attend to on the logged frames of its evaluation
     episodes, and how close each condition's arm came to the source and to a distractor, by how the episodes
-    ended: a wrong-object ending with the named object attended and reached is a failed grasp among distractors,
-    not a grounding failure (veritas_core/analysis/grounding_check.py). Reads no simulator state."""
+    ended, and whether a distractor started beside the source: a wrong-object ending with the named object attended
+    and reached is not a grounding failure (veritas_core/analysis/grounding_check.py). Reads no simulator state."""
     from veritas_core.analysis.grounding_check import attention_check, clutter_check, reach_check
     from veritas_core.data.store import EpisodeStore
 
@@ -379,13 +379,13 @@ def experiment_grounding_check(
         raise typer.Exit(1)
     store = EpisodeStore(experiment.data_root / "store")
     version = store.version()
-    episodes = [e for e in store.episodes(version, frames=False).to_pylist() if e["batch_id"] in ids]
+    rows = store.episodes(version, frames=False).to_pylist()
+    episodes = [e for e in rows if e["batch_id"] in ids]
     try:
         report = attention_check(store, episodes, checkpoints, decisions=decisions)
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    rows = store.episodes(version, frames=False).to_pylist()
     by_label = {b.get("label"): set() for b in batches}
     for b in batches:
         by_label[b.get("label")].add(b["batch_id"])

@@ -11,12 +11,12 @@ the detector finds in the episode's first frame. Reads no simulator state.
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 
 from veritas_core.analysis.taxonomy import failure_kind
+from veritas_core.images import decode_png
 
 # Within this many pixels of the source's centroid (128 px frames: about 2 cm at the table's centre), the path
 # counts as having reached it.
@@ -37,6 +37,17 @@ def _steps_of(store, episodes: list[dict], columns: list[str], chunk: int = 50):
             by_episode.setdefault(row["episode_id"], []).append(row)
         for episode in part:
             yield episode, by_episode.get(episode["episode_id"], [])
+
+
+def _ending(episode: dict) -> str:
+    return "wrong_object" if failure_kind(episode) == "wrong_object" else "other"
+
+
+def _first_frame_detections(steps: list[dict]) -> dict:
+    """The detector's objects in an episode's first logged frame (its steps in t order)."""
+    from veritas_core.perception.color_detector import detect_objects
+
+    return detect_objects(decode_png(steps[0]["frame_png"]))
 
 
 def slot_attention(generator, rgb: np.ndarray, state: np.ndarray, instruction: str) -> np.ndarray:
@@ -60,8 +71,6 @@ def attention_check(store, episodes: list[dict], checkpoints: dict[str, Path], *
     """For each checkpoint: at the first step of each of the first `decisions` decisions of each episode, does the
     source role's top slot name the task's source (and the target role's its target)? Grouped by the episode's
     ending (`wrong_object` or any other), with the mean weight on the right source slot."""
-    from PIL import Image
-
     from veritas_core.envs.tabletop.corpus import task_spec
     from veritas_core.generators.features import SCENE_CLASSES
     from veritas_core.generators.lerobot_adapter import LeRobotGenerator
@@ -72,16 +81,13 @@ def attention_check(store, episodes: list[dict], checkpoints: dict[str, Path], *
                for g in ("wrong_object", "other")} for name in generators
     }  # fmt: skip
     for episode, steps in _steps_of(store, episodes, ["decision", "state", "frame_png"]):
-        group = "wrong_object" if failure_kind(episode) == "wrong_object" else "other"
+        group = _ending(episode)
         spec = task_spec(episode["task"])
         source, target = SCENE_CLASSES.index(spec.source), SCENE_CLASSES.index(spec.target)
         firsts: dict[int, dict] = {}
         for step in steps:
             firsts.setdefault(step["decision"], step)
-        frames = [
-            (np.asarray(Image.open(io.BytesIO(s["frame_png"])).convert("RGB")), s["state"])
-            for s in list(firsts.values())[:decisions]
-        ]
+        frames = [(decode_png(s["frame_png"]), s["state"]) for s in list(firsts.values())[:decisions]]
         for name, generator in generators.items():
             c = counts[name][group]
             for rgb, state in frames:
@@ -90,7 +96,7 @@ def attention_check(store, episodes: list[dict], checkpoints: dict[str, Path], *
                 c["source_right"] += int(weights[0].argmax() == source)
                 c["target_right"] += int(weights[1].argmax() == target)
                 c["source_weight"] += float(weights[0, source])
-    ended = ["wrong_object" if failure_kind(e) == "wrong_object" else "other" for e in episodes]
+    ended = [_ending(e) for e in episodes]
     report = {}
     for name, groups in counts.items():
         report[name] = {}
@@ -114,19 +120,15 @@ def reach_check(store, episodes: list[dict]) -> dict:
     in view that is neither source nor target), as found by the detector in the episode's first frame; per ending
     (`wrong_object` or any other): median closest approach in pixels, and the share of episodes that came within
     REACHED_PX of the source."""
-    from PIL import Image
-
     from veritas_core.envs.tabletop.corpus import task_spec
-    from veritas_core.perception.color_detector import detect_objects
 
     per_group: dict[str, dict[str, list[float]]] = {}
     for episode, steps in _steps_of(store, episodes, ["ee_px", "frame_png"]):
-        group = "wrong_object" if failure_kind(episode) == "wrong_object" else "other"
+        group = _ending(episode)
         spec = task_spec(episode["task"])
         if not steps:
             continue
-        first = steps[0]  # t order
-        detections = detect_objects(np.asarray(Image.open(io.BytesIO(first["frame_png"])).convert("RGB")))
+        detections = _first_frame_detections(steps)
         path = np.array([s["ee_px"] for s in steps], dtype=float).reshape(len(steps), -1)[:, :2]
 
         def closest(name: str, path=path, detections=detections) -> float:
@@ -154,31 +156,21 @@ def reach_check(store, episodes: list[dict]) -> dict:
 def clutter_check(store, episodes: list[dict]) -> dict:
     """Grasp and success rates of episodes whose source starts beside a distractor (a distractor's centroid within
     CLUTTER_PX of the source's in the first frame, by the detector) and of the rest; 95% Clopper-Pearson intervals."""
-    from PIL import Image
-
     from veritas_core.analysis.stats import clopper_pearson
     from veritas_core.envs.tabletop.corpus import task_spec
-    from veritas_core.perception.color_detector import detect_objects
 
     split: dict[str, list[dict]] = {"near": [], "far": []}
-    for start in range(0, len(episodes), 50):  # the first frames only: one step row per episode
-        part = episodes[start : start + 50]
-        rows = store.steps([e["episode_id"] for e in part], columns=["frame_png"]).to_pylist()
-        first: dict[str, dict] = {}
-        for row in rows:
-            first.setdefault(row["episode_id"], row)
-        for episode in part:
-            if episode["episode_id"] not in first:
-                continue
-            spec = task_spec(episode["task"])
-            frame = np.asarray(Image.open(io.BytesIO(first[episode["episode_id"]]["frame_png"])).convert("RGB"))
-            detections = detect_objects(frame)
-            source = detections.get(spec.source)
-            if source is None or not source.visible:
-                continue
-            gaps = [float(np.linalg.norm(d.centroid - source.centroid)) for n, d in detections.items()
-                    if d.visible and n not in (spec.source, spec.target)]  # fmt: skip
-            split["near" if gaps and min(gaps) <= CLUTTER_PX else "far"].append(episode)
+    for episode, steps in _steps_of(store, episodes, ["frame_png"]):
+        if not steps:
+            continue
+        spec = task_spec(episode["task"])
+        detections = _first_frame_detections(steps)
+        source = detections.get(spec.source)
+        if source is None or not source.visible:
+            continue
+        gaps = [float(np.linalg.norm(d.centroid - source.centroid)) for n, d in detections.items()
+                if d.visible and n not in (spec.source, spec.target)]  # fmt: skip
+        split["near" if gaps and min(gaps) <= CLUTTER_PX else "far"].append(episode)
     out = {"threshold_px": CLUTTER_PX}
     for name, rows in split.items():
         n = len(rows)
@@ -186,5 +178,5 @@ def clutter_check(store, episodes: list[dict]) -> dict:
         out[name] = {"episodes": n, "grasped": grasped / n if n else None,
                      "grasped_ci95": list(clopper_pearson(grasped, n)) if n else None,
                      "success": succeeded / n if n else None,
-                     "wrong_object": sum(failure_kind(r) == "wrong_object" for r in rows)}  # fmt: skip
+                     "wrong_object": sum(_ending(r) == "wrong_object" for r in rows)}  # fmt: skip
     return out
