@@ -271,6 +271,12 @@ def test_a_generalist_pretrains_on_the_corpus_with_lerobot_train(data_root, tiny
 
     clutter = clutter_check(store, episodes)
     assert clutter["near"]["episodes"] + clutter["far"]["episodes"] == 1
+    from veritas_core.analysis.grounding_check import moved_check, sweep_check
+
+    sweep = sweep_check(store, episodes)
+    assert sum(g["episodes"] for g in sweep.values()) == 1
+    assert all(g["swept_a_distractor"] <= g["passed_over_a_distractor"] <= g["episodes"] for g in sweep.values())
+    assert moved_check(store, store.episodes(frames=True).to_pylist())["episodes"] == 1
     with pytest.raises(ValueError, match="no slot attention"):
         attention_check(store, episodes, {"specialist": tiny_pretrain[2].checkpoint})
     eggplant = grounding_labels(["put eggplant into yellow basket", "dance"])

@@ -347,3 +347,47 @@ def test_the_published_results_page_is_what_results_renders():
     published = page.split(RESULTS_BEGIN, 1)[1].split(RESULTS_END, 1)[0]
     assert published == "\n" + render_section(root / "results")
     assert "/work/" not in page and "/home/" not in page and "/tmp/" not in page
+
+
+def test_a_shoved_target_counts_as_wrong_object_and_the_camera_tells_it_from_a_distractor():
+    """SimplerEnv's moved_wrong_obj (the taxonomy's `wrong_object`) counts the target among the other objects; the
+    grounding check's camera reading (first against final frame) says which one moved: here the basket, then a
+    distractor, each shoved 6 cm by hand with the eggplant untouched."""
+    import mujoco
+
+    from veritas_core.analysis.grounding_check import moved_check
+    from veritas_core.analysis.taxonomy import failure_kind
+    from veritas_core.envs.tabletop.env import TabletopEnv
+    from veritas_core.images import encode_png
+
+    class OneEpisodeStore:
+        def __init__(self, first):
+            self.first = first
+
+        def steps(self, ids, columns):
+            import pyarrow as pa
+
+            return pa.Table.from_pylist([{"episode_id": i, "frame_png": self.first} for i in ids])
+
+    rows = []
+    for shoved in ("basket", "plate"):
+        env = TabletopEnv("eggplant_in_basket", render=True)
+        observation = env.reset(layout=3)
+        first = encode_png(env.render())
+        d, m = env.data, env.model
+        adr = m.jnt_qposadr[m.joint(f"{shoved}_free").id]
+        d.qpos[adr : adr + 2] += [0.0, 0.06]
+        d.qvel[:] = 0
+        mujoco.mj_forward(m, d)
+        info = env.success.update(observation)
+        assert info["moved_wrong_obj"] is True and info["moved_correct_obj"] is False
+        row = {"episode_id": shoved, "task": "eggplant_in_basket", "success": False, "moved_wrong_obj": True,
+               "grasped": False, "final_frame_png": encode_png(env.render())}  # fmt: skip
+        assert failure_kind(row) == "wrong_object"
+        rows.append((row, first))
+    target = moved_check(OneEpisodeStore(rows[0][1]), [rows[0][0]])
+    distractor = moved_check(OneEpisodeStore(rows[1][1]), [rows[1][0]])
+    assert target["wrong_object_moved_most"] == {"target": 1, "distractor": 0, "unseen": 0}
+    assert target["moved_a_distractor"] == 0
+    assert distractor["wrong_object_moved_most"] == {"target": 0, "distractor": 1, "unseen": 0}
+    assert distractor["moved_a_distractor"] == 1

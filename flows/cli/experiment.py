@@ -357,7 +357,14 @@ def experiment_grounding_check(
     episodes, and how close each condition's arm came to the source and to a distractor, by how the episodes
     ended, and whether a distractor started beside the source: a wrong-object ending with the named object attended
     and reached is not a grounding failure (veritas_core/analysis/grounding_check.py). Reads no simulator state."""
-    from veritas_core.analysis.grounding_check import attention_check, clutter_check, reach_check
+    from veritas_core.analysis.grounding_check import (
+        MOVED_PX,
+        attention_check,
+        clutter_check,
+        moved_check,
+        reach_check,
+        sweep_check,
+    )
     from veritas_core.data.store import EpisodeStore
 
     experiment = _load_or_exit(config, set_)
@@ -386,6 +393,7 @@ def experiment_grounding_check(
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
+    with_frames = store.episodes(version, frames=True).to_pylist()  # the final frames, for what moved
     by_label = {b.get("label"): set() for b in batches}
     for b in batches:
         by_label[b.get("label")].add(b["batch_id"])
@@ -393,6 +401,10 @@ def experiment_grounding_check(
                        for name, ids in by_label.items()}  # fmt: skip
     report["clutter"] = {name: clutter_check(store, [e for e in rows if e["batch_id"] in ids])
                          for name, ids in by_label.items()}  # fmt: skip
+    report["moved"] = {name: moved_check(store, [e for e in with_frames if e["batch_id"] in ids])
+                       for name, ids in by_label.items()}  # fmt: skip
+    report["sweep"] = {name: sweep_check(store, [e for e in rows if e["batch_id"] in ids])
+                       for name, ids in by_label.items()}  # fmt: skip
     from veritas_core.pipeline.versions import checkpoint_id
 
     report = _replay_report("grounding-check", experiment, version, out, report, label=label,
@@ -430,3 +442,23 @@ def experiment_grounding_check(
                             str(m["episodes"]), _cell(m["grasped"], m["grasped_ci95"], 2),
                             "-" if m["success"] is None else f"{m['success']:.2f}", str(m["wrong_object"]))  # fmt: skip
     _show(clutter)
+    sweep = Table(title="low over a distractor: the finger tips' lowest height where the path crosses its box")
+    for column in ("episodes of", "episodes ended", "episodes", "passed over one", "below its top",
+                   "clearance (cm, median)"):  # fmt: skip
+        sweep.add_column(column)
+    for name, groups in report["sweep"].items():
+        for group, m in groups.items():
+            share, clearance = m["swept_share_of_passes"], m["median_clearance_cm"]
+            sweep.add_row(name, group.replace("_", " "), str(m["episodes"]), str(m["passed_over_a_distractor"]),
+                          f"{m['swept_a_distractor']}" + ("" if share is None else f" ({share:.2f})"),
+                          "-" if clearance is None else f"{clearance:.1f}")  # fmt: skip
+    _show(sweep)
+    moved = Table(title="what a wrong-object ending moved (detector, first against final frame)")
+    for column in ("episodes of", "wrong-object endings", "target moved most", "a distractor moved most",
+                   f"episodes that moved a distractor (> {MOVED_PX:.0f} px)"):  # fmt: skip
+        moved.add_column(column)
+    for name, m in report["moved"].items():
+        w = m["wrong_object_moved_most"]
+        moved.add_row(name, str(sum(w.values())), str(w["target"]), str(w["distractor"]),
+                      f"{m['moved_a_distractor']} of {m['episodes']}")  # fmt: skip
+    _show(moved)

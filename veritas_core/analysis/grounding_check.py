@@ -24,6 +24,11 @@ REACHED_PX = 4.0
 # A source with a distractor's centroid this close in the first frame (about 6 cm at the table's centre) sits in
 # clutter: the jaws closing on it can catch the distractor.
 CLUTTER_PX = 12.0
+# An object whose detected centroid moved this far between the first and the final frame was moved (about 3 cm at
+# the table's centre: SimplerEnv's MOVED threshold).
+MOVED_PX = 6.0
+# The end effector's pixel point counts as over a distractor when inside the detector's box grown by this margin.
+OVER_BOX_PX = 2.0
 
 
 def _steps_of(store, episodes: list[dict], columns: list[str], chunk: int = 50):
@@ -180,3 +185,78 @@ def clutter_check(store, episodes: list[dict]) -> dict:
                      "success": succeeded / n if n else None,
                      "wrong_object": sum(_ending(r) == "wrong_object" for r in rows)}  # fmt: skip
     return out
+
+
+def sweep_check(store, episodes: list[dict]) -> dict:
+    """Whether the arm came low over a distractor: per episode, the finger tips' lowest height (proprioception: the
+    tool centre point's z less TCP_TO_TIP) at the steps whose end-effector pixel lies inside a distractor's box
+    (first frame, grown by OVER_BOX_PX), against that object's top (its resting height in the object catalogue, a
+    fixed fact of the suite like a real cell's object models). Per ending: episodes that passed over a distractor,
+    the share of them whose tips went below its top (a sweep), and the median lowest clearance (tip minus top, cm).
+    The pixel test ignores parallax: a point above the table projects away from the camera, by under 2 px at the
+    objects' heights here, so the box margin covers it."""
+    from veritas_core.envs.tabletop.corpus import task_spec
+    from veritas_core.envs.tabletop.scene import OBJECTS, TCP_TO_TIP
+
+    per_group: dict[str, dict[str, list[float]]] = {}
+    for episode, steps in _steps_of(store, episodes, ["ee_px", "state", "frame_png"]):
+        if not steps:
+            continue
+        spec = task_spec(episode["task"])
+        detections = _first_frame_detections(steps)
+        path = np.array([s["ee_px"] for s in steps], dtype=float).reshape(len(steps), -1)[:, :2]
+        tip_z = np.array([s["state"][2] for s in steps], dtype=float) - TCP_TO_TIP
+        clearances = []
+        for name, d in detections.items():
+            if not d.visible or name in (spec.source, spec.target) or name not in OBJECTS:
+                continue
+            u0, v0, u1, v1 = np.asarray(d.box, dtype=float) + OVER_BOX_PX * np.array([-1.0, -1.0, 1.0, 1.0])
+            over = (path[:, 0] >= u0) & (path[:, 0] <= u1) & (path[:, 1] >= v0) & (path[:, 1] <= v1)
+            if over.any():
+                top = OBJECTS[name].rest_z + OBJECTS[name].half_height  # resting upright
+                clearances.append(float(tip_z[over].min()) - top)
+        g = per_group.setdefault(_ending(episode), {"episodes": [], "clearance": []})
+        g["episodes"].append(1.0)
+        if clearances:
+            g["clearance"].append(min(clearances))
+    out = {}
+    for group, g in per_group.items():
+        c = np.array(g["clearance"])
+        out[group] = {
+            "episodes": len(g["episodes"]),
+            "passed_over_a_distractor": len(c),
+            "swept_a_distractor": int((c < 0).sum()),
+            "swept_share_of_passes": float((c < 0).mean()) if len(c) else None,
+            "median_clearance_cm": float(np.median(c) * 100) if len(c) else None,
+        }
+    return out
+
+
+def moved_check(store, episodes: list[dict]) -> dict:
+    """Which object a `wrong_object` ending moved. SimplerEnv's moved_wrong_obj, which the taxonomy mirrors, counts
+    every object but the source, the target included: an arm that shoves the basket without grasping the eggplant
+    ends `wrong_object`. Here the detector compares each object's centroid in the first and the final frame; the
+    object other than the source that moved most is the target or a distractor. Per ending: wrong-object endings by
+    which moved most, and across all episodes, how many moved a distractor more than MOVED_PX (camera only)."""
+    from veritas_core.envs.tabletop.corpus import task_spec
+    from veritas_core.perception.color_detector import detect_objects
+
+    wrong = {"target": 0, "distractor": 0, "unseen": 0}
+    distractor_moved = 0
+    counted = 0
+    for episode, steps in _steps_of(store, episodes, ["frame_png"]):
+        if not steps or episode.get("final_frame_png") is None:
+            continue
+        counted += 1
+        spec = task_spec(episode["task"])
+        first = _first_frame_detections(steps)
+        final = detect_objects(decode_png(episode["final_frame_png"]))
+        moves = {name: float(np.linalg.norm(final[name].centroid - d.centroid)) for name, d in first.items()
+                 if name != spec.source and d.visible and name in final and final[name].visible}  # fmt: skip
+        distractors = [m for name, m in moves.items() if name != spec.target]
+        distractor_moved += bool(distractors) and max(distractors) > MOVED_PX
+        if _ending(episode) == "wrong_object":
+            most = max(moves, key=moves.get) if moves else None
+            wrong["unseen" if most is None else "target" if most == spec.target else "distractor"] += 1
+    return {"episodes": counted, "threshold_px": MOVED_PX, "wrong_object_moved_most": wrong,
+            "moved_a_distractor": distractor_moved}  # fmt: skip

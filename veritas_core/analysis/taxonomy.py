@@ -3,11 +3,12 @@ so that a table can show which failures steering or fine-tuning removed, not onl
 
 Kinds, first match wins: `success`; `physics` (the simulation went unstable); `object_lost` (an object left the
 table, usually flung); `success_lost` (the task held at some step and not at the end: knocked off, dragged);
-`wrong_object` (a distractor was moved more than the source); `missed_grasp` (never grasped by both pads);
-then, grasped but not on the target at the end: `timeout` (still held when the episode ran out), `misplaced`
-(released within MISPLACED_M of the target's centre: beside it or on its edge), `dropped` (released farther away:
-lost on the way). Rows recorded before the store kept `held_at_end` and `final_target_distance_m` cannot tell
-these three apart and count as `not_placed`.
+`wrong_object` (SimplerEnv's moved_wrong_obj: an object other than the source moved over 3 cm and more than the
+source; the target counts, so a shoved basket is one, and `veritas experiment grounding-check` tells the two apart
+on camera); `missed_grasp` (never grasped by both pads); then, grasped but not on the target at the end:
+`timeout` (still held when the episode ran out), `misplaced` (released within MISPLACED_M of the target's centre:
+beside it or on its edge), `dropped` (released farther away: lost on the way). Rows recorded before the store
+kept `held_at_end` and `final_target_distance_m` cannot tell these three apart and count as `not_placed`.
 """
 
 from __future__ import annotations
