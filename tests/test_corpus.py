@@ -10,7 +10,8 @@ from veritas_core.envs.expert_episodes import run_expert_episode
 from veritas_core.envs.tabletop.corpus import CORPUS, phrasings, task_index
 from veritas_core.envs.tabletop.env import TabletopEnv
 from veritas_core.envs.tabletop.expert import ExpertStyle, ScriptedExpert
-from veritas_core.envs.tabletop.tasks import TASKS, fixed_layout, random_layout
+from veritas_core.envs.tabletop.layouts import fixed_layout, random_layout
+from veritas_core.envs.tabletop.tasks import TASKS
 from veritas_core.perception.grounding import ground_instruction
 
 NEW_PAIRS = [name for name in CORPUS if name not in TASKS]

@@ -7,8 +7,9 @@ from veritas_core.envs import ACTION_DIM, STATE_DIM, Env, InvalidActionError, ma
 from veritas_core.envs.base import EpisodeOverError
 from veritas_core.envs.expert_episodes import expert_success_job, run_expert_episode
 from veritas_core.envs.tabletop.env import MAX_TRANSLATION, TabletopEnv
+from veritas_core.envs.tabletop.layouts import LAYOUT_CLEARANCE, fixed_layout, random_layout
 from veritas_core.envs.tabletop.scene import OBJECTS
-from veritas_core.envs.tabletop.tasks import LAYOUT_CLEARANCE, TASKS, fixed_layout, random_layout
+from veritas_core.envs.tabletop.tasks import TASKS
 
 TASK_NAMES = task_names()
 OPEN_AND_STILL = np.array([0, 0, 0, 0, 0, 0, 1.0])

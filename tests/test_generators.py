@@ -132,6 +132,46 @@ def test_adapter_round_trips_a_diffusion_checkpoint(tiny_diffusion, observation)
     np.testing.assert_array_equal(g.sample(obs, env.instruction, 4, seed=1).actions, batch.actions)
 
 
+def test_a_pixel_policy_pretrains_on_the_frames_and_samples_n_chunks_in_one_call(data_root, observation):
+    """pretrain.observation: pixels: the demos carry the camera (PNG in the Parquet files), veritas_flow reads it
+    through its convolutional keypoint encoder (no detector), and N candidates of a decision encode the frame once
+    with the same result as N encodings."""
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from veritas_core.data.lerobot_io import IMAGE_KEY
+    from veritas_core.generators.pretrain import pretrain
+
+    config = ExperimentConfig.model_validate({**TINY, "pretrain": {**TINY["pretrain"], "observation": "pixels"}})
+    result = pretrain(config, workers=0, root=data_root)
+    dataset = LeRobotDataset(f"local/{result.dataset.name}", root=result.dataset)
+    assert dataset.meta.features[IMAGE_KEY]["dtype"] == "image"
+    frame = dataset[0]
+    assert frame[IMAGE_KEY].shape == (3, 128, 128) and 0 <= float(frame[IMAGE_KEY].min()) < 1.0
+    assert frame["observation.environment_state"].shape == (12,)  # the instruction's word ids alone
+    assert FeatureEncoder.load(result.checkpoint).kind == "pixels"
+    # the training-only image positions of each frame's named objects, in LeRobot's frame order, read by the loss
+    from veritas_core.generators.demos import GROUNDING_PX_FILE
+
+    located = np.load(result.dataset / "meta" / GROUNDING_PX_FILE)
+    assert located.shape == (dataset.meta.total_frames, 6) and located[:, [0, 3]].mean() > 0.9
+    assert np.abs(located[:, [1, 2, 4, 5]]).max() <= 1.0
+    assert "grounding_loss:" in (result.checkpoint.parent / "train.log").read_text()
+    g = LeRobotGenerator(result.checkpoint)
+    assert g.config.image_keypoints == 16 and g.policy.pixels is not None and g.policy.scene is None
+    env, obs = observation
+    batch = g.sample(obs, env.instruction, 4, seed=2)
+    assert batch.actions.shape == (4, 8, 7) and len({row.tobytes() for row in batch.actions}) == 4
+    np.testing.assert_allclose(g.sample(obs, env.instruction, 1, seed=2).actions[0], batch.actions[0], atol=1e-6)
+    image = torch.rand(3, 3, 128, 128)
+    ids = torch.tensor(FeatureEncoder.word_ids(env.instruction), dtype=torch.float32).expand(3, -1)
+    state = torch.zeros(3, 7)
+    pixels = g.policy.pixels
+    shared = pixels(state, ids, image[:1].expand(3, -1, -1, -1))
+    torch.testing.assert_close(shared, pixels(state[:1], ids[:1], image[:1]).expand(3, -1))
+    assert not torch.equal(pixels(state, ids, image)[0], pixels(state, ids, image)[1])
+
+
 def test_adapter_samples_n_distinct_chunks_reproducibly(generator, observation):
     env, obs = observation
     assert generator.chunk_length == 8 and generator.config.type == "veritas_flow"

@@ -78,22 +78,12 @@ def _runtime_imports(path: Path, modules: set[str]) -> set[str]:
     return found & modules
 
 
-# Loops left, each inside code that keys the pretrained checkpoints (generators.pretrain.pretrain_inputs hashes
-# envs/ and generators/): untying them re-keys the shipped base, so they go with the next change that must
-# re-pretrain anyway. Nothing may be added to this list.
-KNOWN_LOOPS = {
-    ("veritas_core.envs.registry", "veritas_core.envs.tabletop"),  # the suite registers itself; registry builds it
-    ("veritas_core.envs.tabletop.corpus", "veritas_core.envs.tabletop.tasks"),  # shared names of the scene's objects
-    ("veritas_core.generators.pretrain", "veritas_core.shipped"),  # pretrain installs a shipped base, lazily
-}
-
-
 def test_no_two_modules_import_each_other():
     modules = {_module_name(p) for p in (ROOT / "veritas_core").rglob("*.py")}
     edges = {_module_name(p): _runtime_imports(p, modules) - {_module_name(p)}
              for p in (ROOT / "veritas_core").rglob("*.py")}  # fmt: skip
     loops = {tuple(sorted((a, b))) for a, targets in edges.items() for b in targets if a in edges.get(b, ())}
-    assert loops <= KNOWN_LOOPS, sorted(loops - KNOWN_LOOPS)
+    assert not loops, sorted(loops)
 
 
 def test_the_library_has_few_flat_modules_beside_its_packages():

@@ -85,10 +85,11 @@ class PretrainConfig(Section):
     demos_per_task: int = Field(100, ge=1)
     demo_noise: float = Field(0.5, ge=0, description="scale of the expert's action noise and approach variation")
     demo_seed: int = Field(0, ge=0, description="first random-layout seed for demonstrations")
-    observation: Literal["grounded", "scene"] = Field(
+    observation: Literal["grounded", "scene", "pixels"] = Field(
         "grounded",
         description="grounded: the two objects the instruction names (a lexicon); scene: every object's "
-        "slot and the instruction's words, grounding learned (veritas_flow only)",
+        "slot and the instruction's words, grounding learned; pixels: the camera frame and the instruction's words, "
+        "no detector (both veritas_flow only)",
     )
     corpus: CorpusConfig | None = Field(
         None, description="a Bridge-like multi-task corpus (the generalist); none: demos_per_task of each sim.tasks"
@@ -109,8 +110,9 @@ class PretrainConfig(Section):
 
     @model_validator(mode="after")
     def _scene_needs_veritas_flow(self) -> PretrainConfig:
-        if self.observation == "scene" and self.policy != "veritas_flow":
-            raise ValueError("pretrain.observation: scene needs pretrain.policy: veritas_flow (its slot attention)")
+        if self.observation in ("scene", "pixels") and self.policy != "veritas_flow":
+            raise ValueError(f"pretrain.observation: {self.observation} needs pretrain.policy: veritas_flow (its "
+                             "learned grounding)")  # fmt: skip
         return self
 
     @model_validator(mode="after")

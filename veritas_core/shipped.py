@@ -17,7 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from veritas_core.data.lerobot_io import is_dataset
-from veritas_core.generators.pretrain import LINEAGE_FILE, has_weights
+from veritas_core.generators.base import LINEAGE_FILE, has_weights
 from veritas_core.runtime_env import PROJECT_ROOT
 from veritas_core.staging import build_once
 

@@ -135,12 +135,15 @@ def best_verifier(result: dict) -> str | None:
 HEADLINE_COMPARISONS = {"n8": "verifiers-paper-n8", "n5": "verifiers-paper-n5"}
 
 
-# Base-policy profiles (the generalist, the specialist) with the N = 8 verifier comparison and the rounds of each.
+# Base-policy profiles (the generalist, the specialist, the pixel generalist) with the N = 8 verifier comparison
+# and the rounds of each.
 # The specialist is the quickstart/paper base policy: its own comparison (base, VERITAS, the oracle at N = 8 on
 # the current code) when run, else the paper profile's N = 8 comparison. The first summary present is read.
 PROFILE_COMPARISONS = {"generalist": ("verifiers-generalist",),
-                       "specialist": ("verifiers-specialist", "verifiers-paper-n8")}  # fmt: skip
-PROFILE_ROUNDS = {"generalist": ("rounds-generalist",), "specialist": ("rounds-specialist", "rounds-paper")}
+                       "specialist": ("verifiers-specialist", "verifiers-paper-n8"),
+                       "pixels": ("verifiers-pixels",)}  # fmt: skip
+PROFILE_ROUNDS = {"generalist": ("rounds-generalist",), "specialist": ("rounds-specialist", "rounds-paper"),
+                  "pixels": ("rounds-pixels",)}  # fmt: skip
 
 
 # The final comparisons, run once on the test split (evaluate.split: test), by the suffix their figures carry:

@@ -21,9 +21,12 @@ def register_env(name: str):
 
 
 def make_env(task: str, *, env: str = "tabletop", **options: Any) -> Env:
-    """Build env `env` for `task`. Imports the built-in envs on first use so the registry is never empty."""
-    from veritas_core.envs import tabletop  # noqa: F401 - registers "tabletop"
+    """Build env `env` for `task`. The built-in suite enters the registry on first use (its module is heavy:
+    MuJoCo), another env by `register_env` from its own module."""
+    if "tabletop" not in ENV_REGISTRY:
+        from veritas_core.envs.tabletop.env import TabletopEnv
 
+        ENV_REGISTRY["tabletop"] = TabletopEnv
     if env not in ENV_REGISTRY:
         raise ValueError(f"unknown env {env!r}; registered: {', '.join(sorted(ENV_REGISTRY))}")
     return ENV_REGISTRY[env](task, **options)

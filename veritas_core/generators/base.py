@@ -6,6 +6,7 @@ Shapes: N candidates, H actions per chunk, A = 7 action dims (Bridge layout, see
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -45,3 +46,12 @@ def check_finite(actions: np.ndarray) -> np.ndarray:
         bad = int((~np.isfinite(actions)).any(axis=(1, 2)).sum())
         raise NonFiniteActionError(f"{bad} of {actions.shape[0]} sampled chunks contain NaN or inf")
     return actions
+
+
+# Beside every checkpoint this project trains: what it was made from (kind, id, dataset, inputs).
+LINEAGE_FILE = "veritas_lineage.json"
+
+
+def has_weights(checkpoint_folder: Path) -> bool:
+    """A published checkpoint folder (`<root>/checkpoints/<id>`) holds its weights."""
+    return (Path(checkpoint_folder) / "pretrained_model" / "model.safetensors").is_file()

@@ -21,6 +21,8 @@ from veritas_core.envs.tabletop.corpus import phrasing
 from veritas_core.envs.tabletop.env import TabletopEnv
 from veritas_core.envs.workers import map_in_workers
 from veritas_core.generators.features import SCENE_CLASSES, FeatureEncoder
+from veritas_core.images import encode_png
+from veritas_core.perception.color_detector import detect_objects
 
 FPS = 5  # the suite's control rate
 OBS_STATE = "observation.state"
@@ -31,6 +33,12 @@ ACTION = "action"
 # dataset's own metadata: training-only supervision for the generalist's slot attention, never an input (see
 # flow_policy's grounding_loss_weight). Written only with the scene encoder.
 GROUNDING_FILE = "veritas_grounding.json"
+# The pixel policy's counterpart, per frame: where the detector sees the instruction's source and target in the
+# camera frame, (visible, u, v) each with u, v in [-1, 1], as a (frames, 6) array in the dataset's frame order
+# (LeRobot's `index`) beside its metadata. Training-only supervision of the keypoint encoder, as the slot labels
+# are of the scene policy's attention; never an input. A file, not a dataset feature: LeRobot's processors drop a
+# batch key that is not an observation, and an observation key would become a policy input.
+GROUNDING_PX_FILE = "veritas_grounding_px.npy"
 IDLE_TAIL = 3
 
 
@@ -43,6 +51,8 @@ class Demo:
     env_states: np.ndarray  # (T, D)
     actions: np.ndarray  # (T, 7) as executed
     grounding: tuple[int, int] | None = None  # (source slot, target slot) with the scene encoder
+    frames_png: list[bytes] | None = None  # the camera frame before each action, for a policy that reads pixels
+    grounding_px: np.ndarray | None = None  # (T, 6) per frame (GROUNDING_PX_FILE), with the frames
 
 
 def demo_job(
@@ -73,10 +83,25 @@ def demo_job(
         grounding = None
         if encoder.kind == "scene":
             grounding = (SCENE_CLASSES.index(env.task.source), SCENE_CLASSES.index(env.task.target))
-        demo = Demo(task, instruction, seed, states, env_states, episode.actions[:end], grounding)
+        # PNG, not arrays: a corpus of frames crosses from the workers at a tenth of the size
+        pngs = [encode_png(f) for f in frames] if encoder.reads_frames else None
+        located = np.stack([_where(f, env.task.source, env.task.target) for f in frames]) if pngs else None
+        demo = Demo(task, instruction, seed, states, env_states, episode.actions[:end], grounding, pngs, located)
         results.append((seed, demo))
     env.close()
     return results
+
+
+def _where(rgb: np.ndarray, source: str, target: str) -> np.ndarray:
+    """GROUNDING_PX_FILE's row of one frame: (visible, u, v) of the source, then of the target, u and v in [-1, 1]."""
+    detections = detect_objects(rgb, (source, target))
+    out = np.zeros(6, dtype=np.float32)
+    for i, name in enumerate((source, target)):
+        d = detections[name]
+        if d.visible:
+            u, v = d.centroid / np.array([rgb.shape[1] - 1, rgb.shape[0] - 1]) * 2 - 1
+            out[3 * i : 3 * i + 3] = (1.0, u, v)
+    return out
 
 
 def collect_demos(

@@ -20,6 +20,11 @@ checkpoint (`veritas_encoder.json`) so that a checkpoint always reads the featur
 becomes up to SCENE_TOKENS hashed word ids, and every object the detector knows gets a slot, in a fixed order:
 (visible, dx, dy, cos 2a * e, sin 2a * e, size, class one-hot). Which slot the instruction means is left to the
 policy (flow_policy's SceneConditioner attends from the instruction over the slots).
+
+`kind: pixels` is the camera-first generalist's: the environment state is the instruction's word ids alone, and
+the camera frame itself is a policy input (`observation.images.front`, read by flow_policy's PixelConditioner, a
+small convolutional encoder trained from scratch). No detector, no slots, no object identities: which pixels the
+instruction means is learned from the frames.
 """
 
 from __future__ import annotations
@@ -46,6 +51,8 @@ SCENE_TOKENS = 12  # words kept of an instruction (the corpus's longest phrasing
 SCENE_VOCAB = 256  # hashed word ids 1..255; 0 pads
 SCENE_CLASSES = tuple(HSV_WINDOWS)  # the slot order: one slot per object the detector knows
 SLOT_DIM = 6 + len(SCENE_CLASSES)  # visible, dx, dy, cos 2a * e, sin 2a * e, size, class one-hot
+KINDS = ("grounded", "scene", "pixels")
+IMAGE_KEYPOINTS = 16  # the pixel encoder's spatial soft-argmax points (flow_policy's PixelConditioner)
 
 
 def _word_hash(word: str) -> int:
@@ -58,20 +65,30 @@ class FeatureEncoder:
     camera: PinholeCamera
     instruction_dim: int = 16
     version: int = VERSION
-    kind: str = "grounded"  # or "scene" (module docstring)
+    kind: str = "grounded"  # or "scene", "pixels" (module docstring)
 
     def __post_init__(self) -> None:
-        if self.kind not in ("grounded", "scene"):
-            raise ValueError(f"feature encoder kind must be 'grounded' or 'scene', got {self.kind!r}")
+        if self.kind not in KINDS:
+            raise ValueError(f"feature encoder kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+
+    @property
+    def reads_frames(self) -> bool:
+        """The policy takes the camera frame itself as an input (beside this encoder's vector)."""
+        return self.kind == "pixels"
 
     @property
     def dim(self) -> int:
+        if self.kind == "pixels":
+            return SCENE_TOKENS
         if self.kind == "scene":
             return SCENE_TOKENS + SLOT_DIM * len(SCENE_CLASSES)
         return self.instruction_dim + PER_OBJECT * len(SLOTS)
 
     def policy_arguments(self) -> dict[str, str]:
         """What veritas_flow must know to read this encoder's vector (--policy.<key> for lerobot-train)."""
+        if self.kind == "pixels":
+            return {"scene_tokens": str(SCENE_TOKENS), "vocab_size": str(SCENE_VOCAB),
+                    "image_keypoints": str(IMAGE_KEYPOINTS)}  # fmt: skip
         if self.kind != "scene":
             return {}
         return {"scene_tokens": str(SCENE_TOKENS), "scene_slots": str(len(SCENE_CLASSES)),
@@ -127,6 +144,8 @@ class FeatureEncoder:
         """(dim,) float32. Grounded: the instruction embedding, then the source's and the target's features (raises
         `GroundingError` for an instruction that names no known source and target). Scene: the word ids, then
         every known object's slot."""
+        if self.kind == "pixels":  # the frame goes to the policy as it is
+            return self.word_ids(instruction).astype(np.float32)
         if rgb is None:
             raise ValueError("the embedded policy needs the camera frame: create the env with render=True")
         if self.kind == "scene":

@@ -17,6 +17,11 @@ STEP_COUNT = re.compile(rb"(\d+)/(\d+) \[")
 POLL_S = 2.0
 
 
+# Runs shorter than this start no loader process (TrainRun.num_workers): starting one costs about 16 s here (a
+# 2-step fine-tune took 36 s with it, 19 s without).
+LOADER_MIN_STEPS = 200
+
+
 class TrainingError(RuntimeError):
     """lerobot-train failed; the message carries the end of its log."""
 
@@ -33,8 +38,15 @@ class TrainRun:
     policy_args: dict[str, str] = field(default_factory=dict)  # --policy.<key>=<value>
     init_from: Path | None = None  # a pretrained_model folder to fine-tune from (--policy.path)
     # One loader process overlaps LeRobot's per-sample reads (about 3 ms each here: they, not the 1 M-parameter
-    # update, dominate a step) with the optimiser step on the other core.
-    num_workers: int = 1
+    # update, dominate a step) with the optimiser step on the other core. None: one for runs of LOADER_MIN_STEPS
+    # or more, none below, where starting it (about 16 s here: it imports torch and LeRobot) outlasts the run.
+    num_workers: int | None = None
+
+    @property
+    def loader_workers(self) -> int:
+        if self.num_workers is not None:
+            return self.num_workers
+        return 1 if self.steps >= LOADER_MIN_STEPS else 0
 
     def arguments(self) -> list[str]:
         args = [
@@ -47,7 +59,7 @@ class TrainRun:
             f"--log_freq={max(1, min(200, self.steps // 5))}",
             f"--batch_size={self.batch_size}",
             f"--seed={self.seed}",
-            f"--num_workers={self.num_workers}",
+            f"--num_workers={self.loader_workers}",
             "--wandb.enable=false",
             "--policy.device=cpu",
             "--policy.push_to_hub=false",

@@ -9,25 +9,28 @@ in a staging folder that is renamed into place only when complete.
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig
 from veritas_core.data.lerobot_io import is_dataset, write_dataset
 from veritas_core.envs.tabletop.env import TabletopEnv
-from veritas_core.generators.demos import GROUNDING_FILE, collect_demos
+from veritas_core.generators.base import LINEAGE_FILE, has_weights
+from veritas_core.generators.demos import GROUNDING_FILE, GROUNDING_PX_FILE, collect_demos
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
 from veritas_core.hashing import content_hash, source_hash
+from veritas_core.images import decode_png
 from veritas_core.progress import OnProgress
 from veritas_core.runtime_env import data_root
 from veritas_core.staging import build_once
-
-LINEAGE_FILE = "veritas_lineage.json"
 
 
 @dataclass(frozen=True)
@@ -46,7 +49,7 @@ DEMO_SOURCES = (
     "envs/__init__.py", "envs/base.py", "envs/camera.py", "envs/expert_episodes.py", "envs/registry.py",
     "envs/workers.py",
     "envs/tabletop/__init__.py", "envs/tabletop/env.py", "envs/tabletop/expert.py", "envs/tabletop/scene.py",
-    "envs/tabletop/success.py", "envs/tabletop/tasks.py", "envs/tabletop/corpus.py",
+    "envs/tabletop/success.py", "envs/tabletop/tasks.py", "envs/tabletop/corpus.py", "envs/tabletop/layouts.py",
     "perception/__init__.py", "perception/color_detector.py", "perception/grounding.py",
 )  # fmt: skip
 
@@ -111,14 +114,13 @@ def policy_arguments(config: ExperimentConfig) -> dict[str, str]:
 
 
 def grounding_arguments(dataset_root: Path) -> dict[str, str]:
-    """The demonstrations' task labels for veritas_flow's grounding loss, when the dataset has them."""
-    labels = Path(dataset_root) / "meta" / GROUNDING_FILE
-    return {"grounding_labels_path": str(labels.resolve())} if labels.is_file() else {}
-
-
-def has_weights(checkpoint_folder: Path) -> bool:
-    """A published checkpoint folder (`<root>/checkpoints/<id>`) holds its weights."""
-    return (Path(checkpoint_folder) / "pretrained_model" / "model.safetensors").is_file()
+    """The demonstrations' labels for veritas_flow's grounding loss, when the dataset has them: the slots of each
+    instruction (scene input) or the named objects' image positions per frame (pixel input)."""
+    for name in (GROUNDING_FILE, GROUNDING_PX_FILE):
+        labels = Path(dataset_root) / "meta" / name
+        if labels.is_file():
+            return {"grounding_labels_path": str(labels.resolve())}
+    return {}
 
 
 def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = None,
@@ -148,7 +150,15 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
         if ordered and all(demo.grounding is not None for demo in ordered):
             labels = {demo.instruction: list(demo.grounding) for demo in ordered}
             files[f"meta/{GROUNDING_FILE}"] = json.dumps(labels, indent=1, sort_keys=True).encode()
-        write_dataset(target, ordered, f"local/demos-{demos_id}", encoder.dim, files=files)
+        if ordered and all(demo.grounding_px is not None for demo in ordered):
+            buffer = io.BytesIO()
+            np.save(buffer, np.concatenate([demo.grounding_px for demo in ordered]).astype(np.float32))
+            files[f"meta/{GROUNDING_PX_FILE}"] = buffer.getvalue()
+        # A policy that reads pixels trains on the frames, as PNG inside the Parquet files: one read costs about
+        # 2 ms there against 10 ms (median, 70 ms at the third quartile) from MP4 (results/bench/export.json).
+        frames = [[decode_png(f) for f in demo.frames_png] for demo in ordered] if encoder.reads_frames else None
+        write_dataset(target, ordered, f"local/demos-{demos_id}", encoder.dim, files=files, frames=frames,
+                      mode="image" if frames else "none")  # fmt: skip
 
     def build_checkpoint(target: Path) -> None:
         work = target.parent  # build_once's private folder: lerobot-train's output stays out of the final one
@@ -161,6 +171,9 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
             lr=config.pretrain.lr,
             seed=config.seed,
             policy_args=policy_arguments(config) | encoder.policy_arguments() | grounding_arguments(dataset_root),
+            # Reading a frame (PNG decode, LeRobot's item assembly) costs about 9 ms a sample: one loader process
+            # ran at 94% of a core while the update waited (3.3 steps/s at batch 32); two keep both cores busy.
+            num_workers=2 if encoder.reads_frames else None,
         )
         target.mkdir()
         model = run_lerobot_train(run, target / "train.log", threads=config.runtime.torch_threads,

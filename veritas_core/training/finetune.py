@@ -25,9 +25,6 @@ from veritas_core.staging import build_once
 LINEAGE_FILE = "veritas_lineage.json"
 FLOW_PLUGIN = "veritas_core.generators.flow_policy"
 POLICY_FEATURES = ("observation.state", "observation.environment_state", "action")
-# A loader process overlaps LeRobot's per-sample reads with the update (see TrainRun), but starting one costs
-# about 16 s here: a 2-step fine-tune took 36 s with it and 19 s without. Runs shorter than this go without.
-LOADER_MIN_STEPS = 200
 
 
 class FinetuneInputError(ValueError):
@@ -125,14 +122,18 @@ def grounding_labels(instructions) -> dict[str, list[int]]:
 
 
 def _trains_grounding(config: dict) -> bool:
-    """A veritas_flow scene policy (scene_tokens > 0) with the grounding loss on: the only one that reads labels."""
+    """A veritas_flow scene policy (scene_tokens > 0, no image input) with the grounding loss on: the only one
+    that reads instruction labels (a pixel policy's are per demonstration frame, not made for D_auto)."""
     return (config.get("type") == "veritas_flow" and bool(config.get("scene_tokens"))
-            and bool(config.get("grounding_loss_weight")))  # fmt: skip
+            and not config.get("image_keypoints") and bool(config.get("grounding_loss_weight")))  # fmt: skip
 
 
 def _write_grounding_labels(config: dict, view: Path) -> dict[str, str]:
     """For a veritas_flow checkpoint trained with the grounding loss: the labels of the dataset's own
     instructions written into the view's meta, and the policy argument that points the loss at them."""
+    if config.get("type") == "veritas_flow" and config.get("image_keypoints"):
+        # a pixel policy's labels are its demonstrations' frames by index: read on D_auto they would be wrong
+        return {"grounding_labels_path": "null"}
     if not _trains_grounding(config):
         return {}
     import pyarrow.parquet as pq
@@ -193,8 +194,7 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
         plugin = FLOW_PLUGIN if base_config.get("type") == "veritas_flow" else None
         grounding = _write_grounding_labels(base_config, view)
         run = FinetuneRun(view, f"local/{dataset.name}", work / "train", steps=steps, batch_size=batch_size, lr=lr,
-                          seed=seed, init_from=base, plugin=plugin, policy_args=grounding,
-                          num_workers=1 if steps >= LOADER_MIN_STEPS else 0)  # fmt: skip
+                          seed=seed, init_from=base, plugin=plugin, policy_args=grounding)  # fmt: skip
         target.mkdir()
         model = run_lerobot_train(run, target / "train.log", threads=threads, on_progress=on_progress)
         shutil.move(str(model), target / "pretrained_model")

@@ -25,6 +25,7 @@ from veritas_core.envs.base import (
 )
 from veritas_core.envs.camera import PinholeCamera
 from veritas_core.envs.tabletop.corpus import task_spec
+from veritas_core.envs.tabletop.layouts import Layout, fixed_layout, random_layout
 from veritas_core.envs.tabletop.scene import (
     CAMERA_NAME,
     FINGER_MAX,
@@ -34,7 +35,6 @@ from veritas_core.envs.tabletop.scene import (
     scene_xml,
 )
 from veritas_core.envs.tabletop.success import SuccessTracker
-from veritas_core.envs.tabletop.tasks import Layout, fixed_layout, random_layout
 
 MAX_TRANSLATION = 0.05  # metres per control step (Bridge deltas are mostly under 3 cm at 5 Hz)
 MAX_ROTATION = 0.25  # radians per control step

@@ -28,6 +28,11 @@ class VeritasFlowConfig(PreTrainedConfig):
             then scene_slots object slots of slot_dim features. The instruction then queries the slots by
             attention for the object to move and the place to put it (grounding learned from data, not given);
             0 keeps the flat MLP over the grounded features.
+        image_keypoints, image_channels: with image_keypoints > 0 the policy reads the camera frame (one image
+            feature) through PixelConditioner: a small convolutional encoder trained from scratch, modulated by the
+            instruction, ending in image_keypoints spatial soft-argmax points; the environment state is then the
+            instruction's scene_tokens word ids alone (generators/features.py, kind "pixels"). 16 channels, not 32:
+            at 32 the convolutions, not LeRobot's reads, set the pace (3.5 steps/s at batch 32 here).
         grounding_loss_weight, grounding_labels_path: a cross-entropy on the slot attention toward the source and
             target slots of each training frame's instruction, from the pretraining dataset's task labels
             (`meta/veritas_grounding.json`, {instruction: [source slot, target slot]}, written with the scene
@@ -47,6 +52,8 @@ class VeritasFlowConfig(PreTrainedConfig):
     slot_dim: int = 0
     vocab_size: int = 256
     embed_dim: int = 64
+    image_keypoints: int = 0
+    image_channels: int = 16
     grounding_loss_weight: float = 1.0
     grounding_labels_path: str | None = None
 
@@ -56,6 +63,8 @@ class VeritasFlowConfig(PreTrainedConfig):
             # The encoder's features are already unit-scaled; a MEAN_STD on a feature that never varied in the
             # demos (a slot always visible) would divide by ~0 at the first frame where it does.
             "ENV": NormalizationMode.IDENTITY,
+            # frames arrive in [0, 1]; the encoder's first layers learn their own scale
+            "VISUAL": NormalizationMode.IDENTITY,
             "ACTION": NormalizationMode.MIN_MAX,
         }
     )
@@ -73,7 +82,14 @@ class VeritasFlowConfig(PreTrainedConfig):
         for name in ("hidden_dim", "num_layers", "num_inference_steps", "noise_draws_per_sample"):
             if getattr(self, name) < 1:
                 raise ValueError(f"veritas_flow {name} must be >= 1, got {getattr(self, name)}")
-        if self.scene_tokens and (self.scene_slots < 1 or self.slot_dim < 2 or self.embed_dim < 1):
+        if self.image_keypoints and (self.scene_tokens < 1 or self.image_channels < 1):
+            raise ValueError(f"veritas_flow pixel input needs scene_tokens >= 1 and image_channels >= 1, got "
+                             f"{self.scene_tokens}, {self.image_channels}")  # fmt: skip
+        if (
+            self.scene_tokens
+            and not self.image_keypoints
+            and (self.scene_slots < 1 or self.slot_dim < 2 or self.embed_dim < 1)
+        ):
             raise ValueError(
                 f"veritas_flow scene input needs scene_slots >= 1, slot_dim >= 2 and embed_dim >= 1, got "
                 f"{self.scene_slots}, {self.slot_dim}, {self.embed_dim}"
@@ -86,8 +102,11 @@ class VeritasFlowConfig(PreTrainedConfig):
         return DiffuserSchedulerConfig(name="cosine", num_warmup_steps=self.scheduler_warmup_steps)
 
     def validate_features(self) -> None:
-        if self.image_features:
-            raise ValueError("veritas_flow takes state vectors only; encode images into observation.environment_state")
+        if self.image_keypoints and len(self.image_features) != 1:
+            raise ValueError(f"veritas_flow with image_keypoints reads one camera, got {len(self.image_features)}")
+        if self.image_features and not self.image_keypoints:
+            raise ValueError("veritas_flow without image_keypoints takes state vectors only; set image_keypoints or "
+                             "encode images into observation.environment_state")  # fmt: skip
         if self.robot_state_feature is None and self.env_state_feature is None:
             raise ValueError("veritas_flow needs observation.state and/or observation.environment_state")
 

@@ -17,6 +17,7 @@ import json
 from collections import deque
 from pathlib import Path
 
+import numpy as np
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
@@ -74,6 +75,77 @@ class SceneConditioner(nn.Module):
         return torch.cat([state, text, attended], dim=-1), logits
 
 
+class InstructionEncoder(nn.Module):
+    """Word ids (B, tokens; 0 pads) -> per-word vectors after one self-attention layer, and their mean."""
+
+    def __init__(self, tokens: int, vocab: int, d: int) -> None:
+        super().__init__()
+        self.tokens, self.vocab = tokens, vocab
+        self.words = nn.Embedding(vocab, d, padding_idx=0)
+        self.positions = nn.Embedding(tokens, d)
+        heads = 4 if d % 4 == 0 else 1
+        self.context = nn.TransformerEncoderLayer(d, heads, dim_feedforward=2 * d, dropout=0.0, batch_first=True)
+
+    def forward(self, ids: Tensor) -> Tensor:
+        ids = ids[:, : self.tokens].round().long().clamp(0, self.vocab - 1)
+        pad = ids == 0
+        pad = pad & ~pad.all(-1, keepdim=True)  # an empty instruction attends to its padding rather than to nothing
+        words = self.context(self.words(ids) + self.positions.weight, src_key_padding_mask=pad)
+        present = (~pad).unsqueeze(-1).float()
+        return (words * present).sum(1) / present.sum(1).clamp(min=1.0)
+
+
+class PixelConditioner(nn.Module):
+    """(state, word ids, camera frame) -> condition vector: the camera-first generalist's input.
+
+    The frame (B, 3, H, W) in [0, 1] is halved (the objects still span 3-15 px), given two coordinate channels,
+    and passed through three convolutions; the instruction's vector scales and shifts the middle features (FiLM),
+    so which object a feature map lights up on can depend on the words; a 1x1 convolution gives image_keypoints
+    maps, each reduced by a spatial soft-argmax to its expected (x, y) in [-1, 1] and its peak probability (how
+    sure it is there is one). Everything is trained from scratch with the flow loss: no detector, no hub weights."""
+
+    def __init__(self, config: VeritasFlowConfig, state_dim: int) -> None:
+        super().__init__()
+        d, c, k = config.embed_dim, config.image_channels, config.image_keypoints
+        self.text = InstructionEncoder(config.scene_tokens, config.vocab_size, d)
+        self.stem = nn.Sequential(nn.AvgPool2d(2), nn.Conv2d(5, c, 5, stride=2, padding=2), nn.GELU(),
+                                  nn.Conv2d(c, c, 3, padding=1))  # fmt: skip
+        self.film = nn.Linear(d, 2 * c)
+        self.head = nn.Sequential(nn.GELU(), nn.Conv2d(c, c, 3, padding=1), nn.GELU(), nn.Conv2d(c, k, 1))
+        self.keypoints = k
+        self.state_dim = state_dim
+        self.dim = state_dim + d + 3 * k
+        # training only: the named source's and target's image position from the keypoints and the words
+        self.locate = nn.Linear(d + 3 * k, 4)
+
+    def image_features(self, image: Tensor, text: Tensor) -> Tensor:
+        b, _, h, w = image.shape
+        ys = torch.linspace(-1, 1, h // 2, device=image.device)
+        xs = torch.linspace(-1, 1, w // 2, device=image.device)
+        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+        half = nn.functional.avg_pool2d(image, 2)
+        coords = torch.stack([grid_x, grid_y]).expand(b, 2, h // 2, w // 2)
+        features = self.stem[1:](torch.cat([half, coords], dim=1))
+        scale, shift = self.film(text).chunk(2, dim=-1)
+        maps = self.head(features * (1 + scale[..., None, None]) + shift[..., None, None])
+        probs = maps.flatten(2).softmax(-1)  # (B, K, h' w')
+        hh, ww = maps.shape[-2:]
+        gy = torch.linspace(-1, 1, hh, device=image.device)[:, None].expand(hh, ww).reshape(-1)
+        gx = torch.linspace(-1, 1, ww, device=image.device)[None, :].expand(hh, ww).reshape(-1)
+        points = torch.stack([probs @ gx, probs @ gy, probs.amax(-1) * hh * ww / 16.0], dim=-1)
+        return points.reshape(b, -1)
+
+    def forward(self, state: Tensor, ids: Tensor, image: Tensor) -> Tensor:
+        text = self.text(ids)
+        shared = image.shape[0] > 1 and torch.equal(image, image[:1].expand_as(image))
+        if shared and torch.equal(ids, ids[:1].expand_as(ids)):
+            # the N candidates of one decision share frame and words: encode them once, not N times
+            points = self.image_features(image[:1], text[:1]).expand(image.shape[0], -1)
+        else:
+            points = self.image_features(image, text)
+        return torch.cat([state, text, points], dim=-1)
+
+
 class VeritasFlowPolicy(PreTrainedPolicy):
     config_class = VeritasFlowConfig
     name = "veritas_flow"
@@ -86,7 +158,16 @@ class VeritasFlowPolicy(PreTrainedPolicy):
         self.obs_keys = [k for k in (OBS_STATE, OBS_ENV_STATE) if k in config.input_features]
         obs_dim = sum(config.input_features[k].shape[0] for k in self.obs_keys)
         self.scene = None
-        if config.scene_tokens:
+        self.pixels = None
+        self.image_key = None
+        if config.image_keypoints:
+            if OBS_ENV_STATE not in config.input_features:
+                raise ValueError("veritas_flow pixel input (image_keypoints > 0) needs observation.environment_state")
+            self.image_key = next(iter(config.image_features))
+            state_dim = config.input_features[OBS_STATE].shape[0] if OBS_STATE in config.input_features else 0
+            self.pixels = PixelConditioner(config, state_dim)
+            obs_dim = self.pixels.dim
+        elif config.scene_tokens:
             if OBS_ENV_STATE not in config.input_features:
                 raise ValueError("veritas_flow scene input (scene_tokens > 0) needs observation.environment_state")
             state_dim = config.input_features[OBS_STATE].shape[0] if OBS_STATE in config.input_features else 0
@@ -105,6 +186,9 @@ class VeritasFlowPolicy(PreTrainedPolicy):
         path = config.grounding_labels_path
         has_labels = self.scene is not None and path is not None and Path(path).is_file()
         self._grounding = json.loads(Path(path).read_text()) if has_labels else {}
+        # (frames, 6) image positions of each demonstration frame's named objects, for the pixel encoder
+        located = self.pixels is not None and path is not None and path.endswith(".npy") and Path(path).is_file()
+        self._located = torch.from_numpy(np.load(path)) if located else None
 
     def get_optim_params(self) -> dict:
         return self.parameters()
@@ -117,6 +201,12 @@ class VeritasFlowPolicy(PreTrainedPolicy):
 
     def _condition_and_slot_logits(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
         clip = self.config.input_clip
+        if self.pixels is not None:  # word ids unclipped, the frame as it is
+            ids = batch[OBS_ENV_STATE].reshape(batch[OBS_ENV_STATE].shape[0], -1)
+            state = batch[OBS_STATE].reshape(ids.shape[0], -1) if OBS_STATE in batch else ids[:, :0]
+            image = batch[self.image_key]
+            image = image.reshape(ids.shape[0], *image.shape[-3:])
+            return self.pixels(state.clamp(-clip, clip), ids, image), None
         if self.scene is not None:  # word ids must reach the embedding unclipped
             env = batch[OBS_ENV_STATE].reshape(batch[OBS_ENV_STATE].shape[0], -1)
             state = batch[OBS_STATE].reshape(env.shape[0], -1) if OBS_STATE in batch else env[:, :0]
@@ -130,6 +220,17 @@ class VeritasFlowPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         condition, slot_logits = self._condition_and_slot_logits(batch)
         grounding_loss = None
+        if self._located is not None and "index" in batch and self.config.grounding_loss_weight:
+            # where the detector saw the instruction's objects in this demonstration frame (demos.GROUNDING_PX_FILE,
+            # by LeRobot's frame index): the keypoints learn to find the named objects, not only whatever the flow
+            # loss first latches on to
+            index = batch["index"].reshape(-1).long().to(self._located.device)
+            labels = self._located[index].reshape(condition.shape[0], 2, 3).to(condition.device)
+            guess = self.pixels.locate(condition[:, self.pixels.state_dim :]).reshape(-1, 2, 2)
+            seen = labels[..., 0]
+            if seen.sum() > 0:
+                error = ((guess - labels[..., 1:]) ** 2).sum(-1)
+                grounding_loss = (error * seen).sum() / seen.sum()
         tasks = batch.get("task")
         if slot_logits is not None and self._grounding and tasks is not None and self.config.grounding_loss_weight:
             labels = torch.tensor([self._grounding.get(t, (-100, -100)) for t in tasks], device=slot_logits.device)

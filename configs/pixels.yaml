@@ -1,0 +1,34 @@
+# The camera-first generalist (issue 29): the generalist's corpus and evaluation, but the policy reads the camera
+# frame itself (a small convolutional keypoint encoder trained from scratch, modulated by the instruction), its
+# proprioception and the instruction's word ids: no detector, no object slots, no identities. Grounding comes from
+# pixels, so a wrong-object reach is a failure it can make.
+name: pixels
+description: Pixel generalist (camera frame + instruction words, no detector), Bridge-like corpus, paper-scale evaluation.
+seed: 0
+pretrain:
+  observation: pixels
+  corpus:
+    pairs: all
+    demos_per_pair: 20
+    evaluation_tasks: rare
+    rare_demos: 3
+  demo_noise: 0.5
+  train_steps: 9000
+  batch_size: 32
+  # the convolutions, not the reads, set the pace here: fewer flow draws per frame read (the generalist's 16)
+  flow_draws_per_sample: 8
+steer:
+  n: 8
+  exec_horizon: 4
+rollout:
+  episodes_per_task: 50
+finetune:
+  steps: 2000
+  batch_size: 32
+  lr: 5.0e-5
+evaluate:
+  episodes_per_task: 50
+flywheel:
+  rounds: 3
+experiments:
+  verifiers: [base, veritas, oracle_lookahead]
