@@ -139,3 +139,10 @@ def test_a_round_row_fits_an_80_column_terminal():
     console.print(table)
     assert all(len(line) <= 80 for line in console.export_text().splitlines())
     assert "|---|---|---|---|---|" in markdown_table(table)
+
+
+def test_reach_check_without_a_store_says_where_it_looked(tmp_path):
+    result = runner.invoke(app, ["experiment", "reach-check", "-c", "configs/smoke.yaml", "--checkpoint",
+                                 "pretrain-0000", "--set", f"runtime.data_root={tmp_path}"])  # fmt: skip
+    assert result.exit_code == 1
+    assert f"no episode store at {tmp_path / 'store'}" in result.stderr

@@ -342,6 +342,52 @@ def experiment_label_scaling(
     _show(table)
 
 
+@experiment_app.command("reach-check")
+def experiment_reach_check(
+    config: ConfigPath,
+    checkpoint: Annotated[str, typer.Option(help="a checkpoint id (pretrain-... or ft-...) evaluated in the store")],
+    set_: SetOption = None,
+    out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/audit/)")] = None,
+) -> None:
+    """Where a policy's arm went in its unsteered (N = 1) episodes in the store: how they ended (taxonomy), how
+    close the end effector's logged pixel path came to the named source and to a distractor, and what a
+    wrong-object ending moved, all from the logged frames and proprioception (no simulator state). For any policy,
+    scene or not: a base rate near zero reads here as not reaching, or reaching and not grasping."""
+    from collections import Counter
+
+    from veritas_core.analysis.grounding_check import moved_check, reach_check
+    from veritas_core.analysis.taxonomy import failure_kind
+    from veritas_core.data.store import EpisodeStore, StoreError
+
+    experiment = _load_or_exit(config, set_)
+    store = EpisodeStore(experiment.data_root / "store")
+    try:
+        version = store.version()
+        rows = [e for e in store.episodes(version, frames=True).to_pylist()
+                if e["checkpoint_id"] == checkpoint and e["n"] == 1]  # fmt: skip
+    except StoreError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    if not rows:
+        typer.echo(f"error: no unsteered episodes of {checkpoint} in {store.root}", err=True)
+        raise typer.Exit(1)
+    report = {"episodes": len(rows), "successes": sum(bool(e["success"]) for e in rows),
+              "tasks": dict(Counter(e["task"] for e in rows)),
+              "endings": dict(Counter(failure_kind(e) for e in rows)),
+              "reach": reach_check(store, rows), "moved": moved_check(store, rows)}  # fmt: skip
+    report = _replay_report("reach-check", experiment, version, out, report, checkpoint=checkpoint)
+    table = Table(title=f"{checkpoint}: {report['successes']} of {report['episodes']} unsteered episodes succeeded")
+    for column in ("episodes ended", "episodes", "closest to the source (px, median)",
+                   "closest to a distractor (px, median)", "reached the source"):  # fmt: skip
+        table.add_column(column)
+    for group, m in report["reach"].items():
+        distractor = m["median_closest_to_distractor_px"]
+        table.add_row(group.replace("_", " "), str(m["episodes"]), f"{m['median_closest_to_source_px']:.1f}",
+                      "-" if distractor is None else f"{distractor:.1f}", f"{m['reached_source']:.2f}")  # fmt: skip
+    _show(table)
+    console.print("endings: " + ", ".join(f"{k} {v}" for k, v in sorted(report["endings"].items())), highlight=False)
+
+
 @experiment_app.command("grounding-check")
 def experiment_grounding_check(
     config: ConfigPath,
