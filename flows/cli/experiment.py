@@ -432,14 +432,13 @@ def experiment_grounding_check(
         raise typer.Exit(1)
     store = EpisodeStore(experiment.data_root / "store")
     version = store.version()
-    rows = store.episodes(version, frames=False).to_pylist()
+    rows = store.episodes(version, frames=True).to_pylist()  # with the final frames, for what moved
     episodes = [e for e in rows if e["batch_id"] in ids]
     try:
         report = attention_check(store, episodes, checkpoints, decisions=decisions)
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
-    with_frames = store.episodes(version, frames=True).to_pylist()  # the final frames, for what moved
     by_label = {b.get("label"): set() for b in batches}
     for b in batches:
         by_label[b.get("label")].add(b["batch_id"])
@@ -447,7 +446,7 @@ def experiment_grounding_check(
                        for name, ids in by_label.items()}  # fmt: skip
     report["clutter"] = {name: clutter_check(store, [e for e in rows if e["batch_id"] in ids])
                          for name, ids in by_label.items()}  # fmt: skip
-    report["moved"] = {name: moved_check(store, [e for e in with_frames if e["batch_id"] in ids])
+    report["moved"] = {name: moved_check(store, [e for e in rows if e["batch_id"] in ids])
                        for name, ids in by_label.items()}  # fmt: skip
     report["sweep"] = {name: sweep_check(store, [e for e in rows if e["batch_id"] in ids])
                        for name, ids in by_label.items()}  # fmt: skip
