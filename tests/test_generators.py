@@ -2,12 +2,14 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import TINY
 
 from veritas_core.config import ExperimentConfig
+from veritas_core.data.lerobot_io import is_dataset
 from veritas_core.envs.tabletop.env import TabletopEnv
 from veritas_core.envs.tabletop.tasks import TASKS
 from veritas_core.generators.base import NonFiniteActionError, check_finite
@@ -93,7 +95,9 @@ def test_checkpoint_is_content_addressed_with_lineage_and_reused(tiny_pretrain):
     for name in ("model.safetensors", "config.json", "veritas_encoder.json", "veritas_lineage.json"):
         assert (result.checkpoint / name).is_file(), name
     lineage = json.loads((result.checkpoint / "veritas_lineage.json").read_text())
-    assert lineage["pretrain_id"] == result.pretrain_id and lineage["dataset"] == str(result.dataset)
+    # the dataset it trained on, by its content id (the suite builds it once for all workers and copies it)
+    assert lineage["pretrain_id"] == result.pretrain_id and Path(lineage["dataset"]).name == result.dataset.name
+    assert is_dataset(Path(lineage["dataset"]))
     again = pretrain(config, workers=0, root=root)
     assert again.reused and again.checkpoint == result.checkpoint
     other = ExperimentConfig.model_validate({**TINY, "seed": 1})
@@ -148,7 +152,9 @@ def test_a_pixel_policy_pretrains_on_the_frames_and_samples_n_chunks_in_one_call
     assert dataset.meta.features[IMAGE_KEY]["dtype"] == "image"
     frame = dataset[0]
     assert frame[IMAGE_KEY].shape == (3, 128, 128) and 0 <= float(frame[IMAGE_KEY].min()) < 1.0
-    assert frame["observation.environment_state"].shape == (12,)  # the instruction's word ids alone
+    env_state = frame["observation.environment_state"]
+    assert env_state.shape == (14,)  # the instruction's word ids, then the hand's pixel
+    assert 0 < env_state[:12].max() < 256 and env_state[12:].abs().max() <= 1.0
     assert FeatureEncoder.load(result.checkpoint).kind == "pixels"
     # the training-only image positions of each frame's named objects, in LeRobot's frame order, read by the loss
     from veritas_core.generators.demos import GROUNDING_PX_FILE
@@ -164,12 +170,58 @@ def test_a_pixel_policy_pretrains_on_the_frames_and_samples_n_chunks_in_one_call
     assert batch.actions.shape == (4, 8, 7) and len({row.tobytes() for row in batch.actions}) == 4
     np.testing.assert_allclose(g.sample(obs, env.instruction, 1, seed=2).actions[0], batch.actions[0], atol=1e-6)
     image = torch.rand(3, 3, 128, 128)
-    ids = torch.tensor(FeatureEncoder.word_ids(env.instruction), dtype=torch.float32).expand(3, -1)
+    words = torch.tensor(FeatureEncoder.word_ids(env.instruction), dtype=torch.float32)
+    env_state = torch.cat([words, torch.tensor([0.1, -0.2])]).expand(3, -1)
     state = torch.zeros(3, 7)
     pixels = g.policy.pixels
-    shared = pixels(state, ids, image[:1].expand(3, -1, -1, -1))
-    torch.testing.assert_close(shared, pixels(state[:1], ids[:1], image[:1]).expand(3, -1))
-    assert not torch.equal(pixels(state, ids, image)[0], pixels(state, ids, image)[1])
+    shared, where = pixels(state, env_state, image[:1].expand(3, -1, -1, -1))
+    single, single_where = pixels(state[:1], env_state[:1], image[:1])
+    torch.testing.assert_close(shared, single.expand(3, -1))
+    torch.testing.assert_close(where, single_where.expand(3, -1, -1))
+    assert where.shape == (3, 2, 2) and where.abs().max() <= 1.0
+    assert not torch.equal(pixels(state, env_state, image)[0][0], pixels(state, env_state, image)[0][1])
+
+
+def test_the_pixel_policy_the_labels_and_the_hand_share_one_pixel_convention():
+    """The heat maps' soft-argmax positions, the detector's labels (demos._where) and the hand's pixel must mean
+    the same point, or the loss teaches an offset and the hand-relative positions steer beside the object."""
+    import torch
+
+    from veritas_core.envs.tabletop.env import TabletopEnv
+    from veritas_core.generators.demos import _where
+    from veritas_core.generators.flow_policy.modeling_veritas_flow import _cell_centres
+
+    # a 4-pixel cell of a 128-pixel frame is centred on pixel 1.5, as a detection of pixels 0..3 would be
+    torch.testing.assert_close(_cell_centres(32, 128, torch.device("cpu"))[[0, -1]],
+                               torch.tensor([1.5 / 127 * 2 - 1, 125.5 / 127 * 2 - 1]))  # fmt: skip
+    env = TabletopEnv("carrot_on_plate", image_size=128)
+    obs = env.reset(seed=3)
+    seen = _where(obs.rgb, env.task.source, env.task.target)
+    source = obs.object_poses[env.task.source][:3]  # privileged, to place the test's hand
+    encoder = FeatureEncoder(camera=env.camera, kind="pixels")
+    hand = encoder.hand_pixel(np.array([source[0], source[1], 0.25]))  # the hand high above the source
+    assert seen[0] == 1.0 and np.abs(hand - seen[1:3]).max() * 63.5 < 2.5  # within 2.5 px
+    env.close()
+    # a glimpse centred on a found position has that pixel at the middle of its window
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from veritas_core.generators.flow_policy.configuration_veritas_flow import VeritasFlowConfig
+    from veritas_core.generators.flow_policy.modeling_veritas_flow import GLIMPSE, VeritasFlowPolicy
+
+    config = VeritasFlowConfig(scene_tokens=12, image_keypoints=4, chunk_size=4, n_action_steps=4)
+    config.input_features = {"observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+                             "observation.environment_state": PolicyFeature(FeatureType.ENV, (14,)),
+                             "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 128, 128))}  # fmt: skip
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    pixels = VeritasFlowPolicy(config).pixels
+    windows = []
+    pixels.glimpse.register_forward_pre_hook(lambda _, args: windows.append(args[0]))
+    image = torch.zeros(1, 3, 128, 128)
+    image[0, :, 70, 40] = 1.0  # row 70, column 40
+    pixels.glimpses(image, torch.tensor([[[40 / 127 * 2 - 1, 70 / 127 * 2 - 1], [0.0, 0.0]]]))
+    lit = (windows[0][0, 0] > 0).nonzero().tolist()
+    middle = [GLIMPSE // 2 - 1, GLIMPSE // 2]
+    assert lit == [[r, c] for r in middle for c in middle]  # the pixel sits between the four middle samples
 
 
 def test_adapter_samples_n_distinct_chunks_reproducibly(generator, observation):

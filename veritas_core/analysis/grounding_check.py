@@ -68,7 +68,7 @@ def slot_attention(generator, rgb: np.ndarray, state: np.ndarray, instruction: s
     observation = Observation(0, np.asarray(state, dtype=np.float32), {}, rgb)
     with torch.no_grad():
         batch = generator.preprocessor(generator._frame(observation, instruction))
-        _, logits = policy._condition_and_slot_logits(batch)
+        _, logits = policy._condition_and_grounding(batch)
     return logits[0].softmax(-1).numpy()
 
 

@@ -21,10 +21,13 @@ becomes up to SCENE_TOKENS hashed word ids, and every object the detector knows 
 (visible, dx, dy, cos 2a * e, sin 2a * e, size, class one-hot). Which slot the instruction means is left to the
 policy (flow_policy's SceneConditioner attends from the instruction over the slots).
 
-`kind: pixels` is the camera-first generalist's: the environment state is the instruction's word ids alone, and
-the camera frame itself is a policy input (`observation.images.front`, read by flow_policy's PixelConditioner, a
-small convolutional encoder trained from scratch). No detector, no slots, no object identities: which pixels the
-instruction means is learned from the frames.
+`kind: pixels` is the camera-first generalist's: the environment state is the instruction's word ids and where the
+end effector stands over the table as the camera sees it (proprioception through the camera's calibration: the
+pixel of the point on the object plane below the tool centre), and the camera frame itself is a policy input
+(`observation.images.front`, read by flow_policy's PixelConditioner, a small convolutional encoder trained from
+scratch). No detector, no slots, no object identities: which pixels the instruction means is learned from the
+frames. The end effector's pixel is what lets the policy steer by where a found object is relative to the hand,
+as the scene encoder's slots give it in metres.
 """
 
 from __future__ import annotations
@@ -79,7 +82,7 @@ class FeatureEncoder:
     @property
     def dim(self) -> int:
         if self.kind == "pixels":
-            return SCENE_TOKENS
+            return SCENE_TOKENS + 2
         if self.kind == "scene":
             return SCENE_TOKENS + SLOT_DIM * len(SCENE_CLASSES)
         return self.instruction_dim + PER_OBJECT * len(SLOTS)
@@ -102,6 +105,13 @@ class FeatureEncoder:
         for i, word in enumerate(words):
             ids[i] = 1 + _word_hash(word) % (SCENE_VOCAB - 1)
         return ids
+
+    def hand_pixel(self, ee_position: np.ndarray) -> np.ndarray:
+        """(u, v) in [-1, 1], the detector's pixel convention (demos.GROUNDING_PX_FILE): the point on the object
+        plane below the tool centre, so a hand right above an object shares its pixel whatever its height."""
+        below = np.array([ee_position[0], ee_position[1], OBJECT_PLANE_Z], dtype=np.float64)
+        pixel, _ = self.camera.project(below)
+        return pixel / np.array([self.camera.width - 1, self.camera.height - 1]) * 2 - 1
 
     def scene_slots(self, rgb: np.ndarray, ee_position: np.ndarray) -> np.ndarray:
         """(len(SCENE_CLASSES) * SLOT_DIM,) one slot per known object, zeros but the class for one not visible."""
@@ -143,9 +153,9 @@ class FeatureEncoder:
     def environment_state(self, rgb: np.ndarray, instruction: str, ee_position: np.ndarray) -> np.ndarray:
         """(dim,) float32. Grounded: the instruction embedding, then the source's and the target's features (raises
         `GroundingError` for an instruction that names no known source and target). Scene: the word ids, then
-        every known object's slot."""
+        every known object's slot. Pixels: the word ids, then the hand's pixel (`hand_pixel`)."""
         if self.kind == "pixels":  # the frame goes to the policy as it is
-            return self.word_ids(instruction).astype(np.float32)
+            return np.concatenate([self.word_ids(instruction), self.hand_pixel(ee_position)]).astype(np.float32)
         if rgb is None:
             raise ValueError("the embedded policy needs the camera frame: create the env with render=True")
         if self.kind == "scene":

@@ -30,13 +30,17 @@ class VeritasFlowConfig(PreTrainedConfig):
             0 keeps the flat MLP over the grounded features.
         image_keypoints, image_channels: with image_keypoints > 0 the policy reads the camera frame (one image
             feature) through PixelConditioner: a small convolutional encoder trained from scratch, modulated by the
-            instruction, ending in image_keypoints spatial soft-argmax points; the environment state is then the
-            instruction's scene_tokens word ids alone (generators/features.py, kind "pixels"). 16 channels, not 32:
-            at 32 the convolutions, not LeRobot's reads, set the pace (3.5 steps/s at batch 32 here).
-        grounding_loss_weight, grounding_labels_path: a cross-entropy on the slot attention toward the source and
-            target slots of each training frame's instruction, from the pretraining dataset's task labels
-            (`meta/veritas_grounding.json`, {instruction: [source slot, target slot]}, written with the scene
-            encoder); an instruction without a label (or no file) trains the flow alone. Training only.
+            instruction, ending in image_keypoints spatial soft-argmax points and two instruction-queried heat maps
+            (where the object to move and the place to put it are); the environment state is then the
+            instruction's scene_tokens word ids and the hand's pixel (generators/features.py, kind "pixels").
+            16 channels, not 32: at 32 the convolutions, not LeRobot's reads, set the pace (3.5 steps/s at batch
+            32 here).
+        grounding_loss_weight, grounding_labels_path: training only. Scene input: a cross-entropy on the slot
+            attention toward the source and target slots of each training frame's instruction, from the
+            pretraining dataset's task labels (`meta/veritas_grounding.json`, {instruction: [source slot, target
+            slot]}); an instruction without a label (or no file) trains the flow alone. Pixel input: a Huber loss
+            in pixels between the heat maps' positions and where the detector saw the named objects in each
+            demonstration frame (`meta/veritas_grounding_px.npy`, by frame index).
     """
 
     n_obs_steps: int = 1

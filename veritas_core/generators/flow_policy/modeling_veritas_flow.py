@@ -76,7 +76,8 @@ class SceneConditioner(nn.Module):
 
 
 class InstructionEncoder(nn.Module):
-    """Word ids (B, tokens; 0 pads) -> per-word vectors after one self-attention layer, and their mean."""
+    """Word ids (B, tokens; 0 pads) -> per-word vectors after one self-attention layer, their mean, and two role
+    vectors (the object to move, the place it goes), each a learned query's attention over the words."""
 
     def __init__(self, tokens: int, vocab: int, d: int) -> None:
         super().__init__()
@@ -85,65 +86,124 @@ class InstructionEncoder(nn.Module):
         self.positions = nn.Embedding(tokens, d)
         heads = 4 if d % 4 == 0 else 1
         self.context = nn.TransformerEncoderLayer(d, heads, dim_feedforward=2 * d, dropout=0.0, batch_first=True)
+        self.roles = nn.Parameter(torch.randn(2, d) / d**0.5)
 
-    def forward(self, ids: Tensor) -> Tensor:
+    def forward(self, ids: Tensor) -> tuple[Tensor, Tensor]:
+        """(mean word vector (B, d), role vectors (B, 2, d))."""
         ids = ids[:, : self.tokens].round().long().clamp(0, self.vocab - 1)
         pad = ids == 0
         pad = pad & ~pad.all(-1, keepdim=True)  # an empty instruction attends to its padding rather than to nothing
         words = self.context(self.words(ids) + self.positions.weight, src_key_padding_mask=pad)
         present = (~pad).unsqueeze(-1).float()
-        return (words * present).sum(1) / present.sum(1).clamp(min=1.0)
+        d = words.shape[-1]
+        picks = (self.roles @ words.transpose(1, 2) / d**0.5).masked_fill(pad[:, None, :], -1e4).softmax(-1)
+        return (words * present).sum(1) / present.sum(1).clamp(min=1.0), picks @ words
+
+
+GLIMPSE = 16  # samples a side of each named object's window
+GLIMPSE_STEP_PX = 1.5  # frame pixels between samples: a 22-pixel window, the largest object's length
+GLIMPSE_DIM = 32
+
+
+def _cell_centres(cells: int, pixels: int, device: torch.device) -> Tensor:
+    """Each feature cell's centre in the detector's pixel convention (u = pixel / (pixels - 1) * 2 - 1, as
+    demos.GROUNDING_PX_FILE and features.hand_pixel), so soft-argmax positions, labels and the hand's pixel agree."""
+    stride = pixels / cells
+    centre = torch.arange(cells, device=device) * stride + (stride - 1) / 2
+    return centre / (pixels - 1) * 2 - 1
 
 
 class PixelConditioner(nn.Module):
-    """(state, word ids, camera frame) -> condition vector: the camera-first generalist's input.
+    """(state, word ids and the hand's pixel, camera frame) -> condition vector: the camera-first generalist's input.
 
     The frame (B, 3, H, W) in [0, 1] is halved (the objects still span 3-15 px), given two coordinate channels,
-    and passed through three convolutions; the instruction's vector scales and shifts the middle features (FiLM),
-    so which object a feature map lights up on can depend on the words; a 1x1 convolution gives image_keypoints
-    maps, each reduced by a spatial soft-argmax to its expected (x, y) in [-1, 1] and its peak probability (how
-    sure it is there is one). Everything is trained from scratch with the flow loss: no detector, no hub weights."""
+    and passed through three convolutions; the instruction's vector scales and shifts the middle features (FiLM).
+    Two readouts of the final feature maps:
+    - image_keypoints free maps (a 1x1 convolution), each reduced by a spatial soft-argmax to its expected (u, v)
+      and peak probability: whatever the flow loss finds worth tracking;
+    - the named objects: each role vector of the instruction (what to move, where to put it) becomes a query whose
+      dot product with every cell's features is a heat map, reduced the same way to where that object is. These
+      positions join the condition as they are and relative to the hand's pixel (the environment state's last
+      two numbers): the scene policy's slots give it the same offsets in metres from a detector; here they come
+      from the frame. A training-only loss (grounding_labels_path) pulls them toward where the detector saw the
+      named objects in each demonstration frame.
+    - a glimpse of each named object: the full-resolution frame around its found position (GLIMPSE samples a side,
+      GLIMPSE_STEP_PX apart), through two strided convolutions. The 32 x 32 heat maps say where an object is to
+      about a pixel, not which way it lies or where the jaws are against it, which a grasp needs: the scene
+      policy gets the axis from its detector; this one reads it off the pixels. The second pixel policy, without
+      glimpses, reached the source in 54% of episodes and grasped it in few.
+    Everything is trained from scratch: no detector at run time, no hub weights."""
 
     def __init__(self, config: VeritasFlowConfig, state_dim: int) -> None:
         super().__init__()
         d, c, k = config.embed_dim, config.image_channels, config.image_keypoints
         self.text = InstructionEncoder(config.scene_tokens, config.vocab_size, d)
-        self.stem = nn.Sequential(nn.AvgPool2d(2), nn.Conv2d(5, c, 5, stride=2, padding=2), nn.GELU(),
-                                  nn.Conv2d(c, c, 3, padding=1))  # fmt: skip
+        self.stem = nn.Sequential(nn.Conv2d(5, c, 5, stride=2, padding=2), nn.GELU(), nn.Conv2d(c, c, 3, padding=1))
         self.film = nn.Linear(d, 2 * c)
-        self.head = nn.Sequential(nn.GELU(), nn.Conv2d(c, c, 3, padding=1), nn.GELU(), nn.Conv2d(c, k, 1))
+        self.body = nn.Sequential(nn.GELU(), nn.Conv2d(c, c, 3, padding=1), nn.GELU())
+        self.free = nn.Conv2d(c, k, 1)
+        self.query = nn.Linear(d, c)
+        self.glimpse = nn.Sequential(nn.Conv2d(5, c, 3, stride=2, padding=1), nn.GELU(),
+                                     nn.Conv2d(c, c, 3, stride=2, padding=1), nn.GELU(), nn.Flatten(),
+                                     nn.Linear(c * (GLIMPSE // 4) ** 2, GLIMPSE_DIM), nn.GELU())  # fmt: skip
+        self.tokens = config.scene_tokens
         self.keypoints = k
         self.state_dim = state_dim
-        self.dim = state_dim + d + 3 * k
-        # training only: the named source's and target's image position from the keypoints and the words
-        self.locate = nn.Linear(d + 3 * k, 4)
+        self.dim = state_dim + d + 3 * k + 2 * (5 + GLIMPSE_DIM)
 
-    def image_features(self, image: Tensor, text: Tensor) -> Tensor:
+    def glimpses(self, image: Tensor, where: Tensor) -> Tensor:
+        """(B, 2 * GLIMPSE_DIM): each named object's neighbourhood at full resolution, centred on its found (u, v)
+        (held fixed here: the grounding loss places it, the flow loss reads what is there), with the window's
+        own coordinate channels so a feature knows where in the window it is."""
         b, _, h, w = image.shape
-        ys = torch.linspace(-1, 1, h // 2, device=image.device)
-        xs = torch.linspace(-1, 1, w // 2, device=image.device)
-        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
-        half = nn.functional.avg_pool2d(image, 2)
-        coords = torch.stack([grid_x, grid_y]).expand(b, 2, h // 2, w // 2)
-        features = self.stem[1:](torch.cat([half, coords], dim=1))
-        scale, shift = self.film(text).chunk(2, dim=-1)
-        maps = self.head(features * (1 + scale[..., None, None]) + shift[..., None, None])
-        probs = maps.flatten(2).softmax(-1)  # (B, K, h' w')
-        hh, ww = maps.shape[-2:]
-        gy = torch.linspace(-1, 1, hh, device=image.device)[:, None].expand(hh, ww).reshape(-1)
-        gx = torch.linspace(-1, 1, ww, device=image.device)[None, :].expand(hh, ww).reshape(-1)
-        points = torch.stack([probs @ gx, probs @ gy, probs.amax(-1) * hh * ww / 16.0], dim=-1)
-        return points.reshape(b, -1)
+        steps = (torch.arange(GLIMPSE, device=image.device) - (GLIMPSE - 1) / 2) * GLIMPSE_STEP_PX
+        offsets = torch.stack(torch.meshgrid(steps / (w - 1) * 2, steps / (h - 1) * 2, indexing="xy"), dim=-1)
+        grid = where.detach()[:, :, None, None, :] + offsets  # (B, 2, G, G, 2): x, y in the frame's [-1, 1]
+        patches = nn.functional.grid_sample(image.repeat_interleave(2, 0), grid.reshape(b * 2, GLIMPSE, GLIMPSE, 2),
+                                            align_corners=True, padding_mode="zeros")  # fmt: skip
+        local = (offsets / offsets.abs().max()).permute(2, 0, 1).expand(b * 2, 2, GLIMPSE, GLIMPSE)
+        return self.glimpse(torch.cat([patches, local], dim=1)).reshape(b, -1)
 
-    def forward(self, state: Tensor, ids: Tensor, image: Tensor) -> Tensor:
-        text = self.text(ids)
+    def _soft_argmax(self, maps: Tensor, image_hw: tuple[int, int]) -> Tensor:
+        """(B, M, h, w) logits -> (B, M, 3): expected (u, v) and the peak probability scaled to about 1."""
+        hh, ww = maps.shape[-2:]
+        probs = maps.flatten(2).softmax(-1)
+        gy = _cell_centres(hh, image_hw[0], maps.device)[:, None].expand(hh, ww).reshape(-1)
+        gx = _cell_centres(ww, image_hw[1], maps.device)[None, :].expand(hh, ww).reshape(-1)
+        return torch.stack([probs @ gx, probs @ gy, probs.amax(-1) * hh * ww / 16.0], dim=-1)
+
+    def image_features(self, image: Tensor, text: Tensor, roles: Tensor) -> tuple[Tensor, Tensor]:
+        """(free keypoints and glimpses (B, 3k + 2 GLIMPSE_DIM), named objects (B, 2, 3): (u, v, peak) of the
+        source, then of the target)."""
+        b, _, h, w = image.shape
+        half = nn.functional.avg_pool2d(image, 2)
+        ys = _cell_centres(h // 2, h, image.device)
+        xs = _cell_centres(w // 2, w, image.device)
+        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+        coords = torch.stack([grid_x, grid_y]).expand(b, 2, h // 2, w // 2)
+        features = self.stem(torch.cat([half, coords], dim=1))
+        scale, shift = self.film(text).chunk(2, dim=-1)
+        features = self.body(features * (1 + scale[..., None, None]) + shift[..., None, None])
+        free = self._soft_argmax(self.free(features), (h, w)).reshape(b, -1)
+        heat = torch.einsum("bchw,brc->brhw", features, self.query(roles)) / features.shape[1] ** 0.5
+        named = self._soft_argmax(heat, (h, w))
+        return torch.cat([free, self.glimpses(image, named[..., :2])], dim=-1), named
+
+    def forward(self, state: Tensor, env: Tensor, image: Tensor) -> tuple[Tensor, Tensor]:
+        """(condition (B, dim), named objects' (u, v) (B, 2, 2)); env is [word ids | hand (u, v)]."""
+        ids, hand = env[:, : self.tokens], env[:, self.tokens : self.tokens + 2]
+        text, roles = self.text(ids)
         shared = image.shape[0] > 1 and torch.equal(image, image[:1].expand_as(image))
         if shared and torch.equal(ids, ids[:1].expand_as(ids)):
             # the N candidates of one decision share frame and words: encode them once, not N times
-            points = self.image_features(image[:1], text[:1]).expand(image.shape[0], -1)
+            free, named = (x.expand(image.shape[0], *x.shape[1:]) for x in self.image_features(image[:1], text[:1],
+                                                                                          roles[:1]))  # fmt: skip
         else:
-            points = self.image_features(image, text)
-        return torch.cat([state, text, points], dim=-1)
+            free, named = self.image_features(image, text, roles)
+        where = named[..., :2]
+        relative = (where - hand[:, None, :]) * 4.0  # about unit over the workspace
+        objects = torch.cat([where, relative, named[..., 2:]], dim=-1).reshape(state.shape[0], -1)
+        return torch.cat([state, text, free, objects], dim=-1), where
 
 
 class VeritasFlowPolicy(PreTrainedPolicy):
@@ -197,16 +257,16 @@ class VeritasFlowPolicy(PreTrainedPolicy):
         self._queue.clear()
 
     def _condition(self, batch: dict[str, Tensor]) -> Tensor:
-        return self._condition_and_slot_logits(batch)[0]
+        return self._condition_and_grounding(batch)[0]
 
-    def _condition_and_slot_logits(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
+    def _condition_and_grounding(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
         clip = self.config.input_clip
         if self.pixels is not None:  # word ids unclipped, the frame as it is
-            ids = batch[OBS_ENV_STATE].reshape(batch[OBS_ENV_STATE].shape[0], -1)
-            state = batch[OBS_STATE].reshape(ids.shape[0], -1) if OBS_STATE in batch else ids[:, :0]
+            env = batch[OBS_ENV_STATE].reshape(batch[OBS_ENV_STATE].shape[0], -1)
+            state = batch[OBS_STATE].reshape(env.shape[0], -1) if OBS_STATE in batch else env[:, :0]
             image = batch[self.image_key]
-            image = image.reshape(ids.shape[0], *image.shape[-3:])
-            return self.pixels(state.clamp(-clip, clip), ids, image), None
+            image = image.reshape(env.shape[0], *image.shape[-3:])
+            return self.pixels(state.clamp(-clip, clip), env, image)
         if self.scene is not None:  # word ids must reach the embedding unclipped
             env = batch[OBS_ENV_STATE].reshape(batch[OBS_ENV_STATE].shape[0], -1)
             state = batch[OBS_STATE].reshape(env.shape[0], -1) if OBS_STATE in batch else env[:, :0]
@@ -218,28 +278,33 @@ class VeritasFlowPolicy(PreTrainedPolicy):
         return self.velocity(torch.cat([condition, x, t], dim=-1))
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
-        condition, slot_logits = self._condition_and_slot_logits(batch)
+        # the grounding output is the scene policy's slot logits per role, or the pixel policy's found positions
+        condition, grounding = self._condition_and_grounding(batch)
         grounding_loss = None
-        if self._located is not None and "index" in batch and self.config.grounding_loss_weight:
+        weight = self.config.grounding_loss_weight
+        if self.pixels is not None and self._located is not None and "index" in batch and weight:
             # where the detector saw the instruction's objects in this demonstration frame (demos.GROUNDING_PX_FILE,
-            # by LeRobot's frame index): the keypoints learn to find the named objects, not only whatever the flow
-            # loss first latches on to
+            # by LeRobot's frame index): the role heat maps learn to find the named objects from the first steps,
+            # which the flow loss alone never taught them (the first pixel policy reached the source in 20%)
             index = batch["index"].reshape(-1).long().to(self._located.device)
             labels = self._located[index].reshape(condition.shape[0], 2, 3).to(condition.device)
-            guess = self.pixels.locate(condition[:, self.pixels.state_dim :]).reshape(-1, 2, 2)
             seen = labels[..., 0]
             if seen.sum() > 0:
-                error = ((guess - labels[..., 1:]) ** 2).sum(-1)
+                # Huber in pixels (u, v in [-1, 1] span the frame): a far guess pulls with a bounded force, a close
+                # one keeps pulling to the last pixel
+                half_frame = (batch[self.image_key].shape[-1] - 1) / 2
+                error = nn.functional.smooth_l1_loss(grounding * half_frame, labels[..., 1:] * half_frame,
+                                                     reduction="none").sum(-1)  # fmt: skip
                 grounding_loss = (error * seen).sum() / seen.sum()
         tasks = batch.get("task")
-        if slot_logits is not None and self._grounding and tasks is not None and self.config.grounding_loss_weight:
-            labels = torch.tensor([self._grounding.get(t, (-100, -100)) for t in tasks], device=slot_logits.device)
+        if self.scene is not None and self._grounding and tasks is not None and weight:
+            labels = torch.tensor([self._grounding.get(t, (-100, -100)) for t in tasks], device=grounding.device)
             # a labelled object out of view has its logit masked to -1e4: its cross-entropy (~1e4) would swamp the
             # batch's and teach nothing, so such a frame's label is ignored like a missing one
-            masked = slot_logits.gather(-1, labels.clamp(min=0)[..., None])[..., 0] <= -1e3
+            masked = grounding.gather(-1, labels.clamp(min=0)[..., None])[..., 0] <= -1e3
             labels = labels.masked_fill((labels >= 0) & masked, -100)
             if (labels >= 0).any():
-                grounding_loss = nn.functional.cross_entropy(slot_logits.reshape(-1, slot_logits.shape[-1]),
+                grounding_loss = nn.functional.cross_entropy(grounding.reshape(-1, grounding.shape[-1]),
                                                              labels.reshape(-1), ignore_index=-100)  # fmt: skip
         target = batch[ACTION].reshape(condition.shape[0], -1)
         k = self.config.noise_draws_per_sample
@@ -250,7 +315,7 @@ class VeritasFlowPolicy(PreTrainedPolicy):
         flow_loss = ((self._velocity(condition, x_t, t) - (target - noise)) ** 2).mean()
         if grounding_loss is None:
             return flow_loss, {"flow_loss": flow_loss.item()}
-        loss = flow_loss + self.config.grounding_loss_weight * grounding_loss
+        loss = flow_loss + weight * grounding_loss
         return loss, {"flow_loss": flow_loss.item(), "grounding_loss": grounding_loss.item()}
 
     @torch.no_grad()
