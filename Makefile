@@ -29,8 +29,12 @@ $(UV):
 	python3 -m venv .tools
 	.tools/bin/python -m pip install --quiet --disable-pip-version-check "uv==$(UV_VERSION)"
 
+# --compile-bytecode: where PYTHONDONTWRITEBYTECODE is set (this project's CI machines set it), no process ever
+# caches bytecode, so every spawned rollout worker, lerobot-train run and test worker compiled torch, LeRobot and
+# diffusers from source again (16 of a worker's 28 s to load a checkpoint, measured). uv compiles them once at
+# install (about 100 s on a fresh 2-core clone, 5 s to check afterwards).
 sync: $(UV)  ## install the locked environment into .venv
-	$(UV) sync --locked
+	$(UV) sync --locked --compile-bytecode
 
 # pytest exits 5 when it collects nothing: that is "no tests", not a failure, so it is passed on as 0 here.
 test: sync  ## run the tests CI runs (everything not marked slow)

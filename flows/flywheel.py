@@ -94,8 +94,9 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     verifier = verifier_class(experiment.verifier.name)
     if verifier.learned:
         # A verifier trained on simulator labels (counterfactual) learns from audited episodes: its bootstrap draws
-        # N candidates and executes the plain policy's own, and its collection is audited too, so every round
-        # adds labels (the audit never changes a choice).
+        # N candidates and executes the plain policy's own, and its collection is audited too when a later round
+        # learns from it, so every round adds labels (the audit never changes a choice; the last round's would be
+        # read by nothing, at 3x an unaudited episode's cost).
         plain = f"first_sample:n={experiment.steer.n},audit=true" if verifier.sim_labels else "base"
         if not history:
             bootstrap = [f.result() for f in batches(checkpoint, "collect", plain, round_k)]
@@ -106,7 +107,7 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
                                                            max(v for _, v in history),
                                                            [batch for batch, _ in history])  # fmt: skip
         steered = f"steered:model={learned['model']}"
-        collect = steered + (",audit=true" if verifier.sim_labels else "")
+        collect = steered + (",audit=true" if verifier.sim_labels and round_k < experiment.flywheel.rounds else "")
 
     # Phase 1: steered rollouts with the current generator, then success filtering into D_auto
     collected = [f.result() for f in batches(checkpoint, "collect", collect, round_k)]

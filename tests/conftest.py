@@ -33,21 +33,43 @@ def data_root(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def tiny_pretrain(data_root):
-    from veritas_core.config import ExperimentConfig
+def shared_builds(tmp_path_factory):
+    """A folder every pytest-xdist worker of this run sees (the workers' temporary folders share a parent), where
+    a session's tiny pretrainings are built once for all workers instead of once per worker: pretrain's
+    build_once locks across processes, so the second worker waits for the first and reuses its result."""
+    base = tmp_path_factory.getbasetemp()
+    return (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "shared-builds"
+
+
+def _pretrained_into(config, data_root, shared):
+    """`pretrain(config)` built once in `shared`, then its checkpoint and demonstrations copied into this worker's
+    `data_root`, where flows and tests find them as built there (the copy is what a rerun would reuse)."""
+    import shutil
+
     from veritas_core.generators.pretrain import pretrain
 
-    config = ExperimentConfig.model_validate(TINY)
-    return config, data_root, pretrain(config, workers=0, root=data_root)
+    built = pretrain(config, workers=0, root=shared)
+    for folder in (built.checkpoint.parent, built.dataset):
+        local = data_root / folder.relative_to(shared)
+        if not local.exists():
+            shutil.copytree(folder, local)
+    return pretrain(config, workers=0, root=data_root)
 
 
 @pytest.fixture(scope="session")
-def tiny_diffusion(data_root, tiny_pretrain):
+def tiny_pretrain(data_root, shared_builds):
     from veritas_core.config import ExperimentConfig
-    from veritas_core.generators.pretrain import pretrain
+
+    config = ExperimentConfig.model_validate(TINY)
+    return config, data_root, _pretrained_into(config, data_root, shared_builds)
+
+
+@pytest.fixture(scope="session")
+def tiny_diffusion(data_root, shared_builds, tiny_pretrain):
+    from veritas_core.config import ExperimentConfig
 
     config = ExperimentConfig.model_validate(TINY_DIFFUSION)
-    return config, data_root, pretrain(config, workers=0, root=data_root)
+    return config, data_root, _pretrained_into(config, data_root, shared_builds)
 
 
 # LeRobot's diffusion policy reading the camera, trained by plain lerobot-train on a video export of a few tiny

@@ -101,7 +101,8 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     """The whole chain twice over, steered by a learned verifier, which the flywheel retrains every round on the
     grown store: the counterfactual student, trained on simulator labels, so its bootstrap (the plain policy's own
     sample among N audited candidates) and its steered collection are audited for the next round's labels (foresight
-    collects through the same train-verifier task). Then the same call again, every task Cached."""
+    collects through the same train-verifier task); the last round's collection, which nothing learns from, is
+    not. Then the same call again, every task Cached."""
     import logging
 
     from flows.flywheel import flywheel
@@ -136,6 +137,7 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert models[0]["episodes"] == 2 * 2 and models[1]["episodes"] == 2 * 2 * 2
     assert models[0]["model"] != models[1]["model"]
     assert all(b["verifier"] == "counterfactual" and b["sim_labels"] for s in summaries for b in s["collect"])
+    assert [{"audit=true" in b["condition"] for b in s["collect"]} for s in summaries] == [{True}, {False}]
     meta = json.loads((Path(config["runtime"]["data_root"]) / models[0]["model"]).with_suffix(".json").read_text())
     assert meta["episodes"] == 2 * 2 and meta["decisions"] > 0
     chain = lineage_chain(Path(result["checkpoint"]))
@@ -155,9 +157,13 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     collected = {b["batch_id"] for s in summaries for b in s["collect"]}
     train = [(e["batch_id"], e["label"], e["sample_seed"]) for e in episodes if e["batch_id"] in collected]
     assert len(collected) == 2 * 2 and len(train) == len(set(train)) == 2 * 2 * 2  # 2 rounds x 2 tasks x 2 episodes
-    ids = [e["episode_id"] for e in episodes if e["batch_id"] in collected]
-    steps = EpisodeStore(Path(config["runtime"]["data_root"]) / "store").steps(ids, columns=["oracle"]).to_pylist()
-    assert steps and all(len(s["oracle"]) == 2 for s in steps)  # every collected decision carries its N labels
+    audited = {b["batch_id"] for b in summaries[0]["collect"]}  # round 2 learns from round 1's collection
+    store = EpisodeStore(Path(config["runtime"]["data_root"]) / "store")
+    for batches, labelled in ((audited, True), (collected - audited, False)):
+        ids = [e["episode_id"] for e in episodes if e["batch_id"] in batches]
+        steps = store.steps(ids, columns=["oracle"]).to_pylist()
+        # round 1's collected decisions carry their N labels; the last round's, which nothing reads, none
+        assert steps and all((s["oracle"] is not None and len(s["oracle"]) == 2) == labelled for s in steps)
     count = len(episodes)
 
     start = time.perf_counter()

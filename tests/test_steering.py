@@ -245,6 +245,44 @@ def test_a_killed_worker_leaves_no_partial_episode_and_the_next_batch_commits(ti
     assert version == before + 1 and whole_episodes_only(store)
 
 
+def test_batches_share_one_pool_of_workers_which_a_killed_worker_does_not_break_for_the_next(tiny_pretrain,
+                                                                                             tmp_path):  # fmt: skip
+    """The flows' batches go to one pool kept for the process (a spawned worker's imports cost seconds, a round
+    has 24 batches): the second batch runs in the same processes as the first, with the episodes a fresh pool
+    gives; a worker killed between batches breaks that pool, and the next batch starts a new one and commits."""
+    import multiprocessing
+
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.steering.batch import _SHARED, run_batch
+    from veritas_core.steering.specs import collection_episodes
+
+    settings = tiny_settings(tiny_pretrain, tmp_path, verifier="first_sample")
+    store = EpisodeStore(tmp_path / "store")
+    _SHARED.pop(2, None)
+    try:
+        run_batch(settings, collection_episodes("stack_cube", 2, 700_000), store, workers=2, per_job=1, shared=True)
+        pool = _SHARED[2]
+        first = {p.pid for p in multiprocessing.active_children()}
+        specs = collection_episodes("carrot_on_plate", 2, 700_000)
+        _, rows = run_batch(settings, specs, store, workers=2, per_job=1, shared=True)
+        assert _SHARED[2] is pool and {p.pid for p in multiprocessing.active_children()} == first
+        _, fresh = run_batch(settings, specs, EpisodeStore(tmp_path / "fresh"), workers=2, per_job=1)
+        key = lambda r: r["label"]  # noqa: E731
+        assert [(r["success"], r["length"]) for r in sorted(rows, key=key)] == [
+            (r["success"], r["length"]) for r in sorted(fresh, key=key)]  # fmt: skip
+        victim = next(iter(pool._processes.values()))  # one of the kept workers, idle between batches
+        victim.kill()
+        victim.join(10)
+        before = store.version()
+        version, _ = run_batch(settings, collection_episodes("stack_cube", 1, 710_000), store, workers=2,
+                               shared=True)  # fmt: skip
+        assert version == before + 1 and _SHARED[2] is not pool and whole_episodes_only(store)
+    finally:
+        for pool in _SHARED.values():
+            pool.shutdown()
+        _SHARED.clear()
+
+
 def test_a_worker_failure_reaches_the_caller_with_its_message(tiny_pretrain, tmp_path):
     """A bare type name ("CheckpointError") leaves a user nothing to act on: the message comes through the pool."""
     from dataclasses import replace

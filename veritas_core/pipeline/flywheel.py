@@ -69,8 +69,10 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
         if todo:
             label = f"{purpose} {condition} {task}" + (f" (repeat {repeat})" if repeat else "")
             counted = (lambda what, n, total: on_progress(f"{label} {what}", n, total)) if on_progress else None
-            run_batch(settings, todo, store, workers=workers, per_job=config.rollout.episodes_per_job,
-                      on_progress=counted)  # fmt: skip
+            # every batch of this process shares one pool of rollout.workers processes, started once (see
+            # steering.batch.shared_pool): the same number of processes at a time as one pool per batch
+            run_batch(settings, todo, store, workers=max(workers, config.rollout.workers) if workers else 0,
+                      per_job=config.rollout.episodes_per_job, on_progress=counted, shared=workers > 0)  # fmt: skip
         rows = batch_rows(store, [batch_id])
     keys = [(r["label"], r["sample_seed"]) for r in rows]
     if len(keys) != len(set(keys)) or set(keys) != {(s.label, s.sample_seed) for s in specs}:

@@ -9,8 +9,10 @@ job's episodes (reported in the error), never leaves part of one, and the next b
 from __future__ import annotations
 
 import json
+import threading
 from collections.abc import Callable
-from concurrent.futures import as_completed
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -79,8 +81,14 @@ def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
     from veritas_core.verifiers.base import verifier_class
 
     torch.set_num_threads(1)
-    generator = LeRobotGenerator(settings.checkpoint, device=settings.device, noise_scale=settings.noise_scale)
-    env = make_env(specs[0].task, image_size=settings.image_size)
+    weights = Path(settings.checkpoint) / "model.safetensors"
+    stamp = (weights.stat().st_size, weights.stat().st_mtime_ns) if weights.is_file() else None
+    generator = _kept(
+        ("generator", settings.checkpoint, stamp, settings.device, settings.noise_scale),
+        lambda: LeRobotGenerator(settings.checkpoint, device=settings.device, noise_scale=settings.noise_scale),
+    )
+    env = _kept(("env", specs[0].task, settings.image_size),
+                lambda: make_env(specs[0].task, image_size=settings.image_size))  # fmt: skip
     planner_config = PlannerConfig(**settings.planner)
     needs_plan = verifier_class(settings.verifier).needs_plan
     planner = make_planner(planner_config, cache_dir=data_root() / "vlm_cache") if needs_plan else None
@@ -102,8 +110,58 @@ def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
                     **{k: v for k, v in (settings.meta or {}).items() if v is not None}}  # fmt: skip
             record.episode["mcap_path"] = str(write_episode_mcap(path, record, env.camera, meta))
         records.append(record)
-    env.close()
+    if not _KEEPS:
+        env.close()
     return records
+
+
+# A worker of the shared pool keeps what its jobs build (the generator of the last checkpoint, one env per task)
+# for the jobs after them: a batch is 4 jobs, a round 24 batches, and each rebuilt its policy (1-2 s) and env.
+# Elsewhere (a fresh pool, in this process) nothing is kept: tests rebuild checkpoints at the same path.
+_KEEPS = False
+_KEPT: dict[tuple, object] = {}
+
+
+def _keep_what_jobs_build() -> None:
+    global _KEEPS
+    from veritas_core.envs.workers import _init_worker
+
+    _init_worker()
+    _KEEPS = True
+
+
+def _kept(key: tuple, build: Callable[[], object]):
+    if not _KEEPS:
+        return build()
+    if key not in _KEPT:
+        if key[0] == "generator":  # one policy at a time: a round moves from the base to the fine-tuned one
+            for old in [k for k in _KEPT if k[0] == "generator"]:
+                del _KEPT[old]
+        _KEPT[key] = build()
+    return _KEPT[key]
+
+
+_SHARED: dict[int, ProcessPoolExecutor] = {}
+_SHARED_LOCK = threading.Lock()
+
+
+def shared_pool(workers: int, *, broken: ProcessPoolExecutor | None = None) -> ProcessPoolExecutor:
+    """This process's pool of `workers` spawned rollout processes, started on first use and kept for every batch
+    after it, whichever thread submits: a spawned worker spends seconds importing torch and LeRobot before its
+    first episode, and a flywheel round's 24 batches each started one (about 23 s of a 42 s evaluation batch
+    on the quickstart). `broken`: a pool a killed worker broke, replaced by a new one unless another thread
+    replaced it already."""
+    import multiprocessing
+
+    with _SHARED_LOCK:
+        pool = _SHARED.get(workers)
+        if pool is None or pool is broken:
+            if pool is not None:
+                pool.shutdown(wait=False)
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_keep_what_jobs_build)  # fmt: skip
+            _SHARED[workers] = pool
+        return pool
 
 
 def resolve_model_path(params: dict, root: Path) -> dict:
@@ -139,9 +197,12 @@ def run_batch(
     workers: int = 2,
     per_job: int = 6,
     on_progress: Callable[[str, int, int], None] | None = None,
+    shared: bool = False,
 ) -> tuple[int, list[dict]]:
     """Run `specs`, committing each finished job to `store`. Returns (store version, episode rows);
-    `on_progress` gets ("episodes", committed, total) after each commit (see veritas_core.progress)."""
+    `on_progress` gets ("episodes", committed, total) after each commit (see veritas_core.progress).
+    `shared`: the jobs go to this process's `shared_pool(workers)`, kept across batches, instead of a pool
+    started for this batch and stopped after it."""
     from veritas_core.envs.workers import spawn_pool
 
     jobs = split_jobs(specs, per_job)
@@ -162,7 +223,8 @@ def run_batch(
             commit(steer_job(settings, job))
         return version, rows
     failures = []
-    with spawn_pool(min(workers, len(jobs))) as pool:
+
+    def run_in(pool: ProcessPoolExecutor) -> None:
         futures = {pool.submit(steer_job, settings, job): job for job in jobs}
         for future in as_completed(futures):
             try:
@@ -171,6 +233,16 @@ def run_batch(
                 failures.append((futures[future], failure_reason(exc)))
                 continue
             commit(records)
+
+    if shared:
+        pool = shared_pool(workers)
+        try:
+            run_in(pool)
+        except BrokenProcessPool:  # broken before this batch submitted (a worker killed in an earlier one)
+            run_in(shared_pool(workers, broken=pool))
+    else:
+        with spawn_pool(min(workers, len(jobs))) as pool:
+            run_in(pool)
     if failures:
         # Each distinct reason once, with the jobs it stopped: a checkpoint that cannot load fails every job alike.
         reasons: dict[str, list[str]] = {}
