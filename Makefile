@@ -32,7 +32,7 @@ $(UV):
 # --compile-bytecode: where PYTHONDONTWRITEBYTECODE is set (this project's CI machines set it), no process ever
 # caches bytecode, so every spawned rollout worker, lerobot-train run and test worker compiled torch, LeRobot and
 # diffusers from source again (16 of a worker's 28 s to load a checkpoint, measured). uv compiles them once at
-# install (about 100 s on a fresh 2-core clone, 5 s to check afterwards).
+# install (27 s on a fresh 2-core clone here, 5 s to check afterwards).
 sync: $(UV)  ## install the locked environment into .venv
 	$(UV) sync --locked --compile-bytecode
 
