@@ -9,7 +9,7 @@ pretrain:
   observation: pixels
   corpus:
     pairs: all
-    demos_per_pair: 20
+    demos_per_pair: 40
     evaluation_tasks: rare
     rare_demos: 3
   demo_noise: 0.5

@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 
@@ -271,6 +272,45 @@ def test_mixing_pretraining_episodes_reaches_the_asked_frame_share(tiny_pretrain
     ]  # asked for more than there is: all of it, and the lineage says so
     with pytest.raises(ExportError, match="mix_pretrain_fraction"):
         mix_with_pretraining(auto, demos, 1.0, root)
+
+
+def test_a_mix_for_a_camera_policy_carries_every_frame(tiny_pretrain, tiny_store, tmp_path):
+    """D_auto with its frames as video, mixed with pretraining demonstrations that keep theirs as PNG: the mix has
+    a frame for every step, D_auto's own and the drawn demonstrations' (pixel for pixel from the PNGs), in D_auto's
+    mode; a pretraining set without frames is refused, naming the knob."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from veritas_core.data.export import ExportError, export_lerobot, mix_with_pretraining
+    from veritas_core.data.lerobot_io import IMAGE_KEY, image_mode, read_episodes, read_frames, write_dataset
+    from veritas_core.generators.features import FeatureEncoder
+
+    root, store = tiny_store
+    encoder = FeatureEncoder.load(tiny_pretrain[2].checkpoint)
+    auto = export_lerobot(store, every_episode(store), encoder, root, images="video")
+    with pytest.raises(ExportError, match="mix_pretrain_fraction=0"):
+        mix_with_pretraining(auto, tiny_pretrain[2].dataset, 0.3, root)  # the tiny demos keep no frames
+    demos = read_episodes(tiny_pretrain[2].dataset)
+
+    def bar(column: int) -> np.ndarray:  # a white column survives the video codec where it was drawn
+        picture = np.zeros((128, 128, 3), dtype=np.uint8)
+        picture[:, 2 * column : 2 * column + 2] = 255
+        return picture
+
+    bars = [[(7 * i + t) % 60 for t in range(len(demo.actions))] for i, demo in enumerate(demos)]
+    with_frames = write_dataset(tmp_path / "demos-png", demos, "local/demos-png", encoder.dim,
+                                frames=[[bar(c) for c in b] for b in bars], mode="image")  # fmt: skip
+    mixed = mix_with_pretraining(auto, with_frames, 0.3, tmp_path, seed=0)
+    lineage = json.loads((mixed / "veritas_export.json").read_text())["mix"]
+    assert image_mode(mixed) == "video" and lineage["pretraining_episodes"] >= 1
+    dataset = LeRobotDataset(f"local/{mixed.name}", root=mixed, video_backend="pyav")
+    assert IMAGE_KEY in dataset.meta.camera_keys
+    frames = read_frames(mixed)
+    assert [len(f) for f in frames] == [len(e.actions) for e in read_episodes(mixed)]
+    assert sum(map(len, frames)) == dataset.meta.total_frames
+    drawn = frames[lineage["auto_episodes"] :]
+    assert len(drawn) == lineage["pretraining_episodes"]
+    for episode in drawn:  # each drawn demonstration brought its own frames, in order
+        assert [int(f[64].max(-1).argmax()) // 2 for f in episode] in bars
 
 
 def test_finetune_refuses_bad_inputs_before_any_work_naming_the_file(tiny_pretrain, tiny_store, tmp_path):

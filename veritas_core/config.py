@@ -88,8 +88,8 @@ class PretrainConfig(Section):
     observation: Literal["grounded", "scene", "pixels"] = Field(
         "grounded",
         description="grounded: the two objects the instruction names (a lexicon); scene: every object's "
-        "slot and the instruction's words, grounding learned; pixels: the camera frame and the instruction's words, "
-        "no detector (both veritas_flow only)",
+        "slot and the instruction's words, grounding learned (veritas_flow only); pixels: the camera frame and the "
+        "instruction's words, no detector (LeRobot's diffusion reads the frame with its own ResNet)",
     )
     corpus: CorpusConfig | None = Field(
         None, description="a Bridge-like multi-task corpus (the generalist); none: demos_per_task of each sim.tasks"
@@ -107,12 +107,17 @@ class PretrainConfig(Section):
     down_dims: tuple[int, ...] = Field((32, 64, 128), min_length=1, description="U-Net widths: about 1.2 M params")
     horizon: int = Field(16, ge=2, description="actions the diffusion model predicts; the first chunk_length run")
     inference_steps: int = Field(10, ge=1, description="sampler steps (DDIM for diffusion, Euler for veritas_flow)")
+    # diffusion reading the camera (observation: pixels): LeRobot's ResNet-18 trained from scratch. Its cost is set
+    # by the side it sees (0.64 s per step of 32 at 88 px, 0.98 s at 112 px, one thread here), so the frame is
+    # resized, then cropped at random in training (a shift augmentation) and in the centre at inference.
+    image_resize: int = Field(96, ge=16, description="diffusion with frames: the side the frame is resized to")
+    image_crop_ratio: float = Field(0.92, gt=0, le=1, description="diffusion with frames: crop side / resized side")
 
     @model_validator(mode="after")
     def _scene_needs_veritas_flow(self) -> PretrainConfig:
-        if self.observation in ("scene", "pixels") and self.policy != "veritas_flow":
-            raise ValueError(f"pretrain.observation: {self.observation} needs pretrain.policy: veritas_flow (its "
-                             "learned grounding)")  # fmt: skip
+        if self.observation == "scene" and self.policy != "veritas_flow":
+            raise ValueError("pretrain.observation: scene needs pretrain.policy: veritas_flow (its learned "
+                             "grounding over object slots)")  # fmt: skip
         return self
 
     @model_validator(mode="after")

@@ -19,7 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from veritas_core.data.lerobot_io import IMAGE_MODES, is_dataset, read_episodes, write_dataset
+from veritas_core.data.lerobot_io import (
+    IMAGE_KEY,
+    IMAGE_MODES,
+    image_mode,
+    is_dataset,
+    read_episodes,
+    read_frames,
+    write_dataset,
+)
 from veritas_core.generators.demos import IDLE_TAIL, Demo
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.hashing import content_hash
@@ -135,13 +143,20 @@ def _selected_episodes(store, selection, encoder: FeatureEncoder, images: str, a
 def mix_with_pretraining(auto: Path, pretraining: Path, fraction: float, root: Path, *, seed: int = 0) -> Path:
     """D_auto plus whole pretraining episodes, drawn at random until they make up `fraction` of the frames
     (the rest is D_auto, all of it): `<root>/lerobot/mix-<id>`, built once and reused. Why whole episodes and
-    a frame share: lerobot-train samples frames uniformly, so the frame share is the share of gradient steps."""
+    a frame share: lerobot-train samples frames uniformly, so the frame share is the share of gradient steps.
+    When D_auto carries the camera frame, so does the mix, in D_auto's image mode, the pretraining episodes' frames
+    with them: a camera policy trains on every frame it is given."""
     if not 0 < fraction < 1:
         raise ExportError(f"finetune.mix_pretrain_fraction must be in (0, 1) to mix, got {fraction}")
     auto, pretraining = Path(auto).resolve(), Path(pretraining).resolve()
     for path in (auto, pretraining):
         if not is_dataset(path):
             raise ExportError(f"{path} is not a finalized LeRobot dataset")
+    mode = image_mode(auto)
+    if mode != "none" and image_mode(pretraining) == "none":
+        raise ExportError(f"{auto.name} carries {IMAGE_KEY} and {pretraining.name} does not: a camera policy cannot "
+                          "train on the mix; pretrain on demonstrations with frames, or set "
+                          "finetune.mix_pretrain_fraction=0")  # fmt: skip
     mix_id = content_hash({"auto": auto.name, "pretraining": pretraining.name, "fraction": fraction, "seed": seed})
     final = Path(root) / "lerobot" / f"mix-{mix_id}"
 
@@ -156,13 +171,18 @@ def mix_with_pretraining(auto: Path, pretraining: Path, fraction: float, root: P
         for i in np.random.default_rng(seed).permutation(len(theirs)):
             if frames >= want:
                 break
-            picked.append(theirs[i])
+            picked.append(int(i))
             frames += len(theirs[i].actions)
+        images = None
+        if mode != "none":
+            theirs_images = read_frames(pretraining)
+            images = read_frames(auto) + [theirs_images[i] for i in picked]
         export = json.loads((auto / LINEAGE_FILE).read_text()) if (auto / LINEAGE_FILE).is_file() else {}
         lineage = export | {"mix": {"auto": str(auto), "pretraining": str(pretraining), "fraction": fraction,
                                     "seed": seed, "auto_episodes": len(own), "pretraining_episodes": len(picked),
                                     "pretraining_frames": frames, "exhausted": frames < want}}  # fmt: skip
-        write_dataset(target, own + picked, f"local/{final.name}", own[0].env_states.shape[1],
+        episodes = own + [theirs[i] for i in picked]
+        write_dataset(target, episodes, f"local/{final.name}", own[0].env_states.shape[1], frames=images, mode=mode,
                       files={LINEAGE_FILE: json.dumps(lineage, indent=2).encode()})  # fmt: skip
 
     build_once(final, build, complete=is_dataset)

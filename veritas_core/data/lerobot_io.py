@@ -10,6 +10,7 @@ with `LeRobotDataset` and its format checked, all before `staging.build_once` re
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -104,3 +105,51 @@ def read_episodes(dataset: Path) -> list[Demo]:
         arrays = [np.stack(frame[key].to_numpy()) for key in (OBS_STATE, OBS_ENV_STATE, ACTION)]
         episodes.append(Demo("", instruction, 0, *arrays))
     return episodes
+
+
+def image_mode(dataset: Path) -> str:
+    """How a dataset keeps the camera frame: none, image (PNG in the Parquet files) or video (MP4 files)."""
+    feature = json.loads((Path(dataset) / "meta" / "info.json").read_text())["features"].get(IMAGE_KEY)
+    return "none" if feature is None else feature["dtype"]
+
+
+def read_frames(dataset: Path) -> list[list[np.ndarray]]:
+    """The camera frames (H, W, 3 uint8) of every episode of a dataset this module wrote, in episode order: the PNG
+    bytes in the Parquet files, or the MP4 files decoded front to back (each episode a span of one file's
+    timestamps, LeRobot v3's layout) rather than seeked frame by frame."""
+    import pyarrow.parquet as pq
+
+    from veritas_core.images import decode_png
+
+    dataset = Path(dataset)
+    mode = image_mode(dataset)
+    if mode == "none":
+        raise DatasetFormatError(f"{dataset.name} has no camera frames ({IMAGE_KEY})")
+    if mode == "image":
+        columns = [IMAGE_KEY, "episode_index", "frame_index"]
+        table = pq.read_table(sorted((dataset / "data").rglob("*.parquet")), columns=columns).to_pandas()
+        table = table.sort_values(["episode_index", "frame_index"])
+        return [[decode_png(cell["bytes"]) for cell in group[IMAGE_KEY]]
+                for _, group in table.groupby("episode_index", sort=True)]  # fmt: skip
+    import av
+
+    prefix = f"videos/{IMAGE_KEY}"
+    episodes = pq.read_table(sorted((dataset / "meta" / "episodes").rglob("*.parquet"))).to_pandas()
+    episodes = episodes.sort_values("episode_index")
+    fps = json.loads((dataset / "meta" / "info.json").read_text())["fps"]
+    decoded: dict[tuple[int, int], list[tuple[float, np.ndarray]]] = {}
+    frames = []
+    for _, ep in episodes.iterrows():
+        key = (int(ep[f"{prefix}/chunk_index"]), int(ep[f"{prefix}/file_index"]))
+        if key not in decoded:
+            path = dataset / "videos" / IMAGE_KEY / f"chunk-{key[0]:03d}" / f"file-{key[1]:03d}.mp4"
+            with av.open(str(path)) as container:
+                decoded[key] = [(float(f.time), f.to_ndarray(format="rgb24")) for f in container.decode(video=0)]
+        start, length = float(ep[f"{prefix}/from_timestamp"]), int(ep["length"])
+        # frame t of the episode sits at start + t / fps; half a frame's slack absorbs the container's rounding
+        mine = [image for time, image in decoded[key] if time >= start - 0.5 / fps][:length]
+        if len(mine) != length:
+            raise DatasetFormatError(f"{dataset.name}: episode {int(ep['episode_index'])} has {len(mine)} video "
+                                     f"frames for length {length}")  # fmt: skip
+        frames.append(mine)
+    return frames

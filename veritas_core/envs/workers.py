@@ -16,17 +16,20 @@ from typing import Any
 from veritas_core.runtime_env import apply_project_env
 
 
-def _init_worker() -> None:
+def _init_worker(then: Callable[[], None] | None = None) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     apply_project_env()
+    if then is not None:
+        then()
 
 
-def spawn_pool(workers: int) -> ProcessPoolExecutor:
+def spawn_pool(workers: int, *, initializer: Callable[[], None] | None = None) -> ProcessPoolExecutor:
+    """`workers` spawned processes with the project's environment; `initializer` (importable at module level)
+    runs in each after it."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    return ProcessPoolExecutor(
-        max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker
-    )
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_init_worker, initargs=(initializer,))  # fmt: skip
 
 
 def map_in_workers[T](fn: Callable[..., T], jobs: Iterable[tuple[Any, ...]], workers: int,

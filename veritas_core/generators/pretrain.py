@@ -83,8 +83,8 @@ def pretrain_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
 FLOW_PLUGIN = "veritas_core.generators.flow_policy"
 
 
-def policy_arguments(config: ExperimentConfig) -> dict[str, str]:
-    """--policy.<key>=<value> for lerobot-train, by policy type."""
+def policy_arguments(config: ExperimentConfig, encoder: FeatureEncoder) -> dict[str, str]:
+    """--policy.<key>=<value> for lerobot-train, by policy type and what the encoder gives it."""
     p = config.pretrain
     warmup = str(min(500, p.train_steps // 10))
     if p.policy == "veritas_flow":
@@ -98,8 +98,15 @@ def policy_arguments(config: ExperimentConfig) -> dict[str, str]:
             "noise_draws_per_sample": str(p.flow_draws_per_sample),
             "num_inference_steps": str(p.inference_steps),
             "scheduler_warmup_steps": warmup,
-        }
-    return {
+        } | encoder.policy_arguments()
+    camera = {}
+    if encoder.reads_frames:
+        # No hub weights: a ResNet-18 from scratch, with group norm (batch statistics of 16-32 frames from a
+        # few episodes are a poor normaliser, and LeRobot's own from-scratch recipe swaps it in).
+        resize = p.image_resize
+        camera = {"resize_shape": f"[{resize},{resize}]", "crop_ratio": str(p.image_crop_ratio),
+                  "crop_is_random": "true", "use_group_norm": "true", "vision_backbone": "resnet18"}  # fmt: skip
+    return camera | {
         "type": "diffusion",
         "n_obs_steps": "1",
         "horizon": str(p.horizon),
@@ -170,7 +177,9 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
             batch_size=config.pretrain.batch_size,
             lr=config.pretrain.lr,
             seed=config.seed,
-            policy_args=policy_arguments(config) | encoder.policy_arguments() | grounding_arguments(dataset_root),
+            # the grounding labels train veritas_flow's heat maps: LeRobot's diffusion has no such loss
+            policy_args=policy_arguments(config, encoder)
+            | (grounding_arguments(dataset_root) if config.pretrain.policy == "veritas_flow" else {}),
             # Reading a frame (PNG decode, LeRobot's item assembly) costs about 9 ms a sample: one loader process
             # ran at 94% of a core while the update waited (3.3 steps/s at batch 32); two keep both cores busy.
             num_workers=2 if encoder.reads_frames else None,

@@ -178,11 +178,9 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
         result["dataset"] = result["with_images"]
     fraction = config.finetune.mix_pretrain_fraction
     if fraction > 0:
-        if cameras:
-            raise ValueError(f"finetune.mix_pretrain_fraction={fraction}: mixing carries no camera frames, and "
-                             f"{checkpoint} reads {IMAGE_KEY}; set finetune.mix_pretrain_fraction=0")  # fmt: skip
-        mixed = mix_with_pretraining(auto, pretraining_dataset(config, checkpoint), fraction, Path(root),
-                                     seed=config.seed)  # fmt: skip
+        # a camera policy's mix is built on the export with its frames, so that every mixed frame has one
+        mixed = mix_with_pretraining(Path(result["dataset"]), pretraining_dataset(config, checkpoint), fraction,
+                                     Path(root), seed=config.seed)  # fmt: skip
         result["dataset"] = str(mixed)
     return result
 

@@ -124,9 +124,6 @@ _KEPT: dict[tuple, object] = {}
 
 def _keep_what_jobs_build() -> None:
     global _KEEPS
-    from veritas_core.envs.workers import _init_worker
-
-    _init_worker()
     _KEEPS = True
 
 
@@ -151,15 +148,14 @@ def shared_pool(workers: int, *, broken: ProcessPoolExecutor | None = None) -> P
     first episode, and a flywheel round's 24 batches each started one (about 23 s of a 42 s evaluation batch
     on the quickstart). `broken`: a pool a killed worker broke, replaced by a new one unless another thread
     replaced it already."""
-    import multiprocessing
+    from veritas_core.envs.workers import spawn_pool
 
     with _SHARED_LOCK:
         pool = _SHARED.get(workers)
         if pool is None or pool is broken:
             if pool is not None:
                 pool.shutdown(wait=False)
-            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                       initializer=_keep_what_jobs_build)  # fmt: skip
+            pool = spawn_pool(workers, initializer=_keep_what_jobs_build)
             _SHARED[workers] = pool
         return pool
 

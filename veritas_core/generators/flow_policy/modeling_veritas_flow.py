@@ -26,58 +26,10 @@ from torch import Tensor, nn
 from veritas_core.generators.flow_policy.configuration_veritas_flow import VeritasFlowConfig
 
 
-class SceneConditioner(nn.Module):
-    """(state, scene environment state) -> condition vector, by instruction-to-slot attention.
-
-    The scene vector is [word ids (scene_tokens, 0 = padding) | slots (scene_slots x slot_dim)], each slot
-    starting with its visible flag (generators/features.py). Grounding in two steps, each an attention: a role
-    query (what to move, where to put it) picks words of the instruction after one self-attention layer over the
-    words (so "the carrot" before "on the towel" can tell the source from the target), and the picked words'
-    vectors pick slots. The first version pooled the words into one bag before querying the slots: after 9000
-    steps it attended to the wrong object about half the time and solved 0 of 30 corpus episodes."""
-
-    def __init__(self, config: VeritasFlowConfig, state_dim: int) -> None:
-        super().__init__()
-        d = config.embed_dim
-        self.tokens, self.slots, self.slot_dim = config.scene_tokens, config.scene_slots, config.slot_dim
-        self.vocab = config.vocab_size
-        self.words = nn.Embedding(config.vocab_size, d, padding_idx=0)
-        self.positions = nn.Embedding(config.scene_tokens, d)
-        heads = 4 if d % 4 == 0 else 1
-        self.context = nn.TransformerEncoderLayer(d, heads, dim_feedforward=2 * d, dropout=0.0, batch_first=True)
-        self.roles = nn.Parameter(torch.randn(2, d) / d**0.5)  # the object to move, the place it goes
-        self.keys = nn.Sequential(nn.Linear(self.slot_dim, d), nn.GELU(), nn.Linear(d, d))
-        self.dim = state_dim + d + 2 * (d + self.slot_dim)
-
-    def attention(self, scene: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """(text vector (B, d), slot logits per role (B, 2, S), slots (B, S, slot_dim), slot keys (B, S, d))."""
-        b, d = scene.shape[0], self.words.embedding_dim
-        ids = scene[:, : self.tokens].round().long().clamp(0, self.vocab - 1)
-        slots = scene[:, self.tokens : self.tokens + self.slots * self.slot_dim].reshape(b, self.slots, -1)
-        pad = ids == 0
-        pad_all = pad.all(-1, keepdim=True)
-        pad = pad & ~pad_all  # an empty instruction attends to its padding rather than to nothing
-        words = self.context(self.words(ids) + self.positions.weight, src_key_padding_mask=pad)
-        present = (~pad).unsqueeze(-1).float()
-        text = (words * present).sum(1) / present.sum(1).clamp(min=1.0)
-        picks = (self.roles @ words.transpose(1, 2) / d**0.5).masked_fill(pad[:, None, :], -1e4).softmax(-1)
-        role_words = picks @ words  # (B, 2, d)
-        keys = self.keys(slots)
-        logits = role_words @ keys.transpose(1, 2) / d**0.5
-        logits = logits.masked_fill(slots[:, None, :, 0] < 0.5, -1e4)  # never attend to an object not in view
-        return text, logits, slots, keys
-
-    def forward(self, state: Tensor, scene: Tensor) -> tuple[Tensor, Tensor]:
-        """(condition (B, dim), slot logits per role (B, 2, S))."""
-        text, logits, slots, keys = self.attention(scene)
-        weights = logits.softmax(-1)
-        attended = torch.cat([weights @ slots, weights @ keys], dim=-1).reshape(scene.shape[0], -1)
-        return torch.cat([state, text, attended], dim=-1), logits
-
-
 class InstructionEncoder(nn.Module):
     """Word ids (B, tokens; 0 pads) -> per-word vectors after one self-attention layer, their mean, and two role
-    vectors (the object to move, the place it goes), each a learned query's attention over the words."""
+    vectors (the object to move, the place it goes), each a learned query's attention over the words (so "the
+    carrot" before "on the towel" can tell the source from the target)."""
 
     def __init__(self, tokens: int, vocab: int, d: int) -> None:
         super().__init__()
@@ -98,6 +50,41 @@ class InstructionEncoder(nn.Module):
         d = words.shape[-1]
         picks = (self.roles @ words.transpose(1, 2) / d**0.5).masked_fill(pad[:, None, :], -1e4).softmax(-1)
         return (words * present).sum(1) / present.sum(1).clamp(min=1.0), picks @ words
+
+
+class SceneConditioner(nn.Module):
+    """(state, scene environment state) -> condition vector, by instruction-to-slot attention.
+
+    The scene vector is [word ids (scene_tokens, 0 = padding) | slots (scene_slots x slot_dim)], each slot
+    starting with its visible flag (generators/features.py). Grounding in two steps, each an attention: the
+    instruction's two role vectors (`InstructionEncoder`) pick words, and the picked words' vectors pick slots. The
+    first version pooled the words into one bag before querying the slots: after 9000 steps it attended to the
+    wrong object about half the time and solved 0 of 30 corpus episodes."""
+
+    def __init__(self, config: VeritasFlowConfig, state_dim: int) -> None:
+        super().__init__()
+        d = config.embed_dim
+        self.tokens, self.slots, self.slot_dim = config.scene_tokens, config.scene_slots, config.slot_dim
+        self.instruction = InstructionEncoder(config.scene_tokens, config.vocab_size, d)
+        self.keys = nn.Sequential(nn.Linear(self.slot_dim, d), nn.GELU(), nn.Linear(d, d))
+        self.dim = state_dim + d + 2 * (d + self.slot_dim)
+
+    def attention(self, scene: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(text vector (B, d), slot logits per role (B, 2, S), slots (B, S, slot_dim), slot keys (B, S, d))."""
+        b = scene.shape[0]
+        text, role_words = self.instruction(scene[:, : self.tokens])
+        slots = scene[:, self.tokens : self.tokens + self.slots * self.slot_dim].reshape(b, self.slots, -1)
+        keys = self.keys(slots)
+        logits = role_words @ keys.transpose(1, 2) / role_words.shape[-1] ** 0.5
+        logits = logits.masked_fill(slots[:, None, :, 0] < 0.5, -1e4)  # never attend to an object not in view
+        return text, logits, slots, keys
+
+    def forward(self, state: Tensor, scene: Tensor) -> tuple[Tensor, Tensor]:
+        """(condition (B, dim), slot logits per role (B, 2, S))."""
+        text, logits, slots, keys = self.attention(scene)
+        weights = logits.softmax(-1)
+        attended = torch.cat([weights @ slots, weights @ keys], dim=-1).reshape(scene.shape[0], -1)
+        return torch.cat([state, text, attended], dim=-1), logits
 
 
 GLIMPSE = 16  # samples a side of each named object's window
