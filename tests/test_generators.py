@@ -15,7 +15,7 @@ from veritas_core.envs.tabletop.tasks import TASKS
 from veritas_core.generators.base import NonFiniteActionError, check_finite
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.generators.lerobot_adapter import CheckpointError, LeRobotGenerator, check_checkpoint
-from veritas_core.steering.specs import chunk_spread, evaluation_episodes
+from veritas_core.steering.specs import chunk_spread, collection_episodes, evaluation_episodes
 
 
 @pytest.fixture(scope="module")
@@ -180,6 +180,42 @@ def test_a_pixel_policy_pretrains_on_the_frames_and_samples_n_chunks_in_one_call
     torch.testing.assert_close(where, single_where.expand(3, -1, -1))
     assert where.shape == (3, 2, 2) and where.abs().max() <= 1.0
     assert not torch.equal(pixels(state, env_state, image)[0][0], pixels(state, env_state, image)[0][1])
+
+
+def test_lerobots_diffusion_pretrains_on_the_camera_and_is_steered(data_root, observation):
+    """pretrain.policy: diffusion with observation: pixels: LeRobot's own policy, its ResNet from scratch on the
+    frames (resized, cropped), trained by lerobot-train on the pixel demos (the same ones veritas_flow reads);
+    sampled N at once (row 0 the single sample) and steered through a whole episode by the batch runner."""
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.generators.pretrain import pretrain
+    from veritas_core.steering.batch import SteerSettings, run_batch
+
+    tiny = {**TINY["pretrain"], "observation": "pixels", "policy": "diffusion", "train_steps": 3, "batch_size": 4}
+    config = ExperimentConfig.model_validate({**TINY, "pretrain": tiny})
+    result = pretrain(config, workers=0, root=data_root)
+    saved = json.loads((result.checkpoint / "config.json").read_text())
+    assert saved["type"] == "diffusion" and saved["pretrained_backbone_weights"] is None
+    assert saved["input_features"]["observation.images.front"]["type"] == "VISUAL"
+    assert saved["resize_shape"] == [96, 96] and saved["crop_shape"] == [88, 88] and saved["use_group_norm"]
+    assert "grounding" not in (result.checkpoint.parent / "train.log").read_text()  # veritas_flow's loss only
+    g = LeRobotGenerator(result.checkpoint)
+    env, obs = observation
+    batch = g.sample(obs, env.instruction, 4, seed=2)
+    assert batch.actions.shape == (4, 8, 7) and len({row.tobytes() for row in batch.actions}) == 4
+    g.reset()
+    np.testing.assert_allclose(g.sample(obs, env.instruction, 1, seed=2).actions[0], batch.actions[0], atol=1e-5)
+    assert g._encodes_once()  # the frame goes through the ResNet once for the N candidates, as N tiles would
+    g.reset()
+    g._encodes_once = lambda: False
+    np.testing.assert_allclose(g.sample(obs, env.instruction, 4, seed=2).actions, batch.actions, atol=1e-5)
+    store = EpisodeStore(data_root / "diffusion-steered")
+    settings = SteerSettings(str(result.checkpoint), 2, 4, "veritas", {}, {"kind": "offline"},
+                             meta={"round": 0, "split": "train"})  # fmt: skip
+    run_batch(settings, collection_episodes("stack_cube", 1, 900_000), store, workers=0)
+    episode = store.episodes().to_pylist()[0]
+    assert episode["length"] > 0 and episode["task"] == "stack_cube"
+    decisions = store.steps([episode["episode_id"]]).to_pylist()
+    assert len(decisions) == episode["length"]
 
 
 def test_the_pixel_policy_the_labels_and_the_hand_share_one_pixel_convention():

@@ -199,7 +199,8 @@ class LeRobotGenerator:
             frame[key] = torch.as_tensor(observation.rgb).permute(2, 0, 1).float() / 255.0
         return frame
 
-    def _batch(self, frame: dict, n: int) -> dict:
+    def _observed(self, frame: dict) -> dict:
+        """One preprocessed observation (batch 1), with diffusion's observation history."""
         batch = self.preprocessor(frame)
         if self.config.type == "diffusion":
             # Diffusion reads (B, n_obs_steps, D): keep a short history, padded with the first frame at an
@@ -211,6 +212,10 @@ class LeRobotGenerator:
                 self._history.append(current)
             for key in current:
                 batch[key] = torch.stack([h[key] for h in self._history], dim=1)
+        return batch
+
+    @staticmethod
+    def _tile(batch: dict, n: int) -> dict:
         tiled = {}
         for key, value in batch.items():
             if isinstance(value, torch.Tensor) and value.ndim >= 1 and value.shape[0] == 1:
@@ -221,11 +226,33 @@ class LeRobotGenerator:
                 tiled[key] = value
         return tiled
 
+    def _encodes_once(self) -> bool:
+        model = getattr(self.policy, "diffusion", None)
+        return (self.config.type == "diffusion" and hasattr(model, "_prepare_global_conditioning")
+                and hasattr(model, "conditional_sample"))  # fmt: skip
+
+    def _diffusion_chunks(self, observed: dict, noise: torch.Tensor) -> torch.Tensor:
+        """LeRobot diffusion's generate_actions for N noises of one observation, its observation encoded once: the N
+        tiles of a decision are the same frame, and the ResNet over each was most of an N-sample call (N = 8 cost
+        2.7x N = 1 tiled). The vision encoder is deterministic in eval mode (centre crop, group norm), so the chunks
+        equal the tiled call's (tested)."""
+        from lerobot.utils.constants import OBS_IMAGES
+
+        batch = dict(observed)
+        if self.config.image_features:
+            batch[OBS_IMAGES] = torch.stack([batch[key] for key in self.config.image_features], dim=-4)
+        model = self.policy.diffusion
+        condition = model._prepare_global_conditioning(batch)  # (1, global_cond_dim)
+        n = noise.shape[0]
+        actions = model.conditional_sample(n, global_cond=condition.expand(n, -1), noise=noise)
+        start = self.n_obs_steps - 1
+        return actions[:, start : start + int(self.config.n_action_steps)]
+
     def sample(self, observation: Observation, instruction: str, n: int, seed: int | None = None) -> ChunkBatch:
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
         start = time.perf_counter()
-        batch = self._batch(self._frame(observation, instruction), n)
+        observed = self._observed(self._frame(observation, instruction))
         rng = torch.Generator()
         # Unseeded calls draw fresh entropy for this generator only; torch.seed() would reseed the caller's global RNG.
         if seed is None:
@@ -242,11 +269,14 @@ class LeRobotGenerator:
                 # give row 0 a different noise for each n; per row, row 0 of N samples is the single sample.
                 noise = torch.stack([torch.randn((length, action_dim), generator=rng) for _ in range(n)])
                 noise = noise * self.noise_scale
-                chunks = self.policy.predict_action_chunk(batch, noise=noise)
+                if self._encodes_once():
+                    chunks = self._diffusion_chunks(observed, noise)
+                else:
+                    chunks = self.policy.predict_action_chunk(self._tile(observed, n), noise=noise)
             else:
                 with torch.random.fork_rng(devices=[]):
                     torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=rng)))
-                    chunks = self.policy.predict_action_chunk(batch)
+                    chunks = self.policy.predict_action_chunk(self._tile(observed, n))
             actions = self.postprocessor(chunks)
         actions = check_finite(np.asarray(actions.detach().cpu().numpy(), dtype=np.float64))
         return ChunkBatch(actions=actions[:, : self.chunk_length], seconds=time.perf_counter() - start)
