@@ -313,6 +313,50 @@ def test_a_mix_for_a_camera_policy_carries_every_frame(tiny_pretrain, tiny_store
         assert [int(f[64].max(-1).argmax()) // 2 for f in episode] in bars
 
 
+@pytest.mark.parametrize("mode", ["video", "image"])
+def test_lerobots_act_and_diffusion_accept_an_export_with_frames_and_train_a_step_on_it(tiny_pretrain, tiny_store,
+                                                                                        mode):  # fmt: skip
+    """LeRobot's own checks and a real loss on the export, for two policies this project did not write: the
+    camera feature is there with image statistics, fps is the control rate, every episode is longer than the
+    chunk, and ACT and diffusion each build from the dataset's metadata and take a gradient step on its batches."""
+    import torch
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
+
+    from veritas_core.data.export import export_lerobot
+    from veritas_core.data.lerobot_io import IMAGE_KEY
+    from veritas_core.generators.demos import FPS
+    from veritas_core.generators.features import FeatureEncoder
+
+    root, store = tiny_store
+    path = export_lerobot(store, every_episode(store), FeatureEncoder.load(tiny_pretrain[2].checkpoint), root,
+                          images=mode)  # fmt: skip
+    meta = LeRobotDatasetMetadata(f"local/{path.name}", root=path)
+    assert meta.fps == FPS and meta.camera_keys == [IMAGE_KEY]
+    image_stats = meta.stats[IMAGE_KEY]
+    assert np.asarray(image_stats["mean"]).shape == (3, 1, 1) and 0 < np.asarray(image_stats["std"]).min() < 1
+    lengths = [int(n) for n in meta.episodes["length"]]
+    assert min(lengths) > 8 and sum(lengths) == meta.total_frames
+    policies = {
+        "act": make_policy_config("act", chunk_size=8, n_action_steps=8, dim_model=64, n_heads=2, dim_feedforward=128,
+                                  n_encoder_layers=1, use_vae=False, pretrained_backbone_weights=None, device="cpu"),
+        "diffusion": make_policy_config("diffusion", n_obs_steps=1, horizon=16, n_action_steps=8, drop_n_last_frames=8,
+                                        down_dims=(32, 64), pretrained_backbone_weights=None, use_group_norm=True,
+                                        resize_shape=(64, 64), num_inference_steps=2, device="cpu"),
+    }  # fmt: skip
+    for name, config in policies.items():
+        policy = make_policy(config, ds_meta=meta)  # LeRobot's validate_features runs here
+        assert IMAGE_KEY in policy.config.image_features, name
+        dataset = LeRobotDataset(f"local/{path.name}", root=path, video_backend="pyav",
+                                 delta_timestamps=resolve_delta_timestamps(config, meta))  # fmt: skip
+        preprocessor, _ = make_pre_post_processors(config, dataset_stats=meta.stats)
+        batch = next(iter(torch.utils.data.DataLoader(dataset, batch_size=2, shuffle=False)))
+        loss, _ = policy.forward(preprocessor(batch))
+        loss.backward()
+        assert torch.isfinite(loss), name
+
+
 def test_finetune_refuses_bad_inputs_before_any_work_naming_the_file(tiny_pretrain, tiny_store, tmp_path):
     """A truncated checkpoint, a corrupted info.json, a dataset without a feature the policy reads or with
     another encoder's shapes: each a clear error naming the file or feature, and no lerobot-train started."""
