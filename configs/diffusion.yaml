@@ -36,5 +36,8 @@ evaluate:
   episodes_per_task: 50
 flywheel:
   rounds: 1
+  # PNG frames, not video: a random read costs 2.3 ms against 9.8 ms from MP4 (results/bench/export.json), a
+  # tenth of this policy's 20 ms per sample update against a half
+  export_images: image
 experiments:
   verifiers: [base, veritas, oracle_lookahead]

@@ -30,5 +30,8 @@ evaluate:
   episodes_per_task: 50
 flywheel:
   rounds: 3
+  # D_auto (and its pretraining mix) with the frames as PNG, not video: this policy's update is cheap, so reads
+  # set the fine-tune's pace (one random read 2.3 ms from PNG against 9.8 ms from MP4: results/bench/export.json)
+  export_images: image
 experiments:
   verifiers: [base, veritas, oracle_lookahead]

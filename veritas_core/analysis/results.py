@@ -141,7 +141,7 @@ HEADLINE_COMPARISONS = {"n8": "verifiers-paper-n8", "n5": "verifiers-paper-n5"}
 # the current code) when run, else the paper profile's N = 8 comparison. The first summary present is read.
 PROFILE_COMPARISONS = {"generalist": ("verifiers-generalist",),
                        "specialist": ("verifiers-specialist", "verifiers-paper-n8"),
-                       "pixels": ("verifiers-pixels",)}  # fmt: skip
+                       "pixels": ("verifiers-pixels",), "diffusion": ("verifiers-diffusion",)}  # fmt: skip
 PROFILE_ROUNDS = {"generalist": ("rounds-generalist",), "specialist": ("rounds-specialist", "rounds-paper"),
                   "pixels": ("rounds-pixels",)}  # fmt: skip
 
@@ -262,8 +262,9 @@ def _figure(name: str, value, low, high, episodes, command: str, **extra) -> dic
 
 def _profile_figures(r: dict, profile: str) -> list[dict]:
     base = r["table"]["base"]["overall"]
+    tasks = sorted(t for t in r["table"]["base"] if t != "overall")  # a one-task profile (diffusion) says so
     figures = [_figure(f"base_success.{profile}", base["rate"], base["ci95_low"], base["ci95_high"], base["trials"],
-                       r["command"])]  # fmt: skip
+                       r["command"], tasks=tasks)]  # fmt: skip
     kinds = (r.get("failures", {}).get("base") or {}).get("overall")
     failures = sum(v for k, v in kinds.items() if k != "success") if kinds else 0
     if failures:
@@ -274,6 +275,9 @@ def _profile_figures(r: dict, profile: str) -> list[dict]:
     if d:
         figures.append(_figure(f"steering_gain.veritas.n8.{profile}", d["mean"], d["ci95_low"], d["ci95_high"],
                                d["pairs"], r["command"]))  # fmt: skip
+    if (best := best_verifier(r)) and (d := _diff(r, best)):
+        figures.append(_figure(f"steering_gain.best.n8.{profile}", d["mean"], d["ci95_low"], d["ci95_high"],
+                               d["pairs"], r["command"], verifier=best))  # fmt: skip
     return figures
 
 
