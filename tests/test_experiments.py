@@ -264,14 +264,15 @@ def test_the_headline_figures_come_from_the_n8_verifier_comparison(tmp_path):
     profile = {f["figure"]: f for f in headline(tmp_path) if f["figure"].endswith(".generalist")}
     assert profile["base_success.generalist"]["value"] == 0.45
     assert profile["wrong_object_share.generalist"]["value"] == 0.2 and profile["steering_gain.veritas.n8.generalist"]
-    best = profile["steering_gain.best.n8.generalist"]  # (NAME.dev once a test-split comparison has that name)
-    assert best["verifier"] == "foresight" and best["value"] == 0.10  # never the privileged oracle
+    assert "steering_gain.best.n8.generalist" not in profile  # the test split's comparison says that
     one_task = summary | {"table": {c: {"eggplant_in_basket": rate(9, 50), "overall": rate(9, 50)}
                                     for c in summary["conditions"]}}  # fmt: skip
     (tmp_path / "verifiers-diffusion.json").write_text(json.dumps(one_task))
     diffusion = {f["figure"]: f for f in headline(tmp_path) if f["figure"].endswith(".diffusion")}
     assert diffusion["base_success.diffusion"]["value"] == 0.18
     assert diffusion["base_success.diffusion"]["tasks"] == ["eggplant_in_basket"]  # the figure names what it covers
+    best = diffusion["steering_gain.best.n8.diffusion"]
+    assert best["verifier"] == "foresight" and best["value"] == 0.10  # never the privileged oracle
     labels = ["round 1: base", "round 1: steered", "round 1: fine-tuned", "round 3: fine-tuned"]
     rounds = summary | {"experiment": "rounds", "config": "generalist", "privileged": [], "conditions": labels,
                         "differences": {"round 1: fine-tuned - round 1: base": diff(0.08),

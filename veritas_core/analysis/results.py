@@ -142,6 +142,7 @@ HEADLINE_COMPARISONS = {"n8": "verifiers-paper-n8", "n5": "verifiers-paper-n5"}
 PROFILE_COMPARISONS = {"generalist": ("verifiers-generalist",),
                        "specialist": ("verifiers-specialist", "verifiers-paper-n8"),
                        "pixels": ("verifiers-pixels",), "diffusion": ("verifiers-diffusion",)}  # fmt: skip
+OWN_BEST_PROFILES = ("pixels", "diffusion")  # steering_gain.best.n8.P from the profile's own comparison
 PROFILE_ROUNDS = {"generalist": ("rounds-generalist",), "specialist": ("rounds-specialist", "rounds-paper"),
                   "pixels": ("rounds-pixels",)}  # fmt: skip
 
@@ -275,7 +276,9 @@ def _profile_figures(r: dict, profile: str) -> list[dict]:
     if d:
         figures.append(_figure(f"steering_gain.veritas.n8.{profile}", d["mean"], d["ci95_low"], d["ci95_high"],
                                d["pairs"], r["command"]))  # fmt: skip
-    if (best := best_verifier(r)) and (d := _diff(r, best)):
+    # the generalist's and specialist's best verifiers are the test split's comparisons (TEST_COMPARISONS): a
+    # development comparison of VERITAS alone would name VERITAS "best" beside them
+    if profile in OWN_BEST_PROFILES and (best := best_verifier(r)) and (d := _diff(r, best)):
         figures.append(_figure(f"steering_gain.best.n8.{profile}", d["mean"], d["ci95_low"], d["ci95_high"],
                                d["pairs"], r["command"], verifier=best))  # fmt: skip
     return figures
