@@ -23,13 +23,26 @@ def run(checkpoint: str, rounds: int = 15, task: str = "carrot_on_plate", device
     for n in N_VALUES:  # warm-up: first calls allocate
         generator.sample(observation, env.instruction, n, seed=0)
     seconds: dict[int, list[float]] = {n: [] for n in N_VALUES}
+    # LeRobot diffusion encodes the frame once for the N candidates; the tiled call (N encodings), interleaved in
+    # the same rounds, is what that saves
+    once = bool(getattr(generator, "_encodes_once", lambda: False)())
+    tiled: list[float] = []
     for r in range(rounds):
         for n in N_VALUES:
             generator.reset()
             seconds[n].append(generator.sample(observation, env.instruction, n, seed=r).seconds)
+        if once:
+            generator.reset()
+            generator._encodes_once = lambda: False
+            tiled.append(generator.sample(observation, env.instruction, 8, seed=r).seconds)
+            del generator._encodes_once  # back to the class's method
     env.close()
     latency = {f"n_{n}": summarize_seconds(s) for n, s in seconds.items()}
-    return {
+    extra = {}
+    if once:
+        latency["n_8_tiled"] = summarize_seconds(tiled)
+        extra["ratio_n8_tiled_over_n8"] = latency["n_8_tiled"]["median_ms"] / latency["n_8"]["median_ms"]
+    return extra | {
         "benchmark": "generator",
         "checkpoint": str(checkpoint),
         "device": device,
