@@ -9,6 +9,8 @@ pretrain:
   observation: pixels
   corpus:
     pairs: all
+    # the knob that moves it (dev split, 200 episodes each): 20 per pair 0.02, 40 0.085, 80 0.135 (README); 80
+    # takes about 37 min to pretrain alone here, past the 30 min aim, so the profile stays at 40
     demos_per_pair: 40
     evaluation_tasks: rare
     rare_demos: 3
