@@ -25,7 +25,7 @@ def run(checkpoint: str, rounds: int = 15, task: str = "carrot_on_plate", device
     seconds: dict[int, list[float]] = {n: [] for n in N_VALUES}
     # LeRobot diffusion encodes the frame once for the N candidates; the tiled call (N encodings), interleaved in
     # the same rounds, is what that saves
-    once = bool(getattr(generator, "_encodes_once", lambda: False)())
+    once = generator._encodes_once()
     tiled: list[float] = []
     for r in range(rounds):
         for n in N_VALUES:
@@ -33,9 +33,9 @@ def run(checkpoint: str, rounds: int = 15, task: str = "carrot_on_plate", device
             seconds[n].append(generator.sample(observation, env.instruction, n, seed=r).seconds)
         if once:
             generator.reset()
-            generator._encodes_once = lambda: False
+            generator.encode_once = False
             tiled.append(generator.sample(observation, env.instruction, 8, seed=r).seconds)
-            del generator._encodes_once  # back to the class's method
+            generator.encode_once = True
     env.close()
     latency = {f"n_{n}": summarize_seconds(s) for n, s in seconds.items()}
     extra = {}

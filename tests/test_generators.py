@@ -206,7 +206,7 @@ def test_lerobots_diffusion_pretrains_on_the_camera_and_is_steered(data_root, ob
     np.testing.assert_allclose(g.sample(obs, env.instruction, 1, seed=2).actions[0], batch.actions[0], atol=1e-5)
     assert g._encodes_once()  # the frame goes through the ResNet once for the N candidates, as N tiles would
     g.reset()
-    g._encodes_once = lambda: False
+    g.encode_once = False
     np.testing.assert_allclose(g.sample(obs, env.instruction, 4, seed=2).actions, batch.actions, atol=1e-5)
     store = EpisodeStore(data_root / "diffusion-steered")
     settings = SteerSettings(str(result.checkpoint), 2, 4, "veritas", {}, {"kind": "offline"},

@@ -174,6 +174,7 @@ class LeRobotGenerator:
         self.policy.eval()
         self.config = config
         self.noise_scale = noise_scale
+        self.encode_once = True
         self.chunk_length = int(getattr(config, "n_action_steps", None) or config.chunk_size)
         self.n_obs_steps = int(getattr(config, "n_obs_steps", 1))
         self._history: deque[dict[str, torch.Tensor]] = deque(maxlen=self.n_obs_steps)
@@ -227,9 +228,11 @@ class LeRobotGenerator:
         return tiled
 
     def _encodes_once(self) -> bool:
+        """Whether a diffusion call encodes its observation once for the N candidates (`encode_once`, on by
+        default; off, the N tiles go through LeRobot's own call, as the equality test and the benchmark compare)."""
         model = getattr(self.policy, "diffusion", None)
-        return (self.config.type == "diffusion" and hasattr(model, "_prepare_global_conditioning")
-                and hasattr(model, "conditional_sample"))  # fmt: skip
+        lerobot_has_the_parts = hasattr(model, "_prepare_global_conditioning") and hasattr(model, "conditional_sample")
+        return self.encode_once and self.config.type == "diffusion" and lerobot_has_the_parts
 
     def _diffusion_chunks(self, observed: dict, noise: torch.Tensor) -> torch.Tensor:
         """LeRobot diffusion's generate_actions for N noises of one observation, its observation encoded once: the N
