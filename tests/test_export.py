@@ -227,7 +227,7 @@ def test_finetuning_changes_the_policy_and_records_its_lineage(tiny_pretrain, ti
 
 
 @pytest.mark.parametrize("mode", ["image", "video"])
-def test_export_with_camera_frames_loads_in_lerobot(tiny_pretrain, tiny_store, mode):
+def test_export_with_camera_frames_loads_in_lerobot(tiny_pretrain, tiny_store, mode, capfd):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from veritas_core.data.export import export_lerobot
@@ -244,6 +244,9 @@ def test_export_with_camera_frames_loads_in_lerobot(tiny_pretrain, tiny_store, m
     assert tuple(frame.shape) == (3, 128, 128) and float(frame.max()) > 0.1  # a real picture, CHW in [0, 1]
     if mode == "video":
         assert list(path.rglob("*.mp4"))
+        # libav's progress chatter stays out of the terminal after LeRobot's encoder hands its log back (one
+        # line per episode after the first, before runtime_env kept it routed)
+        assert "moov atom" not in capfd.readouterr().err
 
 
 def test_mixing_pretraining_episodes_reaches_the_asked_frame_share(tiny_pretrain, tiny_store):

@@ -93,3 +93,18 @@ def _quiet_library_noise() -> None:
     root = logging.getLogger()
     if not root.handlers:
         root.addHandler(logging.NullHandler())
+    _keep_libav_routed()
+
+
+def _keep_libav_routed() -> None:
+    """LeRobot's video encoder sets the "libav" logger to WARNING while it encodes, then calls PyAV's
+    `restore_default_callback()`, which hands libav's log back to libav's own stderr printer at INFO: every MP4
+    written after the first prints "Starting second pass: moving the moov atom to the beginning of the file" (21
+    lines in one `make demo`). Route libav through Python's logging at warnings and keep it routed, so its warnings
+    and errors still reach the log and its progress chatter does not."""
+    try:
+        import av.logging
+    except ImportError:  # PyAV comes with lerobot; without it nothing writes video
+        return
+    av.logging.set_level(av.logging.WARNING)
+    av.logging.restore_default_callback = lambda: None
