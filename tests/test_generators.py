@@ -180,6 +180,13 @@ def test_a_pixel_policy_pretrains_on_the_frames_and_samples_n_chunks_in_one_call
     torch.testing.assert_close(where, single_where.expand(3, -1, -1))
     assert where.shape == (3, 2, 2) and where.abs().max() <= 1.0
     assert not torch.equal(pixels(state, env_state, image)[0][0], pixels(state, env_state, image)[0][1])
+    # fine-tuned as the flywheel tunes it (on frames; the grounding loss off, its labels being the demonstrations'
+    # frames by index) into a checkpoint that samples
+    from veritas_core.training.finetune import finetune
+
+    tuned = finetune(result.checkpoint, result.dataset, data_root, steps=2, lr=1e-4, batch_size=4)
+    assert json.loads((tuned / "config.json").read_text())["grounding_labels_path"] is None
+    assert LeRobotGenerator(tuned).sample(obs, env.instruction, 2, seed=0).actions.shape == (2, 8, 7)
 
 
 def test_lerobots_diffusion_pretrains_on_the_camera_and_is_steered(data_root, observation):

@@ -198,8 +198,9 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
         target.mkdir()
         model = run_lerobot_train(run, target / "train.log", threads=threads, on_progress=on_progress)
         shutil.move(str(model), target / "pretrained_model")
-        if grounding:  # the view goes with the build: the labels stay beside the weights, where the next round's
-            # fine-tune (or a user's lerobot-train from this checkpoint) finds them
+        if grounding.get("grounding_labels_path", "null") != "null":  # labels written into the view (a pixel
+            # policy's "null" switches its loss off): the view goes with the build, so the labels stay beside the
+            # weights, where the next round's fine-tune (or a user's lerobot-train from this checkpoint) finds them
             from veritas_core.generators.demos import GROUNDING_FILE
 
             kept = final / "pretrained_model" / GROUNDING_FILE
