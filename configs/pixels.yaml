@@ -23,11 +23,15 @@ steer:
   n: 8
   exec_horizon: 4
 rollout:
-  episodes_per_task: 50
+  # three times the generalist's collection: at this policy's yield (10 of 200 steered rollouts succeeded in a
+  # first round of 50 per task) D_auto would hold ten episodes; collection is cheap here (about 25 s per 50)
+  episodes_per_task: 150
 finetune:
   steps: 2000
   batch_size: 32
   lr: 5.0e-5
+  # half of each batch from the pretraining demonstrations, frames included, as the generalist's (D_auto alone hurt)
+  mix_pretrain_fraction: 0.5
 evaluate:
   episodes_per_task: 50
 flywheel:

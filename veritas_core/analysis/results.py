@@ -150,12 +150,13 @@ PROFILE_ROUNDS = {"generalist": ("rounds-generalist",), "specialist": ("rounds-s
 # The final comparisons, run once on the test split (evaluate.split: test), by the suffix their figures carry:
 # they take the plain names (steering_gain.best.n8, ...) and the development figures of the same names move to
 # NAME.dev. Each figure says its split.
-TEST_COMPARISONS = {"n8": "verifiers-specialist-test", "n8.generalist": "verifiers-generalist-test"}
+TEST_COMPARISONS = {"n8": "verifiers-specialist-test", "n8.generalist": "verifiers-generalist-test",
+                    "n8.pixels": "verifiers-pixels-test"}  # fmt: skip
 TEST_SWEEPS = {"": "n-sweep-specialist-test", ".generalist": "n-sweep-generalist-test"}
 # rounds whose collector is the best non-privileged verifier (flywheel with it as verifier.name; the generalist's
 # was run as `--set name=generalist-rounds-student`, the counterfactual student collecting)
 BEST_ROUNDS = {"best.generalist": ("rounds-generalist-best", "rounds-generalist-rounds-student"),
-               "best.specialist": ("rounds-specialist-best",)}  # fmt: skip
+               "best.specialist": ("rounds-specialist-best",), "best.pixels": ("rounds-pixels-best",)}  # fmt: skip
 # the two learned routes on the same inputs: simulator labels (counterfactual) and own-log labels (foresight)
 ROUTES = {"student": "counterfactual", "foresight": "foresight"}
 
