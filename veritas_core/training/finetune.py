@@ -128,14 +128,11 @@ def _trains_grounding(config: dict) -> bool:
             and not config.get("image_keypoints") and bool(config.get("grounding_loss_weight")))  # fmt: skip
 
 
-def _write_grounding_labels(config: dict, view: Path) -> dict[str, str]:
-    """For a veritas_flow checkpoint trained with the grounding loss: the labels of the dataset's own
-    instructions written into the view's meta, and the policy argument that points the loss at them."""
-    if config.get("type") == "veritas_flow" and config.get("image_keypoints"):
-        # a pixel policy's labels are its demonstrations' frames by index: read on D_auto they would be wrong
-        return {"grounding_labels_path": "null"}
+def _write_grounding_labels(config: dict, view: Path) -> Path | None:
+    """For a veritas_flow scene checkpoint trained with the grounding loss: the labels of the dataset's own
+    instructions written into the view's meta, and their path (None when none were written)."""
     if not _trains_grounding(config):
-        return {}
+        return None
     import pyarrow.parquet as pq
 
     from veritas_core.generators.demos import GROUNDING_FILE
@@ -143,10 +140,20 @@ def _write_grounding_labels(config: dict, view: Path) -> dict[str, str]:
     instructions = pq.read_table(view / "meta" / "tasks.parquet").column("task").to_pylist()
     labels = grounding_labels(instructions)
     if not labels:
-        return {}
+        return None
     path = view / "meta" / GROUNDING_FILE
     path.write_text(json.dumps(labels, indent=1, sort_keys=True))
-    return {"grounding_labels_path": str(path)}
+    return path
+
+
+def _grounding_arguments(config: dict, labels: Path | None) -> dict[str, str]:
+    """The policy argument that points the grounding loss at `labels`, or switches it off for a pixel policy."""
+    if labels is not None:
+        return {"grounding_labels_path": str(labels)}
+    if config.get("type") == "veritas_flow" and config.get("image_keypoints"):
+        # a pixel policy's labels are its demonstrations' frames by index: read on D_auto they would be wrong
+        return {"grounding_labels_path": "null"}
+    return {}
 
 
 def lineage_of(checkpoint: Path) -> dict:
@@ -192,19 +199,19 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
                 stats[feature] = base_stats[feature]
         (view / "meta" / "stats.json").write_text(json.dumps(stats))
         plugin = FLOW_PLUGIN if base_config.get("type") == "veritas_flow" else None
-        grounding = _write_grounding_labels(base_config, view)
+        labels = _write_grounding_labels(base_config, view)
         run = FinetuneRun(view, f"local/{dataset.name}", work / "train", steps=steps, batch_size=batch_size, lr=lr,
-                          seed=seed, init_from=base, plugin=plugin, policy_args=grounding)  # fmt: skip
+                          seed=seed, init_from=base, plugin=plugin,
+                          policy_args=_grounding_arguments(base_config, labels))  # fmt: skip
         target.mkdir()
         model = run_lerobot_train(run, target / "train.log", threads=threads, on_progress=on_progress)
         shutil.move(str(model), target / "pretrained_model")
-        if grounding.get("grounding_labels_path", "null") != "null":  # labels written into the view (a pixel
-            # policy's "null" switches its loss off): the view goes with the build, so the labels stay beside the
-            # weights, where the next round's fine-tune (or a user's lerobot-train from this checkpoint) finds them
+        if labels is not None:  # the view goes with the build: the labels stay beside the weights, where the next
+            # round's fine-tune (or a user's lerobot-train from this checkpoint) finds them
             from veritas_core.generators.demos import GROUNDING_FILE
 
             kept = final / "pretrained_model" / GROUNDING_FILE
-            shutil.copy(grounding["grounding_labels_path"], target / "pretrained_model" / GROUNDING_FILE)
+            shutil.copy(labels, target / "pretrained_model" / GROUNDING_FILE)
             saved = json.loads((target / "pretrained_model" / "config.json").read_text())
             saved["grounding_labels_path"] = str(kept)
             atomic_write_bytes(target / "pretrained_model" / "config.json", json.dumps(saved, indent=4).encode())
