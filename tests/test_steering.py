@@ -253,7 +253,7 @@ def test_batches_share_one_pool_of_workers_which_a_killed_worker_does_not_break_
     import multiprocessing
 
     from veritas_core.data.store import EpisodeStore
-    from veritas_core.steering.batch import _SHARED, run_batch
+    from veritas_core.steering.batch import _SHARED, _lost_a_worker, run_batch
     from veritas_core.steering.specs import collection_episodes
 
     settings = tiny_settings(tiny_pretrain, tmp_path, verifier="first_sample")
@@ -273,6 +273,8 @@ def test_batches_share_one_pool_of_workers_which_a_killed_worker_does_not_break_
         victim = next(iter(pool._processes.values()))  # one of the kept workers, idle between batches
         victim.kill()
         victim.join(10)
+        # Seen from the dead process itself: the executor's own flag comes from its manager thread, later.
+        assert _lost_a_worker(pool)
         before = store.version()
         version, _ = run_batch(settings, collection_episodes("stack_cube", 1, 710_000), store, workers=2,
                                shared=True)  # fmt: skip

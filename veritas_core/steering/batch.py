@@ -152,12 +152,21 @@ def shared_pool(workers: int, *, broken: ProcessPoolExecutor | None = None) -> P
 
     with _SHARED_LOCK:
         pool = _SHARED.get(workers)
-        if pool is None or pool is broken:
+        if pool is None or pool is broken or _lost_a_worker(pool):
             if pool is not None:
                 pool.shutdown(wait=False)
             pool = spawn_pool(workers, initializer=_keep_what_jobs_build)
             _SHARED[workers] = pool
         return pool
+
+
+def _lost_a_worker(pool: ProcessPoolExecutor) -> bool:
+    """Whether a kept pool is broken or about to be: a worker that died between batches (killed, out of memory)
+    is noticed by the executor's manager thread only some time later, and a batch submitted in that window
+    loses every job to BrokenProcessPool. Looking at the processes themselves closes the window."""
+    if getattr(pool, "_broken", False):
+        return True
+    return any(process.exitcode is not None for process in (getattr(pool, "_processes", None) or {}).values())
 
 
 def resolve_model_path(params: dict, root: Path) -> dict:
