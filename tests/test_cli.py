@@ -141,6 +141,54 @@ def test_a_round_row_fits_an_80_column_terminal():
     assert "|---|---|---|---|---|" in markdown_table(table)
 
 
+def test_compare_checkpoints_pairs_two_policies_unsteered_episodes_by_layout(tmp_path):
+    """b - a over the layouts both were evaluated on: steered episodes, other splits and a layout only one of them
+    ran stay out of the pairs."""
+    import copy
+
+    from decoys import ExpertAmongDecoys
+
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.envs.tabletop.env import TabletopEnv
+    from veritas_core.steering.episode import EpisodeSpec, run_steered_episode
+    from veritas_core.verifiers import make_verifier
+
+    env = TabletopEnv("stack_cube", image_size=32)
+    record = run_steered_episode(env, ExpertAmongDecoys(env), make_verifier("first_sample"), None,
+                                 EpisodeSpec("stack_cube", 0, None, sample_seed=0), n=2, exec_horizon=8)  # fmt: skip
+    env.close()
+    store = EpisodeStore(tmp_path / "store")
+
+    def commit(checkpoint: str, outcomes: list[bool], n: int = 1, split: str = "eval") -> None:
+        records = []
+        for layout, success in enumerate(outcomes):
+            clone = copy.deepcopy(record)
+            clone.episode |= {"episode_id": f"{checkpoint}-{n}-{split}-{layout}", "label": f"stack_cube/{layout}",
+                              "success": success, "n": n}  # fmt: skip
+            for row in clone.steps:
+                row["episode_id"] = clone.episode["episode_id"]
+            records.append(clone)
+        store.append(records, batch_id=f"{checkpoint}-{n}-{split}", round=0, split=split, checkpoint_id=checkpoint)
+
+    commit("pretrain-a", [False, False, True, False])
+    commit("pretrain-b", [True, False, True, True, True])  # a fifth layout a never ran
+    commit("pretrain-b", [False] * 4, n=8)  # steered: not the policy's own rate
+    commit("pretrain-a", [True] * 4, split="test")
+    out = tmp_path / "compare.json"
+    root = f"runtime.data_root={tmp_path}"
+    result = runner.invoke(app, ["experiment", "compare-checkpoints", "-c", "configs/smoke.yaml", "--a", "pretrain-a",
+                                 "--b", "pretrain-b", "--set", root, "--out", str(out)])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    overall = report["difference"]["overall"]
+    assert overall["mean"] == pytest.approx(0.5) and overall["pairs"] == 4
+    assert report["success"]["pretrain-b"]["overall"]["successes"] == 3  # over the four shared layouts
+    assert report["command"].startswith("veritas experiment compare-checkpoints")
+    missing = runner.invoke(app, ["experiment", "compare-checkpoints", "-c", "configs/smoke.yaml", "--a", "pretrain-a",
+                                  "--b", "pretrain-c", "--set", root])  # fmt: skip
+    assert missing.exit_code == 1 and "no unsteered eval episodes of pretrain-c" in missing.stderr
+
+
 def test_reach_check_without_a_store_says_where_it_looked(tmp_path):
     result = runner.invoke(app, ["experiment", "reach-check", "-c", "configs/smoke.yaml", "--checkpoint",
                                  "pretrain-0000", "--set", f"runtime.data_root={tmp_path}"])  # fmt: skip

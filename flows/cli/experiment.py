@@ -388,6 +388,66 @@ def experiment_reach_check(
     console.print("endings: " + ", ".join(f"{k} {v}" for k, v in sorted(report["endings"].items())), highlight=False)
 
 
+@experiment_app.command("compare-checkpoints")
+def experiment_compare_checkpoints(
+    config: ConfigPath,
+    a: Annotated[str, typer.Option(help="the reference checkpoint id (pretrain-... or ft-...)")],
+    b: Annotated[str, typer.Option(help="the checkpoint compared with it")],
+    split: Annotated[str, typer.Option(help="the store's split: eval (development layouts) or test")] = "eval",
+    set_: SetOption = None,
+    out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/extra/)")] = None,
+) -> None:
+    """Two policies' unsteered (N = 1) evaluation episodes in the store, paired by task, layout and sampling seed:
+    success(b) - success(a) per task with paired 95% bootstrap intervals. For a knob of the base policy (data,
+    augmentation, steps) measured on the same layouts, where two separate tables' intervals overlap and say less."""
+    from veritas_core.analysis.comparison import differences_of_rows
+    from veritas_core.analysis.stats import rate_with_interval
+    from veritas_core.data.store import EpisodeStore, StoreError
+
+    experiment = _load_or_exit(config, set_)
+    store = EpisodeStore(experiment.data_root / "store")
+    try:
+        version = store.version()
+        rows = store.episodes(version, frames=False).to_pylist()
+    except StoreError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    chosen = {name: [e for e in rows if e["checkpoint_id"] == name and e["n"] == 1 and e["split"] == split]
+              for name in (a, b)}  # fmt: skip
+    for name, episodes in chosen.items():
+        if not episodes:
+            typer.echo(f"error: no unsteered {split} episodes of {name} in {store.root}", err=True)
+            raise typer.Exit(1)
+    differences = differences_of_rows(chosen[a], chosen[b])
+    if not differences:
+        typer.echo(f"error: {a} and {b} share no (task, layout, sampling seed) in {store.root}", err=True)
+        raise typer.Exit(1)
+
+    def rates(episodes: list[dict]) -> dict:
+        # the paired layouts only, so each rate is over the episodes its difference counts
+        keys = {(e["task"], e["label"], e["sample_seed"]) for e in chosen[a]} & {
+            (e["task"], e["label"], e["sample_seed"]) for e in chosen[b]}  # fmt: skip
+        kept = {(e["task"], e["label"], e["sample_seed"]): e for e in episodes if
+                (e["task"], e["label"], e["sample_seed"]) in keys}  # fmt: skip
+        tasks = sorted({k[0] for k in kept})
+        table = {t: rate_with_interval(sum(bool(e["success"]) for k, e in kept.items() if k[0] == t),
+                                       sum(1 for k in kept if k[0] == t)) for t in tasks}  # fmt: skip
+        table["overall"] = rate_with_interval(sum(bool(e["success"]) for e in kept.values()), len(kept))
+        return table
+
+    report = {"split": split, "success": {a: rates(chosen[a]), b: rates(chosen[b])}, "difference": differences}
+    report = _replay_report("compare-checkpoints", experiment, version, out, report, a=a, b=b)
+    table = Table(title=f"unsteered success, {b} - {a}, paired on {split} layouts and sampling seeds")
+    for column in ("task", a, b, "difference [95%]"):
+        table.add_column(column)
+    for task, d in differences.items():
+        ra, rb = report["success"][a][task], report["success"][b][task]
+        table.add_row(task, f"{ra['rate']:.3f} ({ra['successes']}/{ra['trials']})",
+                      f"{rb['rate']:.3f} ({rb['successes']}/{rb['trials']})",
+                      f"{d['mean']:+.3f} [{d['ci95_low']:+.3f}, {d['ci95_high']:+.3f}]")  # fmt: skip
+    _show(table)
+
+
 @experiment_app.command("grounding-check")
 def experiment_grounding_check(
     config: ConfigPath,
