@@ -267,6 +267,44 @@ def test_the_pixel_policy_the_labels_and_the_hand_share_one_pixel_convention():
     assert lit == [[r, c] for r in middle for c in middle]  # the pixel sits between the four middle samples
 
 
+def test_shift_augmentation_moves_frame_hand_and_labels_together_in_training_only(tmp_path):
+    """A bright pixel under the hand stays under the hand after the training-time shift, the grounding labels
+    move by the same amount, and sampling (eval mode) sees the frame as rendered."""
+    import torch
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from veritas_core.generators.flow_policy.configuration_veritas_flow import VeritasFlowConfig
+    from veritas_core.generators.flow_policy.modeling_veritas_flow import VeritasFlowPolicy
+
+    config = VeritasFlowConfig(scene_tokens=12, image_keypoints=4, chunk_size=4, n_action_steps=4, image_shift_px=4)
+    config.input_features = {"observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+                             "observation.environment_state": PolicyFeature(FeatureType.ENV, (14,)),
+                             "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 128, 128))}  # fmt: skip
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
+    policy = VeritasFlowPolicy(config)
+    torch.manual_seed(0)
+    b = 64
+    image = torch.zeros(b, 3, 128, 128)
+    rows, cols = torch.randint(10, 118, (b,)), torch.randint(10, 118, (b,))
+    image[torch.arange(b), :, rows, cols] = 1.0
+    env = torch.zeros(b, 14)
+    env[:, 12], env[:, 13] = cols / 127 * 2 - 1, rows / 127 * 2 - 1  # the hand's (u, v) on the lit pixel
+    batch = {"observation.images.front": image, "observation.environment_state": env}
+    policy.train()
+    moved, offset = policy.shifted(batch)
+    lit = moved["observation.images.front"][:, 0].flatten(1).argmax(-1)
+    hand = moved["observation.environment_state"][:, 12:14]
+    np.testing.assert_allclose(torch.stack([lit % 128, lit // 128], -1).float() / 127 * 2 - 1, hand, atol=1e-5)
+    pixels = (offset * 127 / 2).round()
+    assert pixels.abs().max() <= 4 and len({tuple(p) for p in pixels.tolist()}) > 20  # each frame its own draw
+    assert torch.equal(batch["observation.images.front"], image)  # the caller's batch is not written
+    policy.eval()
+    same, none = policy.shifted(batch)
+    assert same is batch and none is None
+    with pytest.raises(ValueError, match="image_shift_px"):
+        VeritasFlowConfig(scene_tokens=12, image_keypoints=4, image_shift_px=-1)
+
+
 def test_adapter_samples_n_distinct_chunks_reproducibly(generator, observation):
     env, obs = observation
     assert generator.chunk_length == 8 and generator.config.type == "veritas_flow"

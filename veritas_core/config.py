@@ -103,6 +103,13 @@ class PretrainConfig(Section):
     hidden_dim: int = Field(512, ge=8, description="veritas_flow MLP width: 3 layers of 512 are about 0.6 M params")
     num_layers: int = Field(3, ge=1)
     flow_draws_per_sample: int = Field(16, ge=1, description="flow-matching draws per loaded sample (free here)")
+    image_shift_px: int = Field(
+        0,
+        ge=0,
+        le=16,
+        description="veritas_flow with pixels: training frames translated by up to this many pixels "
+        "(the hand's pixel and grounding labels with them); 0 = none",
+    )
     # diffusion
     down_dims: tuple[int, ...] = Field((32, 64, 128), min_length=1, description="U-Net widths: about 1.2 M params")
     horizon: int = Field(16, ge=2, description="actions the diffusion model predicts; the first chunk_length run")
@@ -118,6 +125,13 @@ class PretrainConfig(Section):
         if self.observation == "scene" and self.policy != "veritas_flow":
             raise ValueError("pretrain.observation: scene needs pretrain.policy: veritas_flow (its learned "
                              "grounding over object slots)")  # fmt: skip
+        return self
+
+    @model_validator(mode="after")
+    def _shift_needs_pixel_flow(self) -> PretrainConfig:
+        if self.image_shift_px and (self.observation != "pixels" or self.policy != "veritas_flow"):
+            raise ValueError("pretrain.image_shift_px shifts veritas_flow's camera frames: it needs observation: "
+                             "pixels and policy: veritas_flow (diffusion's is image_crop_ratio)")  # fmt: skip
         return self
 
     @model_validator(mode="after")

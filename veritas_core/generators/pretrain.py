@@ -88,17 +88,21 @@ def policy_arguments(config: ExperimentConfig, encoder: FeatureEncoder) -> dict[
     p = config.pretrain
     warmup = str(min(500, p.train_steps // 10))
     if p.policy == "veritas_flow":
-        return {
-            "type": "veritas_flow",
-            "discover_packages_path": FLOW_PLUGIN,
-            "chunk_size": str(config.generator.chunk_length),
-            "n_action_steps": str(config.generator.chunk_length),
-            "hidden_dim": str(p.hidden_dim),
-            "num_layers": str(p.num_layers),
-            "noise_draws_per_sample": str(p.flow_draws_per_sample),
-            "num_inference_steps": str(p.inference_steps),
-            "scheduler_warmup_steps": warmup,
-        } | encoder.policy_arguments()
+        return (
+            {
+                "type": "veritas_flow",
+                "discover_packages_path": FLOW_PLUGIN,
+                "chunk_size": str(config.generator.chunk_length),
+                "n_action_steps": str(config.generator.chunk_length),
+                "hidden_dim": str(p.hidden_dim),
+                "num_layers": str(p.num_layers),
+                "noise_draws_per_sample": str(p.flow_draws_per_sample),
+                "num_inference_steps": str(p.inference_steps),
+                "scheduler_warmup_steps": warmup,
+            }
+            | encoder.policy_arguments()
+            | ({"image_shift_px": str(p.image_shift_px)} if encoder.reads_frames else {})
+        )
     camera = {}
     if encoder.reads_frames:
         # No hub weights: a ResNet-18 from scratch, with group norm (batch statistics of 16-32 frames from a

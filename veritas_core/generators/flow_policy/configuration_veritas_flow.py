@@ -41,6 +41,12 @@ class VeritasFlowConfig(PreTrainedConfig):
             slot]}); an instruction without a label (or no file) trains the flow alone. Pixel input: a Huber loss
             in pixels between the heat maps' positions and where the detector saw the named objects in each
             demonstration frame (`meta/veritas_grounding_px.npy`, by frame index).
+        image_shift_px: training only, pixel input: each training frame is translated by a whole number of pixels
+            drawn from [-image_shift_px, image_shift_px] on each axis (edges repeated), and the hand's pixel and
+            the grounding labels move with it, so every offset between hand and object the frame shows stays
+            true. A fixed camera sees each layout's objects at one place only; the shift makes the encoder find
+            them by what they look like rather than where the demonstrations put them (DrQ's augmentation). 0:
+            the frames as rendered. Inference never shifts.
     """
 
     n_obs_steps: int = 1
@@ -60,6 +66,7 @@ class VeritasFlowConfig(PreTrainedConfig):
     image_channels: int = 16
     grounding_loss_weight: float = 1.0
     grounding_labels_path: str | None = None
+    image_shift_px: int = 0
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -89,6 +96,8 @@ class VeritasFlowConfig(PreTrainedConfig):
         if self.image_keypoints and (self.scene_tokens < 1 or self.image_channels < 1):
             raise ValueError(f"veritas_flow pixel input needs scene_tokens >= 1 and image_channels >= 1, got "
                              f"{self.scene_tokens}, {self.image_channels}")  # fmt: skip
+        if self.image_shift_px < 0:
+            raise ValueError(f"veritas_flow image_shift_px must be >= 0, got {self.image_shift_px}")
         if (
             self.scene_tokens
             and not self.image_keypoints

@@ -264,7 +264,33 @@ class VeritasFlowPolicy(PreTrainedPolicy):
     def _velocity(self, condition: Tensor, x: Tensor, t: Tensor) -> Tensor:
         return self.velocity(torch.cat([condition, x, t], dim=-1))
 
+    def shifted(self, batch: dict[str, Tensor]) -> tuple[dict[str, Tensor], Tensor | None]:
+        """A training batch with each frame translated at random (config.image_shift_px) and the hand's pixel in
+        the environment state moved alike; also the (B, 2) shift in the (u, v) convention, for the labels. The
+        batch as it is (and None) in eval mode, without pixel input or with image_shift_px 0."""
+        most = self.config.image_shift_px
+        if self.pixels is None or not most or not self.training:
+            return batch, None
+        image = batch[self.image_key]
+        frames = image.reshape(-1, *image.shape[-3:])
+        b, _, h, w = frames.shape
+        moves = torch.randint(-most, most + 1, (b, 2), device=frames.device).to(frames.dtype)  # (right, down) px
+        offset = moves * 2 / torch.tensor([w - 1, h - 1], device=frames.device, dtype=frames.dtype)
+        # the output pixel at (u, v) shows the input's (u - du, v - dv): content moves by +offset; whole pixels at
+        # align_corners=True make the bilinear sampling an exact copy
+        theta = torch.zeros(b, 2, 3, device=frames.device, dtype=frames.dtype)
+        theta[:, 0, 0] = theta[:, 1, 1] = 1.0
+        theta[:, :, 2] = -offset
+        grid = nn.functional.affine_grid(theta, list(frames.shape), align_corners=True)
+        moved = nn.functional.grid_sample(frames, grid, padding_mode="border", align_corners=True)
+        env = batch[OBS_ENV_STATE]
+        flat = env.reshape(b, -1).clone()
+        tokens = self.config.scene_tokens
+        flat[:, tokens : tokens + 2] += offset
+        return {**batch, self.image_key: moved.reshape(image.shape), OBS_ENV_STATE: flat.reshape(env.shape)}, offset
+
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        batch, offset = self.shifted(batch)
         # the grounding output is the scene policy's slot logits per role, or the pixel policy's found positions
         condition, grounding = self._condition_and_grounding(batch)
         grounding_loss = None
@@ -275,6 +301,8 @@ class VeritasFlowPolicy(PreTrainedPolicy):
             # which the flow loss alone never taught them (the first pixel policy reached the source in 20%)
             index = batch["index"].reshape(-1).long().to(self._located.device)
             labels = self._located[index].reshape(condition.shape[0], 2, 3).to(condition.device)
+            if offset is not None:  # the objects moved with the frame
+                labels = torch.cat([labels[..., :1], labels[..., 1:] + offset[:, None, :]], dim=-1)
             seen = labels[..., 0]
             if seen.sum() > 0:
                 # Huber in pixels (u, v in [-1, 1] span the frame): a far guess pulls with a bounded force, a close
