@@ -115,6 +115,13 @@ def test_cross_field_rule_names_both_keys(tmp_path):
         load_config(path)
 
 
+def test_a_frame_shift_for_a_policy_that_reads_no_frames_is_refused(tmp_path):
+    path = write(tmp_path, "name: x\npretrain:\n  image_shift_px: 4\n")
+    with pytest.raises(ConfigError, match=r"pretrain\.image_shift_px .*needs observation: pixels"):
+        load_config(path)
+    assert load_config(path, ["pretrain.observation=pixels"]).pretrain.image_shift_px == 4
+
+
 def test_openai_planner_needs_an_endpoint_and_never_a_key_in_the_file(tmp_path):
     with pytest.raises(ConfigError, match=r"planner\.base_url and planner\.model"):
         load_config(write(tmp_path, "name: x\nplanner:\n  kind: openai\n"))
