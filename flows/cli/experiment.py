@@ -423,19 +423,19 @@ def experiment_compare_checkpoints(
         typer.echo(f"error: {a} and {b} share no (task, layout, sampling seed) in {store.root}", err=True)
         raise typer.Exit(1)
 
-    def rates(episodes: list[dict]) -> dict:
-        # the paired layouts only, so each rate is over the episodes its difference counts
-        keys = {(e["task"], e["label"], e["sample_seed"]) for e in chosen[a]} & {
-            (e["task"], e["label"], e["sample_seed"]) for e in chosen[b]}  # fmt: skip
-        kept = {(e["task"], e["label"], e["sample_seed"]): e for e in episodes if
-                (e["task"], e["label"], e["sample_seed"]) in keys}  # fmt: skip
-        tasks = sorted({k[0] for k in kept})
-        table = {t: rate_with_interval(sum(bool(e["success"]) for k, e in kept.items() if k[0] == t),
-                                       sum(1 for k in kept if k[0] == t)) for t in tasks}  # fmt: skip
-        table["overall"] = rate_with_interval(sum(bool(e["success"]) for e in kept.values()), len(kept))
+    # each rate over the paired layouts only, the episodes its difference counts
+    keyed = {name: {(e["task"], e["label"], e["sample_seed"]): bool(e["success"]) for e in episodes}
+             for name, episodes in chosen.items()}  # fmt: skip
+    shared = keyed[a].keys() & keyed[b].keys()
+
+    def rates(outcomes: dict[tuple, bool]) -> dict:
+        tasks = sorted({key[0] for key in shared})
+        table = {t: rate_with_interval(sum(outcomes[k] for k in shared if k[0] == t),
+                                       sum(1 for k in shared if k[0] == t)) for t in tasks}  # fmt: skip
+        table["overall"] = rate_with_interval(sum(outcomes[k] for k in shared), len(shared))
         return table
 
-    report = {"split": split, "success": {a: rates(chosen[a]), b: rates(chosen[b])}, "difference": differences}
+    report = {"split": split, "success": {a: rates(keyed[a]), b: rates(keyed[b])}, "difference": differences}
     report = _replay_report("compare-checkpoints", experiment, version, out, report, a=a, b=b)
     table = Table(title=f"unsteered success, {b} - {a}, paired on {split} layouts and sampling seeds")
     for column in ("task", a, b, "difference [95%]"):
