@@ -58,6 +58,35 @@ def test_veritas_steering_beats_first_sample_on_a_constructed_case(env):
     assert 0 <= record.episode["final_target_distance_m"] < 0.05
 
 
+def test_episode_ids_come_from_what_defines_the_episode(env, tmp_path):
+    """Two runs of one episode get one id (so two data roots built by one command hold the same episodes); another
+    sampling seed or batch gets another. A re-run after an append killed between its two commits does not read
+    its steps twice: the orphan rows under its id are deleted first."""
+    import pyarrow as pa
+    from deltalake import write_deltalake
+
+    from veritas_core.data.store import STEP_SCHEMA, EpisodeStore
+    from veritas_core.steering.episode import episode_id_of
+    from veritas_core.verifiers import make_verifier
+
+    spec = EpisodeSpec("carrot_on_plate", 0, None, sample_seed=0)
+    meta = {"batch_id": "b1", "round": 1}
+    first = episode_id_of(spec, meta, "first_sample", 1, 4)
+    assert first == episode_id_of(spec, dict(meta), "first_sample", 1, 4)
+    assert first != episode_id_of(EpisodeSpec("carrot_on_plate", 0, None, sample_seed=1), meta, "first_sample", 1, 4)
+    assert first != episode_id_of(spec, {**meta, "batch_id": "b2"}, "first_sample", 1, 4)
+    a = run(env, "first_sample", 0)
+    again = run_steered_episode(env, ExpertAmongDecoys(env), make_verifier("first_sample"), None, spec, n=4,
+                                exec_horizon=1)  # fmt: skip
+    assert a.episode["episode_id"] == again.episode["episode_id"]
+    store = EpisodeStore(tmp_path / "store")
+    store.append([run(env, "first_sample", 3)], round=0, split="train")
+    # the killed append: its steps committed, its episode row never
+    write_deltalake(str(store.steps_path), pa.Table.from_pylist(a.steps, schema=STEP_SCHEMA), mode="append")
+    store.append([again], round=0, split="train")
+    assert store.steps([a.episode["episode_id"]]).num_rows == a.episode["length"]
+
+
 def test_store_round_trip_versions_and_readers(env, tmp_path):
     import duckdb
     import polars as pl

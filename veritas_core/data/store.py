@@ -105,6 +105,7 @@ class EpisodeStore:
         from deltalake import DeltaTable, write_deltalake
 
         steps = [row for r in records for row in r.steps]
+        self._drop_orphan_steps([r.episode["episode_id"] for r in records])
         # schema_mode="merge": a store written before a column was added takes the new column (older rows: null)
         write_deltalake(str(self.steps_path), pa.Table.from_pylist(steps, schema=STEP_SCHEMA), mode="append",
                         schema_mode="merge")  # fmt: skip
@@ -119,6 +120,24 @@ class EpisodeStore:
         write_deltalake(str(self.episodes_path), pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA), mode="append",
                         schema_mode="merge")  # fmt: skip
         return DeltaTable(str(self.episodes_path)).version()
+
+    def _drop_orphan_steps(self, episode_ids: list[str]) -> None:
+        """Episode ids are derived from what defines an episode (steering/episode.py), so an append killed between
+        its two commits leaves step rows under the very ids its re-run appends: delete them first, or the episode
+        would read its steps twice. Only ids with no episode row are ever appended (a batch skips what the store
+        holds), so every such row is an orphan; older versions keep them for time travel, as Delta does."""
+        from deltalake import DeltaTable
+
+        if not DeltaTable.is_deltatable(str(self.steps_path)):
+            return
+        steps = DeltaTable(str(self.steps_path))
+        wanted = sorted(set(episode_ids))
+        found = steps.to_pyarrow_table(
+            columns=["episode_id"], filters=[("episode_id", "in", wanted)], engine="datafusion"
+        )
+        if found.num_rows:
+            quoted = ", ".join("'" + i.replace("'", "''") + "'" for i in wanted)
+            steps.delete(f"episode_id IN ({quoted})")
 
     def episodes(self, version: int | None = None, *, frames: bool = True) -> pa.Table:
         """Episode rows at `version` (default: the latest); frames=False leaves out the final camera frames,

@@ -11,8 +11,7 @@ torch's RNG inside a forked RNG scope, so sampling never disturbs the caller's r
 Checkpoints load from safetensors only; a missing or unreadable file is a `CheckpointError` naming it. A policy
 trained by plain `lerobot-train` on a dataset this project exported (ACT, diffusion, a VLA) has no encoder file of
 ours beside it: `find_encoder` follows the dataset root its train_config.json records to the spec the export
-carries. This lookup lives here, not in features.py: the adapter is inference-only, so it never re-keys a
-pretrained checkpoint (generators.pretrain.INFERENCE_ONLY).
+carries. The adapter is inference-only: no pretrained checkpoint's weights depend on it.
 """
 
 from __future__ import annotations

@@ -2,8 +2,9 @@
 scripted-expert demonstrations -> a LeRobot v3 dataset -> the real `lerobot-train` -> a checkpoint.
 
 The checkpoint lives at `<data root>/checkpoints/pretrain-<id>/pretrained_model`, where <id> is a content hash of
-everything that determines it (the pretrain and sim settings, the seed, the feature encoder and the code version of
-the suite, experts and generators), so the same inputs reuse it and different inputs never collide. Training runs
+everything that determines its weights (the pretrain and sim settings, the seed, the feature encoder, the
+demonstrations' id and the declared recipe versions below), so the same inputs reuse it and different inputs never
+collide. Training runs
 in a staging folder that is renamed into place only when complete.
 """
 
@@ -26,7 +27,7 @@ from veritas_core.generators.base import LINEAGE_FILE, has_weights
 from veritas_core.generators.demos import GROUNDING_FILE, GROUNDING_PX_FILE, collect_demos
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
-from veritas_core.hashing import content_hash, source_hash
+from veritas_core.hashing import content_hash
 from veritas_core.images import decode_png
 from veritas_core.progress import OnProgress
 from veritas_core.runtime_env import data_root
@@ -42,19 +43,14 @@ class PretrainResult:
     seconds: float
 
 
-# The sources that make demonstrations and the policy's features: what a pretrained checkpoint depends on. Listed
-# file by file so that code the checkpoint never ran (the privileged oracle references, the verifiers' detector
-# interface) can change without retraining the base policy.
-DEMO_SOURCES = (
-    "envs/__init__.py", "envs/base.py", "envs/camera.py", "envs/expert_episodes.py", "envs/registry.py",
-    "envs/workers.py",
-    "envs/tabletop/__init__.py", "envs/tabletop/env.py", "envs/tabletop/expert.py", "envs/tabletop/scene.py",
-    "envs/tabletop/success.py", "envs/tabletop/tasks.py", "envs/tabletop/corpus.py", "envs/tabletop/layouts.py",
-    "perception/__init__.py", "perception/color_detector.py", "perception/grounding.py",
-)  # fmt: skip
-
-
-INFERENCE_ONLY = ("generators/lerobot_adapter.py",)
+# What a pretraining is keyed on: what determines its weights (the recipe's config, its data, a declared recipe
+# version), not the text of the sources. Keyed on source text, every tidy-up under generators/ re-keyed each base
+# policy and cost a 25-40 minute re-pretraining to re-ship bitwise the same weights. The versions move by hand, and
+# tests/test_recipes.py keeps them honest: it builds a tiny recipe and compares the demonstrations' and the
+# weights' fingerprints with the ones committed for these versions, so a change that alters either fails until
+# its version moves (and the fingerprint is re-recorded), and a change that alters neither re-keys nothing.
+DEMO_RECIPE_VERSION = 1  # scripted experts, the suite's physics and scenes, features, the dataset writer
+PRETRAIN_RECIPE_VERSION = 1  # the policies' modeling code, lerobot-train's arguments, the training loop
 
 
 def demo_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
@@ -63,7 +59,7 @@ def demo_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
     return {
         "demos_per_task": p.demos_per_task, "demo_noise": p.demo_noise, "demo_seed": p.demo_seed,
         "tasks": list(config.sim.tasks), "image_size": config.sim.image_size, "encoder": encoder.to_dict(),
-        "code": source_hash(*DEMO_SOURCES, "generators/demos.py", "generators/features.py", "data/lerobot_io.py"),
+        "demo_recipe": DEMO_RECIPE_VERSION,
     } | ({"corpus": p.corpus.model_dump(mode="json")} if p.corpus else {})  # fmt: skip
 
 
@@ -75,9 +71,14 @@ def pretrain_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
         "chunk_length": config.generator.chunk_length,
         "seed": config.seed,
         "encoder": encoder.to_dict(),
-        # the adapter only loads checkpoints for sampling: the weights never depend on it
-        "code": source_hash(*DEMO_SOURCES, "generators", "data/lerobot_io.py", exclude=INFERENCE_ONLY),
+        "demos": content_hash(demo_inputs(config, encoder)),
+        "recipe": PRETRAIN_RECIPE_VERSION,
     }
+
+
+def recipe_version() -> str:
+    """The pretrain step's code version, for the Prefect task's cache key (pipeline/versions.py)."""
+    return f"demos-v{DEMO_RECIPE_VERSION}-train-v{PRETRAIN_RECIPE_VERSION}"
 
 
 FLOW_PLUGIN = "veritas_core.generators.flow_policy"

@@ -6,13 +6,12 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from veritas_core.generators.pretrain import DEMO_SOURCES, INFERENCE_ONLY
+from veritas_core.generators.pretrain import recipe_version
 from veritas_core.hashing import content_hash, source_hash
 
 # The sources each step's result depends on: results computed by other code are not reused, while an edit to,
 # say, the report leaves the rollouts (the expensive part) cached.
 STEP_SOURCES = {
-    "pretrain": (*DEMO_SOURCES, "generators"),
     # plus the planning package when the verifier reads a plan, and the verifier's own module (rollout_code):
     # an edit to one verifier re-runs its batches only
     # (the privileged potential, envs/tabletop/potential.py, only for batches that use it: see rollout_code)
@@ -32,8 +31,8 @@ STEP_SOURCES = {
 
 def code_version(step: str | None = None) -> str:
     """Hash of the sources behind `step` (all of the library when None or not listed)."""
-    if step == "pretrain":
-        return source_hash(*STEP_SOURCES[step], exclude=INFERENCE_ONLY)
+    if step == "pretrain":  # keyed on its declared recipe, not its sources (generators/pretrain.py)
+        return recipe_version()
     return source_hash(*STEP_SOURCES[step]) if step in STEP_SOURCES else source_hash(".")
 
 

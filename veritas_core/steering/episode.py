@@ -17,12 +17,12 @@ choice: how often a verifier picks what a perfect short-horizon judge would (ver
 from __future__ import annotations
 
 import time
-import uuid
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from veritas_core.envs.base import Observation
+from veritas_core.hashing import content_hash
 from veritas_core.images import encode_png
 from veritas_core.planning.planners import Planner, PlanningFrame
 from veritas_core.planning.trace import PlanRejected
@@ -52,6 +52,16 @@ class EpisodeRecord:
     plan: dict | None
     decisions: list[dict] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)  # the camera frame before each step (for MCAP)
+
+
+def episode_id_of(spec: EpisodeSpec, meta: dict | None, verifier: str, n: int, exec_horizon: int) -> str:
+    """An episode's id, derived from what defines it (its batch, from `meta`, and its layout and sampling seed):
+    the same command builds the same episodes under the same ids in any data root, so everything ordered or keyed
+    by id downstream (a learned verifier's training order, a selection's id) is reproducible. Within a batch
+    (label, sample_seed) is unique, and the batch id is in `meta`, so ids never collide across batches."""
+    return content_hash({"task": spec.task, "layout": spec.layout, "seed": spec.seed,
+                         "sample_seed": spec.sample_seed, "meta": meta or {}, "verifier": verifier, "n": n,
+                         "exec_horizon": exec_horizon})  # fmt: skip
 
 
 def select_best(scores: np.ndarray) -> int:
@@ -144,7 +154,7 @@ def run_steered_episode(
 ) -> EpisodeRecord:
     if exec_horizon < 1:
         raise ValueError(f"exec_horizon must be >= 1, got {exec_horizon}")
-    episode_id = uuid.uuid4().hex[:16]
+    episode_id = episode_id_of(spec, meta, verifier.name, n, exec_horizon)
     generator.reset()
     start = time.perf_counter()
     obs: Observation = env.reset(layout=spec.layout, seed=spec.seed)
