@@ -107,7 +107,7 @@ def test_a_pretraining_id_reads_no_source_text(monkeypatch):
     monkeypatch.setattr(versions, "source_hash", no_source)
     config = load_config(Path(__file__).resolve().parents[1] / "configs" / "quickstart.yaml")
     camera = TabletopEnv(config.sim.tasks[0], image_size=config.sim.image_size, render=False).camera
-    pretrain_id = hashing.content_hash(pretrain_inputs(config, FeatureEncoder(camera=camera,
-                                                                              kind=config.pretrain.observation)))  # fmt: skip
+    encoder = FeatureEncoder(camera=camera, kind=config.pretrain.observation)
+    pretrain_id = hashing.content_hash(pretrain_inputs(config, encoder))
     assert versions.code_version("pretrain").startswith("demos-v")
     assert (SHIPPED_DIR / f"pretrain-{pretrain_id}" / "pretrained_model" / "model.safetensors").is_file()
