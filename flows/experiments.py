@@ -238,7 +238,14 @@ def horizon_sweep(config: dict, checkpoint: str | None = None, command: str = ""
 def rounds_experiment(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     """The flywheel's rounds side by side: per round, base / steered / fine-tuned / fine-tuned + steered."""
     experiment = ExperimentConfig.model_validate(config)
-    result = flywheel.with_options(task_runner=task_runner(experiment))(config)
+    # an experiment's rounds are a lineage of their own, named by what they compute: a profile's rounds under
+    # other settings (another verifier collecting, say) never meet another lineage's config
+    from veritas_core.hashing import content_hash
+    from veritas_core.pipeline.lineage import lineage_config
+
+    name = f"{experiment.name}-rounds-{content_hash(lineage_config(experiment), 8)}"
+    result = flywheel.with_options(task_runner=task_runner(experiment))(config, until=experiment.flywheel.rounds,
+                                                                        lineage=name)  # fmt: skip
     evaluated = []
     for r in result["rounds"]:
         summary = json.loads((Path(r["report"]).parent / "summary.json").read_text())

@@ -17,13 +17,15 @@ from __future__ import annotations
 
 import base64
 import json
+import time
 from pathlib import Path
 
-from prefect import flow
+from prefect import flow, get_run_logger
 from prefect.artifacts import create_link_artifact, create_markdown_artifact, create_table_artifact
 
 from flows.naming import named_after
 from tasks.steps import (
+    audit_collection_task,
     data_root_of,
     finetune_task,
     materialise_task,
@@ -40,6 +42,7 @@ from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.data.store_check import require_whole_store
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline import versions
+from veritas_core.pipeline.lineage import Lineage, lineage_config, lineage_name, lineage_rows, round_key
 from veritas_core.verifiers.base import verifier_class
 
 
@@ -74,9 +77,10 @@ def artifact_key(*parts: object) -> str:
 
 @flow(name="flywheel-round", flow_run_name=named_after("flywheel"))
 def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "",
-                   history: list[list] | None = None) -> dict:  # fmt: skip
+                   history: list[list] | None = None, earlier: list[str] | None = None) -> dict:  # fmt: skip
     """One round. `history`: [batch id, store version] of the collection batches of the rounds before, the data
-    a learned verifier is retrained on (with a plain-policy bootstrap batch in round 1)."""
+    a learned verifier is retrained on (with a plain-policy bootstrap batch in round 1). `earlier`: the earlier
+    rounds' collection batches, whose verified successes join D_auto when flywheel.d_auto is cumulative."""
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     rollouts, select, materialise, finetune, report = (
@@ -92,6 +96,13 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     steered, learned, collect = "steered", None, "steered"
     history = list(history or [])
     verifier = verifier_class(experiment.verifier.name)
+    seconds, clock = {}, time.perf_counter()
+
+    def phase(name: str) -> None:  # wall time per phase (a cached phase takes next to none)
+        nonlocal clock
+        seconds[name] = seconds.get(name, 0.0) + time.perf_counter() - clock
+        clock = time.perf_counter()
+
     if verifier.learned:
         # A verifier trained on simulator labels (counterfactual) learns from audited episodes: its bootstrap draws
         # N candidates and executes the plain policy's own, and its collection is audited too when a later round
@@ -101,23 +112,34 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         if not history:
             bootstrap = [f.result() for f in batches(checkpoint, "collect", plain, round_k)]
             history = [[b["batch_id"], b["store_version"]] for b in bootstrap]
+            phase("collection")
         # read at the version the batches were committed in, not the latest (which a rerun's later commits move):
         # the same history is the same cached model
         learned = with_results(train_verifier_task, root)(config, experiment.verifier.name, str(root / "store"),
                                                            max(v for _, v in history),
                                                            [batch for batch, _ in history])  # fmt: skip
         steered = f"steered:model={learned['model']}"
-        collect = steered + (",audit=true" if verifier.sim_labels and round_k < experiment.flywheel.rounds else "")
+        # a lineage can always be continued, so every sim-labelled collection is audited: the next round's labels
+        collect = steered + (",audit=true" if verifier.sim_labels else "")
+        phase("verifier")
 
     # Phase 1: steered rollouts with the current generator, then success filtering into D_auto
     collected = [f.result() for f in batches(checkpoint, "collect", collect, round_k)]
+    phase("collection")
     store = collected[0]["store"]
-    selection = select(config, store, max(b["store_version"] for b in collected), [b["batch_id"] for b in collected])
+    audited = None
+    if verifier.sim_labels:
+        audited = with_results(audit_collection_task, root)(config, store, max(b["store_version"] for b in collected),
+                                                            [b["batch_id"] for b in collected])  # fmt: skip
+    pooled = [b["batch_id"] for b in collected] + (list(earlier or []) if experiment.flywheel.d_auto == "cumulative"
+                                                   else [])  # fmt: skip
+    selection = select(config, store, max(b["store_version"] for b in collected), pooled)
     dataset, tuned = None, checkpoint
     if selection["episodes"]:
         dataset = materialise(config, selection["path"], selection["selection_id"], checkpoint)
         # Phase 2: behaviour cloning on D_auto
         tuned = finetune(config, checkpoint, dataset["dataset"])["checkpoint"]
+    phase("finetune")
 
     # Evaluation: before and after, unsteered and steered, on the same layouts and sampling seeds
     conditions = ["base"] + ([steered] if experiment.flywheel.evaluate_steered else [])
@@ -126,6 +148,7 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     futures = {labels[(c, cond)]: batches(c, "eval", cond, 0) for c in dict.fromkeys([checkpoint, tuned])
                for cond in conditions}  # fmt: skip
     evaluated = [b | {"label": label} for label, fs in futures.items() for b in (f.result() for f in fs)]
+    phase("evaluation")
     ids = {label: [b["batch_id"] for b in evaluated if b["label"] == label] for label in futures}
     differences = {}
     if tuned != checkpoint:
@@ -149,6 +172,7 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         "dataset": dataset or {"auto": "none (no verified successes: not fine-tuned)", "dataset": "none"},
         "store": store, "store_version": max(b["store_version"] for b in collected + evaluated),
         "mcap_dir": str(root / "mcap"), "command": command, "learned_verifier": learned,
+        "collection_audit": audited, "d_auto_rule": experiment.flywheel.d_auto,
     }  # fmt: skip
     summary["summary_id"] = content_hash(summary)
     written = report(config, summary)
@@ -157,7 +181,8 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     atomic_write_bytes(root / "experiments" / "flywheel" / f"latest-{experiment.name}.json",
                        json.dumps(pointer).encode())  # fmt: skip
     return {"round": round_k, "checkpoint": tuned, "report": written["report"], "summary": summary,
-            "history": history + [[b["batch_id"], b["store_version"]] for b in collected]}  # fmt: skip
+            "history": history + [[b["batch_id"], b["store_version"]] for b in collected],
+            "collected": [b["batch_id"] for b in collected], "phase_seconds": seconds}  # fmt: skip
 
 
 def table_rows(table: dict[str, dict[str, dict]]) -> list[dict]:
@@ -192,26 +217,92 @@ def publish(summary: dict, written: dict, round_k: int) -> None:
                                  link=Path(path).resolve().as_uri(), link_text=f"{what}: {path}")  # fmt: skip
 
 
+def round_code(experiment: ExperimentConfig) -> dict:
+    """The code versions a round's cached steps are keyed on (tasks/steps.py): a finished round is walked again
+    only while these are unchanged, so that walking it is all Cached and never recomputes it under other code."""
+    verifier = experiment.verifier.name
+    return {"steps": {step: versions.code_version(step) for step in versions.STEP_SOURCES},
+            "rollouts": sorted({versions.rollout_code(verifier), versions.rollout_code(verifier, audit=True),
+                                versions.rollout_code("first_sample"),
+                                versions.rollout_code("first_sample", audit=True)})}  # fmt: skip
+
+
 @flow(name="flywheel", flow_run_name=named_after("flywheel"))
-def flywheel(config: dict, command: str = "") -> dict:
-    """R rounds of Algorithm 1; each round's generator is the previous round's checkpoint."""
+def flywheel(config: dict, command: str = "", until: int | None = None, add: int | None = None,
+             lineage: str | None = None, allow_config_change: bool = False) -> dict:  # fmt: skip
+    """Algorithm 1, continuing the config's lineage (veritas_core/pipeline/lineage.py): until it has `until` rounds
+    (default flywheel.rounds), or `add` more than it had when this run started (a schedule adds one a run). Round
+    k+1 fine-tunes round k's recorded checkpoint; finished rounds are walked again (all Cached) or, where their
+    keys changed, kept as recorded."""
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     require_whole_store(root / "store")  # fail fast, naming the damaged file, before hours of work
-    checkpoint = with_results(pretrain_task, root)(config)
-    rounds, history = [], []
-    for k in range(1, experiment.flywheel.rounds + 1):
-        result = flywheel_round.with_options(task_runner=task_runner(experiment))(config, checkpoint, k, command,
-                                                                                 history)  # fmt: skip
-        rounds.append({key: result[key] for key in ("round", "checkpoint", "report")})
-        checkpoint, history = result["checkpoint"], result["history"]
-    return {"checkpoint": checkpoint, "rounds": rounds}
+    line = Lineage(root, lineage_name(experiment, lineage))
+    target = line.target(until, add, experiment.flywheel.rounds)  # before the lock: see Lineage.target
+    logger = get_run_logger()
+    rounds, kept, added = [], [], []
+    with line.hold(target, on_wait=logger.info):
+        manifest = line.load()
+        if manifest is None:
+            manifest = line.start(experiment, with_results(pretrain_task, root)(config))
+        else:
+            changes = line.check_config(experiment, allow_config_change)
+            if changes:
+                logger.warning(f"lineage {line.name}: continuing under a new config ({'; '.join(changes)})")
+        checkpoint, history, earlier = manifest["base_checkpoint"], [], []
+        code = round_code(experiment)
+        for k in range(1, target + 1):
+            recorded = manifest["rounds"][k - 1] if k <= len(manifest["rounds"]) else None
+            key = round_key(experiment, checkpoint, k, history, earlier, code)
+            if recorded is not None and recorded["round_key"] != key:
+                # other code or config than it ran with: its record stands, and the lineage continues from it
+                logger.info(f"lineage {line.name}: round {k} finished under other code or config; its recorded "
+                            f"checkpoint {versions.checkpoint_id(recorded['checkpoint_out'])} stands")  # fmt: skip
+                result = {key_: recorded[key_] for key_ in ("round", "report", "history", "collected")} | {
+                    "checkpoint": recorded["checkpoint_out"]}  # fmt: skip
+                kept.append(k)
+            else:
+                result = flywheel_round.with_options(task_runner=task_runner(experiment))(
+                    config, checkpoint, k, command, history, earlier
+                )
+                if recorded is None:
+                    line.record({
+                        "round": k, "checkpoint_in": checkpoint, "checkpoint_out": result["checkpoint"],
+                        "report": result["report"], "summary": str(Path(result["report"]).parent / "summary.json"),
+                        "history": result["history"], "collected": result["collected"], "round_key": key,
+                        "config": lineage_config(experiment),
+                        "config_hash": config_hash(experiment), "code_version": versions.code_version(),
+                        "phase_seconds": result["phase_seconds"], "command": command,
+                    })  # fmt: skip
+                    added.append(k)
+                    publish_lineage(line, experiment)
+            rounds.append({key_: result[key_] for key_ in ("round", "checkpoint", "report")})
+            checkpoint, history, earlier = result["checkpoint"], result["history"], earlier + result["collected"]
+    written = publish_lineage(line, experiment) if not added else None
+    return {"checkpoint": checkpoint, "rounds": rounds, "lineage": line.name, "added": added, "kept": kept,
+            "lineage_report": written["report"] if written else str(line.folder / "report.md")}  # fmt: skip
+
+
+def publish_lineage(line: Lineage, experiment: ExperimentConfig) -> dict:
+    """The lineage's report (success per round, plot) on disk and as one Prefect artifact, redrawn every round."""
+    from veritas_core.analysis.lineage_report import write_lineage_report
+
+    written = write_lineage_report(line.name, lineage_rows(line.load()), line.folder,
+                                   experiment.evaluate.episodes_per_task)  # fmt: skip
+    markdown = written["markdown"]
+    if written.get("plot"):
+        encoded = base64.b64encode(Path(written["plot"]).read_bytes()).decode()
+        markdown = markdown.replace("(lineage.png)", f"(data:image/png;base64,{encoded})")
+    create_markdown_artifact(key=artifact_key("lineage", line.name),
+                             markdown=markdown + f"\nOn disk: `{written['report']}`\n",
+                             description=f"Lineage {line.name}: success per round")  # fmt: skip
+    return written
 
 
 def flywheel_deployment(experiment: ExperimentConfig, cron: str, name: str | None = None):
-    """The flywheel on a cron schedule, with the resolved config as its parameter (`veritas schedule`)."""
+    """The flywheel on a cron schedule, each run adding one round to the config's lineage (`veritas schedule`)."""
     return flywheel.to_deployment(name=name or f"{experiment.name}-flywheel", cron=cron,
-                                  parameters={"config": experiment.model_dump(mode="json")},
+                                  parameters={"config": experiment.model_dump(mode="json"), "add": 1},
                                   description=experiment.description or None)  # fmt: skip
 
 

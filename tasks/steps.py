@@ -32,9 +32,9 @@ from veritas_core.steering import conditions
 # Parameters that say how to run a step, not what it computes: never part of a cache key.
 HOW_NOT_WHAT = ("workers",)
 # Task name -> the library step whose sources version its results (veritas_core.pipeline.versions.STEP_SOURCES).
-TASK_STEP = {"experiment-report": "report", "train-vgps": "learned", "train-robomonkey": "learned",
-             "train-verifier": "learned", "replay-audit": "learned", "auto-subsets": "scaling",
-             "expert-subsets": "scaling"}  # fmt: skip
+TASK_STEP = {"experiment-report": "report", "audit-collection": "learned", "train-vgps": "learned",
+             "train-robomonkey": "learned", "train-verifier": "learned", "replay-audit": "learned",
+             "auto-subsets": "scaling", "expert-subsets": "scaling"}  # fmt: skip
 
 
 def content_key(context, parameters: dict) -> str:
@@ -208,6 +208,14 @@ def select_task(config: dict, store: str, store_version: int, batch_ids: list[st
         f"v{store_version}; selection {selection['selection_id']}"
     )
     return selection
+
+
+@task(name="audit-collection", **CACHED)
+def audit_collection_task(config: dict, store: str, store_version: int, batch_ids: list[str]) -> dict:
+    """The collecting verifier's ranking quality on its audited collection (Kendall tau with the lookahead)."""
+    metrics = flywheel.collection_audit(store, store_version, sorted(batch_ids))
+    say(f"collecting verifier on {metrics['decisions']} audited decisions: Kendall tau {metrics['kendall_tau']}")
+    return metrics
 
 
 @task(name="materialise", **CACHED)

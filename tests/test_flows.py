@@ -137,7 +137,9 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert models[0]["episodes"] == 2 * 2 and models[1]["episodes"] == 2 * 2 * 2
     assert models[0]["model"] != models[1]["model"]
     assert all(b["verifier"] == "counterfactual" and b["sim_labels"] for s in summaries for b in s["collect"])
-    assert [{"audit=true" in b["condition"] for b in s["collect"]} for s in summaries] == [{True}, {False}]
+    # every sim-labelled collection is audited: a lineage may always be continued, and its next round learns from it
+    assert [{"audit=true" in b["condition"] for b in s["collect"]} for s in summaries] == [{True}, {True}]
+    assert all(s["collection_audit"]["decisions"] > 0 for s in summaries)
     meta = json.loads((Path(config["runtime"]["data_root"]) / models[0]["model"]).with_suffix(".json").read_text())
     assert meta["episodes"] == 2 * 2 and meta["decisions"] > 0
     chain = lineage_chain(Path(result["checkpoint"]))
@@ -157,22 +159,21 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     collected = {b["batch_id"] for s in summaries for b in s["collect"]}
     train = [(e["batch_id"], e["label"], e["sample_seed"]) for e in episodes if e["batch_id"] in collected]
     assert len(collected) == 2 * 2 and len(train) == len(set(train)) == 2 * 2 * 2  # 2 rounds x 2 tasks x 2 episodes
-    audited = {b["batch_id"] for b in summaries[0]["collect"]}  # round 2 learns from round 1's collection
     store = EpisodeStore(Path(config["runtime"]["data_root"]) / "store")
-    for batches, labelled in ((audited, True), (collected - audited, False)):
-        ids = [e["episode_id"] for e in episodes if e["batch_id"] in batches]
-        steps = store.steps(ids, columns=["oracle"]).to_pylist()
-        # round 1's collected decisions carry their N labels; the last round's, which nothing reads, none
-        assert steps and all((s["oracle"] is not None and len(s["oracle"]) == 2) == labelled for s in steps)
+    ids = [e["episode_id"] for e in episodes if e["batch_id"] in collected]
+    steps = store.steps(ids, columns=["oracle"]).to_pylist()
+    assert steps and all(s["oracle"] is not None and len(s["oracle"]) == 2 for s in steps)  # N labels a decision
     count = len(episodes)
 
     start = time.perf_counter()
     second = flywheel(config, return_state=True)
     seconds = time.perf_counter() - start
-    assert second.result() == result
+    assert second.result()["rounds"] == result["rounds"]
+    assert result["added"] == [1, 2] and second.result()["added"] == []  # a finished lineage target adds nothing
     states = task_run_states([second.state_details.flow_run_id])
     names = {name.split("-")[0] for name, _ in states}
-    assert {"pretrain", "select", "materialise", "finetune", "report"} <= names and len(states) >= 20
+    # the lineage's recorded base is used: pretraining is not asked again
+    assert {"select", "materialise", "finetune", "report"} <= names and len(states) >= 20
     assert {state for _, state in states} == {"Cached"}, [s for s in states if s[1] != "Cached"]
     assert len(EpisodeStore(Path(config["runtime"]["data_root"]) / "store").episodes()) == count  # nothing re-ran
     assert seconds < 60
@@ -188,7 +189,7 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     shutil.rmtree(auto)
     shutil.rmtree(tuned)
     third = flywheel(config, return_state=True)
-    assert third.result() == result and is_dataset(auto) and has_weights(tuned)
+    assert third.result()["rounds"] == result["rounds"] and is_dataset(auto) and has_weights(tuned)
     states = task_run_states([third.state_details.flow_run_id])
     assert sorted(name.split("-")[0] for name, state in states if state != "Cached") == ["finetune", "materialise"]
 
@@ -218,7 +219,8 @@ def test_a_flywheel_round_fine_tunes_a_camera_policy_on_its_own_frames(harness, 
     # one task, one episode each, no steered evaluation: the chain, not the statistics (the suite's time budget)
     config = tiny_flywheel(tiny_pretrain[1], generator={"kind": "lerobot", "checkpoint": str(model)},
                            sim={"tasks": ["stack_cube"]}, rollout={"episodes_per_task": 1},
-                           evaluate={"episodes_per_task": 1}, flywheel={"rounds": 1, "evaluate_steered": False},
+                           evaluate={"episodes_per_task": 1},
+                           flywheel={"rounds": 1, "evaluate_steered": False, "lineage": "tiny-camera"},
                            finetune={"mix_pretrain_fraction": 0.0})  # fmt: skip
     result = flywheel(config)
     summary = json.loads((Path(result["rounds"][0]["report"]).parent / "summary.json").read_text())

@@ -257,7 +257,14 @@ class EvaluateConfig(Section):
 class FlywheelConfig(Section):
     """Algorithm 1 repeated: each round collects with the previous round's checkpoint."""
 
-    rounds: int = Field(1, ge=1)
+    rounds: int = Field(1, ge=1, description="`veritas flywheel` runs until the lineage has this many rounds "
+                        "(--until R and --add N say otherwise; a schedule adds one round a run)")  # fmt: skip
+    lineage: str | None = Field(None, description="the lineage in the data root that runs continue (default: the "
+                                "config's name); finished rounds are kept, never recomputed")  # fmt: skip
+    d_auto: Literal["latest", "cumulative"] = Field(
+        "latest", description="D_auto of round k: the verified successes of round k's collection (latest) or of "
+        "every round's so far (cumulative)"
+    )  # fmt: skip
     selection_rule: Literal["sim_success", "verifier_complete", "vlm_judge", "all"] = Field(
         "sim_success", description="which episodes become D_auto; all = unfiltered (a baseline)"
     )

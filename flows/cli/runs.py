@@ -53,33 +53,102 @@ def _print_round(report: str) -> None:
     console.print(f"  store       {summary['store']} (version {summary['store_version']})", highlight=False)
 
 
-def _run_flywheel(experiment, command: str = "") -> dict:
+def _run_flywheel(experiment, command: str = "", **lineage) -> dict:
     api = _prefect_server()
     from flows.flywheel import flywheel as flywheel_flow
+    from veritas_core.pipeline.lineage import LineageConflict
 
-    result = flywheel_flow(experiment.model_dump(mode="json"), command)
+    try:
+        result = flywheel_flow(experiment.model_dump(mode="json"), command, **lineage)
+    except LineageConflict as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
     result["prefect_api"] = api
     return result
 
 
+LineageOption = Annotated[str | None, typer.Option("--lineage", help="the lineage to continue (default: "
+                                                   "flywheel.lineage, else the config's name)")]  # fmt: skip
+
+
+UntilOption = Annotated[int | None, typer.Option(min=1, help="run until the lineage has this many rounds "
+                                                "(default: flywheel.rounds)")]  # fmt: skip
+AllowChangeOption = Annotated[bool, typer.Option(help="continue a lineage built with another config (the new one is "
+                                                 "recorded on each round it runs)")]  # fmt: skip
+
+
 @app.command()
-def flywheel(config: ConfigPath, set_: SetOption = None, json_out: JsonFlag = False) -> None:
-    """The flywheel as Prefect flows (Algorithm 1, flywheel.rounds rounds): steered rollouts -> success filter ->
-    LeRobot dataset -> BC fine-tune -> evaluation -> report, every step cached across runs."""
+def flywheel(
+    config: ConfigPath,
+    set_: SetOption = None,
+    until: UntilOption = None,
+    add: Annotated[int | None, typer.Option(min=1, help="add this many rounds to the lineage")] = None,
+    lineage: LineageOption = None,
+    allow_config_change: AllowChangeOption = False,
+    json_out: JsonFlag = False,
+) -> None:
+    """The flywheel as Prefect flows (Algorithm 1): steered rollouts -> success filter -> LeRobot dataset -> BC
+    fine-tune -> evaluation -> report, every step cached across runs. Each run continues the config's lineage:
+    finished rounds are kept, new rounds fine-tune the last one's checkpoint (`veritas lineage` shows it)."""
     import shlex
 
+    if until is not None and add is not None:
+        typer.echo("error: --until and --add both say how far to go: give one", err=True)
+        raise typer.Exit(2)
     experiment = _load_or_exit(config, set_)
     command = " ".join(
         ["veritas flywheel -c", shlex.quote(str(config)), *(f"--set {shlex.quote(o)}" for o in set_ or [])]
     )
-    result = _run_flywheel(experiment, command)
+    result = _run_flywheel(experiment, command, until=until, add=add, lineage=lineage,
+                           allow_config_change=allow_config_change)  # fmt: skip
     if json_out:
         _print_json(result)
         return
     for r in result["rounds"]:
-        _print_round(r["report"])
+        if r["round"] in result["added"] or r is result["rounds"][-1]:
+            _print_round(r["report"])
+    if result["kept"]:
+        console.print(f"rounds {result['kept']} finished under other code or config: kept as recorded", highlight=False)
+    console.print(f"lineage {result['lineage']}: {len(result['rounds'])} round(s), {len(result['added'])} added by "
+                  f"this run; {result['lineage_report']}", highlight=False)  # fmt: skip
     where = result["prefect_api"] or f"`make ui`, then http://{UI_HOST}:{UI_PORT} (runs are in .veritas/prefect)"
     console.print(f"Prefect UI: {where}", highlight=False)
+
+
+@app.command("lineage")
+def lineage_show(config: ConfigPath, set_: SetOption = None, lineage: LineageOption = None,
+                 json_out: JsonFlag = False) -> None:  # fmt: skip
+    """A lineage round by round: checkpoint, verified successes kept, D_auto's size, unsteered and steered success
+    on the evaluation layouts (95% intervals), the fine-tune's paired gain and distillation efficiency, the
+    collecting verifier's Kendall tau, each phase's wall time."""
+    from veritas_core.analysis.lineage_report import number, percent, signed
+    from veritas_core.pipeline.lineage import Lineage, lineage_name, lineage_rows
+
+    experiment = _load_or_exit(config, set_)
+    line = Lineage(experiment.data_root, lineage_name(experiment, lineage))
+    manifest = line.load()
+    if manifest is None:
+        typer.echo(f"error: no lineage {line.name!r} in {experiment.data_root} (run `veritas flywheel -c {config}`)",
+                   err=True)  # fmt: skip
+        raise typer.Exit(1)
+    rows = lineage_rows(manifest)
+    if json_out:
+        _print_json({"lineage": line.name, "folder": str(line.folder), "rounds": rows})
+        return
+    out = Table(title=f"lineage {line.name} ({experiment.evaluate.episodes_per_task} evaluation layouts per task)")
+    for column in ("round", "checkpoint", "unsteered %", "steered %", "gain", "kept", "D_auto", "effic.", "tau",
+                   "collect/verif./ft/eval s"):  # fmt: skip
+        out.add_column(column)
+    for r in rows:
+        s = r.get("seconds") or {}
+        phases = "/".join(f"{s[k]:.0f}" if k in s else "-" for k in ("collection", "verifier", "finetune",
+                                                                       "evaluation"))  # fmt: skip
+        out.add_row(str(r["round"]), r["checkpoint"], percent(r["unsteered"]), percent(r["steered"]),
+                    signed(r.get("gain")), f"{r['kept']}/{r['collected']}" if r["round"] else "-",
+                    str(r.get("d_auto") or "-") if r["round"] else "-", number(r.get("distillation_efficiency")),
+                    number(r.get("verifier_tau")), phases if r["round"] else "-")  # fmt: skip
+    _show(out)
+    console.print(f"  report  {line.folder / 'report.md'}", highlight=False)
 
 
 @app.command()

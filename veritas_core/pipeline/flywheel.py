@@ -280,3 +280,17 @@ def replay_audit(config: ExperimentConfig, store_root: str, store_version: int, 
     replayed = replay_scores(store, [r["episode_id"] for r in rows], lambda: make_verifier(verifier, **resolved),
                              lambda task: camera, planner, store_version)  # fmt: skip
     return {"verifier": verifier, "params": params, **audit_metrics(replayed)}
+
+
+def collection_audit(store_root: str, store_version: int, batch_ids: list[str]) -> dict:
+    """How well the verifier that collected ranked its own candidates: its logged scores against the privileged
+    lookahead's potentials of the same candidates, on the audited decisions of the collection batches (decisions
+    it was not trained on: a learned verifier is trained before the round collects)."""
+    from veritas_core.analysis.audit import audit_metrics
+    from veritas_core.data.store import EpisodeStore
+
+    store = EpisodeStore(store_root)
+    ids = [r["episode_id"] for r in batch_rows(store, batch_ids, store_version)]
+    steps = store.steps(ids, store_version, columns=["decision", "chosen", "scores", "oracle"]).to_pylist()
+    metrics = audit_metrics(steps)
+    return {k: metrics[k] for k in ("decisions", "kendall_tau", "kendall_tau_ci95", "argmax_agreement", "regret")}

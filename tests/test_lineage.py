@@ -1,0 +1,184 @@
+"""A flywheel lineage continues across runs: the library's record and lock (fast, with two real processes), its
+report, and the served deployment adding one round a run (the real flow on a tiny config)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import TINY
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tiny(data_root: Path, **flywheel) -> dict:
+    from veritas_core.config import ExperimentConfig
+
+    config = {**TINY, "sim": {"tasks": ["stack_cube"]}, "steer": {"n": 2, "exec_horizon": 4},
+              "rollout": {"episodes_per_task": 2, "episodes_per_job": 2, "workers": 1},
+              "evaluate": {"episodes_per_task": 1},
+              "finetune": {"steps": 2, "batch_size": 4, "lr": 1e-3, "mix_pretrain_fraction": 0.0},
+              "flywheel": {"rounds": 1, "selection_rule": "all", "report_overlays": 0, "evaluate_steered": False,
+                           **flywheel},
+              "runtime": {"task_runner": "thread", "data_root": str(data_root)}}  # fmt: skip
+    return ExperimentConfig.model_validate(config).model_dump(mode="json")
+
+
+def test_a_config_change_is_refused_naming_the_fields_unless_allowed(tmp_path):
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.pipeline.lineage import Lineage, LineageConflict, lineage_config, lineage_name
+
+    experiment = ExperimentConfig.model_validate(tiny(tmp_path))
+    line = Lineage(tmp_path, lineage_name(experiment))
+    assert line.name == "tiny" and line.load() is None and line.finished() == 0
+    line.start(experiment, "/somewhere/pretrain-0123456789abcdef/pretrained_model")
+    # where and how it runs, and how far: the same lineage
+    moved = ExperimentConfig.model_validate(tiny(tmp_path / "elsewhere", rounds=5) | {"runtime": {"torch_threads": 2}})
+    assert lineage_config(moved) == lineage_config(experiment) and line.check_config(moved, False) == []
+    other = ExperimentConfig.model_validate(tiny(tmp_path, selection_rule="sim_success"))
+    with pytest.raises(LineageConflict, match=r'flywheel.selection_rule: "all" -> "sim_success"'):
+        line.check_config(other, allow_change=False)
+    assert line.check_config(other, allow_change=True) == ['flywheel.selection_rule: "all" -> "sim_success"']
+    with pytest.raises(RuntimeError, match="round 2 recorded after 0"):
+        line.record({"round": 2})
+    with pytest.raises(ValueError, match=r"flywheel\.lineage"):
+        lineage_name(experiment, "../escape")
+    line.manifest_path.write_text("{ half a file")
+    with pytest.raises(ValueError, match="damaged"):
+        line.load()
+
+
+CONTEND = """
+import json, sys, time
+from pathlib import Path
+from veritas_core.pipeline.lineage import Lineage
+line = Lineage(Path(sys.argv[1]), "contended")
+target = line.target(None, 1, 1)  # a schedule's run: one round more than the lineage has now
+Path(sys.argv[2]).touch()  # started
+with line.hold(target):
+    made = []
+    for k in range(line.finished() + 1, target + 1):
+        time.sleep(1.5)  # a round's work
+        line.record({"round": k, "by": sys.argv[2]})
+        made.append(k)
+print(json.dumps(made))
+"""
+
+
+def test_two_runs_of_one_lineage_started_at_once_make_one_round(tmp_path):
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.pipeline.lineage import Lineage
+
+    line = Lineage(tmp_path, "contended")
+    line.start(ExperimentConfig.model_validate(tiny(tmp_path)), "base")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    starts = [tmp_path / "a.started", tmp_path / "b.started"]
+    runs = [subprocess.Popen([sys.executable, "-c", CONTEND, str(tmp_path), str(s)], env=env, cwd=ROOT,
+                             stdout=subprocess.PIPE, text=True) for s in starts]  # fmt: skip
+    made = [json.loads(r.communicate(timeout=120)[0]) for r in runs]
+    assert sorted(made, key=len) == [[], [1]]  # one made round 1; the other waited and found it made
+    assert [r["round"] for r in line.rounds()] == [1]
+    # the next run adds the next round
+    again = subprocess.run([sys.executable, "-c", CONTEND, str(tmp_path), str(tmp_path / "c.started")], env=env,
+                           cwd=ROOT, capture_output=True, text=True, timeout=120, check=True)  # fmt: skip
+    assert json.loads(again.stdout) == [2] and line.finished() == 2
+
+
+def test_the_lineage_report_plots_success_per_round(tmp_path):
+    from veritas_core.analysis.lineage_report import write_lineage_report
+    from veritas_core.pipeline.lineage import lineage_rows
+
+    def rate(r):
+        return {"rate": r, "ci95_low": max(r - 0.1, 0), "ci95_high": min(r + 0.1, 1), "trials": 20}
+
+    manifest = {"rounds": []}
+    rates = [(0.2, 0.4, 0.35, 0.5), (0.35, 0.5, 0.45, 0.6)]
+    for k, (base, steered, tuned, tuned_steered) in enumerate(rates, start=1):
+        parent, child = (
+            f"/d/checkpoints/ft-{k - 1:016x}/pretrained_model",
+            f"/d/checkpoints/ft-{k:016x}/pretrained_model",
+        )
+        summary = {"eval": {"base": {"overall": rate(base)}, "steered": {"overall": rate(steered)},
+                            "fine-tuned": {"overall": rate(tuned)},
+                            "fine-tuned + steered": {"overall": rate(tuned_steered)}},
+                   "checkpoint_in": parent, "checkpoint_out": child, "verifier": "veritas",
+                   "differences": {"fine-tuned - base": {"overall": {"mean": tuned - base, "ci95_low": 0.01,
+                                                                     "ci95_high": 0.2, "pairs": 20}}},
+                   "selection": {"episodes": 7}, "dataset": {"episodes": 7},
+                   "collect": [{"trials": 10, "successes": 7}], "collection_audit": {"kendall_tau": 0.4}}  # fmt: skip
+        path = tmp_path / f"summary-{k}.json"
+        path.write_text(json.dumps(summary))
+        manifest["rounds"].append({"round": k, "checkpoint_in": parent, "checkpoint_out": child,
+                                   "summary": str(path), "report": "r.md",
+                                   "phase_seconds": {"collection": 3.0, "finetune": 4.0}})  # fmt: skip
+    rows = lineage_rows(manifest)
+    assert [r["round"] for r in rows] == [0, 1, 2]
+    assert rows[0]["unsteered"]["rate"] == 0.2 and rows[0]["steered"]["rate"] == 0.4
+    assert rows[1]["unsteered"]["rate"] == 0.35 and rows[1]["distillation_efficiency"] == pytest.approx(0.75)
+    assert rows[2]["distillation_efficiency"] == pytest.approx(2 / 3) and rows[2]["verifier_tau"] == 0.4
+    written = write_lineage_report("demo", rows, tmp_path / "lineage", per_task=5)
+    text = Path(written["report"]).read_text()
+    assert "![success per round](lineage.png)" in text and "| 1 | `ft-0000000000000001` | 35.0 [25, 45]" in text
+    assert "0.75" in text and "+15.0 [+1.0, +20.0]" in text and Path(written["plot"]).stat().st_size > 1000
+
+
+def test_a_served_schedule_adds_a_round_a_run_and_keeps_what_it_made(harness, tiny_pretrain, tmp_path):
+    """`veritas schedule` serves the continuing form: two triggered runs make rounds 1 and 2, round 2 fine-tuning
+    round 1's checkpoint on other collection layouts. A config change is refused; a finished round whose keys
+    changed (here: its recorded key, as an edit to code it ran would) is kept as recorded, never recomputed."""
+    from prefect.deployments import run_deployment
+    from prefect.settings import PREFECT_API_URL
+
+    from flows.flywheel import flywheel
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.pipeline.lineage import Lineage, LineageConflict
+
+    config = tiny(tmp_path) | {"generator": {"kind": "lerobot", "checkpoint": str(tiny_pretrain[2].checkpoint)}}
+    path = tmp_path / "tiny.json"
+    path.write_text(json.dumps(config))
+    env = {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value(), "PYTHONPATH": str(ROOT)}
+    served = subprocess.Popen([sys.executable, "-m", "flows.cli", "schedule", "-c", str(path), "--cron", "0 2 * * *"],
+                              env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              start_new_session=True)  # fmt: skip
+    try:
+        states = []
+        for _ in range(2):
+            deadline = time.monotonic() + 60
+            while True:  # until the served deployment is registered
+                try:
+                    run = run_deployment("flywheel/tiny-flywheel", timeout=400)
+                    break
+                except Exception:
+                    if time.monotonic() > deadline or served.poll() is not None:
+                        raise
+                    time.sleep(1)
+            states.append(run.state.name)
+    finally:
+        os.killpg(served.pid, 15)
+        out = served.communicate(timeout=30)[0]
+    assert states == ["Completed", "Completed"], out[-3000:]
+    line = Lineage(tmp_path, "tiny")
+    rounds = line.rounds()
+    assert [r["round"] for r in rounds] == [1, 2]
+    assert rounds[1]["checkpoint_in"] == rounds[0]["checkpoint_out"] != rounds[0]["checkpoint_in"]
+    store = EpisodeStore(tmp_path / "store")
+    layouts = {k: {e["label"] for e in store.episodes().to_pylist() if e["batch_id"] in set(rounds[k]["collected"])}
+               for k in (0, 1)}  # fmt: skip
+    assert layouts[0] and layouts[1] and not layouts[0] & layouts[1]  # no two rounds collect on one layout
+    report = (line.folder / "report.md").read_text()
+    assert "| 2 | `ft-" in report and (line.folder / "lineage.png").is_file()
+
+    with pytest.raises(LineageConflict, match=r"finetune\.steps"):
+        flywheel(config | {"finetune": {**config["finetune"], "steps": 3}})
+    manifest = line.load()
+    manifest["rounds"][0]["round_key"] = "from-other-code"
+    line.manifest_path.write_text(json.dumps(manifest))
+    count = len(store.episodes())
+    result = flywheel(config, until=2)
+    assert result["kept"] == [1] and result["added"] == [] and len(store.episodes()) == count
+    assert result["checkpoint"] == rounds[1]["checkpoint_out"]
