@@ -36,6 +36,7 @@ def test_expected_commands_exist():
     assert {
         ("doctor",), ("config", "show"), ("bench", "render"), ("bench", "sim"), ("sim", "expert"),
         ("sim", "contact-sheet"), ("sim", "calibration"), ("demo",), ("flywheel",), ("schedule",), ("ui",),
+        ("rounds",), ("lineage",),
     } <= set(ALL_COMMANDS)  # fmt: skip
 
 

@@ -172,6 +172,16 @@ def test_a_served_schedule_adds_a_round_a_run_and_keeps_what_it_made(harness, ti
     assert layouts[0] and layouts[1] and not layouts[0] & layouts[1]  # no two rounds collect on one layout
     report = (line.folder / "report.md").read_text()
     assert "| 2 | `ft-" in report and (line.folder / "lineage.png").is_file()
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    shown = CliRunner().invoke(app, ["rounds", "-c", str(path), "--json"])
+    assert shown.exit_code == 0, shown.output
+    rows = json.loads(shown.stdout)["rounds"]
+    assert [r["round"] for r in rows] == [0, 1, 2] and rows[2]["collected"] == 2 and rows[1]["seconds"]["finetune"] > 0
+    missing = CliRunner().invoke(app, ["rounds", "-c", str(path), "--lineage", "nobody"])
+    assert missing.exit_code == 1 and "no lineage 'nobody'" in missing.output
 
     with pytest.raises(LineageConflict, match=r"finetune\.steps"):
         flywheel(config | {"finetune": {**config["finetune"], "steps": 3}})
@@ -182,3 +192,28 @@ def test_a_served_schedule_adds_a_round_a_run_and_keeps_what_it_made(harness, ti
     result = flywheel(config, until=2)
     assert result["kept"] == [1] and result["added"] == [] and len(store.episodes()) == count
     assert result["checkpoint"] == rounds[1]["checkpoint_out"]
+
+
+def test_two_data_roots_built_by_one_command_hold_the_same_episodes_and_verifier(tiny_pretrain, tmp_path):
+    """Same commit, same command, same data: an audited batch run into two data roots gives the same episode ids
+    and outcomes, and the counterfactual student trained on each is the same model, byte for byte."""
+    import hashlib
+
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.pipeline import flywheel
+
+    checkpoint = str(tiny_pretrain[2].checkpoint)
+    settings = {"generator": {"kind": "lerobot", "checkpoint": checkpoint}, "experiments": {"foresight_steps": 20}}
+    experiment = ExperimentConfig.model_validate(tiny(tmp_path) | settings)
+    built = []
+    for name in ("one", "two"):
+        root = tmp_path / name
+        batch = flywheel.rollouts(experiment, checkpoint, "stack_cube", purpose="collect",
+                                  condition="first_sample:n=2,audit=true", round_k=1, root=root, workers=0)  # fmt: skip
+        rows = EpisodeStore(root / "store").episodes(frames=False).to_pylist()
+        model = flywheel.train_learned_verifier(experiment, "counterfactual", str(root / "store"),
+                                                batch["store_version"], [batch["batch_id"]], root)  # fmt: skip
+        digest = hashlib.sha256((root / model["model"]).read_bytes()).hexdigest()
+        built.append(({(r["episode_id"], r["success"], r["length"]) for r in rows}, model["model"], digest))
+    assert built[0] == built[1] and len(built[0][0]) == 2

@@ -89,7 +89,7 @@ def flywheel(
 ) -> None:
     """The flywheel as Prefect flows (Algorithm 1): steered rollouts -> success filter -> LeRobot dataset -> BC
     fine-tune -> evaluation -> report, every step cached across runs. Each run continues the config's lineage:
-    finished rounds are kept, new rounds fine-tune the last one's checkpoint (`veritas lineage` shows it)."""
+    finished rounds are kept, new rounds fine-tune the last one's checkpoint (`veritas rounds` shows them)."""
     import shlex
 
     if until is not None and add is not None:
@@ -115,12 +115,12 @@ def flywheel(
     console.print(f"Prefect UI: {where}", highlight=False)
 
 
-@app.command("lineage")
-def lineage_show(config: ConfigPath, set_: SetOption = None, lineage: LineageOption = None,
-                 json_out: JsonFlag = False) -> None:  # fmt: skip
-    """A lineage round by round: checkpoint, verified successes kept, D_auto's size, unsteered and steered success
-    on the evaluation layouts (95% intervals), the fine-tune's paired gain and distillation efficiency, the
-    collecting verifier's Kendall tau, each phase's wall time."""
+@app.command("rounds")
+def rounds_show(config: ConfigPath, set_: SetOption = None, lineage: LineageOption = None,
+                json_out: JsonFlag = False) -> None:  # fmt: skip
+    """The rounds of the config's flywheel lineage, one row each: checkpoint, verified successes kept, D_auto's
+    size, unsteered and steered success on the evaluation layouts (95% intervals), the fine-tune's paired gain and
+    distillation efficiency, the collecting verifier's Kendall tau, each phase's wall time."""
     from veritas_core.analysis.lineage_report import number, percent, signed
     from veritas_core.pipeline.lineage import Lineage, lineage_name, lineage_rows
 

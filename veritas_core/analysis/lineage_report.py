@@ -4,9 +4,9 @@ whether the policy improved."""
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
+from veritas_core.analysis.report import save_png
 from veritas_core.atomic_io import atomic_write_bytes
 
 
@@ -49,11 +49,7 @@ def plot_lineage(rows: list[dict], path: Path, title: str) -> Path:
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png")
-    plt.close(fig)
-    return atomic_write_bytes(path, buffer.getvalue())
+    return save_png(fig, path)
 
 
 def lineage_markdown(name: str, rows: list[dict], plot: Path | None, per_task: int | None) -> str:

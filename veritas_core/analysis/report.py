@@ -49,11 +49,7 @@ def plot_success(table: dict[str, dict[str, dict]], path: Path, title: str) -> P
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7, loc="upper left", ncols=min(len(labels), 4))
     ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png")
-    plt.close(fig)
-    return atomic_write_bytes(path, buffer.getvalue())
+    return save_png(fig, path)
 
 
 def trace_overlays(store_root: str, batch_ids: list[str], out_dir: Path, count: int) -> list[Path]:
@@ -162,6 +158,13 @@ def plot_reliability(calibrations: dict[str, dict], path: Path, title: str) -> P
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
+    return save_png(fig, path)
+
+
+def save_png(fig, path: Path) -> Path:
+    """A matplotlib figure as a PNG, written atomically (a killed run leaves the previous picture), then closed."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
