@@ -42,7 +42,14 @@ from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.data.store_check import require_whole_store
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline import versions
-from veritas_core.pipeline.lineage import Lineage, lineage_config, lineage_name, lineage_rows, round_key
+from veritas_core.pipeline.lineage import (
+    Lineage,
+    LineageConflict,
+    lineage_config,
+    lineage_name,
+    lineage_rows,
+    round_key,
+)
 from veritas_core.verifiers.base import verifier_class
 
 
@@ -249,6 +256,13 @@ def flywheel(config: dict, command: str = "", until: int | None = None, add: int
             changes = line.check_config(experiment, allow_config_change)
             if changes:
                 logger.warning(f"lineage {line.name}: continuing under a new config ({'; '.join(changes)})")
+            if not (Path(manifest["base_checkpoint"]) / "model.safetensors").is_file():
+                # deleted to free disk: pretraining rebuilds it under its id, unless its recipe moved since
+                rebuilt = with_results(pretrain_task, root)(config)
+                if Path(rebuilt) != Path(manifest["base_checkpoint"]):
+                    raise LineageConflict(f"lineage {line.name}: its base {manifest['base_checkpoint']} is gone and "
+                                          f"pretraining now builds another ({rebuilt}); restore the base or start "
+                                          "another lineage with --lineage NAME")  # fmt: skip
         checkpoint, history, earlier = manifest["base_checkpoint"], [], []
         code = round_code(experiment)
         for k in range(1, target + 1):

@@ -48,6 +48,18 @@ def test_a_config_change_is_refused_naming_the_fields_unless_allowed(tmp_path):
         line.record({"round": 2})
     with pytest.raises(ValueError, match=r"flywheel\.lineage"):
         lineage_name(experiment, "../escape")
+    # paths inside the data root are stored relative to it: a moved data root keeps its lineage
+    line.record({"round": 1, "checkpoint_in": str(tmp_path / "checkpoints/pretrain-0123456789abcdef/pretrained_model"),
+                 "summary": str(tmp_path / "reports/r1/summary.json")})  # fmt: skip
+    stored = json.loads(line.manifest_path.read_text())["rounds"][0]
+    assert stored["checkpoint_in"] == "checkpoints/pretrain-0123456789abcdef/pretrained_model"
+    assert stored["summary"] == "reports/r1/summary.json"
+    moved_root = tmp_path.parent / (tmp_path.name + "-moved")
+    moved_root.mkdir()
+    (tmp_path / "lineages").rename(moved_root / "lineages")
+    assert Lineage(moved_root, "tiny").rounds()[0]["summary"] == str(moved_root / "reports/r1/summary.json")
+    assert Lineage(moved_root, "tiny").load()["base_checkpoint"].startswith("/somewhere/")  # outside: as given
+    line = Lineage(moved_root, "tiny")
     line.manifest_path.write_text("{ half a file")
     with pytest.raises(ValueError, match="damaged"):
         line.load()

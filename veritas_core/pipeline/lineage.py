@@ -84,10 +84,28 @@ def round_key(experiment: ExperimentConfig, checkpoint_in: str, round_k: int, hi
                          "round": round_k, "history": history, "earlier": earlier, "code": code})  # fmt: skip
 
 
+# Manifest fields that name files: stored relative to the data root when inside it, so a moved data root (or a copy
+# of it) keeps its lineage; read back as absolute paths.
+PATH_FIELDS = ("base_checkpoint", "checkpoint_in", "checkpoint_out", "report", "summary")
+
+
 class Lineage:
     def __init__(self, root: Path, name: str) -> None:
         self.name = name
-        self.folder = Path(root) / "lineages" / name
+        self.root = Path(root).absolute()  # paths read back are absolute, as the steps hand them on
+        self.folder = self.root / "lineages" / name
+
+    def _paths(self, entry: dict, to_disk: bool) -> dict:
+        out = dict(entry)
+        for field in PATH_FIELDS:
+            if isinstance(out.get(field), str):
+                path = Path(out[field])
+                if to_disk:
+                    inside = path.is_absolute() and path.resolve().is_relative_to(self.root.resolve())
+                    out[field] = str(path.resolve().relative_to(self.root.resolve())) if inside else str(path)
+                else:
+                    out[field] = str(path if path.is_absolute() else self.root / path)
+        return out
 
     @property
     def manifest_path(self) -> Path:
@@ -97,10 +115,13 @@ class Lineage:
         if not self.manifest_path.is_file():
             return None
         try:
-            return json.loads(self.manifest_path.read_text())
+            manifest = json.loads(self.manifest_path.read_text())
         except json.JSONDecodeError as exc:  # written atomically, so only damage gets here: never overwrite it
             raise ValueError(f"{self.manifest_path} is not valid JSON ({exc}): the lineage's record is damaged; "
                              "restore it or start another lineage with --lineage NAME") from None  # fmt: skip
+        manifest = self._paths(manifest, to_disk=False)
+        manifest["rounds"] = [self._paths(r, to_disk=False) for r in manifest["rounds"]]
+        return manifest
 
     def rounds(self) -> list[dict]:
         manifest = self.load()
@@ -115,6 +136,8 @@ class Lineage:
         return self.finished() + add if add is not None else (until or default)
 
     def _write(self, manifest: dict) -> None:
+        manifest = self._paths(manifest, to_disk=True)
+        manifest["rounds"] = [self._paths(r, to_disk=True) for r in manifest["rounds"]]
         atomic_write_bytes(self.manifest_path, json.dumps(manifest, indent=2).encode())
 
     @contextlib.contextmanager
@@ -145,7 +168,7 @@ class Lineage:
         manifest = {"name": self.name, "created": now(), "base_checkpoint": base,
                     "config": lineage_config(experiment), "rounds": []}  # fmt: skip
         self._write(manifest)
-        return manifest
+        return self.load()
 
     def check_config(self, experiment: ExperimentConfig, allow_change: bool) -> list[str]:
         """The fields in which this run's config differs from the lineage's latest; refused unless allowed."""
