@@ -46,6 +46,13 @@ def _print_round(report: str) -> None:
     for task in next(iter(table.values())):
         out.add_row(task, *(_percent(table[label][task]) for label in table))
     _show(out)
+    # what a reader should compare: each condition against the base on the same layouts and seeds (a cell's own
+    # interval is about +-10 points at 24 layouts per task, wider than most differences between cells)
+    paired = [f"{name} {d['overall']['mean'] * 100:+.1f} [{d['overall']['ci95_low'] * 100:+.1f}, "
+              f"{d['overall']['ci95_high'] * 100:+.1f}]"
+              for name, d in summary.get("differences", {}).items() if d.get("overall")]  # fmt: skip
+    if paired:
+        console.print("  paired on the same layouts and seeds, points, 95% CI: " + "; ".join(paired), highlight=False)
     console.print(f"  report      {report}", highlight=False)
     console.print(f"  D_auto      {summary['dataset']['auto']}", highlight=False)
     console.print(f"  checkpoint  {summary['checkpoint_out']}", highlight=False)
