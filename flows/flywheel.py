@@ -1,6 +1,7 @@
 """The data flywheel as Prefect flows: the paper's Algorithm 1, one subflow per round.
 
-    flywheel(config):  checkpoint <- pretrain;  for k in 1..R:  checkpoint <- round-k(checkpoint)
+    flywheel(config):  lineage <- the config's (a new one: checkpoint <- pretrain)
+                       for k in 1..target:  checkpoint <- round-k(checkpoint), recorded once in the lineage
     round-k(checkpoint):
         Phase 1   steered rollouts (Best-of-N with the verifier), one task run per sim task
                   -> success filter -> D_auto as a LeRobot dataset (optionally mixed with pretraining data)
@@ -10,7 +11,8 @@
 
 Every step is a cached task (tasks/steps.py), so a finished flywheel re-runs in seconds with every task Cached and
 a crashed one, run again, continues from the last finished task (a half-finished rollout batch runs only the
-episodes it lacks).
+episodes it lacks). Each run continues the lineage's recorded rounds (veritas_core/pipeline/lineage.py): a
+schedule adds one round a run, and a finished round is never recomputed.
 """
 
 from __future__ import annotations
