@@ -1,8 +1,8 @@
 """Base checkpoints committed to the repository, so that a fresh clone's first `make demo` does not spend ten
 minutes training what was trained here.
 
-`veritas pretrain -c CONFIG --ship` copies a pretrained checkpoint (weights, metadata) and its demonstrations
-(which fine-tuning mixes in) into `checkpoints/pretrain-<id>/`, with every data-root path written as
+`veritas pretrain -c CONFIG --ship` copies a pretrained checkpoint (weights, metadata) and, when they are small,
+its demonstrations (which fine-tuning mixes in) into `checkpoints/pretrain-<id>/`, with every data-root path written as
 ROOT_PLACEHOLDER. Pretraining uses a shipped checkpoint only when its id, which hashes every input and every
 source file pretraining reads, is the one the current code and config compute; tests/test_shipped.py checks that
 the quickstart's is current. This module lives outside generators/ on purpose: how a checkpoint is stored is not
@@ -26,6 +26,15 @@ ROOT_PLACEHOLDER = "${VERITAS_DATA_ROOT}"
 PATH_FILES = ("config.json", "train_config.json", LINEAGE_FILE)  # the files that record data-root paths
 
 
+# Demonstrations with camera frames run to hundreds of MB (the pixel generalist's): those are not committed, and are
+# collected again on first use (minutes, deterministic), while the checkpoint (the half hour of training) is.
+SHIP_DEMOS_MAX_BYTES = 20 * 2**20
+
+
+def folder_bytes(folder: Path) -> int:
+    return sum(p.stat().st_size for p in Path(folder).rglob("*") if p.is_file())
+
+
 def ship(checkpoint_folder: Path, root: Path) -> Path:
     """Copy a pretrained `<root>/checkpoints/pretrain-<id>` into SHIPPED_DIR (see the module docstring)."""
     source, dest = Path(checkpoint_folder), SHIPPED_DIR / Path(checkpoint_folder).name
@@ -36,7 +45,8 @@ def ship(checkpoint_folder: Path, root: Path) -> Path:
 
     def build(target: Path) -> None:
         shutil.copytree(source / "pretrained_model", target / "pretrained_model")
-        shutil.copytree(demos, target / "demos")
+        if folder_bytes(demos) <= SHIP_DEMOS_MAX_BYTES:
+            shutil.copytree(demos, target / "demos")
         _rewrite_paths(target / "pretrained_model", prefix, ROOT_PLACEHOLDER)
 
     build_once(dest, build, complete=has_weights)
