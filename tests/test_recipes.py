@@ -23,6 +23,10 @@ FINGERPRINTS = Path(__file__).with_name("recipe_fingerprints.json")
 # Float noise between machines of one kind is about 1e-7 of a weight; the smallest training change measured here
 # (one step's update at lr 1e-4) moves a tensor's projection by about 1e-4.
 TOLERANCE = 1e-5
+# Adam's first steps move every weight by about lr whatever its gradient's size, so float noise that flips the sign
+# of a near-zero gradient on another CPU can move one tensor past the tolerance; a change to training moves nearly
+# every tensor. Up to this share of the weights' tensors may move.
+MAY_MOVE = 0.1
 
 
 def projection(name: str, values: np.ndarray) -> float:
@@ -51,7 +55,7 @@ def demos_fingerprint(dataset: Path) -> dict[str, float]:
     return out
 
 
-def check(kind: str, version: int, version_name: str, fingerprint: dict[str, float]) -> None:
+def check(kind: str, version: int, version_name: str, fingerprint: dict[str, float], may_move: float = 0.0) -> None:
     recorded = json.loads(FINGERPRINTS.read_text()) if FINGERPRINTS.is_file() else {}
     if os.environ.get("VERITAS_RECORD_FINGERPRINTS"):
         recorded[kind] = {"version": version, "fingerprint": fingerprint}
@@ -66,8 +70,9 @@ def check(kind: str, version: int, version_name: str, fingerprint: dict[str, flo
     assert set(entry["fingerprint"]) == set(fingerprint), f"{kind}: other tensors or columns than recorded"
     moved = {k: (entry["fingerprint"][k], v) for k, v in fingerprint.items()
              if abs(entry["fingerprint"][k] - v) > TOLERANCE * max(1.0, abs(v))}  # fmt: skip
-    assert not moved, (
-        f"{kind} changed at {version_name} = {version} (recorded -> now, e.g. {dict(list(moved.items())[:3])}): "
+    assert len(moved) <= may_move * len(fingerprint), (
+        f"{kind} changed at {version_name} = {version} ({len(moved)} of {len(fingerprint)}, recorded -> now, e.g. "
+        f"{dict(list(moved.items())[:3])}): "
         f"this change alters what the recipe builds, so move {version_name} (every base it keys is pretrained again "
         "and re-shipped), or undo what altered it"
     )
@@ -86,7 +91,7 @@ def test_the_weights_match_their_recipe_version(fixture, request):
 
     _, _, result = request.getfixturevalue(fixture)
     check(f"weights-{fixture}", PRETRAIN_RECIPE_VERSION, "PRETRAIN_RECIPE_VERSION",
-          weights_fingerprint(result.checkpoint))  # fmt: skip
+          weights_fingerprint(result.checkpoint), MAY_MOVE)  # fmt: skip
 
 
 def test_a_pretraining_id_reads_no_source_text(monkeypatch):
