@@ -128,7 +128,7 @@ def rounds_show(config: ConfigPath, set_: SetOption = None, lineage: LineageOpti
     """The rounds of the config's flywheel lineage, one row each: checkpoint, verified successes kept, D_auto's
     size, unsteered and steered success on the evaluation layouts (95% intervals), the fine-tune's paired gain and
     distillation efficiency, the collecting verifier's Kendall tau, each phase's wall time."""
-    from veritas_core.analysis.lineage_report import number, percent, signed
+    from veritas_core.analysis.lineage_report import number, percent, phase_seconds, signed
     from veritas_core.pipeline.lineage import Lineage, lineage_name, lineage_rows
 
     experiment = _load_or_exit(config, set_)
@@ -147,9 +147,7 @@ def rounds_show(config: ConfigPath, set_: SetOption = None, lineage: LineageOpti
                    "collect/verif./ft/eval s"):  # fmt: skip
         out.add_column(column)
     for r in rows:
-        s = r.get("seconds") or {}
-        phases = "/".join(f"{s[k]:.0f}" if k in s else "-" for k in ("collection", "verifier", "finetune",
-                                                                       "evaluation"))  # fmt: skip
+        phases = phase_seconds(r, "/")
         out.add_row(str(r["round"]), r["checkpoint"], percent(r["unsteered"]), percent(r["steered"]),
                     signed(r.get("gain")), f"{r['kept']}/{r['collected']}" if r["round"] else "-",
                     str(r.get("d_auto") or "-") if r["round"] else "-", number(r.get("distillation_efficiency")),

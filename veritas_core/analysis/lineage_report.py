@@ -26,6 +26,15 @@ def number(value, digits: int = 2) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
+PHASES = ("collection", "verifier", "finetune", "evaluation")
+
+
+def phase_seconds(row: dict, separator: str) -> str:
+    """A round's wall time per phase, in PHASES order ('-' where a phase did not run)."""
+    seconds = row.get("seconds") or {}
+    return separator.join(f"{seconds[k]:.0f}" if k in seconds else "-" for k in PHASES)
+
+
 def plot_lineage(rows: list[dict], path: Path, title: str) -> Path:
     import matplotlib
 
@@ -65,9 +74,7 @@ def lineage_markdown(name: str, rows: list[dict], plot: Path | None, per_task: i
               "efficiency | tau | collect / verifier / fine-tune / eval (s) |",
               "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
-        seconds = r.get("seconds") or {}
-        phases = " / ".join(f"{seconds[k]:.0f}" if k in seconds else "-"
-                            for k in ("collection", "verifier", "finetune", "evaluation"))  # fmt: skip
+        phases = phase_seconds(r, " / ")
         made = f"{r['kept']} / {r['collected']}" if "kept" in r else "-"
         lines.append(f"| {r['round']} | `{r['checkpoint']}` | {percent(r['unsteered'])} | {percent(r['steered'])} | "
                      f"{signed(r.get('gain'))} | {made} | {r.get('d_auto', '-') if r['round'] else '-'} | "
