@@ -7,7 +7,9 @@ policy, plots, and a Prefect table + Markdown artifact:
   verifier's episode score predicts success (AUROC, reliability plot);
 - `n-sweep`: the config's verifier at N in experiments.n_values (N = 1 is the plain policy);
 - `horizon-sweep`: the config's verifier at execution horizons experiments.horizons;
-- `rounds`: the flywheel (flywheel.rounds rounds), base / steered / fine-tuned / fine-tuned + steered per round.
+- `rounds`: the flywheel (flywheel.rounds rounds), base / steered / fine-tuned / fine-tuned + steered per round;
+- `data-scaling`: autonomous against scripted fine-tuning data at K trajectories per task;
+- `finetune-recipes`: round 1's collection fine-tuned by each named recipe (veritas_core/training/recipes.py).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from tasks.steps import (
     experiment_report_task,
     expert_subsets_task,
     finetune_task,
+    materialise_task,
     pretrain_task,
     replay_audit_task,
     rollouts_task,
@@ -38,8 +41,11 @@ from tasks.steps import (
 )
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
+from veritas_core.hashing import content_hash
 from veritas_core.pipeline import versions
+from veritas_core.pipeline.lineage import lineage_config
 from veritas_core.steering.conditions import steer_settings
+from veritas_core.training.recipes import recipe
 
 
 def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str],
@@ -234,18 +240,19 @@ def horizon_sweep(config: dict, checkpoint: str | None = None, command: str = ""
     return _sweep(config, checkpoint, command, "horizon-sweep", conditions, description, pairs)
 
 
+def experiment_lineage(experiment: ExperimentConfig) -> str:
+    """The lineage an experiment's rounds run in: its own, named by what its rounds compute, so that a profile's
+    rounds under other settings (another verifier collecting, say) never meet another lineage's config, and the
+    experiments that read one config's rounds (rounds, finetune-recipes) share them."""
+    return f"{experiment.name}-rounds-{content_hash(lineage_config(experiment), 8)}"
+
+
 @flow(name="experiment-rounds", flow_run_name=named_after("experiment-rounds"))
 def rounds_experiment(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     """The flywheel's rounds side by side: per round, base / steered / fine-tuned / fine-tuned + steered."""
     experiment = ExperimentConfig.model_validate(config)
-    # an experiment's rounds are a lineage of their own, named by what they compute: a profile's rounds under
-    # other settings (another verifier collecting, say) never meet another lineage's config
-    from veritas_core.hashing import content_hash
-    from veritas_core.pipeline.lineage import lineage_config
-
-    name = f"{experiment.name}-rounds-{content_hash(lineage_config(experiment), 8)}"
-    result = flywheel.with_options(task_runner=task_runner(experiment))(config, until=experiment.flywheel.rounds,
-                                                                        lineage=name)  # fmt: skip
+    run = flywheel.with_options(task_runner=task_runner(experiment))
+    result = run(config, until=experiment.flywheel.rounds, lineage=experiment_lineage(experiment))
     evaluated = []
     for r in result["rounds"]:
         summary = json.loads((Path(r["report"]).parent / "summary.json").read_text())
@@ -301,8 +308,55 @@ def data_scaling(config: dict, checkpoint: str | None = None, command: str = "")
     return report_experiment(config, "data-scaling", checkpoint, evaluated, description, command, pairs=pairs)
 
 
+@flow(name="experiment-finetune-recipes", flow_run_name=named_after("experiment-finetune-recipes"))
+def finetune_recipes(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
+    """Phase 2 by each recipe of experiments.finetune_recipes (veritas_core/training/recipes.py) on round 1's one
+    collection: every tuned policy evaluated unsteered on round 1's evaluation layouts and sampling seeds, paired
+    with the base and with the base steered (what the fine-tune is to keep), and its distillation efficiency."""
+    experiment = ExperimentConfig.model_validate(config)
+    root = data_root_of(config)
+    first = flywheel.with_options(task_runner=task_runner(experiment))(
+        config, until=1, lineage=experiment_lineage(experiment)
+    )
+    summary = json.loads((Path(first["rounds"][0]["report"]).parent / "summary.json").read_text())
+    base, collect = summary["checkpoint_in"], summary["collect"]
+    store, version = summary["store"], max(b["store_version"] for b in collect)
+    evaluated = [b for b in summary["eval_batches"] if b["label"] in ("base", "steered")]
+    select, materialise, finetune = (with_results(t, root) for t in (select_task, materialise_task, finetune_task))
+    recipes = {}
+    for name in experiment.experiments.finetune_recipes:
+        chosen = recipe(name)
+        variant = chosen.apply(config)
+        selection = select(variant, store, version, [b["batch_id"] for b in collect])
+        finetune_section = ExperimentConfig.model_validate(variant).finetune.model_dump(mode="json")
+        entry = {"description": chosen.description, "finetune": finetune_section,
+                 "selection_rule": selection["rule"], "kept": selection["episodes"]}  # fmt: skip
+        recipes[name] = entry
+        if not selection["episodes"]:
+            continue
+        dataset = materialise(variant, selection["path"], selection["selection_id"], base)
+        entry["checkpoint"] = tuned = finetune(variant, base, dataset["dataset"])["checkpoint"]
+        evaluated += [b | {"label": f"recipe {name}"} for b in evaluate_conditions(variant, tuned, ["base"])]
+    rates = {label: sum(b["successes"] for b in evaluated if b["label"] == label)
+             / max(sum(b["trials"] for b in evaluated if b["label"] == label), 1)
+             for label in {b["label"] for b in evaluated}}  # fmt: skip
+    for name, entry in recipes.items():
+        gap = rates.get("steered", 0.0) - rates["base"]
+        tuned = rates.get(f"recipe {name}")
+        entry["distillation_efficiency"] = (tuned - rates["base"]) / gap if tuned is not None and gap else None
+    labels = {b["label"] for b in evaluated}
+    pairs = [[f"recipe {name}", "steered"] for name in recipes if {f"recipe {name}", "steered"} <= labels]
+    description = (f"Round 1's collection ({sum(b['trials'] for b in collect)} episodes, {experiment.verifier.name} "
+                   f"steering, N = {experiment.steer.n}) fine-tuned from the base by each recipe; each evaluated "
+                   "unsteered on round 1's evaluation layouts. Distillation efficiency: (recipe - base) / (steered - "
+                   "base), point estimates.")  # fmt: skip
+    return report_experiment(config, "finetune-recipes", base, evaluated, description, command, pairs=pairs,
+                             extra={"recipes": recipes, "lineage": first["lineage"]})  # fmt: skip
+
+
 EXPERIMENTS = {"verifiers": verifier_comparison, "n-sweep": n_sweep, "horizon-sweep": horizon_sweep,
-               "rounds": rounds_experiment, "data-scaling": data_scaling}  # fmt: skip
+               "rounds": rounds_experiment, "data-scaling": data_scaling,
+               "finetune-recipes": finetune_recipes}  # fmt: skip
 
 
 def command_line(name: str, config_path: str, overrides: list[str]) -> str:

@@ -152,8 +152,9 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
 
     # Evaluation: before and after, unsteered and steered, on the same layouts and sampling seeds
     conditions = ["base"] + ([steered] if experiment.flywheel.evaluate_steered else [])
-    labels = {(checkpoint, "base"): "base", (checkpoint, steered): "steered",
-              (tuned, "base"): "fine-tuned", (tuned, steered): "fine-tuned + steered"}  # fmt: skip
+    labels = {(tuned, "base"): "fine-tuned", (tuned, steered): "fine-tuned + steered"}
+    # not fine-tuned (no verified success to tune on): the checkpoint is only the base
+    labels |= {(checkpoint, "base"): "base", (checkpoint, steered): "steered"}
     futures = {labels[(c, cond)]: batches(c, "eval", cond, 0) for c in dict.fromkeys([checkpoint, tuned])
                for cond in conditions}  # fmt: skip
     evaluated = [b | {"label": label} for label, fs in futures.items() for b in (f.result() for f in fs)]

@@ -161,11 +161,21 @@ def pretrain_task(config: dict) -> str:
 
 
 def rollout_run_name() -> str:
-    """e.g. eval-steered-stack_cube@ft-1a2b3c4d5e6f7a8b: which batch, of which checkpoint, in the UI."""
+    """e.g. `eval-steered~3f2a-stack_cube-r1@ft-1a2b3c`: which batch, of which round and checkpoint, in the UI."""
     from prefect.runtime import task_run
 
-    p = task_run.parameters
-    return f"{p['purpose']}-{p['condition']}-{p['task']}@{versions.checkpoint_id(p['checkpoint'])}"
+    return short_rollout_name(task_run.parameters)
+
+
+def short_rollout_name(p: dict) -> str:
+    """A rollout task's name, at most 60 characters: purpose, the condition's verifier (its options as a 4-digit
+    hash, so two conditions of one verifier differ), task, round and a short checkpoint tag. The full condition is
+    in the run's parameters and its log; a 100-character name is cut in the UI's run list."""
+    name, _, options = str(p["condition"]).partition(":")
+    condition = name + (f"~{content_hash(options, 4)}" if options else "")
+    tag = versions.checkpoint_id(p["checkpoint"]).replace("pretrain-", "pt-")
+    tag = tag[: tag.index("-") + 7] if "-" in tag else tag[:10]
+    return f"{p['purpose']}-{condition}-{p['task']}-r{p['round_k']}@{tag}"[:60]
 
 
 def batch_key(context, parameters: dict) -> str:

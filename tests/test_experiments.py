@@ -150,6 +150,24 @@ def test_rounds_experiment_and_the_generated_results_section(harness, smoke, tmp
         replace_results_section(bare, section)
 
 
+def test_finetune_recipes_tune_round_one_collection_each_paired_with_base_and_steered(harness, smoke):
+    """Each named recipe fine-tunes round 1's own collection (the rounds experiment's lineage, so nothing is
+    collected again) and is evaluated unsteered on round 1's evaluation episodes, paired with base and steered."""
+    from flows.experiments import finetune_recipes
+
+    config = {**smoke, "flywheel": {**smoke["flywheel"], "rounds": 1, "selection_rule": "sim_success"},
+              "experiments": {**smoke["experiments"], "finetune_recipes": ["config", "all-choices"]}}  # fmt: skip
+    result = finetune_recipes(config)
+    results = json.loads(Path(result["results"]).read_text())
+    recipes = results["recipes"]
+    # a 4-step policy succeeds at nothing: the config's rule keeps nothing to tune on, all-choices keeps every episode
+    assert recipes["config"]["kept"] == 0 and "checkpoint" not in recipes["config"]
+    assert recipes["all-choices"]["selection_rule"] == "all" and recipes["all-choices"]["kept"] == 2 * 2
+    assert list(result["table"]) == ["base", "steered", "recipe all-choices"]
+    assert "recipe all-choices - steered" in results["differences"]
+    assert "| all-choices | the config's, on every collected episode" in result["markdown"]
+
+
 def test_a_bad_condition_is_refused_before_anything_runs(smoke):
     from veritas_core.config import ExperimentConfig
     from veritas_core.steering.conditions import steer_settings

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -191,6 +192,40 @@ def test_export_command_refuses_an_empty_selection_loudly(tiny_pretrain, tiny_st
             "--checkpoint", str(tiny_pretrain[2].checkpoint), "--out", str(tmp_path), "--json"]  # fmt: skip
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 1 and "holds no episodes" in result.output
+
+
+def test_the_export_command_takes_collection_episodes_only_unless_asked_and_writes_a_card(tiny_pretrain, tmp_path):
+    """Evaluation layouts are what a policy is judged on: a default export never holds them. Each dataset carries a
+    card (features, rate, where its episodes come from, the policy settings its short episodes allow)."""
+    from conftest import TINY
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.steering.batch import SteerSettings, run_batch
+    from veritas_core.steering.specs import collection_episodes
+
+    store = EpisodeStore(tmp_path / "store")
+    for split, task, count in (("train", "stack_cube", 2), ("eval", "carrot_on_plate", 1)):
+        settings = SteerSettings(str(tiny_pretrain[2].checkpoint), 2, 4, "first_sample", {}, {"kind": "offline"},
+                                 meta={"round": 1, "split": split})  # fmt: skip
+        run_batch(settings, collection_episodes(task, count, 500_000), store, workers=0)
+    config = tmp_path / "tiny.yaml"
+    config.write_text(json.dumps(TINY))
+    args = ["export", "lerobot", "-c", str(config), "--store", str(store.root), "--rule", "all",
+            "--checkpoint", str(tiny_pretrain[2].checkpoint), "--out", str(tmp_path), "--json"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    default = json.loads(result.stdout)
+    assert default["episodes"] == 2 and default["split"] == "train"
+    card = Path(default["card"]).read_text()
+    assert "| `observation.state` | float32 | (7,) |" in card and "| `action` | float32 | (7,) |" in card
+    assert "| train | 1 |" in card and "eval |" not in card.split("## Where")[1].split("Only")[0]
+    assert "5 Hz" in card and "--policy.chunk_size=" in card and "--policy.push_to_hub=false" in card
+    asked = CliRunner().invoke(app, [*args, "--split", "all"])
+    assert asked.exit_code == 0 and json.loads(asked.stdout)["episodes"] == 3
+    assert "exports evaluation and test episodes" in asked.output
+    assert CliRunner().invoke(app, [*args, "--split", "holdout"]).exit_code == 2
 
 
 def test_finetuning_changes_the_policy_and_records_its_lineage(tiny_pretrain, tiny_store, tmp_path):

@@ -144,6 +144,13 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert meta["episodes"] == 2 * 2 and meta["decisions"] > 0
     chain = lineage_chain(Path(result["checkpoint"]))
     assert [c["kind"] for c in chain] == ["finetune", "finetune", "pretrain"]  # round 2 fine-tuned round 1's
+    # finetune.device auto: lerobot-train on the GPU where torch sees one, else the CPU
+    import torch
+
+    from veritas_core.training.finetune import lineage_of
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    assert f"--policy.device={device}" in lineage_of(Path(result["checkpoint"]))["lerobot_train_args"]
     report = Path(result["rounds"][1]["report"])
     text = report.read_text()
     assert "fine-tuned + steered" in text and "![success per task" in text and "(VLM stand-in)" in text
@@ -172,6 +179,9 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert result["added"] == [1, 2] and second.result()["added"] == []  # a finished lineage target adds nothing
     states = task_run_states([second.state_details.flow_run_id])
     names = {name.split("-")[0] for name, _ in states}
+    # readable in the UI's run list: short names (the full condition is in each run's parameters and log)
+    assert max(len(name) for name, _ in states) <= 60, max((name for name, _ in states), key=len)
+    assert any(name.startswith("collect-steered~") and "-r2@ft-" in name for name, _ in states)
     # the lineage's recorded base is used: pretraining is not asked again
     assert {"select", "materialise", "finetune", "report"} <= names and len(states) >= 20
     assert {state for _, state in states} == {"Cached"}, [s for s in states if s[1] != "Cached"]
@@ -362,3 +372,36 @@ def test_a_command_stopped_by_sigterm_stops_the_prefect_server_it_started(tmp_pa
         else:
             os.kill(pid, signal.SIGKILL)
             raise AssertionError(f"{what} ({pid}) outlived the process that started it")
+
+
+def test_the_ui_served_on_another_port_and_host_tells_its_page_that_address(tmp_path):
+    """`veritas ui --port P --host H`: the page's API URL (Prefect's /ui-settings) is H:P, not the default port's."""
+    import socket
+    import urllib.request
+
+    with socket.socket() as probe:  # a free port
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect")}
+    veritas = Path(sys.executable).with_name("veritas")
+    process = subprocess.Popen([str(veritas), "ui", "--port", str(port), "--host", "127.0.0.1"], cwd=ROOT, env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    try:
+        deadline, settings = time.monotonic() + 120, None
+        while settings is None and time.monotonic() < deadline and process.poll() is None:
+            for path in ("/ui-settings", "/v1/ui-settings", "/api/ui-settings"):
+                try:
+                    with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=2) as reply:
+                        settings = json.loads(reply.read())
+                        break
+                except (OSError, ValueError):
+                    continue
+            time.sleep(0.5)
+        assert settings is not None, process.stdout.read() if process.poll() is not None else "server not up"
+        assert settings["api_url"] == f"http://127.0.0.1:{port}/api"
+    finally:
+        process.terminate()
+        try:
+            process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            process.kill()

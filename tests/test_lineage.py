@@ -44,6 +44,14 @@ def test_a_config_change_is_refused_naming_the_fields_unless_allowed(tmp_path):
     with pytest.raises(LineageConflict, match=r'flywheel.selection_rule: "all" -> "sim_success"'):
         line.check_config(other, allow_change=False)
     assert line.check_config(other, allow_change=True) == ['flywheel.selection_rule: "all" -> "sim_success"']
+    # a lineage recorded before a setting existed: its default is no change, another value is one
+    manifest = json.loads(line.manifest_path.read_text())
+    del manifest["config"]["finetune"]["device"]
+    line.manifest_path.write_text(json.dumps(manifest))
+    assert line.check_config(experiment, allow_change=False) == []
+    on_gpu = ExperimentConfig.model_validate(tiny(tmp_path) | {"finetune": {**tiny(tmp_path)["finetune"],
+                                                                            "device": "cuda"}})  # fmt: skip
+    assert line.check_config(on_gpu, allow_change=True) == ['finetune.device: null -> "cuda"']
     with pytest.raises(RuntimeError, match="round 2 recorded after 0"):
         line.record({"round": 2})
     with pytest.raises(ValueError, match=r"flywheel\.lineage"):

@@ -19,6 +19,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from veritas_core.hashing import content_hash
+from veritas_core.training.recipes import RECIPES
 
 TaskName = Literal["spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket"]
 ALL_TASKS: tuple[TaskName, ...] = ("spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket")
@@ -241,6 +242,10 @@ class FinetuneConfig(Section):
     mix_dataset: Path | None = Field(
         None, description="LeRobot dataset to mix in; None = the demonstrations the embedded base was pretrained on"
     )
+    device: str = Field(
+        "auto", pattern=r"^(auto|cpu|mps|cuda(:\d+)?)$",
+        description="lerobot-train's --policy.device: auto = cuda when torch sees a GPU, else cpu",
+    )  # fmt: skip
 
 
 class EvaluateConfig(Section):
@@ -320,9 +325,22 @@ class ExperimentsConfig(Section):
     robomonkey_k: int = Field(16, ge=1, description="candidates drawn around the N samples")
     robomonkey_steps: int = Field(3000, ge=1, description="action-scorer gradient steps")
     data_sizes: tuple[int, ...] = Field((20, 30, 50, 100), description="trajectories per task, auto vs expert")
+    finetune_recipes: tuple[str, ...] = Field(
+        ("config", "strong", "strong-no-replay", "strong-all-choices"), min_length=1,
+        description="the fine-tuning recipes `finetune-recipes` compares on round 1's collection "
+        "(veritas_core/training/recipes.py; `veritas experiment recipes` lists them)",
+    )  # fmt: skip
     scaling_collect_per_task: int | None = Field(
         None, ge=1, description="steered episodes per task collected for the auto data (None = rollout."
         "episodes_per_task); the largest K needs that many verified successes per task")  # fmt: skip
+
+    @model_validator(mode="after")
+    def _known_recipes(self) -> ExperimentsConfig:
+        unknown = [name for name in self.finetune_recipes if name not in RECIPES]
+        if unknown:
+            raise ValueError(f"experiments.finetune_recipes: no recipe {', '.join(map(repr, unknown))}; the "
+                             f"recipes: {', '.join(RECIPES)}")  # fmt: skip
+        return self
 
 
 class RuntimeConfig(Section):

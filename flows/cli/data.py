@@ -55,6 +55,9 @@ export_app = typer.Typer(help="Materialise selections of the episode store for o
 app.add_typer(export_app, name="export")
 
 
+SPLIT_HELP = "train (the collection episodes), eval, test or all: evaluation and test episodes only when asked"
+
+
 @export_app.command("lerobot")
 def export_lerobot_command(
     config: ConfigPath,
@@ -63,24 +66,33 @@ def export_lerobot_command(
     rule: Annotated[str, typer.Option(help="sim_success, verifier_complete, vlm_judge or all")] = "sim_success",
     round_: Annotated[list[int] | None, typer.Option("--round", help="rounds to include (repeatable)")] = None,
     task: Annotated[list[str] | None, typer.Option(help="tasks to include (repeatable)")] = None,
-    split: Annotated[str | None, typer.Option(help="split to include")] = None,
+    split: Annotated[str, typer.Option(help=SPLIT_HELP)] = "train",
     version: Annotated[int | None, typer.Option(help="store version to read (default: latest)")] = None,
     checkpoint: Annotated[Path | None, typer.Option(help="checkpoint whose encoder defines the features")] = None,
     out: Annotated[Path | None, typer.Option(help="data root for the dataset (default: the config's)")] = None,
     images: Annotated[str, typer.Option(help="camera frames: none, image (PNG in Parquet) or video (MP4)")] = "none",
     json_out: JsonFlag = False,
 ) -> None:
-    """A store selection -> a finalized LeRobot v3 dataset named by the selection hash (reused when complete)."""
+    """A store selection -> a finalized LeRobot v3 dataset named by the selection hash (reused when complete),
+    with its card (README.md: features, rate, where its episodes come from, the policy settings that fit). By
+    default the collection episodes only: evaluation and test episodes are the layouts a policy is judged on."""
     from veritas_core.data.export import ExportError, export_lerobot
     from veritas_core.data.selection import select_episodes
     from veritas_core.data.store import EpisodeStore
     from veritas_core.generators import resolve_checkpoint
     from veritas_core.generators.features import FeatureEncoder
 
+    if split not in ("train", "eval", "test", "all"):
+        typer.echo(f"error: --split {split!r}: one of train, eval, test, all", err=True)
+        raise typer.Exit(2)
+    if split != "train":
+        typer.echo(f"note: --split {split} exports {'evaluation and test' if split == 'all' else split} episodes: a "
+                   "policy trained on them is no longer judged fairly on those layouts", err=True)  # fmt: skip
     experiment = _load_or_exit(config, set_)
     root = Path(out or experiment.data_root)
     episode_store = EpisodeStore(store or root / "store")
-    selection = select_episodes(episode_store, rule=rule, version=version, rounds=round_, tasks=task, split=split)
+    selection = select_episodes(episode_store, rule=rule, version=version, rounds=round_, tasks=task,
+                                split=None if split == "all" else split)  # fmt: skip
     encoder = FeatureEncoder.load(checkpoint or resolve_checkpoint(experiment))
     try:
         path = export_lerobot(episode_store, selection, encoder, root, images=images,
@@ -88,9 +100,12 @@ def export_lerobot_command(
     except ExportError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
+    card = path / "README.md"
     payload = {"dataset": str(path), "repo_id": f"local/{path.name}", "selection_id": selection.selection_id,
-               "episodes": len(selection.episode_ids), "store_version": selection.store_version}  # fmt: skip
+               "episodes": len(selection.episode_ids), "store_version": selection.store_version, "split": split,
+               "images": images, "card": str(card) if card.is_file() else None}  # fmt: skip
     if json_out:
         _print_json(payload)
         return
-    typer.echo(f"{payload['episodes']} episodes (selection {selection.selection_id}) -> {path}")
+    typer.echo(f"{payload['episodes']} {split} episodes (selection {selection.selection_id}, images {images}) -> {path}"
+               + (f"\ncard: {card}" if card.is_file() else ""))  # fmt: skip

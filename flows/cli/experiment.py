@@ -30,7 +30,7 @@ app.add_typer(experiment_app, name="experiment")
 
 # The paper's experiments (flows/experiments.py EXPERIMENTS has one flow each): a choice, so --help and a typo's
 # error list them all.
-EXPERIMENT_NAMES = ("verifiers", "n-sweep", "horizon-sweep", "rounds", "data-scaling")
+EXPERIMENT_NAMES = ("verifiers", "n-sweep", "horizon-sweep", "rounds", "data-scaling", "finetune-recipes")
 ExperimentName = Enum("ExperimentName", {n.replace("-", "_"): n for n in EXPERIMENT_NAMES}, type=str)
 
 
@@ -119,6 +119,25 @@ def experiment_run(
     console.print(result["markdown"], highlight=False, markup=False)
     console.print(f"report {result['report']}; Prefect: {api or 'temporary server (make ui to browse)'}",
                   highlight=False)  # fmt: skip
+
+
+@experiment_app.command("recipes")
+def experiment_recipes(json_out: JsonFlag = False) -> None:
+    """The named fine-tuning recipes (experiments.finetune_recipes picks those `finetune-recipes` compares): what
+    each sets in the config's finetune section and selection rule."""
+    from veritas_core.training.recipes import RECIPES
+
+    rows = {name: {"description": r.description, "finetune": r.finetune, "selection_rule": r.selection_rule}
+            for name, r in RECIPES.items()}  # fmt: skip
+    if json_out:
+        _print_json(rows)
+        return
+    table = Table("recipe", "sets", "what it is")
+    for name, row in rows.items():
+        sets = [f"finetune.{k}={v}" for k, v in row["finetune"].items()]
+        sets += [f"flywheel.selection_rule={row['selection_rule']}"] if row["selection_rule"] else []
+        table.add_row(name, "\n".join(sets) or "-", row["description"])
+    console.print(table)
 
 
 @experiment_app.command("results")

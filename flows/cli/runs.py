@@ -186,15 +186,35 @@ def schedule(
     serve(deployment)
 
 
+def ui_api_url(host: str, port: int) -> str:
+    """The API address the UI's page calls, as a browser elsewhere reaches it: the host it binds, or for a
+    wildcard bind (0.0.0.0, ::) this machine's name. Prefect derives it from PREFECT_API_URL otherwise, which
+    here names the default port: a server on another port then serves a page that cannot reach its API."""
+    import socket
+
+    reachable = socket.getfqdn() if host in ("0.0.0.0", "::", "") else host
+    return f"http://{reachable}:{port}/api"
+
+
 @app.command()
-def ui(port: Annotated[int, typer.Option(help="port on 127.0.0.1")] = UI_PORT) -> None:
-    """Start the Prefect server and its UI on 127.0.0.1 with the project's Prefect home (.veritas/prefect)."""
+def ui(
+    port: Annotated[int, typer.Option(help="port to serve on")] = UI_PORT,
+    host: Annotated[str, typer.Option(help="address to bind: 127.0.0.1 (this machine only) or one remote workers "
+                                      "and browsers reach, e.g. 0.0.0.0")] = UI_HOST,  # fmt: skip
+    api_url: Annotated[str | None, typer.Option(help="the API address the UI page calls (default: from host "
+                                                "and port; set it behind a proxy)")] = None,  # fmt: skip
+) -> None:
+    """Start the Prefect server and its UI with the project's Prefect home (.veritas/prefect). Workers on other
+    machines reach it with PREFECT_API_URL=<the api URL printed>; see docs/flows.md."""
     import os
 
     prefect = Path(sys.executable).with_name("prefect")
-    typer.echo(f"Prefect UI: http://{UI_HOST}:{port} (database in {os.environ['PREFECT_HOME']}). Flows and "
-               f"runs: Runs; round tables and reports: Artifacts. Ctrl-C stops it.")  # fmt: skip
-    os.execv(str(prefect), [str(prefect), "server", "start", "--host", UI_HOST, "--port", str(port)])
+    url = api_url or ui_api_url(host, port)
+    env = {**os.environ, "PREFECT_UI_API_URL": url, "PREFECT_SERVER_API_HOST": host,
+           "PREFECT_SERVER_API_PORT": str(port)}  # fmt: skip
+    typer.echo(f"Prefect UI: {url.removesuffix('/api')} (API {url}; database in {os.environ['PREFECT_HOME']}). "
+               "Flows and runs: Runs; round tables and reports: Artifacts. Ctrl-C stops it.")  # fmt: skip
+    os.execve(str(prefect), [str(prefect), "server", "start", "--host", host, "--port", str(port)], env)
 
 
 @app.command()

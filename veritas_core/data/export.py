@@ -35,6 +35,7 @@ from veritas_core.images import decode_png
 from veritas_core.staging import build_once
 
 LINEAGE_FILE = "veritas_export.json"
+CARD_FILE = "README.md"  # where LeRobot datasets on the Hub keep their card
 # What D_auto's action column holds. "executed": the sampled actions as the robot ran them. "denoised": the same
 # motion without the sampler's step-to-step noise (see denoised_actions), which behaviour cloning would otherwise
 # learn as signal and add to its own on the next sample.
@@ -107,11 +108,58 @@ def export_lerobot(store, selection, encoder: FeatureEncoder, root: Path, *, rep
         demos, frames = _selected_episodes(store, selection, encoder, images, actions)
         lineage = {"selection": selection.to_dict() | {"judged": None}, "store": str(store.root),
                    "encoder": encoder.to_dict(), "images": images, "actions": actions}  # fmt: skip
+        rows = {r["episode_id"]: r for r in store.episodes(selection.store_version, frames=False).to_pylist()}
+        card = dataset_card(repo_id, demos, [rows[i] for i in selection.episode_ids], selection, encoder.dim,
+                            images, actions, frames[0][0].shape if images != "none" else None)  # fmt: skip
+        files = {LINEAGE_FILE: json.dumps(lineage, indent=2).encode(), CARD_FILE: card.encode()}
         write_dataset(target, demos, repo_id, encoder.dim, frames=frames if images != "none" else None, mode=images,
-                      files={LINEAGE_FILE: json.dumps(lineage, indent=2).encode()})  # fmt: skip
+                      files=files)  # fmt: skip
 
     build_once(final, build, complete=is_dataset)
     return final
+
+
+def dataset_card(repo_id: str, demos: list[Demo], rows: list[dict], selection, env_dim: int, images: str,
+                 actions: str, image_shape: tuple | None) -> str:  # fmt: skip
+    """The dataset's README.md, as a LeRobot dataset on the Hub carries one: its features with shapes, the rate,
+    the camera, where its episodes come from (rounds, splits, checkpoints, the selection rule, the store version),
+    and the policy settings its short episodes allow (a chunk longer than an episode leaves nothing to train on)."""
+    from collections import Counter
+
+    from veritas_core.generators.demos import ACTION, FPS, OBS_ENV_STATE, OBS_STATE
+
+    lengths = sorted(len(d.actions) for d in demos)
+    shortest, median = lengths[0], lengths[len(lengths) // 2]
+    features = [(OBS_STATE, "float32", "(7,)", "end-effector position (3), orientation (3), jaw opening (1)"),
+                (OBS_ENV_STATE, "float32", f"({env_dim},)", "the camera's object detections, computed by the "
+                 "encoder saved beside the checkpoint (a policy that reads only camera and state ignores it)"),
+                (ACTION, "float32", "(7,)", f"end-effector motion deltas (6), jaw command (1); {actions}")]  # fmt: skip
+    if image_shape is not None:
+        features.append((IMAGE_KEY, images, str(tuple(image_shape)), "the front camera, RGB"))
+    where = Counter((r.get("split"), r.get("round"), r.get("checkpoint_id")) for r in rows)
+    chunk = max(1, min(shortest - 1, 50))
+    lines = [
+        f"# {repo_id}", "",
+        f"A LeRobot v3 dataset exported by VERITAS flywheel: {len(demos)} episodes, {sum(lengths)} frames at "
+        f"{FPS} Hz (episode length {shortest} to {lengths[-1]}, median {median}).", "",
+        "## Features", "", "| feature | dtype | shape | what |", "|---|---|---|---|",
+        *(f"| `{name}` | {dtype} | {shape} | {what} |" for name, dtype, shape, what in features), "",
+        "## Where the episodes come from", "",
+        f"Selection `{selection.selection_id}` by rule `{selection.rule}` at store version {selection.store_version}; "
+        f"filters {json.dumps(selection.filters, sort_keys=True)}.", "",
+        "| split | round | checkpoint | episodes |", "|---|---|---|---|",
+        *(f"| {split} | {rnd} | {ckpt} | {n} |" for (split, rnd, ckpt), n in sorted(where.items(), key=str)), "",
+        "Only `train` episodes (the collection layouts) are fit to train on; `eval` and `test` episodes are the "
+        "layouts policies are judged on.", "",
+        "## Policy settings that fit", "",
+        f"At {FPS} Hz an episode holds {shortest} to {lengths[-1]} frames, so an action chunk must be shorter than "
+        f"{shortest} frames: ACT's default chunk of 100 would leave no frame to train on. For example:", "",
+        f"- ACT: `--policy.chunk_size={chunk} --policy.n_action_steps={min(chunk, 8)}`",
+        "- diffusion: `--policy.horizon=16 --policy.n_action_steps=8 --policy.drop_n_last_frames=7` (the defaults)",
+        "- train offline: `--dataset.repo_id=" + repo_id + " --dataset.root=<this folder> --policy.push_to_hub=false`",
+        "",
+    ]  # fmt: skip
+    return "\n".join(lines)
 
 
 def _selected_episodes(store, selection, encoder: FeatureEncoder, images: str, actions: str):

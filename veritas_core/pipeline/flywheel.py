@@ -186,12 +186,14 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
 
 
 def finetune(config: ExperimentConfig, checkpoint: str, dataset: str, root: Path, on_progress=None) -> dict:
+    from veritas_core.generators.lerobot_train import resolve_device
     from veritas_core.training.finetune import finetune as run_finetune
 
     f = config.finetune
     model = run_finetune(Path(checkpoint), Path(dataset), Path(root), steps=f.steps, lr=f.lr,
                          batch_size=f.batch_size, seed=config.seed, config_hash=config_hash(config),
-                         threads=config.runtime.torch_threads, on_progress=on_progress)  # fmt: skip
+                         threads=config.runtime.torch_threads, device=resolve_device(f.device),
+                         on_progress=on_progress)  # fmt: skip
     return {"checkpoint": str(model), "parent": str(checkpoint), "dataset": str(dataset)}
 
 

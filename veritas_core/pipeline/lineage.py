@@ -38,7 +38,9 @@ from veritas_core.hashing import content_hash
 
 MANIFEST = "manifest.json"
 # Fields that say where or how a run happens, or how far it goes: never a reason to refuse continuing a lineage.
-NOT_LINEAGE = {"runtime": None, "name": None, "description": None, "flywheel": {"rounds", "lineage"}}
+# what no round computes from: where it runs, its labels, how many rounds, and which recipes an experiment compares
+NOT_LINEAGE = {"runtime": None, "name": None, "description": None, "flywheel": {"rounds", "lineage"},
+               "experiments": {"finetune_recipes"}}  # fmt: skip
 
 
 class LineageConflict(ValueError):
@@ -63,13 +65,19 @@ def lineage_config(experiment: ExperimentConfig) -> dict:
     return dumped
 
 
-def config_changes(old: dict, new: dict, prefix: str = "") -> list[str]:
-    """'section.key: old -> new' for every field that differs (nested sections flattened)."""
+def config_changes(old: dict, new: dict, prefix: str = "", defaults: dict | None = None) -> list[str]:
+    """'section.key: old -> new' for every field that differs (nested sections flattened). A field the old
+    config does not have (recorded before the field existed) counts only where the new value is not its default:
+    a release that adds a setting does not fork every lineage."""
+    if defaults is None:
+        defaults = lineage_config(ExperimentConfig.model_validate({"name": "defaults"}))
     out = []
     for key in sorted(set(old) | set(new)):
-        a, b = old.get(key), new.get(key)
+        a, b, default = old.get(key), new.get(key), (defaults or {}).get(key)
+        if key not in old and b == default:
+            continue
         if isinstance(a, dict) and isinstance(b, dict):
-            out += config_changes(a, b, f"{prefix}{key}.")
+            out += config_changes(a, b, f"{prefix}{key}.", default if isinstance(default, dict) else {})
         elif a != b:
             out.append(f"{prefix}{key}: {json.dumps(a)} -> {json.dumps(b)}")
     return out

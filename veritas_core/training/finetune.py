@@ -162,10 +162,12 @@ def lineage_of(checkpoint: Path) -> dict:
 
 
 def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, batch_size: int, seed: int = 0,
-             config_hash: str | None = None, threads: int = 1, on_progress=None) -> Path:  # fmt: skip
+             config_hash: str | None = None, threads: int = 1, device: str = "cpu",
+             on_progress=None) -> Path:  # fmt: skip
     """Fine-tune `base` on the exported LeRobot dataset `dataset`; returns the new pretrained_model folder
     (`<root>/checkpoints/ft-<id>/pretrained_model`, reused when the same inputs were trained before).
-    `on_progress` gets lerobot-train's steps (see veritas_core.progress)."""
+    `on_progress` gets lerobot-train's steps (see veritas_core.progress); `device` is lerobot-train's (resolved:
+    cpu, cuda, ...)."""
     from veritas_core.generators.lerobot_train import run_lerobot_train
 
     FinetuneRun = _finetune_run_class()
@@ -181,6 +183,8 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
     inputs = {"parent": parent_id or str(base), "parent_id": parent_id,
               "dataset": dataset.name, "selection_id": export.get("selection", {}).get("selection_id"),
               "steps": steps, "lr": lr, "batch_size": batch_size, "seed": seed, "stats": "base"}  # fmt: skip
+    if device != "cpu":  # another device computes other weights; the CPU's ids stay as they were
+        inputs["device"] = device
     base_config = json.loads((base / "config.json").read_text())
     if _trains_grounding(base_config):  # never reuse a tune made without its data's labels; others keep their ids
         inputs["grounding_labels"] = "dataset instructions"
@@ -201,7 +205,7 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
         plugin = FLOW_PLUGIN if base_config.get("type") == "veritas_flow" else None
         labels = _write_grounding_labels(base_config, view)
         run = FinetuneRun(view, f"local/{dataset.name}", work / "train", steps=steps, batch_size=batch_size, lr=lr,
-                          seed=seed, init_from=base, plugin=plugin,
+                          seed=seed, init_from=base, plugin=plugin, device=device,
                           policy_args=_grounding_arguments(base_config, labels))  # fmt: skip
         target.mkdir()
         model = run_lerobot_train(run, target / "train.log", threads=threads, on_progress=on_progress)
