@@ -186,6 +186,10 @@ def schedule(
     serve(deployment)
 
 
+HOST_HELP = "address to bind: 127.0.0.1 (this machine only) or one remote workers and browsers reach, e.g. 0.0.0.0"
+API_URL_HELP = "the API address the UI page calls (default: from host and port; set it behind a proxy)"
+
+
 def ui_api_url(host: str, port: int) -> str:
     """The API address the UI's page calls, as a browser elsewhere reaches it: the host it binds, or for a
     wildcard bind (0.0.0.0, ::) this machine's name. Prefect derives it from PREFECT_API_URL otherwise, which
@@ -199,10 +203,8 @@ def ui_api_url(host: str, port: int) -> str:
 @app.command()
 def ui(
     port: Annotated[int, typer.Option(help="port to serve on")] = UI_PORT,
-    host: Annotated[str, typer.Option(help="address to bind: 127.0.0.1 (this machine only) or one remote workers "
-                                      "and browsers reach, e.g. 0.0.0.0")] = UI_HOST,  # fmt: skip
-    api_url: Annotated[str | None, typer.Option(help="the API address the UI page calls (default: from host "
-                                                "and port; set it behind a proxy)")] = None,  # fmt: skip
+    host: Annotated[str, typer.Option(help=HOST_HELP)] = UI_HOST,
+    api_url: Annotated[str | None, typer.Option(help=API_URL_HELP)] = None,
 ) -> None:
     """Start the Prefect server and its UI with the project's Prefect home (.veritas/prefect). Workers on other
     machines reach it with PREFECT_API_URL=<the api URL printed>; see docs/flows.md."""

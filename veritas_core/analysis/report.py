@@ -229,8 +229,9 @@ def write_experiment_report(summary: dict, out_dir: Path) -> dict:
                   "distillation efficiency |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for name, r in summary["recipes"].items():
             f, eff = r["finetune"], r.get("distillation_efficiency")
+            shown = "-" if eff is None else f"{eff:+.2f}"
             lines.append(f"| {name} | {r['description']} | {f['steps']} | {f['lr']:g} | {f['mix_pretrain_fraction']} "
-                         f"| {r['selection_rule']} | {r['kept']} | {'-' if eff is None else f'{eff:+.2f}'} |")  # fmt: skip
+                         f"| {r['selection_rule']} | {r['kept']} | {shown} |")  # fmt: skip
     if summary.get("audit") or summary.get("failures"):
         from veritas_core.analysis.results import _audit_table, _failure_table, summarise_experiment
 
