@@ -40,7 +40,7 @@ from tasks.steps import (
 )
 from veritas_core.analysis import comparison
 from veritas_core.atomic_io import atomic_write_bytes
-from veritas_core.config import ExperimentConfig, config_hash
+from veritas_core.config import ExperimentConfig, config_hash, config_warnings
 from veritas_core.data.store_check import require_whole_store
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline import versions
@@ -250,6 +250,8 @@ def flywheel(config: dict, command: str = "", until: int | None = None, add: int
     line = Lineage(root, lineage_name(experiment, lineage))
     target = line.target(until, add, experiment.flywheel.rounds)  # before the lock: see Lineage.target
     logger = get_run_logger()
+    for warning in config_warnings(experiment):  # a deployment's runs have no terminal: say it in the run's log
+        logger.warning(warning)
     rounds, kept, added = [], [], []
     with line.hold(target, on_wait=logger.info):
         manifest = line.load()

@@ -173,3 +173,34 @@ def test_every_config_key_is_read_somewhere():
     sections = [c for c in own if issubclass(c, BaseModel)]
     unread = sorted(f"{c.__name__}.{f}" for c in sections for f in c.model_fields if f not in used)
     assert not unread, f"config keys nothing reads (wire them or remove them): {unread}"
+
+
+def test_a_profile_extends_its_base_and_states_only_what_differs(tmp_path):
+    root = Path(__file__).resolve().parents[1] / "configs"
+    vlm, quickstart = load_config(root / "vlm.yaml"), load_config(root / "quickstart.yaml")
+    assert vlm.name == "vlm" and vlm.description != quickstart.description
+    assert vlm.pretrain == quickstart.pretrain and vlm.finetune == quickstart.finetune  # inherited: one shipped base
+    assert vlm.planner.kind == "openai" and vlm.verifier.params == {"preset": "informative"}
+    assert vlm.verifier.alpha == quickstart.verifier.alpha  # a section merges key by key
+    (tmp_path / "a.yaml").write_text("extends: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("extends: a.yaml\n")
+    with pytest.raises(ConfigError, match="a cycle"):
+        load_config(tmp_path / "a.yaml")
+    (tmp_path / "c.yaml").write_text("extends: missing.yaml\n")
+    with pytest.raises(ConfigError, match=r"config file not found: .*missing\.yaml"):
+        load_config(tmp_path / "c.yaml")
+
+
+def test_a_planner_the_verifier_never_asks_is_warned_about(tmp_path):
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+    from veritas_core.config import config_warnings
+
+    (tmp_path / "e.yaml").write_text(
+        "verifier: {name: random}\nplanner: {kind: openai, base_url: 'http://127.0.0.1:9/v1', model: m}\n"
+    )
+    assert "never asks for a plan: no openai request is made" in config_warnings(load_config(tmp_path / "e.yaml"))[0]
+    assert config_warnings(load_config(tmp_path / "e.yaml", ["verifier.name=veritas"])) == []
+    shown = CliRunner().invoke(app, ["config", "show", "-c", str(tmp_path / "e.yaml")])
+    assert shown.exit_code == 0 and "warning: " in shown.output and "never asks for a plan" in shown.output

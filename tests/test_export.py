@@ -228,6 +228,29 @@ def test_the_export_command_takes_collection_episodes_only_unless_asked_and_writ
     assert CliRunner().invoke(app, [*args, "--split", "holdout"]).exit_code == 2
 
 
+def test_the_lerobot_train_command_in_the_docs_runs_as_written_on_a_video_export(tiny_pretrain, tiny_store, tmp_path):
+    """docs/lerobot.md's lerobot-train block, run by bash as it stands there (two steps, a small batch), on a video
+    export: the flags a LeRobot user needs are in the docs, and they work."""
+    import os
+    import re
+
+    from veritas_core.data.export import export_lerobot
+    from veritas_core.generators.features import FeatureEncoder
+
+    root, store = tiny_store
+    dataset = export_lerobot(store, every_episode(store), FeatureEncoder.load(tiny_pretrain[2].checkpoint), root,
+                             images="video")  # fmt: skip
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "lerobot.md").read_text()
+    block = re.search(r"<!-- lerobot-train: begin.*?```bash\n(.*?)```", docs, re.S).group(1)
+    assert block.startswith("lerobot-train ") and "..." not in block
+    out = tmp_path / "out"
+    env = {**os.environ, "DATASET": str(dataset), "STEPS": "2", "BATCH": "2", "OUT": str(out), "HF_HUB_OFFLINE": "1",
+           "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}  # fmt: skip
+    run = subprocess.run(["bash", "-euc", block], env=env, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+
+
 def test_finetuning_changes_the_policy_and_records_its_lineage(tiny_pretrain, tiny_store, tmp_path):
     import numpy as np
     from typer.testing import CliRunner

@@ -405,3 +405,38 @@ def test_the_ui_served_on_another_port_and_host_tells_its_page_that_address(tmp_
             process.wait(timeout=30)
         except subprocess.TimeoutExpired:
             process.kill()
+
+
+def test_the_vlm_profile_runs_a_whole_round_through_a_chat_completions_endpoint(harness, tiny_pretrain, tmp_path,
+                                                                                 monkeypatch):  # fmt: skip
+    """configs/vlm.yaml's steering (the trace verifier, its plans from an OpenAI-compatible endpoint, the key from
+    the environment) on the tiny base: every steered episode's plan came over HTTP, the requests are counted, and
+    the key is in no file the round wrote."""
+    from flows.flywheel import flywheel
+    from veritas_core.config import config_warnings, load_config
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.planning.stand_in_endpoint import StandInEndpoint
+
+    secret = "sk-test-0123456789abcdef-never-written"
+    monkeypatch.setenv("VERITAS_VLM_API_KEY", secret)
+    profile = load_config(ROOT / "configs" / "vlm.yaml")
+    assert profile.planner.kind == "openai" and profile.verifier.name == "veritas" and config_warnings(profile) == []
+    root, started = Path(tiny_pretrain[1]), time.time()  # the session's data root: its tiny base is there
+    with StandInEndpoint() as vlm:
+        config = tiny_flywheel(root, sim={"tasks": ["stack_cube"]}, rollout={"episodes_per_task": 2},
+                               evaluate={"episodes_per_task": 1}, finetune={"mix_pretrain_fraction": 0.0},
+                               flywheel={"rounds": 1, "report_overlays": 1, "lineage": "tiny-vlm"},
+                               planner={**profile.planner.model_dump(mode="json"), "base_url": vlm.base_url,
+                                        "model": "offline-stand-in", "cache": False},
+                               verifier=profile.verifier.model_dump(mode="json"))  # fmt: skip
+        result = flywheel(config)
+        answered = vlm.answered
+    summary = json.loads((Path(result["rounds"][0]["report"]).parent / "summary.json").read_text())
+    steered = [b for b in summary["collect"] + summary["eval_batches"] if b["verifier"] == "veritas"]
+    episodes = EpisodeStore(root / "store").episodes().to_pylist()
+    planned = [e for e in episodes if e["batch_id"] in {b["batch_id"] for b in steered}]
+    # 2 collected, 1 evaluation layout steered before and after the fine-tune
+    assert len(planned) == 2 + 1 + 1 and all(e["planner"] == "openai" and not e.get("plan_error") for e in planned)
+    assert answered >= len(planned)  # at least the trace prompt for every steered episode (no reply cache)
+    written = [p for p in root.rglob("*") if p.is_file() and p.stat().st_mtime >= started - 1]
+    assert written and not [p for p in written if secret.encode() in p.read_bytes()]

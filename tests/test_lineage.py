@@ -237,3 +237,36 @@ def test_two_data_roots_built_by_one_command_hold_the_same_episodes_and_verifier
         digest = hashlib.sha256((root / model["model"]).read_bytes()).hexdigest()
         built.append(({(r["episode_id"], r["success"], r["length"]) for r in rows}, model["model"], digest))
     assert built[0] == built[1] and len(built[0][0]) == 2
+
+
+def test_commands_that_steer_find_the_learned_verifier_a_lineage_trained_or_say_how_to_make_one(tmp_path):
+    """`veritas eval` with a learned verifier and no model: the newest model a lineage steered that checkpoint
+    with, or an exit before any episode that names the command making one."""
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+    from veritas_core.pipeline.lineage import Lineage, latest_learned_model
+
+    base = "checkpoints/pretrain-0123456789abcdef/pretrained_model"
+    tuned = "checkpoints/ft-fedcba9876543210/pretrained_model"
+    line = Lineage(tmp_path, "learned")
+    from veritas_core.config import ExperimentConfig
+
+    line.start(ExperimentConfig.model_validate(tiny(tmp_path)), str(tmp_path / base))
+    for k, (model, finished) in enumerate([("learned/counterfactual-aaaa.pt", "2026-12-20T10:00:00Z")], start=1):
+        summary = tmp_path / f"reports/r{k}/summary.json"
+        summary.parent.mkdir(parents=True)
+        summary.write_text(json.dumps({"verifier": "counterfactual", "learned_verifier": {"model": model}}))
+        line.record({"round": k, "checkpoint_in": str(tmp_path / base), "checkpoint_out": str(tmp_path / tuned),
+                     "summary": str(summary), "finished": finished})  # fmt: skip
+    for checkpoint in (base, tuned):  # collected with the base; the fine-tuned one was evaluated with it steered
+        found = latest_learned_model(tmp_path, "counterfactual", tmp_path / checkpoint)
+        assert found["model"] == "learned/counterfactual-aaaa.pt" and found["round"] == 1
+    assert latest_learned_model(tmp_path, "foresight", tmp_path / base) is None
+    assert latest_learned_model(tmp_path, "counterfactual", tmp_path / "checkpoints/pretrain-ffff/x") is None
+
+    config = tmp_path / "learned.yaml"
+    config.write_text(json.dumps({**tiny(tmp_path / "empty"), "verifier": {"name": "counterfactual"}}))
+    result = CliRunner().invoke(app, ["eval", "-c", str(config), "--checkpoint", str(tmp_path / base)])
+    assert result.exit_code == 1 and "veritas flywheel -c CONFIG --until 1" in result.output
+    assert not (tmp_path / "empty" / "store").exists()  # before any episode

@@ -479,9 +479,31 @@ def _describe_errors(exc: ValidationError, source: str, overrides: Mapping[tuple
     return "invalid config:\n  " + "\n  ".join(lines)
 
 
-def load_config(path: str | Path, overrides: Iterable[str] = ()) -> ExperimentConfig:
-    """Read, override and validate one experiment file. Raises ConfigError naming the file and the key."""
-    path = Path(path)
+def config_warnings(experiment: ExperimentConfig) -> list[str]:
+    """Settings that are valid but do nothing as written, said where a person reads them (the CLI's stderr, the
+    flywheel's log): a VLM endpoint configured for a verifier that never asks for a plan makes no request."""
+    from veritas_core.verifiers.base import VERIFIER_REGISTRY, verifier_class  # lazily, as the check above
+
+    out = []
+    if experiment.planner.kind != "offline" and not verifier_class(experiment.verifier.name).needs_plan:
+        asking = sorted(name for name, cls in VERIFIER_REGISTRY.items() if cls.needs_plan)
+        out.append(f"planner.kind is {experiment.planner.kind!r} but verifier {experiment.verifier.name!r} never "
+                   f"asks for a plan: no {experiment.planner.kind} request is made (verifiers that read a plan: "
+                   f"{', '.join(asking)})")  # fmt: skip
+    return out
+
+
+def _merged(base: dict, over: dict) -> dict:
+    """`over` on top of `base`, section by section (a mapping merges key by key; anything else replaces)."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merged(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
+    return out
+
+
+def _read_profile(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    """One file's mapping, on top of the profile its `extends:` names (relative to it): a profile states only what
+    differs from its base. The name defaults to the file's own, never the base's."""
     if not path.is_file():
         siblings = sorted(p.name for p in path.parent.glob("*.yaml")) if path.parent.is_dir() else []
         known = f" (found here: {', '.join(siblings)})" if siblings else ""
@@ -494,6 +516,25 @@ def load_config(path: str | Path, overrides: Iterable[str] = ()) -> ExperimentCo
         raw = {}
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: the top level must be a mapping of sections, got {type(raw).__name__}")
+    parent = raw.pop("extends", None)
+    if parent is None:
+        return raw
+    if not isinstance(parent, str):
+        raise ConfigError(f"{path}: extends: the base profile's file name, got {parent!r}")
+    base_path = (path.parent / parent).resolve()
+    if base_path in seen:
+        raise ConfigError(f"{path}: extends {parent}, which extends it again (a cycle)")
+    base = _read_profile(base_path, (*seen, path.resolve()))
+    for inherited in ("name", "description"):
+        base.pop(inherited, None)
+    return _merged(base, raw)
+
+
+def load_config(path: str | Path, overrides: Iterable[str] = ()) -> ExperimentConfig:
+    """Read, override and validate one experiment file (on top of the profile it `extends:`). Raises ConfigError
+    naming the file and the key."""
+    path = Path(path)
+    raw = _read_profile(path)
     raw.setdefault("name", path.stem.replace(".", "-").lower())
 
     applied: dict[tuple[str, ...], str] = {}

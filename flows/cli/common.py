@@ -112,13 +112,16 @@ def _print_json(payload: object) -> None:
 
 
 def _load_or_exit(config: Path, overrides: list[str] | None):
-    from veritas_core.config import ConfigError, load_config
+    from veritas_core.config import ConfigError, config_warnings, load_config
 
     try:
-        return load_config(config, overrides or [])
+        experiment = load_config(config, overrides or [])
     except ConfigError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    for warning in config_warnings(experiment):
+        typer.echo(f"warning: {config}: {warning}", err=True)
+    return experiment
 
 
 UI_HOST, UI_PORT = "127.0.0.1", 4200

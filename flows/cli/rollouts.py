@@ -34,6 +34,8 @@ def _rollout_batches(experiment, checkpoint: Path | None, *, purpose: str, condi
             section: getattr(experiment, section).model_copy(update={"episodes_per_task": episodes})})  # fmt: skip
     ckpt = Path(checkpoint or resolve_checkpoint(experiment))
     root = experiment.data_root
+    if condition == "steered":
+        condition = _with_learned_model(experiment, ckpt)
 
     try:
         with _progress(quiet) as progress:
@@ -43,6 +45,29 @@ def _rollout_batches(experiment, checkpoint: Path | None, *, purpose: str, condi
     except (BatchError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
+
+
+def _with_learned_model(experiment, checkpoint: Path) -> str:
+    """The config's steering; for a learned verifier given no model, with the newest one a lineage of the data root
+    steered this checkpoint with (said on stderr), or an exit before any episode naming the command that makes
+    one."""
+    from veritas_core.pipeline.lineage import latest_learned_model
+    from veritas_core.pipeline.versions import checkpoint_id
+    from veritas_core.verifiers.base import verifier_class
+
+    name = experiment.verifier.name
+    if not verifier_class(name).learned or "model" in experiment.verifier.params:
+        return "steered"
+    found = latest_learned_model(experiment.data_root, name, checkpoint)
+    if found is None:
+        typer.echo(f"error: the {name} verifier is learned and no model in {experiment.data_root} was trained for "
+                   f"{checkpoint_id(checkpoint)}: `veritas flywheel -c CONFIG --until 1` trains one (round 1's), "
+                   f"or name one with --set verifier.params.model=learned/{name}-<id>.pt", err=True)  # fmt: skip
+        raise typer.Exit(1)
+    # on stderr, whatever quiet says: a --json reader's stdout stays JSON, and which model steered is never silent
+    typer.echo(f"{name}: model {found['model']} (lineage {found['lineage']}, round {found['round']}, the newest "
+               f"that steered {checkpoint_id(checkpoint)})", err=True)  # fmt: skip
+    return f"steered:model={found['model']}"
 
 
 def _print_rollout(report: dict, title: str) -> None:

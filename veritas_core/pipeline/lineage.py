@@ -38,6 +38,7 @@ from veritas_core.hashing import content_hash
 
 MANIFEST = "manifest.json"
 # Fields that say where or how a run happens, or how far it goes: never a reason to refuse continuing a lineage.
+LINEAGES = "lineages"  # <data root>/lineages/<name>/: manifest.json, lock, report.md, lineage.png
 # what no round computes from: where it runs, its labels, how many rounds, and which recipes an experiment compares
 NOT_LINEAGE = {"runtime": None, "name": None, "description": None, "flywheel": {"rounds", "lineage"},
                "experiments": {"finetune_recipes"}}  # fmt: skip
@@ -101,7 +102,7 @@ class Lineage:
     def __init__(self, root: Path, name: str) -> None:
         self.name = name
         self.root = Path(root).absolute()  # paths read back are absolute, as the steps hand them on
-        self.folder = self.root / "lineages" / name
+        self.folder = self.root / LINEAGES / name
 
     def _paths(self, entry: dict, to_disk: bool) -> dict:
         out = dict(entry)
@@ -250,3 +251,33 @@ def lineage_rows(manifest: dict) -> list[dict]:
             "report": entry["report"], "finished": entry.get("finished"),
         })  # fmt: skip
     return rows
+
+
+def latest_learned_model(root: Path, verifier: str, checkpoint: str | Path) -> dict | None:
+    """The newest model of the learned `verifier` that a lineage in `root` steered `checkpoint` with: trained for a
+    round that collected with it, or that evaluated it steered (a round's fine-tuned checkpoint is evaluated with its
+    round's model). {"model", "lineage", "round", "finished"}, or None: what `veritas eval` and `rollout` use when
+    the config names a learned verifier and no model."""
+    from veritas_core.pipeline.versions import checkpoint_id
+
+    wanted, best = checkpoint_id(checkpoint), None
+    for manifest in sorted((Path(root) / LINEAGES).glob("*/manifest.json")):
+        try:
+            rounds = Lineage(root, manifest.parent.name).rounds()
+        except ValueError:  # a damaged manifest is its own lineage's problem, said when that lineage runs
+            continue
+        for entry in rounds:
+            if wanted not in (checkpoint_id(entry["checkpoint_in"]), checkpoint_id(entry["checkpoint_out"])):
+                continue
+            try:
+                summary = json.loads(Path(entry["summary"]).read_text())
+            except (OSError, ValueError):
+                continue
+            learned = summary.get("learned_verifier") or {}
+            if summary.get("verifier") != verifier or not learned.get("model"):
+                continue
+            found = {"model": learned["model"], "lineage": manifest.parent.name, "round": entry["round"],
+                     "finished": entry.get("finished") or ""}  # fmt: skip
+            if best is None or (found["finished"], found["round"]) > (best["finished"], best["round"]):
+                best = found
+    return best
