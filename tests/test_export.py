@@ -167,6 +167,33 @@ def test_denoised_export_is_its_own_dataset(tiny_pretrain, tiny_store):
         export_lerobot(store, every_episode(store), encoder, root, actions="smoothed")
 
 
+def test_chosen_labels_make_every_decision_an_episode_of_the_chunk_the_verifier_chose(tiny_pretrain, tiny_store):
+    """flywheel.action_labels=chosen: the verifier's choice at every decision, whole, on the frames it ran from."""
+    from veritas_core.data.export import chosen_chunks, export_lerobot
+    from veritas_core.data.lerobot_io import read_episodes
+    from veritas_core.generators.features import FeatureEncoder
+
+    root, store = tiny_store
+    selection = every_episode(store)
+    path = export_lerobot(store, selection, FeatureEncoder.load(tiny_pretrain[2].checkpoint), root, actions="chosen")
+    episodes = read_episodes(path)
+    rows = store.steps(list(selection.episode_ids)).to_pylist()
+    by_episode = {}
+    for row in rows:
+        by_episode.setdefault(row["episode_id"], []).append(row)
+    expected = [chunk for episode_id in selection.episode_ids for _, chunk in chosen_chunks(by_episode[episode_id], 8)]
+    assert len(episodes) == len(expected) > len(selection.episode_ids)  # one per decision, not one per episode
+    for episode, chunk in zip(episodes, expected, strict=True):
+        np.testing.assert_allclose(episode.actions, chunk, atol=1e-6)
+    first = by_episode[selection.episode_ids[0]]
+    head = np.asarray(first[0]["candidates"])[first[0]["chosen"]].reshape(-1, 7)
+    np.testing.assert_allclose(episodes[0].actions[:, :6], head[: len(episodes[0].actions), :6], atol=1e-6)
+    np.testing.assert_allclose(episodes[0].states, np.array([r["state"] for r in first[: len(episodes[0].actions)]]),
+                               atol=1e-6)  # fmt: skip
+    assert all(set(np.unique(e.actions[:, -1])) <= {0.0, 1.0} for e in episodes)
+    assert "Each episode is one decision" in (path / "README.md").read_text()
+
+
 def test_an_empty_selection_is_refused(tiny_pretrain, tiny_store):
     from veritas_core.data.export import ExportError, export_lerobot
     from veritas_core.data.selection import Selection

@@ -279,11 +279,12 @@ class FlywheelConfig(Section):
         "(ACT, diffusion, VLAs): video (AV1), image (PNG in the Parquet files) or none. The embedded policy, which "
         "reads no frames, fine-tunes on the frameless copy; a policy that reads the camera, on this one",
     )
-    action_labels: Literal["executed", "denoised"] = Field(
+    action_labels: Literal["executed", "denoised", "chosen"] = Field(
         "denoised",
         description="D_auto's actions: denoised (motion deltas averaged over 5 steps, jaw snapped open/closed, "
         "so the policy's sampling noise is not cloned; on the generalist, round 2: +12 points against -4 as "
-        "executed) or as executed",
+        "executed), as executed, or chosen (each decision an episode of its own: the verifier's chosen chunk, "
+        "whole, on the frames it ran from)",
     )
     evaluate_steered: bool = Field(True, description="also evaluate each checkpoint with steering")
     allow_privileged: bool = Field(False, description="let a privileged verifier or planner (oracle_lookahead, "

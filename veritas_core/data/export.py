@@ -38,8 +38,11 @@ LINEAGE_FILE = "veritas_export.json"
 CARD_FILE = "README.md"  # where LeRobot datasets on the Hub keep their card
 # What D_auto's action column holds. "executed": the sampled actions as the robot ran them. "denoised": the same
 # motion without the sampler's step-to-step noise (see denoised_actions), which behaviour cloning would otherwise
-# learn as signal and add to its own on the next sample.
-ACTION_LABELS = ("executed", "denoised")
+# learn as signal and add to its own on the next sample. "chosen": the verifier's choice at every decision, whole:
+# each decision becomes an episode of its own, the chosen chunk's actions (jaw snapped) on the frames it ran
+# from (see chosen_chunks), so the policy learns the chunk the verifier picked from the frame it was picked at,
+# never a chunk stitched from two decisions' heads.
+ACTION_LABELS = ("executed", "denoised", "chosen")
 # Centred moving-average window (steps) of the denoised motion deltas: iid noise shrinks by sqrt(5), while a
 # phase of the task (approach, descend, lift, carry) lasts longer than 5 steps, so the motion itself survives.
 DENOISE_WINDOW = 5
@@ -75,6 +78,27 @@ def denoised_actions(actions: np.ndarray) -> np.ndarray:
     for t in range(len(actions)):
         out[t, :GRIPPER] = actions[max(0, t - half) : t + half + 1, :GRIPPER].mean(axis=0)
     out[:, GRIPPER] = (actions[:, GRIPPER] >= 0.5).astype(np.float64)
+    return out
+
+
+def chosen_chunks(rows: list[dict], chunk_length: int) -> list[tuple[int, np.ndarray]]:
+    """(first row, actions) per decision of an episode's step rows: the candidate the verifier chose, whole (its
+    first `chunk_length` steps, cut at the rows there are), jaw snapped to open or closed. The decision's first
+    steps ran it, so its frames are the states it was chosen for; the steps past the execution horizon are what
+    the chosen plan does next from where its executed head left the arm."""
+    out = []
+    for i, row in enumerate(rows):
+        if row.get("candidates") is None:
+            continue
+        candidates = np.asarray(row["candidates"], dtype=np.float64)
+        chunk = candidates[int(row["chosen"])].reshape(-1, len(row["action"]))[:chunk_length]
+        chunk = chunk[: len(rows) - i].copy()
+        # a chunk cut short by the episode's end would be padded with copies of its last action (LeRobot pads a
+        # target past an episode's end that way): teaching the policy to stop mid-motion
+        if len(chunk) < max(1, chunk_length // 2):
+            continue
+        chunk[:, GRIPPER] = (chunk[:, GRIPPER] >= 0.5).astype(np.float64)
+        out.append((i, chunk))
     return out
 
 
@@ -138,6 +162,17 @@ def dataset_card(repo_id: str, demos: list[Demo], rows: list[dict], selection, e
         features.append((IMAGE_KEY, images, str(tuple(image_shape)), "the front camera, RGB"))
     where = Counter((r.get("split"), r.get("round"), r.get("checkpoint_id")) for r in rows)
     chunk = max(1, min(shortest - 1, 50))
+    if actions == "chosen":
+        fits = [f"Each episode is one decision: the {lengths[-1]}-step chunk the verifier chose and the frames it ran "
+                f"from. A policy that predicts at most {lengths[-1]} actions from a frame fits it (the embedded "
+                "veritas_flow policy's chunk); a longer horizon would train on padding.", ""]  # fmt: skip
+    else:
+        fits = [f"At {FPS} Hz an episode holds {shortest} to {lengths[-1]} frames, so an action chunk must be shorter "
+                f"than {shortest} frames: ACT's default chunk of 100 would leave no frame to train on. For example:",
+                "",
+                f"- ACT: `--policy.chunk_size={chunk} --policy.n_action_steps={min(chunk, 8)}`",
+                "- diffusion: `--policy.horizon=16 --policy.n_action_steps=8 --policy.drop_n_last_frames=7` (the "
+                "defaults)"]  # fmt: skip
     lines = [
         f"# {repo_id}", "",
         f"A LeRobot v3 dataset exported by VERITAS flywheel: {len(demos)} episodes, {sum(lengths)} frames at "
@@ -151,11 +186,7 @@ def dataset_card(repo_id: str, demos: list[Demo], rows: list[dict], selection, e
         *(f"| {split} | {rnd} | {ckpt} | {n} |" for (split, rnd, ckpt), n in sorted(where.items(), key=str)), "",
         "Only `train` episodes (the collection layouts) are fit to train on; `eval` and `test` episodes are the "
         "layouts policies are judged on.", "",
-        "## Policy settings that fit", "",
-        f"At {FPS} Hz an episode holds {shortest} to {lengths[-1]} frames, so an action chunk must be shorter than "
-        f"{shortest} frames: ACT's default chunk of 100 would leave no frame to train on. For example:", "",
-        f"- ACT: `--policy.chunk_size={chunk} --policy.n_action_steps={min(chunk, 8)}`",
-        "- diffusion: `--policy.horizon=16 --policy.n_action_steps=8 --policy.drop_n_last_frames=7` (the defaults)",
+        "## Policy settings that fit", "", *fits,
         "- train offline: `--dataset.repo_id=" + repo_id + " --dataset.root=<this folder> --policy.push_to_hub=false`",
         "",
     ]  # fmt: skip
@@ -182,6 +213,14 @@ def _selected_episodes(store, selection, encoder: FeatureEncoder, images: str, a
             for image, r in zip(rgb, rows, strict=True)
         ])  # fmt: skip
         executed = np.array([r["action"] for r in rows])
+        if actions == "chosen":
+            longest = max((len(np.asarray(r["candidates"][0])) for r in rows if r.get("candidates")), default=0)
+            for start, chunk in chosen_chunks(rows, longest // executed.shape[1]):
+                span = slice(start, start + len(chunk))
+                demos.append(Demo(ep["task"], ep["instruction"], ep["seed"] or 0, states[span], env_states[span],
+                                  chunk))  # fmt: skip
+                frames.append(rgb[span] if images != "none" else None)
+            continue
         labels = denoised_actions(executed) if actions == "denoised" else executed
         demos.append(Demo(ep["task"], ep["instruction"], ep["seed"] or 0, states, env_states, labels))
         frames.append(rgb if images != "none" else None)
