@@ -44,6 +44,7 @@ from veritas_core.config import ExperimentConfig, config_hash, config_warnings
 from veritas_core.data.store_check import require_whole_store
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline import versions
+from veritas_core.pipeline.flywheel import pretraining_dataset
 from veritas_core.pipeline.lineage import (
     Lineage,
     LineageConflict,
@@ -269,6 +270,10 @@ def flywheel(config: dict, command: str = "", until: int | None = None, add: int
                                           f"pretraining now builds another ({rebuilt}); restore the base or start "
                                           "another lineage with --lineage NAME")  # fmt: skip
         checkpoint, history, earlier = manifest["base_checkpoint"], [], []
+        if experiment.finetune.mix_pretrain_fraction > 0:
+            # a policy not pretrained here has no pretraining data this project knows: refused before any episode
+            # runs, not after the collection (its message names finetune.mix_dataset)
+            pretraining_dataset(experiment, checkpoint)
         code = round_code(experiment)
         for k in range(1, target + 1):
             recorded = manifest["rounds"][k - 1] if k <= len(manifest["rounds"]) else None

@@ -440,3 +440,21 @@ def test_the_vlm_profile_runs_a_whole_round_through_a_chat_completions_endpoint(
     assert answered >= len(planned)  # at least the trace prompt for every steered episode (no reply cache)
     written = [p for p in root.rglob("*") if p.is_file() and p.stat().st_mtime >= started - 1]
     assert written and not [p for p in written if secret.encode() in p.read_bytes()]
+
+
+def test_a_policy_not_pretrained_here_with_a_pretraining_mix_is_refused_before_any_episode(harness, tiny_pretrain,
+                                                                                          tiny_camera_diffusion,
+                                                                                          tmp_path):  # fmt: skip
+    """A LeRobot checkpoint trained elsewhere has no pretraining data this project knows: a fine-tune mix asks for
+    finetune.mix_dataset before the collection, not after it."""
+    import pytest
+
+    from flows.flywheel import flywheel
+
+    model, _ = tiny_camera_diffusion
+    config = tiny_flywheel(tmp_path, generator={"kind": "lerobot", "checkpoint": str(model)},
+                           sim={"tasks": ["stack_cube"]}, flywheel={"rounds": 1, "lineage": "foreign-mix"},
+                           finetune={"mix_pretrain_fraction": 0.5})  # fmt: skip
+    with pytest.raises(ValueError, match="finetune.mix_dataset"):
+        flywheel(config)
+    assert not (tmp_path / "store").exists()
