@@ -455,6 +455,6 @@ def test_a_policy_not_pretrained_here_with_a_pretraining_mix_is_refused_before_a
     config = tiny_flywheel(tmp_path, generator={"kind": "lerobot", "checkpoint": str(model)},
                            sim={"tasks": ["stack_cube"]}, flywheel={"rounds": 1, "lineage": "foreign-mix"},
                            finetune={"mix_pretrain_fraction": 0.5})  # fmt: skip
-    with pytest.raises(ValueError, match="finetune.mix_dataset"):
+    with pytest.raises(ValueError, match=r"finetune\.mix_dataset"):
         flywheel(config)
     assert not (tmp_path / "store").exists()
