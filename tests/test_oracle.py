@@ -127,6 +127,8 @@ def test_kendall_tau_and_the_decision_metrics():
     assert m["argmax_agreement"] == 0.5 and m["argmax_agreement_random"] == pytest.approx(1 / 3)
     assert m["tied_decisions"] == 0.5 and m["regret"] == pytest.approx(0.25)
     assert m["stage_pair_accuracy"] == 1.0 and m["trace_complete_among_failures"] == 1.0
+    # the choices' potential over a random pick's, as a share of the best pick's: (5/6 - 0.2) / (5/6 + 0.3)
+    assert m["selection_efficiency"] == pytest.approx((5 / 6 - 0.2) / (5 / 6 + 0.3))
 
 
 def test_an_audited_episode_logs_the_oracle_beside_the_choice_and_replays_offline(env, tmp_path):

@@ -144,14 +144,15 @@ def rounds_show(config: ConfigPath, set_: SetOption = None, lineage: LineageOpti
         return
     out = Table(title=f"lineage {line.name} ({experiment.evaluate.episodes_per_task} evaluation layouts per task)")
     for column in ("round", "checkpoint", "unsteered %", "steered %", "gain", "kept", "D_auto", "effic.", "tau",
-                   "collect/verif./ft/eval s"):  # fmt: skip
+                   "verif. effic.", "collect/verif./ft/eval s"):  # fmt: skip
         out.add_column(column)
     for r in rows:
         phases = phase_seconds(r, "/")
         out.add_row(str(r["round"]), r["checkpoint"], percent(r["unsteered"]), percent(r["steered"]),
                     signed(r.get("gain")), f"{r['kept']}/{r['collected']}" if r["round"] else "-",
                     str(r.get("d_auto") or "-") if r["round"] else "-", number(r.get("distillation_efficiency")),
-                    number(r.get("verifier_tau")), phases if r["round"] else "-")  # fmt: skip
+                    number(r.get("verifier_tau")), number(r.get("verifier_efficiency")),
+                    phases if r["round"] else "-")  # fmt: skip
     _show(out)
     console.print(f"  report  {line.folder / 'report.md'}", highlight=False)
 

@@ -91,6 +91,8 @@ def decision_metrics(d: dict) -> dict:
     out = {"n": n, "tau": tau, "agree": bool(best[chosen]), "agree_random": float(best.mean()),
            "tied": bool(top_scores.sum() > 1), "all_tied": bool(top_scores.all()) and n > 1,
            "regret": regret}  # fmt: skip
+    if len(finite) == n and n > 1:  # the choice's potential over a random pick's, and the best pick's over it
+        out["gain"], out["headroom"] = float(oracle[chosen] - finite.mean()), float(finite.max() - finite.mean())
     if n > 1 and stages.min() != stages.max():
         top_stage = stages == stages.max()
         out["stage_pick"] = bool(top_stage[chosen])
@@ -146,7 +148,11 @@ def audit_metrics(steps: list[dict], episodes: list[dict] | None = None) -> dict
         "tied_decisions": _mean([float(m["tied"]) for m in per]),
         "all_tied_decisions": _mean([float(m["all_tied"]) for m in per]),
         "regret": _mean([m["regret"] for m in per]),
-    }
+        # the share of the lookahead's headroom over a random pick that the choices took, over all decisions
+        # (a ratio of sums: decisions where the candidates hardly differ weigh little)
+        "selection_efficiency": (sum(m["gain"] for m in per if "gain" in m) / headroom
+                                 if (headroom := sum(m["headroom"] for m in per if "gain" in m)) > 0 else None),
+    }  # fmt: skip
     if episodes is not None:
         failures = [e for e in episodes if not e["success"]]
         result["trace_complete_among_failures"] = (

@@ -67,19 +67,21 @@ def lineage_markdown(name: str, rows: list[dict], plot: Path | None, per_task: i
              "the base policy. Gain: the round's fine-tuned policy against its parent, unsteered, paired on "
              "layout and sampling seed (95% bootstrap). Distillation efficiency: (fine-tuned unsteered - parent "
              "unsteered) / (parent steered - parent unsteered). Tau: the collecting verifier's Kendall tau with "
-             "the privileged lookahead on the decisions it collected (audited collections only).", ""]  # fmt: skip
+             "the privileged lookahead on the decisions it collected (audited collections only); verifier "
+             "efficiency: the share of the lookahead's headroom over a random pick that its choices took there.",
+             ""]  # fmt: skip
     if plot:
         lines += [f"![success per round]({Path(plot).name})", ""]
     lines += ["| round | checkpoint | unsteered % | steered % | gain (pts) | kept / collected | D_auto | "
-              "efficiency | tau | collect / verifier / fine-tune / eval (s) |",
-              "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+              "efficiency | tau | verifier efficiency | collect / verifier / fine-tune / eval (s) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         phases = phase_seconds(r, " / ")
         made = f"{r['kept']} / {r['collected']}" if "kept" in r else "-"
         lines.append(f"| {r['round']} | `{r['checkpoint']}` | {percent(r['unsteered'])} | {percent(r['steered'])} | "
                      f"{signed(r.get('gain'))} | {made} | {r.get('d_auto', '-') if r['round'] else '-'} | "
                      f"{number(r.get('distillation_efficiency'))} | {number(r.get('verifier_tau'))} | "
-                     f"{phases if r['round'] else '-'} |")  # fmt: skip
+                     f"{number(r.get('verifier_efficiency'))} | {phases if r['round'] else '-'} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

@@ -295,4 +295,5 @@ def collection_audit(store_root: str, store_version: int, batch_ids: list[str]) 
     ids = [r["episode_id"] for r in batch_rows(store, batch_ids, store_version)]
     steps = store.steps(ids, store_version, columns=["decision", "chosen", "scores", "oracle"]).to_pylist()
     metrics = audit_metrics(steps)
-    return {k: metrics[k] for k in ("decisions", "kendall_tau", "kendall_tau_ci95", "argmax_agreement", "regret")}
+    kept = ("decisions", "kendall_tau", "kendall_tau_ci95", "argmax_agreement", "regret", "selection_efficiency")
+    return {k: metrics[k] for k in kept}

@@ -247,6 +247,7 @@ def lineage_rows(manifest: dict) -> list[dict]:
                 sum(b["trials"] for b in summary["collect"]), 1),
             "verifier": learned.get("model") or summary["verifier"],
             "verifier_tau": audit.get("kendall_tau"), "verifier_decisions": audit.get("decisions"),
+            "verifier_efficiency": audit.get("selection_efficiency"),
             "distillation_efficiency": efficiency, "seconds": entry.get("phase_seconds", {}),
             "report": entry["report"], "finished": entry.get("finished"),
         })  # fmt: skip
