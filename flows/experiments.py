@@ -41,9 +41,8 @@ from tasks.steps import (
 )
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
-from veritas_core.hashing import content_hash
 from veritas_core.pipeline import versions
-from veritas_core.pipeline.lineage import lineage_config
+from veritas_core.pipeline.lineage import lineage_named_by_config
 from veritas_core.steering.conditions import steer_settings
 from veritas_core.training.recipes import recipe
 
@@ -244,7 +243,7 @@ def experiment_lineage(experiment: ExperimentConfig) -> str:
     """The lineage an experiment's rounds run in: its own, named by what its rounds compute, so that a profile's
     rounds under other settings (another verifier collecting, say) never meet another lineage's config, and the
     experiments that read one config's rounds (rounds, finetune-recipes) share them."""
-    return f"{experiment.name}-rounds-{content_hash(lineage_config(experiment), 8)}"
+    return lineage_named_by_config(experiment, "rounds")
 
 
 @flow(name="experiment-rounds", flow_run_name=named_after("experiment-rounds"))

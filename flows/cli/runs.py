@@ -246,9 +246,16 @@ def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption =
         "shipped one is current, else it is pretrained on first use (about 15 min here); planner: offline, a "
         "stand-in for the VLM):"
     )
-    result = _run_flywheel(experiment)
+    from veritas_core.pipeline.lineage import lineage_named_by_config
+
+    # The demo shows what this config does: a lineage named by it, so a changed quickstart (a new release) runs
+    # its own round instead of refusing to continue one built under the old config; `veritas flywheel` continues.
+    name = lineage_named_by_config(experiment, "demo")
+    result = _run_flywheel(experiment, lineage=name)
     for r in result["rounds"]:
         _print_round(r["report"])
+    console.print(f"\nLineage {name}: `veritas rounds -c {config} --lineage {name}` prints it round by round; "
+                  f"`veritas flywheel -c {config} --lineage {name} --add 1` adds a round", highlight=False)  # fmt: skip
     where = result["prefect_api"] or f"run `make ui`, then open http://{UI_HOST}:{UI_PORT}"
     console.print(f"\nPrefect UI: {where} (flow runs: flywheel / round-k; tables and reports: Artifacts)",
                   highlight=False)  # fmt: skip

@@ -66,6 +66,13 @@ def lineage_config(experiment: ExperimentConfig) -> dict:
     return dumped
 
 
+def lineage_named_by_config(experiment: ExperimentConfig, purpose: str) -> str:
+    """A lineage of its own for `purpose` (the demo, an experiment's rounds), named by what its rounds compute: the
+    same config finds its finished rounds (all Cached), another config (a new release's quickstart, other
+    settings) starts its own instead of refusing to continue one built with another."""
+    return f"{experiment.name}-{purpose}-{content_hash(lineage_config(experiment), 8)}"
+
+
 def config_changes(old: dict, new: dict, prefix: str = "", defaults: dict | None = None) -> list[str]:
     """'section.key: old -> new' for every field that differs (nested sections flattened). A field the old
     config does not have (recorded before the field existed) counts only where the new value is not its default:
