@@ -30,10 +30,13 @@ steer:
 rollout:
   episodes_per_task: 10
 finetune:
-  steps: 500
+  # the `strong` recipe (veritas_core/training/recipes.py): the paper's 5e-5 for 500 steps hardly moves a policy
+  # pretrained at 1e-3 and lost 6 points on round 1; this one is +7.5 [+2, +13.5] over it, paired on 50
+  # development layouts per task (docs/experiments.md, `veritas experiment run finetune-recipes`)
+  steps: 2000
   batch_size: 32
-  lr: 5.0e-5             # the paper's fine-tuning learning rate
-  mix_pretrain_fraction: 0.5   # half of the fine-tuning frames from the pretraining demos (D_auto alone hurt: README)
+  lr: 3.0e-4
+  mix_pretrain_fraction: 0.5   # half of the fine-tuning frames from the pretraining demos (D_auto alone: -11)
 evaluate:
   episodes_per_task: 24
 flywheel:

@@ -327,9 +327,10 @@ def finetune_recipes(config: dict, checkpoint: str | None = None, command: str =
         chosen = recipe(name)
         variant = chosen.apply(config)
         selection = select(variant, store, version, [b["batch_id"] for b in collect])
-        finetune_section = ExperimentConfig.model_validate(variant).finetune.model_dump(mode="json")
-        entry = {"description": chosen.description, "finetune": finetune_section,
-                 "selection_rule": selection["rule"], "kept": selection["episodes"]}  # fmt: skip
+        resolved = ExperimentConfig.model_validate(variant)
+        entry = {"description": chosen.description, "finetune": resolved.finetune.model_dump(mode="json"),
+                 "selection_rule": selection["rule"], "action_labels": resolved.flywheel.action_labels,
+                 "kept": selection["episodes"]}  # fmt: skip
         recipes[name] = entry
         if not selection["episodes"]:
             continue

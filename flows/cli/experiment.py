@@ -127,16 +127,13 @@ def experiment_recipes(json_out: JsonFlag = False) -> None:
     each sets in the config's finetune section and selection rule."""
     from veritas_core.training.recipes import RECIPES
 
-    rows = {name: {"description": r.description, "finetune": r.finetune, "selection_rule": r.selection_rule}
-            for name, r in RECIPES.items()}  # fmt: skip
+    rows = {name: {"description": r.description, "sets": r.settings()} for name, r in RECIPES.items()}
     if json_out:
         _print_json(rows)
         return
     table = Table("recipe", "sets", "what it is")
     for name, row in rows.items():
-        sets = [f"finetune.{k}={v}" for k, v in row["finetune"].items()]
-        sets += [f"flywheel.selection_rule={row['selection_rule']}"] if row["selection_rule"] else []
-        table.add_row(name, "\n".join(sets) or "-", row["description"])
+        table.add_row(name, "\n".join(row["sets"]) or "-", row["description"])
     console.print(table)
 
 

@@ -225,13 +225,13 @@ def write_experiment_report(summary: dict, out_dir: Path) -> dict:
         reliability = plot_reliability(summary["calibration"], out_dir / "reliability.png", "verifier calibration")
         lines += ["", f"![reliability]({reliability.name})"]
     if summary.get("recipes"):
-        lines += ["", "## Fine-tuning recipes", "", "| recipe | what it is | steps | lr | replay | rule | kept | "
-                  "distillation efficiency |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        lines += ["", "## Fine-tuning recipes", "", "| recipe | what it is | steps | lr | replay | rule | labels | "
+                  "kept | distillation efficiency |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for name, r in summary["recipes"].items():
             f, eff = r["finetune"], r.get("distillation_efficiency")
-            shown = "-" if eff is None else f"{eff:+.2f}"
+            shown, labels = "-" if eff is None else f"{eff:+.2f}", r.get("action_labels", "-")
             lines.append(f"| {name} | {r['description']} | {f['steps']} | {f['lr']:g} | {f['mix_pretrain_fraction']} "
-                         f"| {r['selection_rule']} | {r['kept']} | {shown} |")  # fmt: skip
+                         f"| {r['selection_rule']} | {labels} | {r['kept']} | {shown} |")  # fmt: skip
     if summary.get("audit") or summary.get("failures"):
         from veritas_core.analysis.results import _audit_table, _failure_table, summarise_experiment
 
