@@ -1,4 +1,4 @@
-"""Run the real `lerobot-train` CLI on a local dataset, offline (on the CPU unless told), and collect its checkpoint."""
+"""Run the real `lerobot-train` CLI on a local dataset, offline, on the CPU, and collect its checkpoint."""
 
 from __future__ import annotations
 
@@ -41,7 +41,6 @@ class TrainRun:
     # update, dominate a step) with the optimiser step on the other core. None: one for runs of LOADER_MIN_STEPS
     # or more, none below, where starting it (about 16 s here: it imports torch and LeRobot) outlasts the run.
     num_workers: int | None = None
-    device: str = "cpu"  # --policy.device: the embedded recipes train on the CPU; a fine-tune takes its config's
 
     @property
     def loader_workers(self) -> int:
@@ -62,7 +61,7 @@ class TrainRun:
             f"--seed={self.seed}",
             f"--num_workers={self.loader_workers}",
             "--wandb.enable=false",
-            f"--policy.device={self.device}",
+            "--policy.device=cpu",
             "--policy.push_to_hub=false",
             "--use_policy_training_preset=true",
             f"--policy.optimizer_lr={self.lr}",
@@ -76,15 +75,6 @@ class TrainRun:
             policy_args.setdefault("type", "diffusion")
         args += [f"--policy.{key}={value}" for key, value in policy_args.items()]
         return args
-
-
-def resolve_device(device: str) -> str:
-    """`auto`: cuda where torch sees a GPU, else cpu; any other name as given (cpu, cuda, cuda:1, mps)."""
-    if device != "auto":
-        return device
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def lerobot_train_executable() -> str:

@@ -186,8 +186,8 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
 
 
 def finetune(config: ExperimentConfig, checkpoint: str, dataset: str, root: Path, on_progress=None) -> dict:
-    from veritas_core.generators.lerobot_train import resolve_device
     from veritas_core.training.finetune import finetune as run_finetune
+    from veritas_core.training.finetune import resolve_device
 
     f = config.finetune
     model = run_finetune(Path(checkpoint), Path(dataset), Path(root), steps=f.steps, lr=f.lr,

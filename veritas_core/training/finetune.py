@@ -90,15 +90,27 @@ def _finetune_run_class():
     class FinetuneRun(TrainRun):
         """A lerobot-train run from `--policy.path`. LeRobot re-parses the --policy.* arguments against the
         checkpoint's config when a path is given, and rejects --policy.discover_packages_path there; a plugin
-        discovery argument under another prefix is honoured and filtered out before parsing."""
+        discovery argument under another prefix is honoured and filtered out before parsing. `device`: where it
+        trains (pretraining stays on the CPU, TrainRun's)."""
 
         plugin: str | None = None
+        device: str = "cpu"
 
         def arguments(self) -> list[str]:
-            args = super().arguments()
+            args = [f"--policy.device={self.device}" if a == "--policy.device=cpu" else a for a in super().arguments()]
             return [*args, f"--env.discover_packages_path={self.plugin}"] if self.plugin else args
 
     return FinetuneRun
+
+
+def resolve_device(device: str) -> str:
+    """`auto`: cuda where torch sees a GPU, else cpu; any other name as given (cpu, cuda, cuda:1, mps). Kept out of
+    generators/: an edit there re-keys every rollout batch, and rollouts never train."""
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def grounding_labels(instructions) -> dict[str, list[int]]:
