@@ -343,13 +343,14 @@ def finetune_recipes(config: dict, checkpoint: str | None = None, command: str =
     for name, entry in recipes.items():
         gap = rates.get("steered", 0.0) - rates["base"]
         tuned = rates.get(f"recipe {name}")
-        entry["distillation_efficiency"] = (tuned - rates["base"]) / gap if tuned is not None and gap else None
+        # undefined where steering found nothing over the base: there is nothing to distil
+        entry["distillation_efficiency"] = (tuned - rates["base"]) / gap if tuned is not None and gap > 0 else None
     labels = {b["label"] for b in evaluated}
     pairs = [[f"recipe {name}", "steered"] for name in recipes if {f"recipe {name}", "steered"} <= labels]
     description = (f"Round 1's collection ({sum(b['trials'] for b in collect)} episodes, {experiment.verifier.name} "
                    f"steering, N = {experiment.steer.n}) fine-tuned from the base by each recipe; each evaluated "
                    "unsteered on round 1's evaluation layouts. Distillation efficiency: (recipe - base) / (steered - "
-                   "base), point estimates.")  # fmt: skip
+                   "base), point estimates, undefined (-) where steered is not above base.")  # fmt: skip
     return report_experiment(config, "finetune-recipes", base, evaluated, description, command, pairs=pairs,
                              extra={"recipes": recipes, "lineage": first["lineage"]})  # fmt: skip
 

@@ -239,7 +239,7 @@ def lineage_rows(manifest: dict) -> list[dict]:
         steered = _overall(table, "fine-tuned + steered" if tuned else "steered")
         parent_u, parent_s = _overall(table, "base"), _overall(table, "steered")
         efficiency = None
-        if unsteered and parent_u and parent_s and parent_s["rate"] != parent_u["rate"]:
+        if unsteered and parent_u and parent_s and parent_s["rate"] > parent_u["rate"]:  # else nothing to distil
             efficiency = (unsteered["rate"] - parent_u["rate"]) / (parent_s["rate"] - parent_u["rate"])
         audit = summary.get("collection_audit") or {}
         learned = summary.get("learned_verifier") or {}
