@@ -64,6 +64,9 @@ def summarise_experiment(results: dict) -> dict:
         "calibration": calibration, "audit": results.get("audit", {}), "efficiency": results.get("efficiency", {}),
         "failures": results.get("failures", {}),
         **({"ablations": _ablations(results["ablations"])} if results.get("ablations") else {}),
+        # finetune-recipes: what each recipe set and its distillation efficiency (its checkpoint by name only)
+        **({"recipes": {name: {**r, "checkpoint": _checkpoint_name(r.get("checkpoint"))}
+                        for name, r in results["recipes"].items()}} if results.get("recipes") else {}),
     }  # fmt: skip
 
 
