@@ -54,7 +54,12 @@ def _print_round(report: str) -> None:
     if paired:
         console.print("  paired on the same layouts and seeds, points, 95% CI: " + "; ".join(paired), highlight=False)
     console.print(f"  report      {report}", highlight=False)
-    console.print(f"  D_auto      {summary['dataset']['auto']}", highlight=False)
+    dataset = summary["dataset"]
+    console.print(f"  D_auto      {dataset['auto']}", highlight=False)
+    if dataset.get("with_images"):  # the copy a camera policy (ACT, diffusion, a VLA) trains on, card beside it
+        console.print(f"  with camera {dataset['with_images']}", highlight=False)
+    if dataset.get("dataset") not in (None, dataset.get("auto"), dataset.get("with_images"), "none"):
+        console.print(f"  trained on  {dataset['dataset']} (D_auto mixed with pretraining episodes)", highlight=False)
     console.print(f"  checkpoint  {summary['checkpoint_out']}", highlight=False)
     console.print(f"  MCAP logs   {summary['mcap_dir']}", highlight=False)
     console.print(f"  store       {summary['store']} (version {summary['store_version']})", highlight=False)
