@@ -181,7 +181,7 @@ def test_chosen_labels_make_every_decision_an_episode_of_the_chunk_the_verifier_
     by_episode = {}
     for row in rows:
         by_episode.setdefault(row["episode_id"], []).append(row)
-    expected = [chunk for episode_id in selection.episode_ids for _, chunk in chosen_chunks(by_episode[episode_id], 8)]
+    expected = [chunk for episode_id in selection.episode_ids for _, chunk in chosen_chunks(by_episode[episode_id])]
     assert len(episodes) == len(expected) > len(selection.episode_ids)  # one per decision, not one per episode
     for episode, chunk in zip(episodes, expected, strict=True):
         np.testing.assert_allclose(episode.actions, chunk, atol=1e-6)

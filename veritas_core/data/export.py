@@ -81,9 +81,9 @@ def denoised_actions(actions: np.ndarray) -> np.ndarray:
     return out
 
 
-def chosen_chunks(rows: list[dict], chunk_length: int) -> list[tuple[int, np.ndarray]]:
-    """(first row, actions) per decision of an episode's step rows: the candidate the verifier chose, whole (its
-    first `chunk_length` steps, cut at the rows there are), jaw snapped to open or closed. The decision's first
+def chosen_chunks(rows: list[dict]) -> list[tuple[int, np.ndarray]]:
+    """(first row, actions) per decision of an episode's step rows: the candidate the verifier chose, whole (cut at
+    the rows there are), jaw snapped to open or closed. The decision's first
     steps ran it, so its frames are the states it was chosen for; the steps past the execution horizon are what
     the chosen plan does next from where its executed head left the arm."""
     out = []
@@ -91,11 +91,11 @@ def chosen_chunks(rows: list[dict], chunk_length: int) -> list[tuple[int, np.nda
         if row.get("candidates") is None:
             continue
         candidates = np.asarray(row["candidates"], dtype=np.float64)
-        chunk = candidates[int(row["chosen"])].reshape(-1, len(row["action"]))[:chunk_length]
-        chunk = chunk[: len(rows) - i].copy()
+        whole = candidates[int(row["chosen"])].reshape(-1, len(row["action"]))
+        chunk = whole[: len(rows) - i].copy()
         # a chunk cut short by the episode's end would be padded with copies of its last action (LeRobot pads a
         # target past an episode's end that way): teaching the policy to stop mid-motion
-        if len(chunk) < max(1, chunk_length // 2):
+        if len(chunk) < max(1, len(whole) // 2):
             continue
         chunk[:, GRIPPER] = (chunk[:, GRIPPER] >= 0.5).astype(np.float64)
         out.append((i, chunk))
@@ -214,8 +214,7 @@ def _selected_episodes(store, selection, encoder: FeatureEncoder, images: str, a
         ])  # fmt: skip
         executed = np.array([r["action"] for r in rows])
         if actions == "chosen":
-            longest = max((len(np.asarray(r["candidates"][0])) for r in rows if r.get("candidates")), default=0)
-            for start, chunk in chosen_chunks(rows, longest // executed.shape[1]):
+            for start, chunk in chosen_chunks(rows):
                 span = slice(start, start + len(chunk))
                 demos.append(Demo(ep["task"], ep["instruction"], ep["seed"] or 0, states[span], env_states[span],
                                   chunk))  # fmt: skip
