@@ -38,6 +38,7 @@ from tasks.steps import (
     train_verifier_task,
     with_results,
 )
+from veritas_core import code_versions
 from veritas_core.analysis import comparison
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash, config_warnings
@@ -232,7 +233,8 @@ def round_code(experiment: ExperimentConfig) -> dict:
     """The code versions a round's cached steps are keyed on (tasks/steps.py): a finished round is walked again
     only while these are unchanged, so that walking it is all Cached and never recomputes it under other code."""
     verifier = experiment.verifier.name
-    return {"steps": {step: versions.code_version(step) for step in versions.STEP_SOURCES},
+    steps = {step: versions.code_version(step) for step in versions.DECLARED_STEPS} | code_versions.ROUND_KEY_FIXED
+    return {"steps": steps,
             "rollouts": sorted({versions.rollout_code(verifier), versions.rollout_code(verifier, audit=True),
                                 versions.rollout_code("first_sample"),
                                 versions.rollout_code("first_sample", audit=True)})}  # fmt: skip

@@ -31,7 +31,7 @@ from veritas_core.steering import conditions
 
 # Parameters that say how to run a step, not what it computes: never part of a cache key.
 HOW_NOT_WHAT = ("workers",)
-# Task name -> the library step whose sources version its results (veritas_core.pipeline.versions.STEP_SOURCES).
+# Task name -> the library step whose version keys its results (veritas_core.pipeline.versions.code_version).
 TASK_STEP = {"experiment-report": "report", "audit-collection": "learned", "train-vgps": "learned",
              "train-robomonkey": "learned", "train-verifier": "learned", "replay-audit": "learned",
              "auto-subsets": "scaling", "expert-subsets": "scaling"}  # fmt: skip

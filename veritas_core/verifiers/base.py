@@ -100,9 +100,10 @@ class VerifierBase:
     sim_labels = False
     # the verifier section's own fields it takes as parameters (verifier.alpha, verifier.tau), before verifier.params
     config_params: tuple[str, ...] = ()
-    # library sources (relative to veritas_core/) besides its own module that decide how it scores: part of the
-    # code version of the episodes it steers (veritas_core.pipeline.versions.rollout_code)
-    sources: tuple[str, ...] = ()
+    # how it scores, declared: part of the code version of the episodes it steers (veritas_core/code_versions.py).
+    # Move it when a change alters its scores (tests/test_behaviour_versions.py fingerprints them), never for a
+    # refactor: the batches it steered stay cached.
+    version = 1
 
     @classmethod
     def fit(cls, store, episode_ids: list[str], root, *, camera, k: int, steps: int, seed: int = 0):

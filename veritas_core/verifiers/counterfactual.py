@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from veritas_core.code_versions import model_token
 from veritas_core.hashing import content_hash
 from veritas_core.verifiers.base import Scores, VerifierBase, VerifierContext, project, register_verifier
 from veritas_core.verifiers.foresight import (
@@ -282,12 +283,10 @@ def fit_from_store(store, episode_ids: list[str], camera, root: Path,
                    version: int | None = None) -> Path:  # fmt: skip
     """Train on the audited decisions of the given episodes; `<root>/learned/counterfactual-<id>.pt` (reused when
     it exists). Named by the episodes, settings, camera and code, not by where the store lives."""
-    from veritas_core.hashing import source_hash
 
     ids = sorted(episode_ids)
     model_id = content_hash({"episodes": ids, "settings": asdict(settings), "camera": camera.to_dict(),
-                             "code": source_hash("verifiers/counterfactual.py", "verifiers/foresight.py",
-                                                 "perception")})  # fmt: skip
+                             "code": model_token("counterfactual")})  # fmt: skip
     path = Path(root) / "learned" / f"counterfactual-{model_id}.pt"
     if path.is_file():
         return path
@@ -336,7 +335,6 @@ def select_scores(members: np.ndarray, rule: str, spread: float, margin: float) 
 
 @register_verifier("counterfactual")
 class CounterfactualVerifier(VerifierBase):
-    sources = ("verifiers/foresight.py", "verifiers/learned.py")
     learned = True
     sim_labels = True
 

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from veritas_core.code_versions import model_token
 from veritas_core.hashing import content_hash
 from veritas_core.verifiers.base import (
     Scores,
@@ -325,11 +326,10 @@ def fit_from_store(store, episode_ids: list[str], camera, root: Path,
     """Train on the given store episodes; `<root>/learned/foresight-<id>.pt` (reused when it exists). Named by
     the episodes, the settings, the camera and the code, not the store's path or version: the same episodes are
     the same data wherever the store lives."""
-    from veritas_core.hashing import source_hash
 
     ids = sorted(episode_ids)
     model_id = content_hash({"episodes": ids, "settings": asdict(settings), "camera": camera.to_dict(),
-                             "code": source_hash("verifiers/foresight.py", "perception")})  # fmt: skip
+                             "code": model_token("foresight")})  # fmt: skip
     path = Path(root) / "learned" / f"foresight-{model_id}.pt"
     if path.is_file():
         return path
@@ -371,7 +371,6 @@ def polyline_progress(points: np.ndarray, polyline: np.ndarray) -> tuple[np.ndar
 
 @register_verifier("foresight")
 class ForesightVerifier(VerifierBase):
-    sources = ("verifiers/learned.py",)
     needs_plan = True
     learned = True
 

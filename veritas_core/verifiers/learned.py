@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from veritas_core.atomic_io import atomic_write_bytes
+from veritas_core.code_versions import model_token
 from veritas_core.hashing import content_hash
 
 
@@ -158,13 +159,11 @@ def fit_from_store(store, episode_ids: list[str], encoder, root: Path, settings:
                    version: int | None = None) -> Path:  # fmt: skip
     """Train on the given store episodes and write `<root>/learned/vgps-<id>.pt` (reused when it exists)."""
 
-    from veritas_core.hashing import source_hash
-
     ids = sorted(episode_ids)
     # Not the store version: episodes are immutable, so the same ids are the same data at any later version.
     model_id = content_hash({"store": str(store.root), "episodes": ids,
                              "iql": asdict(settings), "encoder": encoder.to_dict(),
-                             "code": source_hash("verifiers/learned.py", "perception")})  # fmt: skip
+                             "code": model_token("vgps")})  # fmt: skip
     path = Path(root) / "learned" / f"vgps-{model_id}.pt"
     if path.is_file():
         return path
@@ -280,11 +279,10 @@ def fit_scorer_from_dataset(dataset: Path, encoder, root: Path, settings: Scorer
     `encoder` is the one that computed the dataset's environment states, saved so the verifier computes the same."""
 
     from veritas_core.data.lerobot_io import read_episodes
-    from veritas_core.hashing import source_hash
 
     dataset = Path(dataset).resolve()
     model_id = content_hash({"dataset": dataset.name, "settings": asdict(settings), "encoder": encoder.to_dict(),
-                             "code": source_hash("verifiers/learned.py")})  # fmt: skip
+                             "code": model_token("robomonkey")})  # fmt: skip
     path = Path(root) / "learned" / f"robomonkey-{model_id}.pt"
     if path.is_file():
         return path

@@ -17,7 +17,6 @@ from veritas_core.verifiers.base import Scores, VerifierBase, VerifierContext, r
 
 @register_verifier("oracle_lookahead")
 class OracleLookaheadVerifier(VerifierBase):
-    sources = ("analysis/audit.py",)
     privileged = True
 
     def __init__(self, horizon: int = 0, stages_only: bool = False) -> None:

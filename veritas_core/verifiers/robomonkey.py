@@ -21,7 +21,6 @@ CONTINUOUS = slice(0, 6)  # dx, dy, dz, droll, dpitch, dyaw; index 6 is the grip
 
 @register_verifier("robomonkey")
 class RoboMonkeyVerifier(VerifierBase):
-    sources = ("verifiers/learned.py",)
     proposes = True
 
     def __init__(self, model: str | None = None, k: int = 16, seed: int = 0, min_std: float = 1e-3) -> None:

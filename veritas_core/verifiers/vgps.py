@@ -14,8 +14,6 @@ from veritas_core.verifiers.base import Scores, VerifierBase, VerifierContext, r
 
 @register_verifier("vgps")
 class VGPSVerifier(VerifierBase):
-    sources = ("verifiers/learned.py",)
-
     def __init__(self, model: str | None = None, beta: float = 0.0, seed: int = 0) -> None:
         from veritas_core.verifiers.learned import load_model
 
