@@ -13,7 +13,7 @@ apply_project_env()
 end_with_signals()  # SIGTERM unwinds the command: the Prefect server it started stops with it
 
 # Importing a command module registers its commands on `app`, in this order in --help.
-from flows.cli import checks, sim, bench, policy, rollouts, data, experiment, runs, reliability  # noqa: E402, F401, I001
+from flows.cli import checks, sim, bench, policy, rollouts, data, experiment, runs, reliability, reference  # noqa: E402, F401, I001
 from flows.cli.common import app, markdown_table  # noqa: E402
 from flows.cli.runs import _percent  # noqa: E402
 
