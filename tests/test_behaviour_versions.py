@@ -197,6 +197,7 @@ def test_a_moved_version_names_new_batches():
     first = code_versions.rollout_token("veritas", 1, True, False, False)
     assert code_versions.rollout_token("veritas", 2, True, False, False) != first
     assert code_versions.rollout_token("heuristic", 1, True, False, False) != first
-    assert code_versions.rollout_token("heuristic", 1, True, False, False) == code_versions.FIRST_ROLLOUT_TOKENS[
-        ("heuristic", False)
-    ]
+    assert (
+        code_versions.rollout_token("heuristic", 1, True, False, False)
+        == code_versions.FIRST_ROLLOUT_TOKENS[("heuristic", False)]
+    )

@@ -54,7 +54,7 @@ def test_no_page_names_a_checkpoint_that_is_gone_unless_marked_historical():
             continue
         text = page.read_text()
         for match in CHECKPOINT_ID.finditer(text):
-            marked = re.match(r"`?\s*\(historical", text[match.end():match.end() + 20])
+            marked = re.match(r"`?\s*\(historical", text[match.end() : match.end() + 20])
             if match.group() not in shipped | recorded and not marked:
                 stale.append(f"{page.relative_to(ROOT)}: {match.group()}")
     assert not stale, f"checkpoint ids neither shipped, recorded nor marked historical: {stale}"
