@@ -43,6 +43,7 @@ from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.pipeline import versions
 from veritas_core.pipeline.lineage import lineage_named_by_config
+from veritas_core.steering.condition import Condition
 from veritas_core.steering.conditions import steer_settings
 from veritas_core.training.recipes import recipe
 
@@ -67,9 +68,8 @@ def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str],
 def default_label(condition: str) -> str:
     """A condition's name in tables: the condition, less an `audit=false` that only saves the audit's cost (a
     comparison that audits its conditions can leave the audit off where its rank agreement is not needed)."""
-    name, _, options = condition.partition(":")
-    kept = [o for o in options.split(",") if o and o.replace(" ", "") != "audit=false"]
-    return name + (":" + ",".join(kept) if kept else "")
+    parsed = Condition.parse(condition)
+    return str(parsed.without("audit") if parsed.audit is False else parsed)
 
 
 def report_experiment(config: dict, name: str, checkpoint: str, evaluated: list[dict], description: str,
@@ -120,7 +120,7 @@ def audited_collection_batches(config: dict, checkpoint: str) -> list[dict]:
     experiment = ExperimentConfig.model_validate(config)
     rollouts = with_results(rollouts_task, data_root_of(config))
     workers = rollout_workers(experiment)
-    condition = f"first_sample:n={experiment.steer.n},audit=true"
+    condition = str(Condition.of("first_sample", n=experiment.steer.n, audit=True))
     futures = [rollouts.submit(config, checkpoint, t, "collect", condition, 0, workers) for t in experiment.sim.tasks]
     return [f.result() for f in futures]
 
@@ -153,7 +153,8 @@ def verifier_comparison(config: dict, checkpoint: str | None = None, command: st
         ids = [b["batch_id"] for b in batches]
     if extra.foresight:  # the learned object-centric forecast, trained on the plain policy's collection episodes
         model = with_results(train_verifier_task, root)(config, "foresight", store, version, ids)["model"]
-        condition = f"foresight:model={model}" + ("" if extra.foresight_audit else ",audit=false")
+        foresight = Condition.of("foresight", model=model)
+        condition = str(foresight if extra.foresight_audit else foresight.with_options(audit=False))
         conditions.append(condition)
         labels[condition] = "foresight"
     if extra.counterfactual:  # the student of the lookahead's outcomes (simulator labels), per selection rule
@@ -162,17 +163,20 @@ def verifier_comparison(config: dict, checkpoint: str | None = None, command: st
                     [b["batch_id"] for b in audited_batches])  # fmt: skip
         trained = with_results(train_verifier_task, root)(config, "counterfactual", *labelled)
         for i, rule in enumerate(extra.counterfactual_rules):  # the first rule audited, the others need not be
-            condition = f"counterfactual:model={trained['model']},rule={rule}" + (",audit=false" if i else "")
+            student = Condition.of("counterfactual", model=trained["model"], rule=rule)
+            condition = str(student.with_options(audit=False) if i else student)
             conditions.append(condition)
             labels[condition] = "counterfactual" + ("" if rule == "conservative" else f" ({rule})")
     if extra.vgps:  # the learned V-GPS baseline, on the same episodes
         vgps = with_results(train_vgps_task, root)(config, checkpoint, store, version, ids)
-        condition = f"vgps:model={relative_to_root(vgps['model'], config)},beta={extra.vgps_beta}"
+        condition = str(Condition.of("vgps", model=relative_to_root(vgps["model"], config), beta=extra.vgps_beta))
         conditions.append(condition)
         labels[condition] = "vgps"
     if extra.robomonkey:  # proposals around the samples, ranked by a scorer fit to the demos
         scorer = with_results(train_robomonkey_task, root)(config, checkpoint)
-        condition = f"robomonkey:model={relative_to_root(scorer['model'], config)},k={extra.robomonkey_k}"
+        condition = str(
+            Condition.of("robomonkey", model=relative_to_root(scorer["model"], config), k=extra.robomonkey_k)
+        )
         conditions.append(condition)
         labels[condition] = "robomonkey"
     evaluated = evaluate_conditions(config, checkpoint, conditions, labels)
@@ -219,7 +223,7 @@ def _sweep(config: dict, checkpoint: str | None, command: str, name: str, condit
 def n_sweep(config: dict, checkpoint: str | None = None, command: str = "") -> dict:
     experiment = ExperimentConfig.model_validate(config)
     values = experiment.experiments.n_values
-    conditions = ["base" if n == 1 else f"steered:n={n}" for n in values]
+    conditions = ["base" if n == 1 else str(Condition.of("steered", n=n)) for n in values]
     description = f"{experiment.verifier.name} at N = {', '.join(map(str, values))} (N = 1 is the plain policy)."
     return _sweep(config, checkpoint, command, "n-sweep", conditions, description)
 
@@ -230,9 +234,10 @@ def horizon_sweep(config: dict, checkpoint: str | None = None, command: str = ""
     values = experiment.experiments.horizons
     # The horizon changes the plain policy too (open-loop for longer), so each steered:h=H is paired with the
     # plain policy at H ("base" is the plain policy at the config's horizon).
-    plain = {h: "base" if h == experiment.steer.exec_horizon else f"base:h={h}" for h in values}
-    conditions = list(dict.fromkeys(["base"] + [c for h in values for c in (plain[h], f"steered:h={h}")]))
-    pairs = [[f"steered:h={h}", plain[h]] for h in values]
+    plain = {h: "base" if h == experiment.steer.exec_horizon else str(Condition.of("base", h=h)) for h in values}
+    steered = {h: str(Condition.of("steered", h=h)) for h in values}
+    conditions = list(dict.fromkeys(["base"] + [c for h in values for c in (plain[h], steered[h])]))
+    pairs = [[steered[h], plain[h]] for h in values]
     description = (f"{experiment.verifier.name} at N = {experiment.steer.n} with execution horizons "
                    f"{', '.join(map(str, values))}, each beside the plain policy at that horizon ('base' executes "
                    f"{experiment.steer.exec_horizon} steps per chunk).")  # fmt: skip

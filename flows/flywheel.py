@@ -54,6 +54,7 @@ from veritas_core.pipeline.lineage import (
     lineage_rows,
     round_key,
 )
+from veritas_core.steering.condition import Condition
 from veritas_core.verifiers.base import verifier_class
 
 
@@ -119,7 +120,7 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         # N candidates and executes the plain policy's own, and its collection is audited too when a later round
         # learns from it, so every round adds labels (the audit never changes a choice; the last round's would be
         # read by nothing, at 3x an unaudited episode's cost).
-        plain = f"first_sample:n={experiment.steer.n},audit=true" if verifier.sim_labels else "base"
+        plain = str(Condition.of("first_sample", n=experiment.steer.n, audit=True)) if verifier.sim_labels else "base"
         if not history:
             bootstrap = [f.result() for f in batches(checkpoint, "collect", plain, round_k)]
             history = [[b["batch_id"], b["store_version"]] for b in bootstrap]
@@ -129,9 +130,10 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         learned = with_results(train_verifier_task, root)(config, experiment.verifier.name, str(root / "store"),
                                                            max(v for _, v in history),
                                                            [batch for batch, _ in history])  # fmt: skip
-        steered = f"steered:model={learned['model']}"
+        with_model = Condition.of("steered", model=learned["model"])
+        steered = str(with_model)
         # a lineage can always be continued, so every sim-labelled collection is audited: the next round's labels
-        collect = steered + (",audit=true" if verifier.sim_labels else "")
+        collect = str(with_model.with_options(audit=True)) if verifier.sim_labels else steered
         phase("verifier")
 
     # Phase 1: steered rollouts with the current generator, then success filtering into D_auto

@@ -28,6 +28,7 @@ from veritas_core.hashing import content_hash
 from veritas_core.pipeline import flywheel, versions
 from veritas_core.progress import Milestones
 from veritas_core.steering import conditions
+from veritas_core.steering.condition import Condition
 
 # Parameters that say how to run a step, not what it computes: never part of a cache key.
 HOW_NOT_WHAT = ("workers",)
@@ -171,8 +172,9 @@ def short_rollout_name(p: dict) -> str:
     """A rollout task's name, at most 60 characters: purpose, the condition's verifier (its options as a 4-digit
     hash, so two conditions of one verifier differ), task, round and a short checkpoint tag. The full condition is
     in the run's parameters and its log; a 100-character name is cut in the UI's run list."""
-    name, _, options = str(p["condition"]).partition(":")
-    condition = name + (f"~{content_hash(options, 4)}" if options else "")
+    parsed = Condition.parse(p["condition"])
+    options = str(parsed).partition(":")[2]  # the canonical text of its options: the same hash as before
+    condition = parsed.name + (f"~{content_hash(options, 4)}" if options else "")
     tag = versions.checkpoint_id(p["checkpoint"]).replace("pretrain-", "pt-")
     tag = tag[: tag.index("-") + 7] if "-" in tag else tag[:10]
     return f"{p['purpose']}-{condition}-{p['task']}-r{p['round_k']}@{tag}"[:60]

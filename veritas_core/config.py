@@ -16,9 +16,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from veritas_core.hashing import content_hash
+from veritas_core.steering.condition import Condition
 from veritas_core.training.recipes import RECIPES
 
 TaskName = Literal["spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket"]
@@ -334,6 +335,13 @@ class ExperimentsConfig(Section):
     scaling_collect_per_task: int | None = Field(
         None, ge=1, description="steered episodes per task collected for the auto data (None = rollout."
         "episodes_per_task); the largest K needs that many verified successes per task")  # fmt: skip
+
+    @field_validator("verifiers")
+    @classmethod
+    def _conditions_parse(cls, values: tuple[str, ...]) -> tuple[str, ...]:
+        for value in values:  # parsed where a person writes it: a malformed condition fails when the config loads
+            Condition.parse(value)
+        return values
 
     @model_validator(mode="after")
     def _known_recipes(self) -> ExperimentsConfig:

@@ -138,11 +138,16 @@ def bench_steer(
     by --verifier), with 1 and 2 workers."""
     from benchmarks import steer
     from veritas_core.generators import resolve_checkpoint
-    from veritas_core.steering.conditions import parse_condition
+    from veritas_core.steering.condition import Condition, ConditionError
 
     experiment = _load_or_exit(config, None)
     ckpt = checkpoint or resolve_checkpoint(experiment)
-    name, params = parse_condition(verifier)
+    try:
+        parsed = Condition.parse(verifier)
+    except ConditionError as exc:
+        typer.echo(f"error: --verifier: {exc}", err=True)
+        raise typer.Exit(2) from None
+    name, params = parsed.name, parsed.verifier_params
     root = str(experiment.data_root)
     result = steer.run(str(ckpt), episodes=episodes, verifier=name, params=params, data_root=root)
     if json_out:

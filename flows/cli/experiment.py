@@ -22,6 +22,7 @@ from flows.cli.common import (
     app,
     console,
 )
+from veritas_core.steering.condition import Condition, ConditionError
 
 experiment_app = typer.Typer(help="Experiments behind the published figures (slow; seeds and CIs reported).",
                              no_args_is_help=True)  # fmt: skip
@@ -59,7 +60,11 @@ def experiment_steering(
     conditions = {}
     for item in verifier or ["veritas=steered"]:
         label, _, condition = item.partition("=")
-        conditions[label] = condition or label
+        try:  # parsed where the person wrote it: a malformed condition fails before any episode
+            conditions[label] = str(Condition.parse(condition or label))
+        except ConditionError as exc:
+            typer.echo(f"error: --verifier {item}: {exc}", err=True)
+            raise typer.Exit(2) from None
     try:
         with _progress(json_out) as progress:
             report = steering_experiment(

@@ -18,6 +18,7 @@ from flows.cli.common import (
     _show,
     app,
 )
+from veritas_core.steering.condition import Condition
 
 
 def _rollout_batches(experiment, checkpoint: Path | None, *, purpose: str, condition: str, episodes: int | None,
@@ -67,7 +68,7 @@ def _with_learned_model(experiment, checkpoint: Path) -> str:
     # on stderr, whatever quiet says: a --json reader's stdout stays JSON, and which model steered is never silent
     typer.echo(f"{name}: model {found['model']} (lineage {found['lineage']}, round {found['round']}, the newest "
                f"that steered {checkpoint_id(checkpoint)})", err=True)  # fmt: skip
-    return f"steered:model={found['model']}"
+    return str(Condition.of("steered", model=found["model"]))
 
 
 def _print_rollout(report: dict, title: str) -> None:
@@ -149,7 +150,8 @@ def spread(
     from veritas_core.steering.specs import candidate_spread
 
     experiment = _load_or_exit(config, set_)
-    report = _rollout_batches(experiment, checkpoint, purpose="eval", condition=f"first_sample:n={n_samples}",
+    plain_of_n = str(Condition.of("first_sample", n=n_samples))  # draws N, executes the plain policy's own
+    report = _rollout_batches(experiment, checkpoint, purpose="eval", condition=plain_of_n,
                               episodes=episodes_per_task, round_=0, repeat=0, workers=workers,
                               quiet=json_out)  # fmt: skip
     store = EpisodeStore(report["store"])

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from veritas_core.analysis.stats import rate_with_interval
 from veritas_core.atomic_io import atomic_write_bytes
+from veritas_core.steering.condition import Condition
 
 PRIVILEGED = ("oracle_lookahead",)  # verifier names whose conditions read simulator state
 RESULT_KEYS = ("successes", "trials", "rate", "ci95_low", "ci95_high")
@@ -38,7 +39,7 @@ def _is_privileged(batch: dict) -> bool:
     return (
         bool(batch.get("privileged"))
         or batch.get("verifier") in PRIVILEGED
-        or "planner=oracle" in str(batch.get("condition", ""))
+        or (bool(batch.get("condition")) and Condition.parse(batch["condition"]).planner == "oracle")
     )
 
 
