@@ -1,43 +1,25 @@
 # The camera-first generalist (issue 29): the generalist's corpus and evaluation, but the policy reads the camera
 # frame itself (a small convolutional keypoint encoder trained from scratch, modulated by the instruction), its
 # proprioception and the instruction's word ids: no detector, no object slots, no identities. Grounding comes from
-# pixels, so a wrong-object reach is a failure it can make.
+# pixels, so a wrong-object reach is a failure it can make. Only what differs from the generalist is written here.
+extends: generalist.yaml
 name: pixels
 description: Pixel generalist (camera frame + instruction words, no detector), Bridge-like corpus, paper-scale evaluation.
-seed: 0
 pretrain:
   observation: pixels
   corpus:
-    pairs: all
-    # the knob that moves it (dev split, 200 episodes each): 20 per pair 0.02, 40 0.085, 80 0.135 (README); 80
-    # takes about 37 min to pretrain alone here, past the 30 min aim, so the profile stays at 40
+    # the knob that moves it (dev split, 200 episodes each): 20 per pair 0.02, 40 0.085, 80 0.135
+    # (docs/findings.md); 80 takes about 37 min to pretrain alone here, past the 30 min aim, so the profile stays at 40
     demos_per_pair: 40
-    evaluation_tasks: rare
-    rare_demos: 3
-  demo_noise: 0.5
-  train_steps: 9000
-  batch_size: 32
   # the convolutions, not the reads, set the pace here: fewer flow draws per frame read (the generalist's 16)
   flow_draws_per_sample: 8
-steer:
-  n: 8
-  exec_horizon: 4
 rollout:
   # three times the generalist's collection: at this policy's yield (10 of 200 steered rollouts succeeded in a
-  # first round of 50 per task) D_auto would hold ten episodes; collection is cheap here (about 25 s per 50)
+  # first round of 50 per task) D_auto would hold ten episodes; collection is cheap here (about 25 s per 50).
+  # Fine-tuning mixes half of each batch from the pretraining demonstrations, frames included, as the generalist's
+  # (D_auto alone hurt).
   episodes_per_task: 150
-finetune:
-  steps: 2000
-  batch_size: 32
-  lr: 5.0e-5
-  # half of each batch from the pretraining demonstrations, frames included, as the generalist's (D_auto alone hurt)
-  mix_pretrain_fraction: 0.5
-evaluate:
-  episodes_per_task: 50
 flywheel:
-  rounds: 3
   # D_auto (and its pretraining mix) with the frames as PNG, not video: this policy's update is cheap, so reads
   # set the fine-tune's pace (one random read 2.3 ms from PNG against 9.8 ms from MP4: results/bench/export.json)
   export_images: image
-experiments:
-  verifiers: [base, veritas, oracle_lookahead]

@@ -204,3 +204,28 @@ def test_a_planner_the_verifier_never_asks_is_warned_about(tmp_path):
     assert config_warnings(load_config(tmp_path / "e.yaml", ["verifier.name=veritas"])) == []
     shown = CliRunner().invoke(app, ["config", "show", "-c", str(tmp_path / "e.yaml")])
     assert shown.exit_code == 0 and "warning: " in shown.output and "never asks for a plan" in shown.output
+
+
+def test_no_profile_repeats_what_its_base_profile_holds():
+    """A profile that extends another states only what differs: every value it writes differs from its base's."""
+    import yaml
+
+    from veritas_core.config import _read_profile
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    extending = 0
+    for path in sorted(configs.glob("*.yaml")):
+        raw = yaml.safe_load(path.read_text())
+        if "extends" not in raw:
+            continue
+        extending += 1
+        base = _read_profile((path.parent / raw.pop("extends")).resolve())
+
+        def repeated(mine, theirs, where=""):
+            if isinstance(mine, dict) and isinstance(theirs, dict):
+                return [r for k, v in mine.items() if k in theirs for r in repeated(v, theirs[k], f"{where}.{k}")]
+            return [where.lstrip(".")] if mine == theirs else []
+
+        same = [k for k in repeated(raw, base) if k not in ("name", "description")]
+        assert not same, f"{path.name} repeats its base's {same}"
+    assert extending >= 3  # generalist on paper, pixels on generalist, vlm on quickstart
