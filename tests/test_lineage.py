@@ -216,7 +216,9 @@ def test_a_served_schedule_adds_a_round_a_run_and_keeps_what_it_made(harness, ti
 
 def test_two_data_roots_built_by_one_command_hold_the_same_episodes_and_verifier(tiny_pretrain, tmp_path):
     """Same commit, same command, same data: an audited batch run into two data roots gives the same episode ids
-    and outcomes, and the counterfactual student trained on each is the same model, byte for byte."""
+    and outcomes, and the counterfactual student trained on each is the same model, byte for byte. The second
+    root's config differs in a fine-tuning setting only (another config hash, the same batch): a data root whose
+    collection was cached under an earlier config holds the ids a fresh one makes."""
     import hashlib
 
     from veritas_core.config import ExperimentConfig
@@ -227,7 +229,8 @@ def test_two_data_roots_built_by_one_command_hold_the_same_episodes_and_verifier
     settings = {"generator": {"kind": "lerobot", "checkpoint": checkpoint}, "experiments": {"foresight_steps": 20}}
     experiment = ExperimentConfig.model_validate(tiny(tmp_path) | settings)
     built = []
-    for name in ("one", "two"):
+    retuned = experiment.model_copy(update={"finetune": experiment.finetune.model_copy(update={"lr": 3e-4})})
+    for name, experiment in (("one", experiment), ("two", retuned)):
         root = tmp_path / name
         batch = flywheel.rollouts(experiment, checkpoint, "stack_cube", purpose="collect",
                                   condition="first_sample:n=2,audit=true", round_k=1, root=root, workers=0)  # fmt: skip

@@ -75,6 +75,10 @@ def test_episode_ids_come_from_what_defines_the_episode(env, tmp_path):
     assert first == episode_id_of(spec, dict(meta), "first_sample", 1, 4)
     assert first != episode_id_of(EpisodeSpec("carrot_on_plate", 0, None, sample_seed=1), meta, "first_sample", 1, 4)
     assert first != episode_id_of(spec, {**meta, "batch_id": "b2"}, "first_sample", 1, 4)
+    # which config asked for the batch is not what the episode is: a fine-tuning setting moves the config hash
+    assert episode_id_of(spec, {**meta, "config_hash": "a"}, "first_sample", 1, 4) == episode_id_of(
+        spec, {**meta, "config_hash": "b"}, "first_sample", 1, 4
+    )
     a = run(env, "first_sample", 0)
     again = run_steered_episode(env, ExpertAmongDecoys(env), make_verifier("first_sample"), None, spec, n=4,
                                 exec_horizon=1)  # fmt: skip

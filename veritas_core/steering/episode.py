@@ -58,9 +58,14 @@ def episode_id_of(spec: EpisodeSpec, meta: dict | None, verifier: str, n: int, e
     """An episode's id, derived from what defines it (its batch, from `meta`, and its layout and sampling seed):
     the same command builds the same episodes under the same ids in any data root, so everything ordered or keyed
     by id downstream (a learned verifier's training order, a selection's id) is reproducible. Within a batch
-    (label, sample_seed) is unique, and the batch id is in `meta`, so ids never collide across batches."""
+    (label, sample_seed) is unique, and the batch id is in `meta`, so ids never collide across batches. The
+    config hash in `meta` is left out: it says which config asked for the batch, not what the batch is (a
+    fine-tuning setting changes it, never the episodes), and with it a data root whose collection was cached
+    under an earlier config held other ids than a fresh one, so its learned verifier trained in another order
+    and its demo printed another table."""
+    identity = {k: v for k, v in (meta or {}).items() if k != "config_hash"}
     return content_hash({"task": spec.task, "layout": spec.layout, "seed": spec.seed,
-                         "sample_seed": spec.sample_seed, "meta": meta or {}, "verifier": verifier, "n": n,
+                         "sample_seed": spec.sample_seed, "meta": identity, "verifier": verifier, "n": n,
                          "exec_horizon": exec_horizon})  # fmt: skip
 
 
