@@ -21,9 +21,10 @@ from veritas_core import code_versions
 FINGERPRINTS = Path(__file__).with_name("behaviour_fingerprints.json")
 # a fine-tune's first Adam steps: see test_recipes.MAY_MOVE
 MAY_MOVE = 0.1
-# the verifiers that steer without a trained model, with the parameters they steer by here
-PLAIN = {"first_sample": {}, "random": {"seed": 3}, "heuristic": {}, "veritas": {}, "vlm_constraints": {},
-         "oracle_lookahead": {}}  # fmt: skip
+# the verifiers that steer without a trained model: batch name -> (verifier, the parameters it steers by here)
+PLAIN = {"first_sample": ("first_sample", {}), "random": ("random", {"seed": 3}), "heuristic": ("heuristic", {}),
+         "veritas": ("veritas", {}), "veritas-informative": ("veritas", {"preset": "informative"}),
+         "vlm_constraints": ("vlm_constraints", {}), "oracle_lookahead": ("oracle_lookahead", {})}  # fmt: skip
 LEARNED = ("counterfactual", "foresight", "vgps", "robomonkey")
 
 
@@ -111,8 +112,8 @@ def behaviour(tiny_pretrain, tmp_path_factory):
 
     audited = steer("first_sample-audit", "first_sample", {}, collection_episodes("stack_cube", 2, 700_000)
                     + collection_episodes("carrot_on_plate", 2, 700_000), audit=True)  # fmt: skip
-    for verifier, params in PLAIN.items():
-        steer(verifier, verifier, params, collection_episodes("stack_cube", 1, 710_000))
+    for name, (verifier, params) in PLAIN.items():
+        steer(name, verifier, params, collection_episodes("stack_cube", 1, 710_000))
 
     camera = TabletopEnv("stack_cube", render=False).camera
     encoder = FeatureEncoder.load(checkpoint)
