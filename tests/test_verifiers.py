@@ -428,10 +428,29 @@ def test_metric_tolerances_and_the_informative_preset():
     v = make_verifier("veritas", metric_tol=True)
     v.reset("t", None, Plan("t", (), trace), RayCamera(), STATE0)
     assert np.allclose(v.tol, 8.0)  # 8 mm at 1 px per mm
-    preset = make_verifier("veritas", preset="informative", prefix=False)
+    preset = make_verifier("veritas", preset="informative", prefix=False).options  # an option on top of a preset
     assert preset.monotone and preset.gripper_gate and preset.depth_aware and not preset.prefix
     with pytest.raises(ValueError, match="preset"):
         make_verifier("veritas", preset="nope")
+    with pytest.raises(ValueError, match="no option prefx"):  # a misspelt option is named, never ignored
+        make_verifier("veritas", prefx=True)
+
+
+def test_the_informative_forms_parts_are_named_presets_of_one_frozen_record():
+    import dataclasses
+
+    from veritas_core.verifiers.veritas import PRESETS, VeritasOptions
+
+    informative = PRESETS["informative"]
+    assert make_verifier("veritas").options == VeritasOptions() == PRESETS["paper"]
+    assert make_verifier("veritas", preset=None).options == PRESETS["paper"]
+    jaws = PRESETS["jaw-checks"]
+    assert (jaws.gripper_gate, jaws.hold_check) == (True, True) and not jaws.prefix
+    rest = PRESETS["informative-no-jaws"]
+    assert rest == dataclasses.replace(informative, gripper_gate=False, hold_check=False)
+    assert make_verifier("veritas", preset="informative", gripper_gate=False, hold_check=False).options == rest
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        informative.prefix = False
 
 
 # --- the contract every registered verifier keeps -----------------------------------------------------------------

@@ -30,12 +30,15 @@ can score lower; only the first exec_horizon forecast steps are ever executed):
 - `tie_break="segment"`: equal scores are ordered by the segment form (closeness of the path to the remaining
   trace) instead of by candidate index.
 - `metric_tol`: waypoints with a metric tolerance (`tol_m`) use it, converted to pixels at the waypoint's depth.
-`preset="informative"` turns on prefix, monotone, gripper_gate, hold_check, no_saturation, segment tie-breaks,
-metric_tol and depth_aware (each can still be set on its own).
+The options are one frozen record (`VeritasOptions`); `preset=NAME` picks a named one from PRESETS: "paper" (the
+default: every option off), "informative" (prefix, monotone, gripper_gate, hold_check, no_saturation, segment
+tie-breaks, metric_tol and depth_aware), and its measured parts "jaw-checks" and "informative-no-jaws". Options
+given beside a preset are set on top of it.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, fields, replace
 from typing import Literal
 
 import numpy as np
@@ -51,10 +54,44 @@ from veritas_core.verifiers.base import (
     register_verifier,
 )
 
+
+@dataclass(frozen=True)
+class VeritasOptions:
+    """How the verifier scores beyond alpha and tau (each option is described in this module's docstring). The
+    defaults are the paper's form; a preset is a named record of these, and a verifier's own options are set on
+    top of its preset, so "veritas:preset=informative,gripper_gate=false" is the informative form less one part."""
+
+    form: Literal["progress", "segment"] = "progress"
+    skip_ahead: bool = False
+    gripper_weight: float = 0.0
+    depth_aware: bool = False
+    prefix: bool = False
+    monotone: bool = False
+    gripper_gate: bool = False
+    hold_check: bool = False
+    no_saturation: bool = False
+    tie_break: Literal["index", "segment"] = "index"
+    metric_tol: bool = False
+    empty_opening: float = 0.06
+
+    def __post_init__(self) -> None:
+        if self.form not in ("progress", "segment"):
+            raise ValueError(f"veritas verifier form must be 'progress' or 'segment', got {self.form!r}")
+        if self.tie_break not in ("index", "segment"):
+            raise ValueError(f"veritas verifier tie_break must be 'index' or 'segment', got {self.tie_break!r}")
+
+
+_INFORMATIVE = VeritasOptions(prefix=True, monotone=True, gripper_gate=True, hold_check=True, no_saturation=True,
+                              tie_break="segment", metric_tol=True, depth_aware=True)  # fmt: skip
+# The named forms (`veritas:preset=NAME`). The informative form's parts, as measured side by side on the pixel
+# generalist (docs/findings.md): its jaw checks alone, and the rest of it without them.
 PRESETS = {
-    "informative": {"prefix": True, "monotone": True, "gripper_gate": True, "hold_check": True,
-                    "no_saturation": True, "tie_break": "segment", "metric_tol": True, "depth_aware": True},
-}  # fmt: skip
+    "paper": VeritasOptions(),
+    "informative": _INFORMATIVE,
+    "jaw-checks": VeritasOptions(gripper_gate=True, hold_check=True),
+    "informative-no-jaws": replace(_INFORMATIVE, gripper_gate=False, hold_check=False),
+}
+OPTION_NAMES = tuple(f.name for f in fields(VeritasOptions))
 EMPTY_STEPS = 2  # executed steps with the jaws closed on nothing before the grasp counts as missed
 
 
@@ -82,33 +119,19 @@ class VeritasVerifier(VerifierBase):
     needs_plan = True
     config_params = ("alpha", "tau")
 
-    def __init__(self, alpha: float = 0.5, tau: float = 20.0, form: Literal["progress", "segment"] = "progress",
-                 skip_ahead: bool = False, gripper_weight: float = 0.0, depth_aware: bool | None = None,
-                 prefix: bool | None = None, monotone: bool | None = None, gripper_gate: bool | None = None,
-                 hold_check: bool | None = None, no_saturation: bool | None = None,
-                 tie_break: Literal["index", "segment"] | None = None, metric_tol: bool | None = None,
-                 empty_opening: float = 0.06, preset: str | None = None) -> None:  # fmt: skip
+    def __init__(self, alpha: float = 0.5, tau: float = 20.0, preset: str | None = "paper", **options) -> None:
+        """`preset` names a record of PRESETS (None: the paper's form); `options` are VeritasOptions fields set on
+        top of it."""
         if not 0 <= alpha <= 1 or tau <= 0:
             raise ValueError(f"veritas verifier needs 0 <= alpha <= 1 and tau > 0, got alpha={alpha}, tau={tau}")
-        if form not in ("progress", "segment"):
-            raise ValueError(f"veritas verifier form must be 'progress' or 'segment', got {form!r}")
-        if preset is not None and preset not in PRESETS:
+        preset = "paper" if preset is None else preset
+        if preset not in PRESETS:
             raise ValueError(f"veritas verifier preset must be one of {sorted(PRESETS)}, got {preset!r}")
-        chosen = {"depth_aware": depth_aware, "prefix": prefix, "monotone": monotone, "gripper_gate": gripper_gate,
-                  "hold_check": hold_check, "no_saturation": no_saturation, "tie_break": tie_break,
-                  "metric_tol": metric_tol}  # fmt: skip
-        defaults = PRESETS.get(preset, {})
-        options = {k: v if v is not None else defaults.get(k, "index" if k == "tie_break" else False)
-                   for k, v in chosen.items()}  # fmt: skip
-        if options["tie_break"] not in ("index", "segment"):
-            raise ValueError(f"veritas verifier tie_break must be 'index' or 'segment', got {tie_break!r}")
-        self.alpha, self.tau, self.form = alpha, tau, form
-        self.skip_ahead, self.gripper_weight = skip_ahead, gripper_weight
-        self.depth_aware, self.prefix, self.monotone = options["depth_aware"], options["prefix"], options["monotone"]
-        self.gripper_gate, self.hold_check = options["gripper_gate"], options["hold_check"]
-        self.no_saturation, self.tie_break, self.metric_tol = (options["no_saturation"], options["tie_break"],
-                                                               options["metric_tol"])  # fmt: skip
-        self.empty_opening = empty_opening
+        unknown = sorted(set(options) - set(OPTION_NAMES))
+        if unknown:
+            raise ValueError(f"veritas verifier: no option {', '.join(unknown)}; options: {', '.join(OPTION_NAMES)}")
+        self.alpha, self.tau, self.preset = alpha, tau, preset
+        self.options = replace(PRESETS[preset], **options)
         self.index, self.hold, self.empty_steps = 0, 0, 0
 
     def reset(self, instruction: str, first_frame, plan: Plan | None, camera: PinholeCamera | None,
@@ -125,14 +148,14 @@ class VeritasVerifier(VerifierBase):
         heights = [w.height_m for w in waypoints]
         self.goals_3d = None
         depth = None
-        if (self.depth_aware or self.metric_tol) and all(h is not None for h in heights):
+        if (self.options.depth_aware or self.options.metric_tol) and all(h is not None for h in heights):
             goals = np.stack([camera.backproject_to_plane(np.array(w.uv), h)
                               for w, h in zip(waypoints, heights, strict=True)])  # fmt: skip
             _, depth = camera.project(goals)
             self.px_per_m = camera.focal_px / np.maximum(depth, 1e-3)  # (K,)
-            if self.depth_aware:
+            if self.options.depth_aware:
                 self.goals_3d = goals
-        if self.metric_tol and depth is not None:
+        if self.options.metric_tol and depth is not None:
             self.tol = np.array([w.tol_m * p if w.tol_m is not None else t
                                  for w, p, t in zip(waypoints, self.px_per_m, self.tol, strict=True)])  # fmt: skip
         self.tol_padded = np.append(self.tol, -1.0)
@@ -159,7 +182,7 @@ class VeritasVerifier(VerifierBase):
     @property
     def _plain(self) -> bool:
         """The paper's index rule (no option changes when a waypoint counts as reached): the padded-table path."""
-        return not (self.skip_ahead or self.gripper_gate)
+        return not (self.options.skip_ahead or self.options.gripper_gate)
 
     # -- the index rule, shared by observe (one executed point) and score (N forecast paths) -----------------------
 
@@ -185,7 +208,7 @@ class VeritasVerifier(VerifierBase):
         active = index < self.K
         d = self._distance(pixels, positions, index)
         k = np.minimum(index, self.K - 1)
-        if self.skip_ahead:
+        if self.options.skip_ahead:
             nxt = np.minimum(index + 1, self.K - 1)
             d_next = self._distance(pixels, positions, index + 1)
             skip = active & self.skippable[k] & (index + 1 < self.K) & (d >= self.tol[k]) & (d_next < self.tol[nxt])
@@ -194,7 +217,7 @@ class VeritasVerifier(VerifierBase):
             d = np.where(skip, d_next, d)
             k = np.minimum(index, self.K - 1)
         inside = active & (d < self.tol[k])
-        if self.gripper_gate and commanded_open is not None:
+        if self.options.gripper_gate and commanded_open is not None:
             inside &= ~self.has_event[k] | (commanded_open == self.event_open[k])
         hold = np.where(inside, hold + 1, 0)
         advance = inside & (hold >= self.min_hold[k])
@@ -206,19 +229,19 @@ class VeritasVerifier(VerifierBase):
         _, index, hold = self._advance(pixel[None], step.state[None, :3], np.array([self.index]),
                                        np.array([self.hold]), commanded_open)  # fmt: skip
         self.index, self.hold = int(index[0]), int(hold[0])
-        if self.hold_check and self.close_k is not None:
+        if self.options.hold_check and self.close_k is not None:
             carrying = self.close_k < self.index <= (self.open_k if self.open_k is not None else self.K)
-            empty = step.state[6] < self.empty_opening and step.action[6] < 0.5
+            empty = step.state[6] < self.options.empty_opening and step.action[6] < 0.5
             self.empty_steps = self.empty_steps + 1 if carrying and empty else 0
             if self.empty_steps >= EMPTY_STEPS:  # the jaws closed on nothing: the grasp is still to be made
                 self.index, self.hold, self.empty_steps = self.close_k, 0, 0
 
     def score(self, context: VerifierContext, chunks: np.ndarray) -> Scores:
-        if self.prefix and context.exec_horizon:
+        if self.options.prefix and context.exec_horizon:
             chunks = chunks[:, : context.exec_horizon]
         pixels, positions = forecast_pixels(self.camera, context.ee_pos, chunks)  # (N, H, 2), (N, H, 3)
         n, h = pixels.shape[:2]
-        if self.form == "segment":
+        if self.options.form == "segment":
             d = self._segment_distance(pixels)  # (N, H)
             scores = -d.mean(axis=1)
             return Scores(scores, {"mean_segment_distance_px": d.mean(axis=1), "index": self.index,
@@ -227,7 +250,7 @@ class VeritasVerifier(VerifierBase):
         hold = np.full(n, self.hold)
         mismatch = np.zeros(n)
         d = np.zeros(n)
-        fast = self._plain and self.goals_3d is None and not (self.gripper_weight and self.has_events)
+        fast = self._plain and self.goals_3d is None and not (self.options.gripper_weight and self.has_events)
         if fast:  # the paper's rule in pixels, on per-step contiguous columns (the N = 1024 hot path)
             us, vs = np.ascontiguousarray(pixels[..., 0].T), np.ascontiguousarray(pixels[..., 1].T)
             goal_u, goal_v = np.append(self.uv[:, 0], self.uv[-1, 0]), np.append(self.uv[:, 1], self.uv[-1, 1])
@@ -241,7 +264,7 @@ class VeritasVerifier(VerifierBase):
                 index, hold = index + advance, hold * ~advance
                 continue
             d, index, hold = self._advance(pixels[:, step], positions[:, step], index, hold, commanded[:, step])
-            if self.gripper_weight and self.has_events:
+            if self.options.gripper_weight and self.has_events:
                 expected_open = self.expected_open_after[np.minimum(index, self.K)]
                 # Near a pending event waypoint (within twice its tolerance) either command is fine: the event
                 # is due there, and the index only advances after min_hold frames inside the tolerance.
@@ -249,25 +272,25 @@ class VeritasVerifier(VerifierBase):
                 due = (index < self.K) & self.has_event[k] & (d < 2 * self.tol[k])
                 mismatch += np.where(due, 0.0, np.abs(commanded[:, step] - expected_open)) / h
         done = index >= self.K
-        if self.no_saturation or self.monotone:
+        if self.options.no_saturation or self.options.monotone:
             # distance at the last step to the waypoint in play (the last one once all are reached)
             d = self._distance(pixels[:, -1], positions[:, -1], index)
         proximity = np.exp(-d / self.tau)
-        if self.no_saturation and self.has_events:
+        if self.options.no_saturation and self.has_events:
             agree = 1.0 - np.abs(commanded - self.expected_open_after[self.K]).mean(axis=1)
             proximity = np.where(done, proximity * agree, proximity)
         progress = index / self.K
-        if self.monotone:
+        if self.options.monotone:
             scores = (np.minimum(index, self.K) + proximity) / self.K
-            if not self.no_saturation:
+            if not self.options.no_saturation:
                 scores = np.where(done, 1.0 + 1.0 / self.K, scores)
         else:
             scores = self.alpha * progress + (1 - self.alpha) * proximity
-            if not self.no_saturation:
+            if not self.options.no_saturation:
                 scores = np.where(done, 1.0, scores)
-        if self.gripper_weight and self.has_events:
-            scores = scores - self.gripper_weight * mismatch
-        if self.tie_break == "segment":
+        if self.options.gripper_weight and self.has_events:
+            scores = scores - self.options.gripper_weight * mismatch
+        if self.options.tie_break == "segment":
             scores = break_ties(scores, np.exp(-self._segment_distance(pixels).mean(axis=1) / self.tau))
         details = {"index_end": index, "progress": progress, "distance_px": d, "gripper_mismatch": mismatch,
                    "index": self.index, "forecast_px_end": pixels[:, -1]}  # fmt: skip
