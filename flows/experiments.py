@@ -21,7 +21,7 @@ from pathlib import Path
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
-from flows.flywheel import artifact_key, flywheel, rollout_workers, table_rows, task_runner
+from flows.flywheel import artifact_key, flywheel, rollout_workers, submit_rollouts, table_rows, task_runner
 from flows.naming import named_after
 from tasks.steps import (
     auto_subsets_task,
@@ -32,7 +32,6 @@ from tasks.steps import (
     materialise_task,
     pretrain_task,
     replay_audit_task,
-    rollouts_task,
     select_task,
     train_robomonkey_task,
     train_verifier_task,
@@ -56,9 +55,8 @@ def evaluate_conditions(config: dict, checkpoint: str, conditions: list[str],
     experiment = ExperimentConfig.model_validate(config)
     for condition in conditions:
         steer_settings(experiment, checkpoint, condition, None, {})
-    rollouts = with_results(rollouts_task, data_root_of(config))
     workers = rollout_workers(experiment)
-    futures = {c: [rollouts.submit(config, checkpoint, t, "eval", c, 0, workers) for t in experiment.sim.tasks]
+    futures = {c: [submit_rollouts(config, checkpoint, t, "eval", c, 0, workers) for t in experiment.sim.tasks]
                for c in conditions}  # fmt: skip
     return [
         b | {"label": labels.get(c, default_label(c))} for c, fs in futures.items() for b in (f.result() for f in fs)
@@ -107,9 +105,8 @@ def collection_batches(config: dict, checkpoint: str) -> list[dict]:
     """The offline data of the learned verifiers: the plain policy on the collection layouts
     (rollout.episodes_per_task per task, disjoint from the evaluation layouts), with their success labels."""
     experiment = ExperimentConfig.model_validate(config)
-    rollouts = with_results(rollouts_task, data_root_of(config))
     workers = rollout_workers(experiment)
-    futures = [rollouts.submit(config, checkpoint, t, "collect", "base", 0, workers) for t in experiment.sim.tasks]
+    futures = [submit_rollouts(config, checkpoint, t, "collect", "base", 0, workers) for t in experiment.sim.tasks]
     return [f.result() for f in futures]
 
 
@@ -118,10 +115,9 @@ def audited_collection_batches(config: dict, checkpoint: str) -> list[dict]:
     candidates at every decision (it executes the first: the plain policy's own sample) with the audit on, so the
     privileged lookahead's potential of every candidate is logged as its label. Collection layouts only."""
     experiment = ExperimentConfig.model_validate(config)
-    rollouts = with_results(rollouts_task, data_root_of(config))
     workers = rollout_workers(experiment)
     condition = str(Condition.of("first_sample", n=experiment.steer.n, audit=True))
-    futures = [rollouts.submit(config, checkpoint, t, "collect", condition, 0, workers) for t in experiment.sim.tasks]
+    futures = [submit_rollouts(config, checkpoint, t, "collect", condition, 0, workers) for t in experiment.sim.tasks]
     return [f.result() for f in futures]
 
 
@@ -278,13 +274,13 @@ def data_scaling(config: dict, checkpoint: str | None = None, command: str = "")
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     checkpoint = _base_checkpoint(config, checkpoint)
-    rollouts, select, finetune = (with_results(t, root) for t in (rollouts_task, select_task, finetune_task))
+    select, finetune = (with_results(t, root) for t in (select_task, finetune_task))
     workers, sizes = rollout_workers(experiment), list(experiment.experiments.data_sizes)
     # A larger K needs more verified successes than one flywheel round collects: collect more episodes of the
     # same kind (same layouts first, so the round's batch is a prefix of this one's layouts).
     per_task = experiment.experiments.scaling_collect_per_task or experiment.rollout.episodes_per_task
     collect = {**config, "rollout": {**config.get("rollout", {}), "episodes_per_task": per_task}}
-    collected = [f.result() for f in [rollouts.submit(collect, checkpoint, t, "collect", "steered", 0, workers)
+    collected = [f.result() for f in [submit_rollouts(collect, checkpoint, t, "collect", "steered", 0, workers)
                                       for t in experiment.sim.tasks]]  # fmt: skip
     selection = select(collect, collected[0]["store"], max(b["store_version"] for b in collected),
                        [b["batch_id"] for b in collected])  # fmt: skip

@@ -33,6 +33,7 @@ from tasks.steps import (
     materialise_task,
     pretrain_task,
     report_task,
+    rollout_part_task,
     rollouts_task,
     select_task,
     train_verifier_task,
@@ -45,7 +46,7 @@ from veritas_core.config import ExperimentConfig, config_hash, config_warnings
 from veritas_core.data.store_check import require_whole_store
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline import versions
-from veritas_core.pipeline.flywheel import pretraining_dataset
+from veritas_core.pipeline.flywheel import batch_parts, pretraining_dataset
 from veritas_core.pipeline.lineage import (
     Lineage,
     LineageConflict,
@@ -76,6 +77,22 @@ def task_runner(experiment: ExperimentConfig):
     return ThreadPoolTaskRunner(max_workers=max(experiment.rollout.workers, 1))
 
 
+def submit_rollouts(config: dict, checkpoint: str, task: str, purpose: str, condition: str, round_k: int,
+                    workers: int):  # fmt: skip
+    """Submit one batch (one sim task, one condition); its future. Under Dask the batch first fans out into jobs
+    of rollout.episodes_per_job episodes, one Dask task each, so a cluster with more workers than sim tasks uses
+    them; the batch's own task then finds every episode in the store (the same episodes as one process)."""
+    experiment = ExperimentConfig.model_validate(config)
+    root = data_root_of(config)
+    rollouts = with_results(rollouts_task, root)
+    parts = batch_parts(experiment, task, purpose, round_k) if experiment.runtime.task_runner == "dask" else 1
+    if parts == 1:
+        return rollouts.submit(config, checkpoint, task, purpose, condition, round_k, workers)
+    part = with_results(rollout_part_task, root)
+    jobs = [part.submit(config, checkpoint, task, purpose, condition, round_k, i, parts) for i in range(parts)]
+    return rollouts.submit(config, checkpoint, task, purpose, condition, round_k, workers, wait_for=jobs)
+
+
 def rollout_workers(experiment: ExperimentConfig) -> int:
     """Processes each rollout task spawns: one under the local runner; none where the runner is the parallelism."""
     return 1 if experiment.runtime.task_runner == "process" and experiment.rollout.workers > 0 else 0
@@ -95,13 +112,13 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     rounds' collection batches, whose verified successes join D_auto when flywheel.d_auto is cumulative."""
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
-    rollouts, select, materialise, finetune, report = (
-        with_results(t, root) for t in (rollouts_task, select_task, materialise_task, finetune_task, report_task)
+    select, materialise, finetune, report = (
+        with_results(t, root) for t in (select_task, materialise_task, finetune_task, report_task)
     )
     workers, tasks = rollout_workers(experiment), experiment.sim.tasks
 
     def batches(ckpt: str, purpose: str, condition: str, k: int) -> list:
-        return [rollouts.submit(config, ckpt, t, purpose, condition, k, workers) for t in tasks]
+        return [submit_rollouts(config, ckpt, t, purpose, condition, k, workers) for t in tasks]
 
     # A learned verifier (foresight) is retrained every round on every collection episode so far: the flywheel
     # improves the verifier as well as the policy. Round 1 has only the plain policy's own episodes to learn from.
@@ -345,10 +362,9 @@ def evaluate_flow(config: dict, checkpoint: str | None = None) -> dict:
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     checkpoint = checkpoint or with_results(pretrain_task, root)(config)
-    rollouts = with_results(rollouts_task, root)
     conditions = ["base"] + (["steered"] if experiment.flywheel.evaluate_steered else [])
     runner_workers = rollout_workers(experiment)
-    futures = {cond: [rollouts.submit(config, checkpoint, t, "eval", cond, 0, runner_workers)
+    futures = {cond: [submit_rollouts(config, checkpoint, t, "eval", cond, 0, runner_workers)
                       for t in experiment.sim.tasks] for cond in conditions}  # fmt: skip
     evaluated = [b | {"label": cond} for cond, fs in futures.items() for b in (f.result() for f in fs)]
     table = comparison.success_table(evaluated)

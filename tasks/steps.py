@@ -211,6 +211,33 @@ def rollouts_task(config: dict, checkpoint: str, task: str, purpose: str, condit
     return batch
 
 
+def part_key(context, parameters: dict) -> str:
+    """A batch's job is cached on the batch id and which part of it it is."""
+    p = parameters
+    return f"{batch_key(context, p)}-part{p['part']}of{p['parts']}"
+
+
+def part_run_name() -> str:
+    from prefect.runtime import task_run
+
+    p = task_run.parameters
+    suffix = f"#{p['part'] + 1}/{p['parts']}"
+    return short_rollout_name(p)[: 60 - len(suffix)] + suffix
+
+
+@task(name="rollout-part", task_run_name=part_run_name, **{**CACHED, "cache_key_fn": part_key})
+def rollout_part_task(config: dict, checkpoint: str, task: str, purpose: str, condition: str, round_k: int,
+                      part: int, parts: int) -> dict:  # fmt: skip
+    """One job of a batch (its episodes part, part + parts, ...), run where the task runner put it (a Dask
+    worker): the batch's rollouts task then finds them all in the store."""
+    result = flywheel.rollout_part(_config(config), checkpoint, task, purpose=purpose, condition=condition,
+                                   round_k=round_k, root=data_root_of(config), part=part, parts=parts,
+                                   on_progress=progress_log())  # fmt: skip
+    say(f"{purpose} {condition} on {task}, part {part + 1} of {parts}: {result['ran']} of {result['episodes']} "
+        f"episodes run; batch {result['batch_id']}")  # fmt: skip
+    return result
+
+
 @task(name="select", **CACHED)
 def select_task(config: dict, store: str, store_version: int, batch_ids: list[str]) -> dict:
     selection = flywheel.select(store, store_version, sorted(batch_ids), _config(config).flywheel.selection_rule,

@@ -283,7 +283,9 @@ def test_a_flywheel_killed_during_rollouts_resumes_without_duplicates(harness, t
     assert "## Trace overlays" in report.read_text() and list((report.parent / "overlays").glob("*.png"))
 
 
-def test_rollouts_fan_out_on_a_dask_cluster_bound_to_localhost(harness, tiny_pretrain, tmp_path, monkeypatch):
+def test_rollouts_fan_out_in_episode_jobs_on_a_dask_cluster_bound_to_localhost(
+    harness, tiny_pretrain, tmp_path, monkeypatch
+):
     from distributed import LocalCluster
     from prefect.settings import PREFECT_API_URL
 
@@ -306,7 +308,20 @@ def test_rollouts_fan_out_on_a_dask_cluster_bound_to_localhost(harness, tiny_pre
     table = result["success"]
     assert set(table) == {"base", "steered"} and len(workers) == 2
     assert all(table[c][t]["trials"] == 2 for c in table for t in ("stack_cube", "carrot_on_plate"))
-    assert len(EpisodeStore(tmp_path / "store").episodes()) == 2 * 2 * 2  # 2 conditions x 2 tasks x 2 episodes
+    on_dask = EpisodeStore(tmp_path / "store").episodes(frames=False).to_pylist()
+    assert len(on_dask) == 2 * 2 * 2  # 2 conditions x 2 tasks x 2 episodes
+    # episode-level jobs: each batch of 2 episodes ran as 2 Dask tasks of rollout.episodes_per_job = 1, so the 4
+    # batches were 8 jobs over the 2 workers, more jobs than sim tasks
+    parts = sorted(p.name for p in (tmp_path / "locks").glob("*.part*of2.lock"))
+    assert len(parts) == 8, parts
+    # the same episodes as the local runner: ids, outcomes and lengths
+    local_root = tmp_path / "local"
+    local = tiny_flywheel(local_root, generator={"kind": "lerobot", "checkpoint": checkpoint})
+    evaluate_flow(local, checkpoint)
+    on_local = EpisodeStore(local_root / "store").episodes(frames=False).to_pylist()
+    assert {(e["episode_id"], e["success"], e["length"]) for e in on_dask} == {
+        (e["episode_id"], e["success"], e["length"]) for e in on_local
+    }
 
 
 def test_schedule_validates_the_cron_and_needs_a_server(tmp_path, monkeypatch):

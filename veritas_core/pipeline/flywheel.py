@@ -47,6 +47,50 @@ def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: s
                          "code": rollout_code(settings.verifier, settings.audit)})  # fmt: skip
 
 
+def batch_parts(config: ExperimentConfig, task: str, purpose: str, round_k: int, repeat: int = 0) -> int:
+    """How many jobs of rollout.episodes_per_job episodes a batch splits into: the tasks a task runner that is
+    the parallelism itself (Dask) fans a batch out to, so a cluster with more workers than sim tasks uses them."""
+    specs = batch_specs(config, task, purpose, round_k, repeat)
+    return max(1, -(-len(specs) // config.rollout.episodes_per_job))
+
+
+def rollout_part(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: str, condition: str,
+                 round_k: int, root: Path, part: int, parts: int, repeat: int = 0,
+                 on_progress=None) -> dict:  # fmt: skip
+    """Job `part` of `parts` of a batch (its episodes part, part + parts, ...), run in this process into the store
+    under the batch's id, skipping its episodes already there. The whole batch (`rollouts`) then finds every
+    episode in the store and runs none: the same episodes as one process running the batch, whatever ran them."""
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.steering.batch import run_batch
+
+    if not 0 <= part < parts:
+        raise ValueError(f"part {part} of {parts}: expected 0 <= part < parts")
+    store = EpisodeStore(Path(root) / "store")
+    batch_id, settings = _batch_settings(config, checkpoint, task, purpose, condition, round_k, root, repeat)
+    specs = batch_specs(config, task, purpose, round_k, repeat)[part::parts]
+    with exclusive(Path(root) / "locks" / f"{batch_id}.part{part}of{parts}.lock"):
+        done = {(r["label"], r["sample_seed"]) for r in batch_rows(store, [batch_id])}
+        todo = [s for s in specs if (s.label, s.sample_seed) not in done]
+        if todo:
+            counted = (lambda what, n, total: on_progress(f"{purpose} {condition} {task} part {part + 1}/{parts} "
+                                                          f"{what}", n, total)) if on_progress else None  # fmt: skip
+            run_batch(settings, todo, store, workers=0, per_job=len(todo), on_progress=counted)
+    return {"batch_id": batch_id, "part": part, "parts": parts, "episodes": len(specs), "ran": len(todo)}
+
+
+def _batch_settings(config: ExperimentConfig, checkpoint: str, task: str, purpose: str, condition: str,
+                    round_k: int, root: Path, repeat: int):  # fmt: skip
+    """A batch's id and the settings its episodes run under (refused here if it would collect privileged)."""
+    batch_id = rollout_key(config, checkpoint, task, purpose, condition, round_k, repeat)
+    split = "train" if purpose == "collect" else ("test" if config.evaluate.split == "test" else "eval")
+    meta = {"config_hash": config_hash(config), "checkpoint_id": checkpoint_id(checkpoint), "round": round_k,
+            "split": split, "batch_id": batch_id}  # fmt: skip
+    settings = replace(steer_settings(config, str(checkpoint), condition, str(Path(root) / "mcap"), meta),
+                       data_root=str(root))  # fmt: skip
+    refuse_privileged_collection(config, settings, purpose, condition)
+    return batch_id, settings
+
+
 def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: str, condition: str, round_k: int,
              root: Path, workers: int = 1, repeat: int = 0, on_progress=None) -> dict:  # fmt: skip
     """Run one batch into `<root>/store` (skipping its episodes already there); its summary. Every episode of
@@ -55,13 +99,7 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
     from veritas_core.steering.batch import run_batch
 
     store = EpisodeStore(Path(root) / "store")
-    batch_id = rollout_key(config, checkpoint, task, purpose, condition, round_k, repeat)
-    split = "train" if purpose == "collect" else ("test" if config.evaluate.split == "test" else "eval")
-    meta = {"config_hash": config_hash(config), "checkpoint_id": checkpoint_id(checkpoint), "round": round_k,
-            "split": split, "batch_id": batch_id}  # fmt: skip
-    settings = replace(steer_settings(config, str(checkpoint), condition, str(Path(root) / "mcap"), meta),
-                       data_root=str(root))  # fmt: skip
-    refuse_privileged_collection(config, settings, purpose, condition)
+    batch_id, settings = _batch_settings(config, checkpoint, task, purpose, condition, round_k, root, repeat)
     specs = batch_specs(config, task, purpose, round_k, repeat)
     with exclusive(Path(root) / "locks" / f"{batch_id}.lock"):  # the same batch asked twice at once runs once
         done = {(r["label"], r["sample_seed"]) for r in batch_rows(store, [batch_id])}
