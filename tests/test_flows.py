@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from conftest import TINY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -211,6 +212,68 @@ apply_project_env()
 from flows.flywheel import flywheel
 flywheel(json.loads(sys.argv[1]))
 """
+
+
+# LeRobot's ACT and diffusion, small and from scratch (no hub weights), on what a policy trained elsewhere reads:
+# a camera named its own way, the robot's state and the action; no project environment state.
+FOREIGN_CAMERA = "observation.images.top"
+FOREIGN_POLICIES = {
+    "act": {"type": "act", "chunk_size": "8", "n_action_steps": "8", "dim_model": "64", "n_heads": "2",
+            "dim_feedforward": "128", "n_encoder_layers": "1", "n_vae_encoder_layers": "1", "latent_dim": "8",
+            "pretrained_backbone_weights": "null"},
+    "diffusion": {"type": "diffusion", "n_obs_steps": "1", "horizon": "16", "n_action_steps": "8",
+                  "drop_n_last_frames": "8", "down_dims": "[32,64]", "noise_scheduler_type": "DDIM",
+                  "num_inference_steps": "4", "pretrained_backbone_weights": "null"},
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", sorted(FOREIGN_POLICIES))
+def test_a_camera_and_state_policy_trained_elsewhere_runs_a_whole_round(harness, tiny_pretrain, tmp_path, kind):
+    """ACT and diffusion, trained by plain lerobot-train on an export that holds only a camera (under a key of
+    its own), state and action, with no veritas_encoder.json anywhere, run one whole flywheel round: steered
+    collection, D_auto with what they read, a lerobot-train fine-tune, evaluation and the report."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from flows.flywheel import flywheel
+    from veritas_core.data.export import export_lerobot
+    from veritas_core.data.selection import Selection
+    from veritas_core.data.store import EpisodeStore
+    from veritas_core.generators.demos import OBS_ENV_STATE
+    from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
+    from veritas_core.pipeline.flywheel import checkpoint_cameras
+    from veritas_core.steering.batch import SteerSettings, run_batch
+    from veritas_core.steering.specs import collection_episodes
+
+    source = tmp_path / "elsewhere"
+    store = EpisodeStore(source / "store")
+    settings = SteerSettings(str(tiny_pretrain[2].checkpoint), 2, 4, "first_sample", {}, {"kind": "offline"},
+                             meta={"round": 0, "split": "train"})  # fmt: skip
+    run_batch(settings, collection_episodes("stack_cube", 2, 810_000), store, workers=0)
+    ids = tuple(sorted(store.episodes().column("episode_id").to_pylist()))
+    export = export_lerobot(store, Selection("elsewhere", store.version(), "all", {}, ids), None, source,
+                            images="video", image_keys=(FOREIGN_CAMERA,))  # fmt: skip
+    features = LeRobotDataset(f"local/{export.name}", root=export).meta.features
+    assert OBS_ENV_STATE not in features and FOREIGN_CAMERA in features
+    assert json.loads((export / "veritas_export.json").read_text())["encoder"] is None  # no encoder to find
+    run = TrainRun(export, f"local/{export.name}", source / "train", steps=2, batch_size=2, lr=1e-4, num_workers=0,
+                   policy_args=FOREIGN_POLICIES[kind])  # fmt: skip
+    model = run_lerobot_train(run, source / "train.log")
+    assert checkpoint_cameras(model) == [FOREIGN_CAMERA] and not list(model.parent.parent.rglob("veritas_encoder.json"))
+
+    config = tiny_flywheel(tmp_path / "data", generator={"kind": "lerobot", "checkpoint": str(model)},
+                           sim={"tasks": ["stack_cube"]}, rollout={"episodes_per_task": 1},
+                           evaluate={"episodes_per_task": 1}, finetune={"mix_pretrain_fraction": 0.0},
+                           flywheel={"rounds": 1, "lineage": f"foreign-{kind}"})  # fmt: skip
+    result = flywheel(config)
+    summary = json.loads((Path(result["rounds"][0]["report"]).parent / "summary.json").read_text())
+    trained_on = Path(summary["dataset"]["dataset"])
+    features = LeRobotDataset(f"local/{trained_on.name}", root=trained_on).meta.features
+    assert FOREIGN_CAMERA in features and OBS_ENV_STATE not in features  # D_auto holds what the policy reads
+    tuned = Path(result["checkpoint"])
+    assert checkpoint_cameras(tuned) == [FOREIGN_CAMERA] and json.loads((tuned / "config.json").read_text())[
+        "type"] == kind  # fmt: skip
+    assert set(summary["eval"]) >= {"base", "steered", "fine-tuned", "fine-tuned + steered"}
+    assert Path(result["rounds"][0]["report"]).is_file()
 
 
 def test_a_flywheel_round_fine_tunes_a_camera_policy_on_its_own_frames(harness, tiny_pretrain, tiny_camera_diffusion):

@@ -58,6 +58,12 @@ app.add_typer(export_app, name="export")
 SPLIT_HELP = "train (the collection episodes), eval, test or all: evaluation and test episodes only when asked"
 
 
+CAMERA_STATE_HELP = (
+    "camera, state and action only: no project environment state and no encoder (for ACT, "
+    "diffusion or a VLA trained on the camera); needs --images"
+)
+
+
 @export_app.command("lerobot")
 def export_lerobot_command(
     config: ConfigPath,
@@ -71,11 +77,17 @@ def export_lerobot_command(
     checkpoint: Annotated[Path | None, typer.Option(help="checkpoint whose encoder defines the features")] = None,
     out: Annotated[Path | None, typer.Option(help="data root for the dataset (default: the config's)")] = None,
     images: Annotated[str, typer.Option(help="camera frames: none, image (PNG in Parquet) or video (MP4)")] = "none",
+    camera_state: Annotated[bool, typer.Option("--camera-state", help=CAMERA_STATE_HELP)] = False,
+    camera_key: Annotated[str, typer.Option(help="the camera's feature name in the dataset")] = (
+        "observation.images.front"
+    ),
     json_out: JsonFlag = False,
 ) -> None:
     """A store selection -> a finalized LeRobot v3 dataset named by the selection hash (reused when complete),
     with its card (README.md: features, rate, where its episodes come from, the policy settings that fit). By
-    default the collection episodes only: evaluation and test episodes are the layouts a policy is judged on."""
+    default the collection episodes only: evaluation and test episodes are the layouts a policy is judged on.
+    `--camera-state` leaves out the project's environment state: what a policy reading only a camera and
+    proprioception trains on, with no encoder file needed anywhere."""
     from veritas_core.data.export import ExportError, export_lerobot
     from veritas_core.data.selection import select_episodes
     from veritas_core.data.store import EpisodeStore
@@ -93,10 +105,10 @@ def export_lerobot_command(
     episode_store = EpisodeStore(store or root / "store")
     selection = select_episodes(episode_store, rule=rule, version=version, rounds=round_, tasks=task,
                                 split=None if split == "all" else split)  # fmt: skip
-    encoder = FeatureEncoder.load(checkpoint or resolve_checkpoint(experiment))
+    encoder = None if camera_state else FeatureEncoder.load(checkpoint or resolve_checkpoint(experiment))
     try:
         path = export_lerobot(episode_store, selection, encoder, root, images=images,
-                              actions=experiment.flywheel.action_labels)  # fmt: skip
+                              actions=experiment.flywheel.action_labels, image_keys=(camera_key,))  # fmt: skip
     except ExportError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None

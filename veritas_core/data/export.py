@@ -102,49 +102,63 @@ def chosen_chunks(rows: list[dict]) -> list[tuple[int, np.ndarray]]:
     return out
 
 
-def auto_dataset_name(selection_id: str, images: str = "none", actions: str = "executed") -> str:
+def auto_dataset_name(selection_id: str, images: str = "none", actions: str = "executed",
+                      camera_state_keys: tuple[str, ...] | None = None) -> str:  # fmt: skip
     """Named by the selection and by how its episodes are cut and labelled: a dataset exported under another rule
-    is never reused for this one."""
+    is never reused for this one. `camera_state_keys`: a camera-and-state dataset's image keys."""
     recipe = {"selection": selection_id, "idle_tail": IDLE_TAIL}
     if actions != "executed":  # executed datasets keep the names they had before labels were a choice
         recipe |= {"actions": actions, "window": DENOISE_WINDOW}
+    if camera_state_keys is not None:  # the datasets with the project's environment state keep their names
+        recipe |= {"camera_state": list(camera_state_keys)}
     recipe = content_hash(recipe)
     return f"auto-{recipe}" + ("" if images == "none" else f"-{images}")
 
 
-def export_lerobot(store, selection, encoder: FeatureEncoder, root: Path, *, repo_prefix: str = "local",
-                   images: str = "none", actions: str = "executed") -> Path:  # fmt: skip
+def export_lerobot(store, selection, encoder: FeatureEncoder | None, root: Path, *, repo_prefix: str = "local",
+                   images: str = "none", actions: str = "executed",
+                   image_keys: tuple[str, ...] = (IMAGE_KEY,)) -> Path:  # fmt: skip
     """The LeRobot dataset of `selection` (a `selection.Selection`), built once and reused; `actions` is one of
-    ACTION_LABELS."""
+    ACTION_LABELS. Without an `encoder` it holds camera, state and action only (no project environment state,
+    no encoder to ship beside it): what a policy trained elsewhere on a camera and proprioception reads, its
+    frame under each of `image_keys`."""
     if images not in IMAGE_MODES:
         raise ExportError(f"unknown image mode {images!r}; modes: {', '.join(IMAGE_MODES)}")
+    if encoder is None and images == "none":
+        raise ExportError("a dataset without the environment state needs the camera: images image or video")
     if actions not in ACTION_LABELS:
         raise ExportError(f"unknown action labels {actions!r}; labels: {', '.join(ACTION_LABELS)}")
     if not selection.episode_ids:
         raise ExportError(
             f"selection {selection.selection_id} ({selection.rule}) holds no episodes: nothing to train on"
         )
-    name = auto_dataset_name(selection.selection_id, images, actions)
+    keys = tuple(image_keys) if images != "none" else ()
+    name = auto_dataset_name(selection.selection_id, images, actions, keys if encoder is None else None)
     final = Path(root) / "lerobot" / name
     repo_id = f"{repo_prefix}/{name}"
+    env_dim = encoder.dim if encoder is not None else None
 
     def build(target: Path) -> None:
         demos, frames = _selected_episodes(store, selection, encoder, images, actions)
         lineage = {"selection": selection.to_dict() | {"judged": None}, "store": str(store.root),
-                   "encoder": encoder.to_dict(), "images": images, "actions": actions}  # fmt: skip
+                   "encoder": encoder.to_dict() if encoder is not None else None, "images": images,
+                   "actions": actions}  # fmt: skip
+        if encoder is None or (keys and keys != (IMAGE_KEY,)):
+            lineage["image_keys"] = list(keys)
         rows = {r["episode_id"]: r for r in store.episodes(selection.store_version, frames=False).to_pylist()}
-        card = dataset_card(repo_id, demos, [rows[i] for i in selection.episode_ids], selection, encoder.dim,
-                            images, actions, frames[0][0].shape if images != "none" else None)  # fmt: skip
+        card = dataset_card(repo_id, demos, [rows[i] for i in selection.episode_ids], selection, env_dim,
+                            images, actions, frames[0][0].shape if images != "none" else None, keys)  # fmt: skip
         files = {LINEAGE_FILE: json.dumps(lineage, indent=2).encode(), CARD_FILE: card.encode()}
-        write_dataset(target, demos, repo_id, encoder.dim, frames=frames if images != "none" else None, mode=images,
-                      files=files)  # fmt: skip
+        write_dataset(target, demos, repo_id, env_dim, frames=frames if images != "none" else None, mode=images,
+                      files=files, image_keys=keys or (IMAGE_KEY,))  # fmt: skip
 
     build_once(final, build, complete=is_dataset)
     return final
 
 
-def dataset_card(repo_id: str, demos: list[Demo], rows: list[dict], selection, env_dim: int, images: str,
-                 actions: str, image_shape: tuple | None) -> str:  # fmt: skip
+def dataset_card(repo_id: str, demos: list[Demo], rows: list[dict], selection, env_dim: int | None, images: str,
+                 actions: str, image_shape: tuple | None,
+                 image_keys: tuple[str, ...] = (IMAGE_KEY,)) -> str:  # fmt: skip
     """The dataset's README.md, as a LeRobot dataset on the Hub carries one: its features with shapes, the rate,
     the camera, where its episodes come from (rounds, splits, checkpoints, the selection rule, the store version),
     and the policy settings its short episodes allow (a chunk longer than an episode leaves nothing to train on)."""
@@ -158,8 +172,10 @@ def dataset_card(repo_id: str, demos: list[Demo], rows: list[dict], selection, e
                 (OBS_ENV_STATE, "float32", f"({env_dim},)", "the camera's object detections, computed by the "
                  "encoder saved beside the checkpoint (a policy that reads only camera and state ignores it)"),
                 (ACTION, "float32", "(7,)", f"end-effector motion deltas (6), jaw command (1); {actions}")]  # fmt: skip
+    if env_dim is None:  # camera, state and action only
+        features = [f for f in features if f[0] != OBS_ENV_STATE]
     if image_shape is not None:
-        features.append((IMAGE_KEY, images, str(tuple(image_shape)), "the front camera, RGB"))
+        features += [(key, images, str(tuple(image_shape)), "the front camera, RGB") for key in image_keys]
     where = Counter((r.get("split"), r.get("round"), r.get("checkpoint_id")) for r in rows)
     chunk = max(1, min(shortest - 1, 50))
     if actions == "chosen":
@@ -193,7 +209,7 @@ def dataset_card(repo_id: str, demos: list[Demo], rows: list[dict], selection, e
     return "\n".join(lines)
 
 
-def _selected_episodes(store, selection, encoder: FeatureEncoder, images: str, actions: str):
+def _selected_episodes(store, selection, encoder: FeatureEncoder | None, images: str, actions: str):
     """The selection's episodes as Demos (cut by training_length, labelled by `actions`), with their frames."""
     episodes = {r["episode_id"]: r for r in store.episodes(selection.store_version, frames=False).to_pylist()}
     steps = store.steps(list(selection.episode_ids), selection.store_version).to_pylist()
@@ -208,7 +224,7 @@ def _selected_episodes(store, selection, encoder: FeatureEncoder, images: str, a
         rows = rows[: training_length(ep)]
         rgb = [decode_png(r["frame_png"]) for r in rows]
         states = np.array([r["state"] for r in rows])
-        env_states = np.stack([
+        env_states = np.zeros((len(rows), 0)) if encoder is None else np.stack([
             encoder.environment_state(image, ep["instruction"], np.asarray(r["state"][:3]))
             for image, r in zip(rgb, rows, strict=True)
         ])  # fmt: skip

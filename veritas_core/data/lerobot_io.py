@@ -38,19 +38,27 @@ def is_dataset(path: Path) -> bool:
     return (meta / "info.json").is_file() and any((meta / "episodes").rglob("*.parquet"))
 
 
-def dataset_features(env_state_dim: int) -> dict:
-    return {
+def dataset_features(env_state_dim: int | None) -> dict:
+    """State, the project's environment state (left out when `env_state_dim` is None: a dataset for a policy
+    that reads only camera and state) and action."""
+    features = {
         OBS_STATE: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
         OBS_ENV_STATE: {"dtype": "float32", "shape": (env_state_dim,), "names": None},
         ACTION: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
     }
+    if env_state_dim is None:
+        del features[OBS_ENV_STATE]
+    return features
 
 
-def write_dataset(target: Path, episodes: list[Demo], repo_id: str, env_state_dim: int, *,
+def write_dataset(target: Path, episodes: list[Demo], repo_id: str, env_state_dim: int | None, *,
                   frames: list[list[np.ndarray]] | None = None, mode: str = "none",
-                  files: dict[str, bytes] | None = None) -> Path:  # fmt: skip
+                  files: dict[str, bytes] | None = None,
+                  image_keys: tuple[str, ...] = (IMAGE_KEY,)) -> Path:  # fmt: skip
     """`episodes` (with their camera frames unless mode is none) as a finalized LeRobot v3 dataset at `target`,
-    which must not exist; `files` ({relative path: bytes}) are written inside it too (lineage, labels)."""
+    which must not exist; `files` ({relative path: bytes}) are written inside it too (lineage, labels). The frame
+    goes under each of `image_keys` (the suite has one camera; a policy names it as it was trained to); without
+    `env_state_dim` the dataset holds camera, state and action only."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     if mode not in IMAGE_MODES:
@@ -60,15 +68,18 @@ def write_dataset(target: Path, episodes: list[Demo], repo_id: str, env_state_di
     features = dataset_features(env_state_dim)
     if mode != "none":
         h, w, c = frames[0][0].shape
-        features[IMAGE_KEY] = {"dtype": mode, "shape": (h, w, c), "names": ["height", "width", "channels"]}
+        for key in image_keys:
+            features[key] = {"dtype": mode, "shape": (h, w, c), "names": ["height", "width", "channels"]}
     dataset = LeRobotDataset.create(repo_id, fps=FPS, features=features, root=Path(target), robot_type=ROBOT_TYPE,
                                     use_videos=mode == "video")  # fmt: skip
     for i, ep in enumerate(episodes):
         for t, (state, env_state, action) in enumerate(zip(ep.states, ep.env_states, ep.actions, strict=True)):
-            frame = {OBS_STATE: state.astype(np.float32), OBS_ENV_STATE: env_state.astype(np.float32),
-                     ACTION: action.astype(np.float32), "task": ep.instruction}  # fmt: skip
+            frame = {OBS_STATE: state.astype(np.float32), ACTION: action.astype(np.float32), "task": ep.instruction}
+            if env_state_dim is not None:
+                frame[OBS_ENV_STATE] = env_state.astype(np.float32)
             if mode != "none":
-                frame[IMAGE_KEY] = frames[i][t]
+                for key in image_keys:
+                    frame[key] = frames[i][t]
             dataset.add_frame(frame)
         dataset.save_episode()
     dataset.finalize()

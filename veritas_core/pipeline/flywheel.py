@@ -23,6 +23,7 @@ from veritas_core.analysis.stats import rate_with_interval
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.data.store import batch_rows
+from veritas_core.generators.demos import OBS_ENV_STATE
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline.versions import checkpoint_id, rollout_code
 from veritas_core.staging import exclusive
@@ -196,16 +197,34 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
 
     selection, store_root = load_selection(selection_path)
     encoder, looked = find_encoder(Path(checkpoint))
-    if encoder is None:
-        raise ValueError(f"{checkpoint}: no veritas_encoder.json to compute D_auto's features (looked at: "
-                         f"{'; '.join(looked)})")  # fmt: skip
     cameras = checkpoint_cameras(checkpoint)
+    labels = config.flywheel.action_labels
+    store = EpisodeStore(store_root)
+    if encoder is None:
+        # A policy trained elsewhere on a camera and proprioception (ACT, diffusion, a VLA): D_auto holds what it
+        # reads, camera, state and action, its frame under each camera key it was trained with (the suite has one
+        # camera, which the generator adapter gives it under those keys too), and no encoder is needed.
+        inputs = json.loads((Path(checkpoint) / "config.json").read_text()).get("input_features") or {}
+        if OBS_ENV_STATE in inputs or not cameras:
+            need = (
+                f"it reads {OBS_ENV_STATE}, which only a veritas_encoder.json computes"
+                if OBS_ENV_STATE in inputs
+                else "it reads no camera, and without one the state alone says nothing of the scene"
+            )
+            raise ValueError(f"{checkpoint}: no veritas_encoder.json to compute D_auto's features and {need} (looked "
+                             f"at: {'; '.join(looked)})")  # fmt: skip
+        images = "video" if config.flywheel.export_images == "none" else config.flywheel.export_images
+        auto = export_lerobot(store, selection, None, Path(root), images=images, actions=labels,
+                              image_keys=tuple(cameras))  # fmt: skip
+        result = {"auto": str(auto), "dataset": str(auto), "with_images": str(auto),
+                  "episodes": len(selection.episode_ids)}  # fmt: skip
+        if config.finetune.mix_pretrain_fraction > 0:
+            pretraining_dataset(config, checkpoint)  # refused, naming finetune.mix_dataset
+        return result
     unknown = [c for c in cameras if c != IMAGE_KEY]
     if unknown:
         raise ValueError(f"{checkpoint} reads cameras this suite does not record ({', '.join(unknown)}); the store "
                          f"keeps {IMAGE_KEY}")  # fmt: skip
-    labels = config.flywheel.action_labels
-    store = EpisodeStore(store_root)
     auto = export_lerobot(store, selection, encoder, Path(root), actions=labels)
     result = {"auto": str(auto), "dataset": str(auto), "episodes": len(selection.episode_ids)}
     images = "video" if cameras and config.flywheel.export_images == "none" else config.flywheel.export_images
