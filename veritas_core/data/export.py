@@ -28,7 +28,7 @@ from veritas_core.data.lerobot_io import (
     read_frames,
     write_dataset,
 )
-from veritas_core.generators.demos import IDLE_TAIL, Demo
+from veritas_core.dataset_format import ACTION, FPS, IDLE_TAIL, OBS_ENV_STATE, OBS_STATE, Demo
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.hashing import content_hash
 from veritas_core.images import decode_png
@@ -163,8 +163,6 @@ def dataset_card(repo_id: str, demos: list[Demo], rows: list[dict], selection, e
     the camera, where its episodes come from (rounds, splits, checkpoints, the selection rule, the store version),
     and the policy settings its short episodes allow (a chunk longer than an episode leaves nothing to train on)."""
     from collections import Counter
-
-    from veritas_core.generators.demos import ACTION, FPS, OBS_ENV_STATE, OBS_STATE
 
     lengths = sorted(len(d.actions) for d in demos)
     shortest, median = lengths[0], lengths[len(lengths) // 2]

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from veritas_core.dataset_format import ACTION, FPS, OBS_ENV_STATE, OBS_STATE, Demo
 from veritas_core.envs.base import ACTION_NAMES, STATE_NAMES
-from veritas_core.generators.demos import ACTION, FPS, OBS_ENV_STATE, OBS_STATE, Demo
 
 IMAGE_KEY = "observation.images.front"
 # "none": the embedded policy's inputs only (smallest, what fine-tuning reads); "image": plus the camera frame per

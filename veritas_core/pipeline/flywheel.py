@@ -23,7 +23,7 @@ from veritas_core.analysis.stats import rate_with_interval
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.data.store import batch_rows
-from veritas_core.generators.demos import OBS_ENV_STATE
+from veritas_core.dataset_format import OBS_ENV_STATE
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline.versions import checkpoint_id, rollout_code
 from veritas_core.staging import exclusive
