@@ -10,7 +10,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from flows.campaigns.faults import (
+from flows.campaigns.fuzz import (
     _value_at,
     config_leaves,
     config_sections,
@@ -26,7 +26,7 @@ BASE, WITH_CORPUS = fuzz_bases()
 
 
 def check(tmp_path, raw: dict, changed: tuple[str, ...]) -> None:
-    """Rejected naming the key, or accepted and usable: flows.campaigns.faults.try_config raises FuzzCrash otherwise."""
+    """Rejected naming the key, or accepted and usable: flows.campaigns.fuzz.try_config raises FuzzCrash otherwise."""
     assert try_config(tmp_path / "fuzz.yaml", raw, changed) in ("rejected", "accepted")
 
 

@@ -230,12 +230,12 @@ def test_two_data_roots_built_by_one_command_hold_the_same_episodes_and_verifier
     experiment = ExperimentConfig.model_validate(tiny(tmp_path) | settings)
     built = []
     retuned = experiment.model_copy(update={"finetune": experiment.finetune.model_copy(update={"lr": 3e-4})})
-    for name, experiment in (("one", experiment), ("two", retuned)):
+    for name, run_config in (("one", experiment), ("two", retuned)):
         root = tmp_path / name
-        batch = flywheel.rollouts(experiment, checkpoint, "stack_cube", purpose="collect",
+        batch = flywheel.rollouts(run_config, checkpoint, "stack_cube", purpose="collect",
                                   condition="first_sample:n=2,audit=true", round_k=1, root=root, workers=0)  # fmt: skip
         rows = EpisodeStore(root / "store").episodes(frames=False).to_pylist()
-        model = flywheel.train_learned_verifier(experiment, "counterfactual", str(root / "store"),
+        model = flywheel.train_learned_verifier(run_config, "counterfactual", str(root / "store"),
                                                 batch["store_version"], [batch["batch_id"]], root)  # fmt: skip
         digest = hashlib.sha256((root / model["model"]).read_bytes()).hexdigest()
         built.append(({(r["episode_id"], r["success"], r["length"]) for r in rows}, model["model"], digest))

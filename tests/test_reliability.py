@@ -143,15 +143,15 @@ def test_a_flywheel_outlives_its_prefect_server_restarting(tmp_path):
 def test_the_reliability_page_shows_the_committed_campaign_summaries():
     """docs/reliability.md's generated tables are markdown() of results/reliability/*.json: no count typed by
     hand, and the committed campaigns met their targets."""
-    from flows.campaigns import faults
     from flows.campaigns import kills as campaign
+    from flows.campaigns import page as faults_page
     from flows.cli.reliability import BEGIN, END, SUMMARY_BEGIN, SUMMARY_END
 
     page = (ROOT / "docs" / "reliability.md").read_text()
     found = {name: json.loads((ROOT / "results" / "reliability" / f"{name}.json").read_text())
              for name in ("kills", "damage", "outages", "fuzz")}  # fmt: skip
     assert page.split(BEGIN, 1)[1].split(END, 1)[0] == f"\n{campaign.markdown(found['kills'])}\n"
-    assert page.split(SUMMARY_BEGIN, 1)[1].split(SUMMARY_END, 1)[0] == f"\n{faults.markdown(**found)}\n"
+    assert page.split(SUMMARY_BEGIN, 1)[1].split(SUMMARY_END, 1)[0] == f"\n{faults_page.markdown(**found)}\n"
     kills, damage, outages, fuzz = found.values()
     assert kills["kills_tried"] >= 20 and kills["episodes_lost"] == kills["episodes_duplicated"] == 0
     assert damage["undetected"] == [] and damage["episodes_lost"] == 0
@@ -181,7 +181,7 @@ def small_root(tiny_pretrain, tmp_path):
 def test_every_damage_case_is_detected_naming_the_file_and_no_committed_episode_is_lost(small_root, tmp_path):
     """`veritas reliability damage`'s cases on a small root (lerobot-train on a full disk is the campaign's:
     test_staging injects it here)."""
-    from flows.campaigns.faults import DAMAGE_CASES, damage_cases
+    from flows.campaigns.damage import DAMAGE_CASES, damage_cases
 
     cases = [name for name in DAMAGE_CASES if name != "full disk during lerobot-train"]
     summary = damage_cases(small_root, tmp_path / "work", cases=cases, on_event=lambda line: None)

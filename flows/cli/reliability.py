@@ -79,8 +79,9 @@ def damage(
     check, repair where safe. Exit 1 if a case goes undetected or a committed episode is lost."""
     import subprocess
 
-    from flows.campaigns.faults import damage_cases, markdown
+    from flows.campaigns.damage import damage_cases
     from flows.campaigns.kills import _command
+    from flows.campaigns.page import markdown
 
     say = (lambda line: typer.echo(line, err=True)) if json_out else typer.echo
     with tempfile.TemporaryDirectory(prefix="veritas-damage-") as tmp:
@@ -110,7 +111,8 @@ def outages(
     """Two-round flywheels whose VLM endpoint (a local stand-in serving the offline planner's answers) dies and
     comes back, or answers HTTP 500 for a minute, mid-collection, and whose Prefect server restarts mid-flow.
     Exit 1 unless every run finishes with its episodes whole."""
-    from flows.campaigns.faults import markdown, outage_cases
+    from flows.campaigns.outages import outage_cases
+    from flows.campaigns.page import markdown
 
     say = (lambda line: typer.echo(line, err=True)) if json_out else typer.echo
     with tempfile.TemporaryDirectory(prefix="veritas-outages-") as tmp:
@@ -132,7 +134,8 @@ def fuzz(
 ) -> None:
     """Fuzz the config schema (hypothesis): each config must be rejected naming its dotted key, or accepted and
     usable by what runs first. Exit 1 on any crash."""
-    from flows.campaigns.faults import fuzz_configs, markdown
+    from flows.campaigns.fuzz import fuzz_configs
+    from flows.campaigns.page import markdown
 
     with tempfile.TemporaryDirectory(prefix="veritas-fuzz-") as tmp:
         summary = fuzz_configs(Path(tmp), examples=examples, seed=seed)
@@ -157,14 +160,14 @@ def _replace_block(text: str, begin: str, end: str, body: str) -> str:
 def page(results: Annotated[Path, typer.Option(help="folder of the campaigns' summaries")] = RESULTS) -> None:
     """Rewrite docs/reliability.md's generated tables from the committed summaries (kills, damage, outages,
     fuzz: those present)."""
-    from flows.campaigns import faults
     from flows.campaigns import kills as campaign
+    from flows.campaigns import page as faults_page
     from veritas_core.atomic_io import atomic_write_bytes
 
     found = {name: json.loads((results / f"{name}.json").read_text()) if (results / f"{name}.json").is_file()
              else None for name in ("kills", "damage", "outages", "fuzz")}  # fmt: skip
     text = PAGE.read_text()
-    text = _replace_block(text, SUMMARY_BEGIN, SUMMARY_END, faults.markdown(**found))
+    text = _replace_block(text, SUMMARY_BEGIN, SUMMARY_END, faults_page.markdown(**found))
     if found["kills"]:
         text = _replace_block(text, BEGIN, END, campaign.markdown(found["kills"]))
     atomic_write_bytes(PAGE, text.encode())
