@@ -41,6 +41,7 @@ from tasks.steps import (
 )
 from veritas_core import code_versions
 from veritas_core.analysis import comparison
+from veritas_core.analysis.lineage_report import write_lineage_report
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash, config_warnings
 from veritas_core.data.store_check import require_whole_store
@@ -330,7 +331,6 @@ def flywheel(config: dict, command: str = "", until: int | None = None, add: int
 
 def publish_lineage(line: Lineage, experiment: ExperimentConfig) -> dict:
     """The lineage's report (success per round, plot) on disk and as one Prefect artifact, redrawn every round."""
-    from veritas_core.analysis.lineage_report import write_lineage_report
 
     written = write_lineage_report(line.name, lineage_rows(line.load()), line.folder,
                                    experiment.evaluate.episodes_per_task)  # fmt: skip

@@ -23,12 +23,17 @@ from pathlib import Path
 
 from prefect import get_run_logger, task
 
+from veritas_core.analysis.comparison import summarise_conditions
+from veritas_core.analysis.report import write_experiment_report, write_round_report
 from veritas_core.config import ExperimentConfig
+from veritas_core.data.root_check import checkpoint_problem, dataset_problem
+from veritas_core.generators import resolve_checkpoint
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline import flywheel, versions
 from veritas_core.progress import Milestones
 from veritas_core.steering import conditions
 from veritas_core.steering.condition import Condition
+from veritas_core.training.scaling import auto_subsets, expert_subsets
 
 # Parameters that say how to run a step, not what it computes: never part of a cache key.
 HOW_NOT_WHAT = ("workers",)
@@ -69,7 +74,6 @@ def _outputs(task: str, result, root: Path) -> list[tuple[str, Path]]:
 
 def output_problem(task: str, result, root: Path) -> str | None:
     """What is wrong with the outputs a cached result of `task` names, or None (see the module docstring)."""
-    from veritas_core.data.root_check import checkpoint_problem, dataset_problem
 
     for kind, path in _outputs(task, result, root):
         if kind == "dataset":
@@ -153,7 +157,6 @@ def data_root_of(config: dict) -> Path:
 @task(name="pretrain", **CACHED)
 def pretrain_task(config: dict) -> str:
     """The base checkpoint: the configured LeRobot checkpoint, or the embedded policy (trained once, by id)."""
-    from veritas_core.generators import resolve_checkpoint
 
     experiment = _config(config)
     checkpoint = str(resolve_checkpoint(experiment, workers=experiment.rollout.workers, on_progress=progress_log()))
@@ -279,7 +282,6 @@ def finetune_task(config: dict, checkpoint: str, dataset: str) -> dict:
 
 @task(name="report", **CACHED)
 def report_task(config: dict, summary: dict) -> dict:
-    from veritas_core.analysis.report import write_round_report
 
     out = data_root_of(config) / "reports" / f"{summary['config_name']}-{summary['summary_id']}"
     written = write_round_report(summary, out, overlays=_config(config).flywheel.report_overlays)
@@ -290,8 +292,6 @@ def report_task(config: dict, summary: dict) -> dict:
 @task(name="experiment-report", **CACHED)
 def experiment_report_task(config: dict, experiment: str, evaluated: list[dict], meta: dict) -> dict:
     """Tables, paired differences, calibration (verifier comparison), plots and report.md of one experiment."""
-    from veritas_core.analysis.comparison import summarise_conditions
-    from veritas_core.analysis.report import write_experiment_report
 
     parsed = _config(config)
     store = evaluated[0]["store"]
@@ -342,7 +342,6 @@ def train_robomonkey_task(config: dict, checkpoint: str) -> dict:
 @task(name="auto-subsets", **CACHED)
 def auto_subsets_task(config: dict, selection_path: str, selection_id: str, checkpoint: str, sizes: list[int]) -> dict:
     """K -> the dataset of the first K verified successes per task (mixed as the fine-tune is configured)."""
-    from veritas_core.training.scaling import auto_subsets
 
     return auto_subsets(_config(config), selection_path, checkpoint, sizes, data_root_of(config))
 
@@ -350,7 +349,6 @@ def auto_subsets_task(config: dict, selection_path: str, selection_id: str, chec
 @task(name="expert-subsets", **CACHED)
 def expert_subsets_task(config: dict, checkpoint: str, sizes: list[int], workers: int = 0) -> dict:
     """K -> the dataset of K scripted-expert demonstrations per task on fresh layouts."""
-    from veritas_core.training.scaling import expert_subsets
 
     return expert_subsets(_config(config), checkpoint, sizes, data_root_of(config), workers=workers,
                           on_progress=progress_log())  # fmt: skip

@@ -89,8 +89,10 @@ def test_no_two_modules_import_each_other():
 def test_the_library_has_few_flat_modules_beside_its_packages():
     """The tree reads like the pipeline: the flat modules left are the shared utilities."""
     flat = {p.stem for p in (ROOT / "veritas_core").glob("*.py")} - {"__init__"}
-    assert flat <= {"atomic_io", "config", "doctor", "hashing", "images", "progress", "render_probe", "runtime_env",
-                    "shipped", "staging"}  # fmt: skip
+    # code_versions and dataset_format are definitions every layer reads (the cached steps' versions, the datasets'
+    # features), below all of them so that none climbs for them
+    assert flat <= {"atomic_io", "code_versions", "config", "dataset_format", "doctor", "hashing", "images", "progress",
+                    "render_probe", "runtime_env", "shipped", "staging"}  # fmt: skip
 
 
 def test_importing_every_veritas_core_module_loads_no_prefect_and_lerobot_leaves_the_root_logger_alone():

@@ -68,7 +68,7 @@ class CorpusConfig(Section):
 
     def demo_counts(self, evaluation: Iterable[str]) -> dict[str, int]:
         """Demonstrations per task: every selected pair, the evaluation tasks as `evaluation_tasks` says."""
-        from veritas_core.envs.tabletop.corpus import CORPUS
+        from veritas_core.envs.tabletop.corpus import CORPUS  # lazily: a config loads without the simulator
 
         evaluation = set(evaluation)
         per_eval = {"held_out": 0, "rare": self.rare_demos, "full": self.demos_per_pair}[self.evaluation_tasks]
@@ -198,15 +198,13 @@ class VerifierConfig(Section):
     @model_validator(mode="after")
     def _known_verifier_and_parameters(self) -> VerifierConfig:
         """A misspelt verifier or parameter fails here, naming what exists, not at the first episode."""
-        import inspect
-
         from veritas_core.verifiers.base import verifier_class  # lazily: registering them imports numpy only
 
         cls = verifier_class(self.name)  # ValueError listing the registered verifiers
-        accepted = inspect.signature(cls.__init__).parameters
-        if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in accepted.values()):
+        accepted = cls.parameter_names()
+        if accepted is None:
             return self
-        own = [name for name in accepted if name != "self" and name not in cls.config_params]
+        own = [name for name in accepted if name not in cls.config_params]
         unknown = sorted(set(self.params) - set(own))
         if unknown:
             raise ValueError(f"verifier {self.name!r} has no parameter {', '.join(map(repr, unknown))} (params: "
@@ -383,7 +381,7 @@ class ExperimentConfig(Section):
     @property
     def data_root(self) -> Path:
         """Where this experiment's runs live: runtime.data_root, else $VERITAS_DATA_ROOT or the project's datasets/."""
-        from veritas_core.runtime_env import data_root
+        from veritas_core.runtime_env import data_root  # lazily: runtime_env reads the environment when asked
 
         return Path(self.runtime.data_root or data_root())
 

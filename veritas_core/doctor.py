@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Literal
 
 from veritas_core import runtime_env
+from veritas_core.render_probe import render_probe_frames
 
 Status = Literal["ok", "warn", "fail"]
 MIN_FREE_DISK_GB = 5.0  # a round writes datasets, checkpoints and MCAP logs; the CUDA torch build alone is 5 GB
@@ -61,7 +62,6 @@ def check_torch_threads() -> Check:
 
 def check_mujoco_render(size: int = 64) -> Check:
     backend = os.environ.get("MUJOCO_GL", "(unset)")
-    from veritas_core.render_probe import render_probe_frames
 
     image, seconds = render_probe_frames(size=size, frames=3)
     if image.shape != (size, size, 3) or image.std() < 1.0:

@@ -20,9 +20,21 @@ import subprocess
 import time
 from pathlib import Path
 
+import veritas_core.data.export as export
+import veritas_core.generators.lerobot_train as train
 from flows.campaigns.kills import (
     ROOT,
 )
+from veritas_core.data.export import export_lerobot
+from veritas_core.data.lerobot_io import is_dataset
+from veritas_core.data.root_check import check_data_root
+from veritas_core.data.selection import Selection
+from veritas_core.data.store import EpisodeStore
+from veritas_core.data.store_check import check_store, repair_store
+from veritas_core.generators.features import FeatureEncoder
+from veritas_core.generators.lerobot_train import TrainingError
+from veritas_core.staging import DiskFullError
+from veritas_core.training.finetune import finetune
 
 
 def _newest(folder: Path, pattern: str) -> Path:
@@ -34,14 +46,12 @@ def _truncate(path: Path, keep: float = 0.5) -> None:
 
 
 def _store_ids(store: Path) -> set[str]:
-    from veritas_core.data.store import EpisodeStore
 
     return set(EpisodeStore(store).episodes(frames=False).column("episode_id").to_pylist())
 
 
 def _store_case(root: Path, damage) -> dict:
     """Damage the store, check it, repair it where that is safe, and account for every committed episode."""
-    from veritas_core.data.store_check import check_store, repair_store
 
     store = root / "store"
     before = _store_ids(store)
@@ -80,7 +90,6 @@ def _deleted_log_entry(store: Path):
 
 
 def _truncated_mcap(store: Path):
-    from veritas_core.data.store import EpisodeStore
 
     rows = EpisodeStore(store).episodes(frames=False).to_pylist()
     victim = Path(sorted(r["mcap_path"] for r in rows if r["mcap_path"])[0])
@@ -91,7 +100,6 @@ def _truncated_mcap(store: Path):
 def _root_case(root: Path, damage, *, reader=None, rerun: list[str] | None = None) -> dict:
     """Damage a dataset or checkpoint, then check the whole root, and (`reader`) run the step that reads it;
     with `rerun` (the command that built the root), apply the fix the check names and check again."""
-    from veritas_core.data.root_check import check_data_root
 
     victim, folder = damage(root)
     report, _ = check_data_root(root)
@@ -115,7 +123,6 @@ def _root_case(root: Path, damage, *, reader=None, rerun: list[str] | None = Non
 def _apply_fix(root: Path, folder: Path, rerun: list[str]) -> dict:
     """The fix a dataset or checkpoint finding names: delete the folder, rerun the command as it was (no flag:
     the cached step whose output it was rebuilds it). Which steps ran again, not Cached, is read from the log."""
-    from veritas_core.data.root_check import check_data_root
 
     before = len(_store_ids(root / "store"))
     shutil.rmtree(folder)
@@ -164,13 +171,12 @@ def _truncated_weights(root: Path):
 
 
 def _finetune_on(root: Path, dataset: Path) -> None:
-    from veritas_core.training.finetune import finetune
 
     finetune(_base_checkpoint(root), dataset, root / "scratch", steps=2, lr=1e-4, batch_size=4)
 
 
 def _load_policy(root: Path, checkpoint: Path) -> None:
-    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator  # lazy: it imports torch (import cost)
 
     LeRobotGenerator(checkpoint / "pretrained_model")
 
@@ -210,13 +216,6 @@ def _full_disk_case(root: Path, workdir: Path, step: str) -> dict:
     """`step` ("export" or "fine-tune") on a data root whose disk fills mid-build: a DiskFullError naming the
     folder and the fix, nothing under the final name, what was there before untouched, and the same call
     building it once space is freed."""
-    from veritas_core.data.export import export_lerobot
-    from veritas_core.data.lerobot_io import is_dataset
-    from veritas_core.data.selection import Selection
-    from veritas_core.data.store import EpisodeStore
-    from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.staging import DiskFullError
-    from veritas_core.training.finetune import finetune
 
     store = EpisodeStore(root / "store")
     ids = tuple(sorted(_store_ids(root / "store")))
@@ -266,13 +265,9 @@ def _injected_full_disk(disk: Path, attempt, step: str) -> dict:
     """Where no small filesystem can be mounted: the same build, failing as a full disk makes it fail."""
     from unittest import mock
 
-    from veritas_core.generators.lerobot_train import TrainingError
-
     shutil.rmtree(disk, ignore_errors=True)
     disk.mkdir(parents=True)
     if step == "export":
-        import veritas_core.data.export as export
-
         real = export.write_dataset
 
         def failing(target, *args, **kwargs):
@@ -281,7 +276,6 @@ def _injected_full_disk(disk: Path, attempt, step: str) -> dict:
 
         patch = mock.patch.object(export, "write_dataset", failing)
     else:
-        import veritas_core.generators.lerobot_train as train
 
         def failing(*args, **kwargs):
             raise TrainingError("lerobot-train exited 1; last lines of train.log:\nOSError: [Errno 28] No space left")

@@ -9,6 +9,10 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from veritas_core.config import ConfigError, ExperimentConfig, config_hash, load_config
+from veritas_core.planning.planners import make_planner
+from veritas_core.steering.conditions import steer_settings
+
 
 class FuzzCrash(Exception):
     """A fuzzed config that crashed, or was rejected without naming its key."""
@@ -43,7 +47,6 @@ def set_at(tree: dict, path: tuple[str, ...], value) -> dict:
 
 def fuzz_bases() -> list[dict]:
     """The schema's defaults, with and without a pretraining corpus (which has validators of its own)."""
-    from veritas_core.config import ExperimentConfig
 
     base = ExperimentConfig.model_validate({"name": "fuzz"}).model_dump(mode="json")
     return [base, {**base, "pretrain": {**base["pretrain"], "corpus": {"pairs": "all"}}}]
@@ -87,9 +90,6 @@ def _value_at(tree: dict, path: tuple[str, ...]):
 
 def used_first(config) -> None:
     """What every run does with a config before any episode: each must work on an accepted config."""
-    from veritas_core.config import ExperimentConfig, config_hash
-    from veritas_core.planning.planners import make_planner
-    from veritas_core.steering.conditions import steer_settings
 
     if ExperimentConfig.model_validate(config.model_dump(mode="json")) != config:
         raise FuzzCrash("the accepted config does not round-trip")
@@ -108,8 +108,6 @@ def try_config(path: Path, raw: dict, changed: tuple[str, ...]) -> str:
     """ "rejected" (a ConfigError naming the file and the changed key or its section) or "accepted" (and usable);
     raises FuzzCrash otherwise."""
     import yaml
-
-    from veritas_core.config import ConfigError, load_config
 
     path.write_text(yaml.safe_dump(raw, allow_unicode=True))
     try:

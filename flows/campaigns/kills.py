@@ -34,6 +34,9 @@ from collections import Counter
 from dataclasses import asdict
 from pathlib import Path
 
+from veritas_core.data.root_check import check_data_root
+from veritas_core.data.store import EpisodeStore
+
 ROOT = Path(__file__).resolve().parents[2]
 
 # Task-run name prefix -> phase (task names: tasks/steps.py)
@@ -201,7 +204,6 @@ def _differences(a, b, where: str = "") -> list[str]:
 
 def episode_accounting(result: dict) -> dict:
     """Against the final summaries: every batch's episodes once, none lost, none under an unnamed batch."""
-    from veritas_core.data.store import EpisodeStore
 
     summaries = round_summaries(result)
     batches = {b["batch_id"]: b["trials"] for s in summaries for b in [*s["collect"], *s["eval_batches"]]}
@@ -228,8 +230,6 @@ def kill_campaign(workdir: Path, *, kills: int = 20, seed: int = 0, config: str 
                   attempt_timeout: float = 900.0, on_event=print) -> dict:  # fmt: skip
     """Run the campaign in `workdir` (two fresh data roots: reference/ and campaign/); its summary."""
     import random
-
-    from veritas_core.data.root_check import check_data_root
 
     rng = random.Random(seed)
     workdir = Path(workdir)
@@ -350,7 +350,6 @@ def server_restart_case(workdir: Path, *, config: str = "configs/smoke.yaml", af
                         down_s: float = 10.0, timeout: float = 1200.0, on_event=print) -> dict:  # fmt: skip
     """The Prefect server a flywheel reports to stops `after_s` seconds into its flow and comes back on the same
     port (same database) `down_s` later: does the run finish, and is its data whole?"""
-    from veritas_core.data.root_check import check_data_root
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)

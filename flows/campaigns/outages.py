@@ -20,11 +20,12 @@ from flows.campaigns.kills import (
     round_summaries,
     server_restart_case,
 )
+from veritas_core.data.store import EpisodeStore
+from veritas_core.planning.stand_in_endpoint import StandInEndpoint
 
 
 def _planned_apart(result: dict) -> dict:
     """Episodes without a plan in the store, and as the round reports count them."""
-    from veritas_core.data.store import EpisodeStore
 
     summaries = round_summaries(result)
     batches = {b["batch_id"]: b for s in summaries for b in [*s["collect"], *s["eval_batches"]]}
@@ -40,7 +41,6 @@ def _planned_apart(result: dict) -> dict:
 
 def _vlm_outage_case(workdir: Path, name: str, fault, *, config: str, overrides: tuple[str, ...],
                      timeout: float) -> dict:  # fmt: skip
-    from veritas_core.planning.stand_in_endpoint import StandInEndpoint
 
     root = workdir / name.replace(" ", "-")
     with StandInEndpoint() as vlm, CampaignServer(workdir / f"prefect-{root.name}") as server:

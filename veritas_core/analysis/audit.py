@@ -26,6 +26,12 @@ from collections import defaultdict
 
 import numpy as np
 
+from veritas_core.images import decode_png
+from veritas_core.planning.planners import PlanningFrame
+from veritas_core.planning.trace import Plan, PlanRejected
+from veritas_core.steering.episode import select_best
+from veritas_core.verifiers.base import ExecutedStep, VerifierContext
+
 # potential bands of envs/tabletop/potential.py: failed < 0 <= reach < 2 <= grasped < 5.5 <= released < 6 <= success
 STAGE_EDGES = (0.0, 2.0, 5.5, 6.0)
 
@@ -189,11 +195,6 @@ def replay_scores(store, episode_ids: list[str], make, camera_of, planner=None, 
     one (not the replayed verifier's choices), so this measures ranking agreement with the oracle, not success.
     Returns step-like rows (episode_id, decision, scores, oracle, chosen = the replayed argmax) for
     `audit_metrics`. `camera_of(task)` gives the verifier camera of a task."""
-    from veritas_core.images import decode_png
-    from veritas_core.planning.planners import PlanningFrame
-    from veritas_core.planning.trace import Plan, PlanRejected
-    from veritas_core.steering.episode import select_best
-    from veritas_core.verifiers.base import ExecutedStep, VerifierContext
 
     episodes = {r["episode_id"]: r for r in store.episodes(version, frames=False).to_pylist()}
     columns = ["decision", "state", "action", "frame_png", "candidates", "oracle"]

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from collections import defaultdict
 
-from veritas_core.analysis.stats import paired_difference, rate_with_interval
+from veritas_core.analysis.audit import audit_by_task
+from veritas_core.analysis.stats import auroc, paired_difference, paired_efficiency, rate_with_interval
 from veritas_core.analysis.taxonomy import taxonomy
 from veritas_core.data.store import EpisodeStore, batch_rows
 
@@ -70,8 +71,6 @@ def calibration(rows: list[dict], scores: dict[str, list[float]], bins: int = 5)
     (verifier scores are not probabilities), equal-width bins, success rate and its 95% interval per bin."""
     import numpy as np
 
-    from veritas_core.analysis.stats import auroc
-
     kept = [r for r in rows if scores.get(r["episode_id"])]
     y = [bool(r["success"]) for r in kept]
     result = {"auroc": None, "matched": None, "episodes": len(kept), "bins": []}
@@ -126,7 +125,6 @@ def summarise_conditions(store_root: str, evaluated: list[dict], *, calibrate: b
 def audit_conditions(store: EpisodeStore, rows_of: dict[str, list[dict]]) -> dict[str, dict]:
     """Per audited condition (its steps carry the privileged lookahead's potentials): veritas_core.analysis.audit's
     metrics per task and overall."""
-    from veritas_core.analysis.audit import audit_by_task
 
     out = {}
     for label, rows in rows_of.items():
@@ -142,7 +140,6 @@ def audit_conditions(store: EpisodeStore, rows_of: dict[str, list[dict]]) -> dic
 def efficiencies(rows_of: dict[str, list[dict]], reference: str | None) -> dict[str, dict]:
     """Per condition, the share of the privileged oracle's steering gain it gets, (verifier - base) / (oracle -
     base), per task and overall, paired on episode specs; empty without an oracle_lookahead condition."""
-    from veritas_core.analysis.stats import paired_efficiency
 
     oracle = next((label for label, rows in rows_of.items() if rows and rows[0]["verifier"] == "oracle_lookahead"),
                   None)  # fmt: skip

@@ -15,8 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
+from veritas_core.analysis.stats import clopper_pearson
 from veritas_core.analysis.taxonomy import failure_kind
+from veritas_core.envs.base import Observation
+from veritas_core.envs.tabletop.corpus import task_spec
+from veritas_core.envs.tabletop.scene import OBJECTS, TCP_TO_TIP
+from veritas_core.generators.features import SCENE_CLASSES
 from veritas_core.images import decode_png
+from veritas_core.perception.color_detector import detect_objects
 
 # Within this many pixels of the source's centroid (128 px frames: about 2 cm at the table's centre), the path
 # counts as having reached it.
@@ -50,7 +56,6 @@ def _ending(episode: dict) -> str:
 
 def _first_frame_detections(steps: list[dict]) -> dict:
     """The detector's objects in an episode's first logged frame (its steps in t order)."""
-    from veritas_core.perception.color_detector import detect_objects
 
     return detect_objects(decode_png(steps[0]["frame_png"]))
 
@@ -58,8 +63,6 @@ def _first_frame_detections(steps: list[dict]) -> dict:
 def slot_attention(generator, rgb: np.ndarray, state: np.ndarray, instruction: str) -> np.ndarray:
     """(2, slots) attention weights of the source and target roles of a scene policy on one frame."""
     import torch
-
-    from veritas_core.envs.base import Observation
 
     policy = generator.policy
     if getattr(policy, "scene", None) is None:
@@ -76,9 +79,7 @@ def attention_check(store, episodes: list[dict], checkpoints: dict[str, Path], *
     """For each checkpoint: at the first step of each of the first `decisions` decisions of each episode, does the
     source role's top slot name the task's source (and the target role's its target)? Grouped by the episode's
     ending (`wrong_object` or any other), with the mean weight on the right source slot."""
-    from veritas_core.envs.tabletop.corpus import task_spec
-    from veritas_core.generators.features import SCENE_CLASSES
-    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator  # lazy: it imports torch (import cost)
 
     generators = {name: LeRobotGenerator(path) for name, path in checkpoints.items()}
     counts: dict[str, dict[str, dict[str, float]]] = {
@@ -125,7 +126,6 @@ def reach_check(store, episodes: list[dict]) -> dict:
     in view that is neither source nor target), as found by the detector in the episode's first frame; per ending
     (`wrong_object` or any other): median closest approach in pixels, and the share of episodes that came within
     REACHED_PX of the source."""
-    from veritas_core.envs.tabletop.corpus import task_spec
 
     per_group: dict[str, dict[str, list[float]]] = {}
     for episode, steps in _steps_of(store, episodes, ["ee_px", "frame_png"]):
@@ -161,8 +161,6 @@ def reach_check(store, episodes: list[dict]) -> dict:
 def clutter_check(store, episodes: list[dict]) -> dict:
     """Grasp and success rates of episodes whose source starts beside a distractor (a distractor's centroid within
     CLUTTER_PX of the source's in the first frame, by the detector) and of the rest; 95% Clopper-Pearson intervals."""
-    from veritas_core.analysis.stats import clopper_pearson
-    from veritas_core.envs.tabletop.corpus import task_spec
 
     split: dict[str, list[dict]] = {"near": [], "far": []}
     for episode, steps in _steps_of(store, episodes, ["frame_png"]):
@@ -195,8 +193,6 @@ def sweep_check(store, episodes: list[dict]) -> dict:
     the share of them whose tips went below its top (a sweep), and the median lowest clearance (tip minus top, cm).
     The pixel test ignores parallax: a point above the table projects away from the camera, by under 2 px at the
     objects' heights here, so the box margin covers it."""
-    from veritas_core.envs.tabletop.corpus import task_spec
-    from veritas_core.envs.tabletop.scene import OBJECTS, TCP_TO_TIP
 
     per_group: dict[str, dict[str, list[float]]] = {}
     for episode, steps in _steps_of(store, episodes, ["ee_px", "state", "frame_png"]):
@@ -238,8 +234,6 @@ def moved_check(store, episodes: list[dict]) -> dict:
     ends `wrong_object`. Here the detector compares each object's centroid in the first and the final frame; the
     object other than the source that moved most is the target or a distractor. Per ending: wrong-object endings by
     which moved most, and across all episodes, how many moved a distractor more than MOVED_PX (camera only)."""
-    from veritas_core.envs.tabletop.corpus import task_spec
-    from veritas_core.perception.color_detector import detect_objects
 
     wrong = {"target": 0, "distractor": 0, "unseen": 0}
     distractor_moved = 0

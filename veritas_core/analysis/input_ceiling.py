@@ -19,14 +19,16 @@ from dataclasses import replace
 
 import numpy as np
 
-from veritas_core.analysis.selection_replay import ranking_figures, subset
+from veritas_core.analysis.selection_replay import decision_keys, ranking_figures, subset
+from veritas_core.envs.tabletop.env import TabletopEnv
+from veritas_core.envs.tabletop.potential import stage_potential
+from veritas_core.verifiers.counterfactual import CounterfactualSettings, store_decisions, train_counterfactual
 
 STAGES = ("failed", "reach", "grasped", "released", "success")
 
 
 def scene_state(env) -> np.ndarray:
     """The privileged state of a TabletopEnv now: what the lookahead's potential is computed from."""
-    from veritas_core.envs.tabletop.potential import stage_potential
 
     d, task = env.data, env.task
     source, target = env.model.body(task.source).id, env.model.body(task.target).id
@@ -44,7 +46,6 @@ def scene_state(env) -> np.ndarray:
 def resimulate(store, episode_ids: list[str], version: int | None = None) -> tuple[dict, dict]:
     """({(episode id, decision): scene_state at the decision's first step}, fidelity: the largest gap between
     replayed and logged proprioception, per episode). Episodes are replayed in their own env per task."""
-    from veritas_core.envs.tabletop.env import TabletopEnv
 
     episodes = {r["episode_id"]: r for r in store.episodes(version, frames=False).to_pylist()}
     steps = store.steps(list(episode_ids), version, columns=["t", "decision", "state", "action", "candidates"])
@@ -86,8 +87,6 @@ def input_ceiling(store, train_ids: list[str], test_ids: list[str], camera, vers
                   steps: int = 2000, seed: int = 0) -> dict:  # fmt: skip
     """The student and the privileged-input student trained on `train_ids`' audited decisions, scored on
     `test_ids`' (see the module docstring)."""
-    from veritas_core.analysis.selection_replay import decision_keys
-    from veritas_core.verifiers.counterfactual import CounterfactualSettings, store_decisions, train_counterfactual
 
     settings = CounterfactualSettings(steps=steps, seed=seed)
     out: dict = {"privileged": True, "settings": {"steps": steps, "members": settings.members, "k": settings.k}}

@@ -9,7 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
+from veritas_core.analysis.results import _audit_table, _failure_table, summarise_experiment
 from veritas_core.atomic_io import atomic_write_bytes
+from veritas_core.data.store import EpisodeStore, batch_rows
+from veritas_core.images import decode_png
+from veritas_core.planning.overlay import save_overlay
+from veritas_core.planning.trace import Plan
 
 
 def fmt_rate(r: dict) -> str:
@@ -55,10 +60,6 @@ def plot_success(table: dict[str, dict[str, dict]], path: Path, title: str) -> P
 def trace_overlays(store_root: str, batch_ids: list[str], out_dir: Path, count: int) -> list[Path]:
     """The plan and the executed end-effector path on the first frame, for up to `count` steered episodes
     (successes and failures alternately, so both are seen)."""
-    from veritas_core.data.store import EpisodeStore, batch_rows
-    from veritas_core.images import decode_png
-    from veritas_core.planning.overlay import save_overlay
-    from veritas_core.planning.trace import Plan
 
     store = EpisodeStore(store_root)
     rows = [r for r in batch_rows(store, batch_ids) if r["plan_json"]]
@@ -233,8 +234,6 @@ def write_experiment_report(summary: dict, out_dir: Path) -> dict:
             lines.append(f"| {name} | {r['description']} | {f['steps']} | {f['lr']:g} | {f['mix_pretrain_fraction']} "
                          f"| {r['selection_rule']} | {labels} | {r['kept']} | {shown} |")  # fmt: skip
     if summary.get("audit") or summary.get("failures"):
-        from veritas_core.analysis.results import _audit_table, _failure_table, summarise_experiment
-
         small = summarise_experiment(summary)
         lines += _audit_table(small) + _failure_table(small)
     lines += ["", f"Command: `{summary['command']}`. Episode store: `{summary['store']}`."]

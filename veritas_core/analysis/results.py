@@ -15,6 +15,7 @@ import json
 from pathlib import Path
 
 from veritas_core.analysis.stats import rate_with_interval
+from veritas_core.analysis.taxonomy import KINDS
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.steering.condition import Condition
 
@@ -411,7 +412,6 @@ def _ablation_table(result: dict) -> list[str]:
 
 def _failure_table(result: dict) -> list[str]:
     """Episodes by how they ended, per condition, over all tasks (veritas_core/analysis/taxonomy.py)."""
-    from veritas_core.analysis.taxonomy import KINDS
 
     failures = result.get("failures") or {}
     if not failures:

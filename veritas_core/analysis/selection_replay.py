@@ -46,8 +46,15 @@ from dataclasses import replace
 
 import numpy as np
 
-from veritas_core.analysis.audit import kendall_tau_b, stage_of
-from veritas_core.verifiers.counterfactual import select_scores
+from veritas_core.analysis.audit import kendall_tau_b, replay_scores, stage_of
+from veritas_core.verifiers import make_verifier
+from veritas_core.verifiers.counterfactual import (
+    CounterfactualSettings,
+    load_counterfactual,
+    select_scores,
+    store_decisions,
+    train_counterfactual,
+)
 
 # The grid replayed by default; fixed before any replay was run, and reported whole (no rule is chosen on it).
 RULE_GRID = ("argmax", "lcb", "worst", "conservative", "soft:0.25", "soft:1.0", "adaptive:2", "adaptive:4")
@@ -192,7 +199,6 @@ def replay_store(store, episode_ids: list[str], model_path: str, version: int | 
     """The replay on the audited decisions of `episode_ids`, scored by the counterfactual model at `model_path`.
     `trace`: {(episode id, decision): the trace verifier's scores of its candidates} (`trace_scores`) to measure
     the trace combined with the student (`trace_combination`)."""
-    from veritas_core.verifiers.counterfactual import load_counterfactual, store_decisions
 
     model, camera, k, meta = load_counterfactual(model_path)
     decisions = store_decisions(store, episode_ids, camera, k, version)
@@ -222,8 +228,6 @@ def trace_scores(store, episode_ids: list[str], version: int | None, camera, pla
                  preset: str | None = None) -> dict[tuple[str, int], np.ndarray]:  # fmt: skip
     """VERITAS (the paper form, or a preset such as `informative`) replayed on the logged decisions: its scores
     per decision."""
-    from veritas_core.analysis.audit import replay_scores
-    from veritas_core.verifiers import make_verifier
 
     make = lambda: make_verifier("veritas", preset=preset)  # noqa: E731
     rows = replay_scores(store, episode_ids, make, lambda task: camera, planner, version)
@@ -266,7 +270,6 @@ def label_scaling(store, train_sets: dict[str, list[str]], test_ids: list[str], 
                   steps: int = 2000, seed: int = 0) -> dict:  # fmt: skip
     """The counterfactual student trained on each of `train_sets` (name -> audited episode ids), all scored on the
     same held-out audited decisions: does it rank better with more simulator labels?"""
-    from veritas_core.verifiers.counterfactual import CounterfactualSettings, store_decisions, train_counterfactual
 
     settings = CounterfactualSettings(steps=steps, seed=seed)
     test = store_decisions(store, test_ids, camera, settings.k, version)

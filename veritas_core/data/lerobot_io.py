@@ -17,6 +17,7 @@ import numpy as np
 
 from veritas_core.dataset_format import ACTION, FPS, OBS_ENV_STATE, OBS_STATE, Demo
 from veritas_core.envs.base import ACTION_NAMES, STATE_NAMES
+from veritas_core.images import decode_png
 
 IMAGE_KEY = "observation.images.front"
 # "none": the embedded policy's inputs only (smallest, what fine-tuning reads); "image": plus the camera frame per
@@ -129,8 +130,6 @@ def read_frames(dataset: Path) -> list[list[np.ndarray]]:
     bytes in the Parquet files, or the MP4 files decoded front to back (each episode a span of one file's
     timestamps, LeRobot v3's layout) rather than seeked frame by frame."""
     import pyarrow.parquet as pq
-
-    from veritas_core.images import decode_png
 
     dataset = Path(dataset)
     mode = image_mode(dataset)

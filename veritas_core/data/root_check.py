@@ -13,6 +13,7 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from veritas_core.data.lerobot_io import is_dataset
 from veritas_core.data.store_check import Finding, Verdict, check_store, parquet_footer_problem
 
 
@@ -53,7 +54,6 @@ def dataset_problem(path: str | Path) -> str | None:
     without its footer (what a killed or truncated write leaves). check_datasets runs this and also opens the
     dataset with LeRobot; a cached step runs only this, which reads footers, not data."""
     path = Path(path)
-    from veritas_core.data.lerobot_io import is_dataset
 
     if not path.is_dir():
         return f"{path} does not exist"
@@ -69,7 +69,10 @@ def dataset_problem(path: str | Path) -> str | None:
 def checkpoint_problem(path: str | Path) -> str | None:
     """What is wrong with a `pretrained_model` folder at a glance, or None: missing, its config or weights file
     missing, or the weights not a readable safetensors file (its header is read, not the tensors)."""
-    from veritas_core.generators.lerobot_adapter import CheckpointError, check_checkpoint
+    from veritas_core.generators.lerobot_adapter import (  # lazy: it imports torch (import cost)
+        CheckpointError,
+        check_checkpoint,
+    )
 
     try:
         check_checkpoint(path)
@@ -80,8 +83,6 @@ def checkpoint_problem(path: str | Path) -> str | None:
 
 def check_datasets(root: Path, report: RootReport) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    from veritas_core.data.lerobot_io import is_dataset
 
     folder = root / "lerobot"
     _leftovers(folder, report)
@@ -120,7 +121,7 @@ def check_datasets(root: Path, report: RootReport) -> None:
 
 
 def check_checkpoints(root: Path, report: RootReport) -> None:
-    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator  # lazy: it imports torch (import cost)
 
     folder = root / "checkpoints"
     _leftovers(folder, report)

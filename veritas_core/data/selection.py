@@ -20,6 +20,8 @@ import numpy as np
 
 from veritas_core.hashing import content_hash
 from veritas_core.images import decode_png
+from veritas_core.perception.detector import ColorDetector
+from veritas_core.perception.grounding import ground_instruction
 
 RULES = ("sim_success", "verifier_complete", "vlm_judge", "all")
 JUDGE_PROMPT = ("The image shows a robot workspace after an attempt at: {instruction}. Was the task completed? "
@@ -47,8 +49,6 @@ class OfflineJudge:
     stand_in = True
 
     def __call__(self, final_rgb: np.ndarray, instruction: str) -> bool:
-        from veritas_core.perception.detector import ColorDetector
-        from veritas_core.perception.grounding import ground_instruction
 
         g = ground_instruction(instruction)
         found = ColorDetector().detect(final_rgb, (g.source, g.target))

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import pyarrow as pa
 
+from veritas_core.staging import exclusive
+
 EPISODE_SCHEMA = pa.schema([
     ("episode_id", pa.string()), ("batch_id", pa.string()), ("task", pa.string()), ("instruction", pa.string()),
     ("label", pa.string()), ("layout", pa.int32()), ("seed", pa.int64()), ("sample_seed", pa.int64()),
@@ -91,7 +93,6 @@ class EpisodeStore:
     def append(self, records: list, **columns) -> int:
         """Commit whole episodes (`steering.EpisodeRecord`s); `columns` fill episode fields the records lack
         (round, split, config_hash, checkpoint_id, ...). Returns the new store version."""
-        from veritas_core.staging import exclusive
 
         if not records:
             raise StoreError("nothing to append")

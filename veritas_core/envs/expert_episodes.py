@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from veritas_core.analysis.stats import rate_with_interval
+from veritas_core.envs.tabletop.corpus import CORPUS
 from veritas_core.envs.tabletop.env import TabletopEnv, clip_action
 from veritas_core.envs.tabletop.expert import ExpertStyle, ScriptedExpert
 from veritas_core.envs.tabletop.tasks import TASKS
@@ -96,7 +97,6 @@ def expert_success_report(
     """Expert success per task on the fixed configurations (all 24, or the first `fixed`) and on `seeds` random
     layouts, with 95% CIs and the failures listed. Jobs are (task, a third of the layouts) on spawned workers.
     `corpus`: every pretraining-corpus pair instead of the evaluation tasks, each episode by a styled operator."""
-    from veritas_core.envs.tabletop.corpus import CORPUS
 
     tasks = CORPUS if corpus else TASKS
     jobs = []

@@ -6,6 +6,8 @@ from collections.abc import Callable
 from typing import Any
 
 from veritas_core.envs.base import Env
+from veritas_core.envs.tabletop.env import TabletopEnv
+from veritas_core.envs.tabletop.tasks import TASKS
 
 ENV_REGISTRY: dict[str, Callable[..., Env]] = {}
 
@@ -24,8 +26,6 @@ def make_env(task: str, *, env: str = "tabletop", **options: Any) -> Env:
     """Build env `env` for `task`. The built-in suite enters the registry on first use (its module is heavy:
     MuJoCo), another env by `register_env` from its own module."""
     if "tabletop" not in ENV_REGISTRY:
-        from veritas_core.envs.tabletop.env import TabletopEnv
-
         ENV_REGISTRY["tabletop"] = TabletopEnv
     if env not in ENV_REGISTRY:
         raise ValueError(f"unknown env {env!r}; registered: {', '.join(sorted(ENV_REGISTRY))}")
@@ -33,7 +33,6 @@ def make_env(task: str, *, env: str = "tabletop", **options: Any) -> Env:
 
 
 def task_names(env: str = "tabletop") -> list[str]:
-    from veritas_core.envs.tabletop.tasks import TASKS
 
     if env != "tabletop":
         raise ValueError(f"unknown env {env!r}")

@@ -15,6 +15,6 @@ def resolve_checkpoint(config: ExperimentConfig, *, workers: int = 2, on_progres
     (pretrained on first use, then reused: its folder is named by a hash of its inputs)."""
     if config.generator.kind == "lerobot":
         return Path(config.generator.checkpoint)
-    from veritas_core.generators.pretrain import pretrain
+    from veritas_core.generators.pretrain import pretrain  # lazily: it imports the suite and the trainer
 
     return pretrain(config, workers=workers, on_progress=on_progress).checkpoint

@@ -10,6 +10,8 @@ from collections import defaultdict
 from pathlib import Path
 
 from veritas_core.analysis.stats import paired_difference, rate_with_interval
+from veritas_core.data.store import EpisodeStore, batch_rows
+from veritas_core.pipeline.flywheel import rollouts
 
 
 def steering_experiment(config, checkpoint: str, conditions: dict[str, str], *, base_seeds: int, steer_seeds: int,
@@ -17,8 +19,6 @@ def steering_experiment(config, checkpoint: str, conditions: dict[str, str], *, 
     """The plain policy `base_seeds` times and each condition (label -> condition, see
     `steering.conditions.steer_settings`) `steer_seeds` times on the evaluation layouts, every repeat a batch of its own
     (cached, resumable); steered runs are paired with the plain run of the same layout and seed set."""
-    from veritas_core.data.store import EpisodeStore, batch_rows
-    from veritas_core.pipeline.flywheel import rollouts
 
     if steer_seeds > base_seeds:
         raise ValueError("steer_seeds must be <= base_seeds: every steered run needs its paired base run")

@@ -19,16 +19,28 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+from veritas_core.analysis.audit import audit_metrics, replay_scores
 from veritas_core.analysis.stats import rate_with_interval
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
-from veritas_core.data.store import batch_rows
+from veritas_core.data.export import export_lerobot, mix_with_pretraining
+from veritas_core.data.lerobot_io import IMAGE_KEY
+from veritas_core.data.selection import Selection, select_episodes
+from veritas_core.data.store import EpisodeStore, batch_rows
 from veritas_core.dataset_format import OBS_ENV_STATE
+from veritas_core.envs.registry import make_env
+from veritas_core.generators.features import FeatureEncoder
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline.versions import checkpoint_id, rollout_code
+from veritas_core.planning.planners import make_planner
 from veritas_core.staging import exclusive
+from veritas_core.steering.batch import resolve_model_path, run_batch
 from veritas_core.steering.conditions import batch_specs, refuse_privileged_collection, steer_settings
+from veritas_core.training.finetune import finetune as run_finetune
+from veritas_core.training.finetune import lineage_chain, resolve_device
+from veritas_core.verifiers import make_verifier
 from veritas_core.verifiers.base import verifier_class
+from veritas_core.verifiers.learned import IQLSettings, ScorerSettings, fit_from_store, fit_scorer_from_dataset
 
 
 def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: str, condition: str, round_k: int,
@@ -61,8 +73,6 @@ def rollout_part(config: ExperimentConfig, checkpoint: str, task: str, *, purpos
     """Job `part` of `parts` of a batch (its episodes part, part + parts, ...), run in this process into the store
     under the batch's id, skipping its episodes already there. The whole batch (`rollouts`) then finds every
     episode in the store and runs none: the same episodes as one process running the batch, whatever ran them."""
-    from veritas_core.data.store import EpisodeStore
-    from veritas_core.steering.batch import run_batch
 
     if not 0 <= part < parts:
         raise ValueError(f"part {part} of {parts}: expected 0 <= part < parts")
@@ -96,8 +106,6 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
              root: Path, workers: int = 1, repeat: int = 0, on_progress=None) -> dict:  # fmt: skip
     """Run one batch into `<root>/store` (skipping its episodes already there); its summary. Every episode of
     every command runs here: `repeat` k samples the same layouts with the k-th seed set (see rollout.py)."""
-    from veritas_core.data.store import EpisodeStore
-    from veritas_core.steering.batch import run_batch
 
     store = EpisodeStore(Path(root) / "store")
     batch_id, settings = _batch_settings(config, checkpoint, task, purpose, condition, round_k, root, repeat)
@@ -148,8 +156,6 @@ def rollout_report(config: ExperimentConfig, checkpoint: str, *, purpose: str, c
 
 def select(store_root: str, store_version: int, batch_ids: list[str], rule: str, root: Path) -> dict:
     """Success filtering over the round's collection batches, pinned to a store version."""
-    from veritas_core.data.selection import select_episodes
-    from veritas_core.data.store import EpisodeStore
 
     selection = select_episodes(EpisodeStore(store_root), rule=rule, version=store_version, batches=batch_ids)
     path = Path(root) / "selections" / f"{selection.selection_id}.json"
@@ -160,7 +166,6 @@ def select(store_root: str, store_version: int, batch_ids: list[str], rule: str,
 
 
 def load_selection(path: str | Path):
-    from veritas_core.data.selection import Selection
 
     payload = json.loads(Path(path).read_text())
     return Selection(payload["selection_id"], payload["store_version"], payload["rule"], payload["filters"],
@@ -170,7 +175,6 @@ def load_selection(path: str | Path):
 def pretraining_dataset(config: ExperimentConfig, checkpoint: str | Path) -> Path:
     """The data to mix into a fine-tune: the configured dataset, else the demonstrations at the root of the
     checkpoint's lineage (the embedded base)."""
-    from veritas_core.training.finetune import lineage_chain
 
     if config.finetune.mix_dataset is not None:
         return Path(config.finetune.mix_dataset)
@@ -190,10 +194,7 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
     """Selection -> D_auto as a LeRobot dataset (features from the checkpoint's encoder); mixed with pretraining
     episodes when finetune.mix_pretrain_fraction > 0. Returns the dataset to train on: for a policy that reads the
     camera (ACT, diffusion with images, a VLA), the export with its frames as video."""
-    from veritas_core.data.export import export_lerobot, mix_with_pretraining
-    from veritas_core.data.lerobot_io import IMAGE_KEY
-    from veritas_core.data.store import EpisodeStore
-    from veritas_core.generators.lerobot_adapter import find_encoder
+    from veritas_core.generators.lerobot_adapter import find_encoder  # lazy: it imports torch (import cost)
 
     selection, store_root = load_selection(selection_path)
     encoder, looked = find_encoder(Path(checkpoint))
@@ -243,8 +244,6 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
 
 
 def finetune(config: ExperimentConfig, checkpoint: str, dataset: str, root: Path, on_progress=None) -> dict:
-    from veritas_core.training.finetune import finetune as run_finetune
-    from veritas_core.training.finetune import resolve_device
 
     f = config.finetune
     model = run_finetune(Path(checkpoint), Path(dataset), Path(root), steps=f.steps, lr=f.lr,
@@ -258,9 +257,6 @@ def train_value_baseline(config: ExperimentConfig, checkpoint: str, store_root: 
                          batch_ids: list[str], root: Path) -> dict:  # fmt: skip
     """The V-GPS-style Q-function, trained with IQL on the given (collection) batches' episodes and their
     success labels; features from the checkpoint's encoder."""
-    from veritas_core.data.store import EpisodeStore
-    from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.verifiers.learned import IQLSettings, fit_from_store
 
     store = EpisodeStore(store_root)
     rows = batch_rows(store, batch_ids, store_version)
@@ -275,8 +271,6 @@ def train_value_baseline(config: ExperimentConfig, checkpoint: str, store_root: 
 def train_action_scorer(config: ExperimentConfig, checkpoint: str, root: Path) -> dict:
     """The RoboMonkey-style action scorer, trained on the pretraining demonstrations (their states with
     perturbed actions ranked by distance to the demonstrated action)."""
-    from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.verifiers.learned import ScorerSettings, fit_scorer_from_dataset
 
     encoder = FeatureEncoder.load(checkpoint)
     if encoder is None:
@@ -288,7 +282,6 @@ def train_action_scorer(config: ExperimentConfig, checkpoint: str, root: Path) -
 
 def verifier_camera(config: ExperimentConfig):
     """The verifier camera of the config's suite (fixed across its tasks)."""
-    from veritas_core.envs.registry import make_env
 
     env = make_env(config.sim.tasks[0], image_size=config.sim.image_size, render=False)
     try:
@@ -302,8 +295,6 @@ def train_learned_verifier(config: ExperimentConfig, name: str, store_root: str,
     """A learned verifier (`learned = True`, e.g. foresight) trained on the given batches' episodes; its model
     file named relative to the data root, as conditions name it (`foresight:model=learned/...`). `options` go to
     its `fit` (the counterfactual student's `inputs`)."""
-    from veritas_core.data.store import EpisodeStore
-    from veritas_core.verifiers.base import verifier_class
 
     cls = verifier_class(name)
     if not cls.learned:
@@ -324,11 +315,6 @@ def replay_audit(config: ExperimentConfig, store_root: str, store_version: int, 
     """A verifier replayed offline on the logged candidates of audited batches (the same decisions for every
     verifier asked): its rank agreement with the lookahead (veritas_core.analysis.audit.audit_metrics, overall),
     which is how input ablations and the two learned routes are compared on equal decisions."""
-    from veritas_core.analysis.audit import audit_metrics, replay_scores
-    from veritas_core.data.store import EpisodeStore
-    from veritas_core.planning.planners import make_planner
-    from veritas_core.steering.batch import resolve_model_path
-    from veritas_core.verifiers import make_verifier
 
     store = EpisodeStore(store_root)
     rows = batch_rows(store, batch_ids, store_version)
@@ -345,8 +331,6 @@ def collection_audit(store_root: str, store_version: int, batch_ids: list[str]) 
     """How well the verifier that collected ranked its own candidates: its logged scores against the privileged
     lookahead's potentials of the same candidates, on the audited decisions of the collection batches (decisions
     it was not trained on: a learned verifier is trained before the round collects)."""
-    from veritas_core.analysis.audit import audit_metrics
-    from veritas_core.data.store import EpisodeStore
 
     store = EpisodeStore(store_root)
     ids = [r["episode_id"] for r in batch_rows(store, batch_ids, store_version)]

@@ -14,6 +14,8 @@ import json
 
 import numpy as np
 
+from veritas_core.envs.tabletop.env import TabletopEnv
+from veritas_core.envs.tabletop.expert import ScriptedExpert
 from veritas_core.planning.planners import TOL_M, OfflinePlanner, PlanningFrame, _reference, register_planner
 from veritas_core.planning.repair import validate_trace
 from veritas_core.planning.trace import Plan, PlanRejected
@@ -34,8 +36,6 @@ PHASE_WAYPOINTS = {
 def expert_path(env, snapshot=None) -> list[tuple[str, np.ndarray]]:
     """[(phase, TCP position)] of the noise-free expert from the env's current state (or `snapshot`), run in a
     render-free shadow env until it idles or the episode ends."""
-    from veritas_core.envs.tabletop.env import TabletopEnv
-    from veritas_core.envs.tabletop.expert import ScriptedExpert
 
     shadow = TabletopEnv(env.task.name, image_size=env.image_size, render=False)
     try:

@@ -19,7 +19,9 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 
+from veritas_core.envs.tabletop.env import HOME_TCP, TabletopEnv
 from veritas_core.planning import prompts
+from veritas_core.planning.planners import OfflinePlanner, PlanningFrame
 
 INSTRUCTION = re.compile(r"Instruction: (.+?)\.\n")
 
@@ -34,7 +36,6 @@ class StandInAnswers:
     """The offline planner's answer to each prompt, from the frame and instruction alone."""
 
     def __init__(self, task: str = "stack_cube") -> None:
-        from veritas_core.planning.planners import OfflinePlanner
 
         self.task = task  # any task of the suite: they share the camera
         self.planner = OfflinePlanner()
@@ -44,16 +45,12 @@ class StandInAnswers:
     def camera(self, size: int):
         with self._lock:
             if size not in self._cameras:
-                from veritas_core.envs.tabletop.env import TabletopEnv
-
                 env = TabletopEnv(self.task, image_size=size)
                 self._cameras[size] = env.camera
                 env.close()
             return self._cameras[size]
 
     def answer(self, prompt: str, rgb: np.ndarray) -> str:
-        from veritas_core.envs.tabletop.env import HOME_TCP
-        from veritas_core.planning.planners import PlanningFrame
 
         found = INSTRUCTION.search(prompt)
         if found is None:

@@ -16,7 +16,15 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
-from veritas_core.steering.episode import EpisodeSpec
+from veritas_core.config import PlannerConfig
+from veritas_core.data.mcap_log import write_episode_mcap
+from veritas_core.envs.registry import make_env
+from veritas_core.envs.workers import spawn_pool
+from veritas_core.planning.planners import make_planner
+from veritas_core.runtime_env import data_root
+from veritas_core.steering.episode import EpisodeSpec, run_steered_episode
+from veritas_core.verifiers import make_verifier
+from veritas_core.verifiers.base import verifier_class
 
 
 class BatchError(RuntimeError):
@@ -47,7 +55,6 @@ class SteerSettings:
     def privileged(self) -> bool:
         """Whether the verifier or the planner reads simulator state (a reference, never a data-selection rule
         unless a config allows it)."""
-        from veritas_core.verifiers.base import verifier_class
 
         cls = verifier_class(self.verifier)
         return cls.privileged or (cls.needs_plan and self.planner.get("kind") == "oracle")
@@ -56,7 +63,6 @@ class SteerSettings:
     def from_config(cls, experiment, checkpoint: str, mcap_dir: str | None, meta: dict) -> SteerSettings:
         """The experiment's steering: its verifier (the section fields it declares in `config_params`, then params),
         N, horizon, planner and generator noise scale."""
-        from veritas_core.verifiers.base import verifier_class
 
         v = experiment.verifier
         params = {**{k: getattr(v, k) for k in verifier_class(v.name).config_params}, **v.params}
@@ -70,15 +76,7 @@ def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
     """Worker job: the episodes `specs` (one task), each a whole `EpisodeRecord` (frames dropped)."""
     import torch
 
-    from veritas_core.config import PlannerConfig
-    from veritas_core.data.mcap_log import write_episode_mcap
-    from veritas_core.envs.registry import make_env
-    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
-    from veritas_core.planning.planners import make_planner
-    from veritas_core.runtime_env import data_root
-    from veritas_core.steering.episode import run_steered_episode
-    from veritas_core.verifiers import make_verifier
-    from veritas_core.verifiers.base import verifier_class
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator  # lazy: it imports torch (import cost)
 
     torch.set_num_threads(1)
     weights = Path(settings.checkpoint) / "model.safetensors"
@@ -148,7 +146,6 @@ def shared_pool(workers: int, *, broken: ProcessPoolExecutor | None = None) -> P
     first episode, and a flywheel round's 24 batches each started one (about 23 s of a 42 s evaluation batch
     on the quickstart). `broken`: a pool a killed worker broke, replaced by a new one unless another thread
     replaced it already."""
-    from veritas_core.envs.workers import spawn_pool
 
     with _SHARED_LOCK:
         pool = _SHARED.get(workers)
@@ -208,7 +205,6 @@ def run_batch(
     `on_progress` gets ("episodes", committed, total) after each commit (see veritas_core.progress).
     `shared`: the jobs go to this process's `shared_pool(workers)`, kept across batches, instead of a pool
     started for this batch and stopped after it."""
-    from veritas_core.envs.workers import spawn_pool
 
     jobs = split_jobs(specs, per_job)
     rows: list[dict] = []

@@ -9,6 +9,7 @@ from veritas_core import verifiers  # noqa: F401 - registers the built-in verifi
 from veritas_core.config import ExperimentConfig
 from veritas_core.steering.batch import SteerSettings
 from veritas_core.steering.condition import Condition, ConditionError
+from veritas_core.steering.specs import collection_episodes, evaluation_episodes, test_split_episodes
 from veritas_core.verifiers.base import VERIFIER_REGISTRY
 
 PURPOSES = ("collect", "eval")
@@ -16,7 +17,6 @@ PURPOSES = ("collect", "eval")
 
 def batch_specs(config: ExperimentConfig, task: str, purpose: str, round_k: int, repeat: int = 0):
     """The episodes of a batch. `repeat` k runs the same layouts with the k-th set of sampling seeds."""
-    from veritas_core.steering.specs import collection_episodes, evaluation_episodes, test_split_episodes
 
     if purpose == "collect":  # new random layouts every round (round k starts at seed + 10,000 k)
         return collection_episodes(task, config.rollout.episodes_per_task, config.rollout.seed + 10_000 * round_k,

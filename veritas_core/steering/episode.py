@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from veritas_core.envs.base import Observation
+from veritas_core.envs.tabletop.potential import Lookahead
 from veritas_core.hashing import content_hash
 from veritas_core.images import encode_png
 from veritas_core.planning.planners import Planner, PlanningFrame
@@ -76,7 +77,6 @@ def select_best(scores: np.ndarray) -> int:
 
 
 def _auditor(env):
-    from veritas_core.envs.tabletop.potential import Lookahead
 
     return Lookahead(env)
 

@@ -19,6 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from veritas_core.atomic_io import atomic_write_bytes
+from veritas_core.envs.tabletop.corpus import CORPUS, phrasings
+from veritas_core.generators.demos import GROUNDING_FILE
+from veritas_core.generators.features import SCENE_CLASSES
+from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
+from veritas_core.generators.pretrain import has_weights
 from veritas_core.hashing import content_hash
 from veritas_core.staging import build_once
 
@@ -34,7 +39,10 @@ class FinetuneInputError(ValueError):
 def check_inputs(base: Path, dataset: Path) -> None:
     """The base checkpoint loads as a LeRobot policy folder and the dataset is a finalized LeRobot dataset with
     every feature the policy reads and writes, in the policy's shapes: each problem named, with its file."""
-    from veritas_core.generators.lerobot_adapter import CheckpointError, check_checkpoint
+    from veritas_core.generators.lerobot_adapter import (  # lazy: it imports torch (import cost)
+        CheckpointError,
+        check_checkpoint,
+    )
 
     base, dataset = Path(base), Path(dataset)
     try:
@@ -84,8 +92,6 @@ def checkpoint_stats(checkpoint: Path) -> dict[str, dict[str, list]]:
 def _finetune_run_class():
     from dataclasses import dataclass
 
-    from veritas_core.generators.lerobot_train import TrainRun
-
     @dataclass(frozen=True)
     class FinetuneRun(TrainRun):
         """A lerobot-train run from `--policy.path`. LeRobot re-parses the --policy.* arguments against the
@@ -122,8 +128,6 @@ def grounding_labels(instructions) -> dict[str, list[int]]:
     train the slot attention with the flow loss alone, and the grounding the corpus taught erodes round by round
     (the student-collecting rounds: wrong-object endings 3 -> 24 of 200; none on the one task whose instruction
     the corpus file held)."""
-    from veritas_core.envs.tabletop.corpus import CORPUS, phrasings
-    from veritas_core.generators.features import SCENE_CLASSES
 
     known: dict[str, list[int]] = {}
     for name, spec in CORPUS.items():
@@ -146,8 +150,6 @@ def _write_grounding_labels(config: dict, view: Path) -> Path | None:
     if not _trains_grounding(config):
         return None
     import pyarrow.parquet as pq
-
-    from veritas_core.generators.demos import GROUNDING_FILE
 
     instructions = pq.read_table(view / "meta" / "tasks.parquet").column("task").to_pylist()
     labels = grounding_labels(instructions)
@@ -180,7 +182,6 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
     (`<root>/checkpoints/ft-<id>/pretrained_model`, reused when the same inputs were trained before).
     `on_progress` gets lerobot-train's steps (see veritas_core.progress); `device` is lerobot-train's (resolved:
     cpu, cuda, ...)."""
-    from veritas_core.generators.lerobot_train import run_lerobot_train
 
     FinetuneRun = _finetune_run_class()
     base, dataset = Path(base).resolve(), Path(dataset).resolve()
@@ -224,7 +225,6 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
         shutil.move(str(model), target / "pretrained_model")
         if labels is not None:  # the view goes with the build: the labels stay beside the weights, where the next
             # round's fine-tune (or a user's lerobot-train from this checkpoint) finds them
-            from veritas_core.generators.demos import GROUNDING_FILE
 
             kept = final / "pretrained_model" / GROUNDING_FILE
             shutil.copy(labels, target / "pretrained_model" / GROUNDING_FILE)
@@ -233,7 +233,9 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
             atomic_write_bytes(target / "pretrained_model" / "config.json", json.dumps(saved, indent=4).encode())
         # Beside the tuned checkpoint, wherever the base's was found (beside it, or in the dataset a plain
         # lerobot-train run recorded): the dataset view this one trained on is gone once the build ends.
-        from veritas_core.generators.lerobot_adapter import find_encoder
+        from veritas_core.generators.lerobot_adapter import (
+            find_encoder,  # lazy: it imports torch (import cost)  # lazy: it imports torch (import cost)
+        )
 
         encoder = find_encoder(base)[0]
         if encoder is not None:
@@ -243,8 +245,6 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
                    "store": export.get("store"), "config_hash": config_hash, "inputs": inputs,
                    "seconds": time.perf_counter() - start, "lerobot_train_args": run.arguments()}  # fmt: skip
         atomic_write_bytes(target / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
-
-    from veritas_core.generators.pretrain import has_weights
 
     build_once(final, build, complete=has_weights)
     return final / "pretrained_model"

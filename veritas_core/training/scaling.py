@@ -17,14 +17,19 @@ from dataclasses import replace
 from pathlib import Path
 
 from veritas_core.config import ExperimentConfig
+from veritas_core.data.export import export_lerobot, mix_with_pretraining
+from veritas_core.data.lerobot_io import is_dataset, write_dataset
+from veritas_core.data.store import EpisodeStore
+from veritas_core.generators.demos import collect_demos
+from veritas_core.generators.features import FeatureEncoder
 from veritas_core.hashing import content_hash
+from veritas_core.pipeline.flywheel import load_selection, pretraining_dataset
+from veritas_core.staging import build_once
 
 EXPERT_SEED_OFFSET = 90_000  # rollout.seed + 90,000: past 9 collection rounds (10,000 layouts each)
 
 
 def _mixed(config: ExperimentConfig, dataset: Path, checkpoint: str, root: Path) -> Path:
-    from veritas_core.data.export import mix_with_pretraining
-    from veritas_core.pipeline.flywheel import pretraining_dataset
 
     fraction = config.finetune.mix_pretrain_fraction
     if fraction == 0:
@@ -35,10 +40,6 @@ def _mixed(config: ExperimentConfig, dataset: Path, checkpoint: str, root: Path)
 def auto_subsets(config: ExperimentConfig, selection_path: str, checkpoint: str, sizes: list[int],
                  root: Path) -> dict[str, dict]:  # fmt: skip
     """K -> {dataset to train on, episodes per task actually available}."""
-    from veritas_core.data.export import export_lerobot
-    from veritas_core.data.store import EpisodeStore
-    from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.pipeline.flywheel import load_selection
 
     selection, store_root = load_selection(selection_path)
     store = EpisodeStore(store_root)
@@ -69,10 +70,6 @@ SUBSET_FILE = "veritas_subset.json"  # episodes per task in an expert subset, be
 def expert_subsets(config: ExperimentConfig, checkpoint: str, sizes: list[int], root: Path,
                    workers: int = 0, on_progress=None) -> dict[str, dict]:  # fmt: skip
     """K -> {dataset to train on, episodes per task}: the first K of max(sizes) expert demos per task."""
-    from veritas_core.data.lerobot_io import is_dataset, write_dataset
-    from veritas_core.generators.demos import collect_demos
-    from veritas_core.generators.features import FeatureEncoder
-    from veritas_core.staging import build_once
 
     encoder = FeatureEncoder.load(checkpoint)
     first_seed = config.rollout.seed + EXPERT_SEED_OFFSET

@@ -22,6 +22,7 @@ defaults):
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -104,6 +105,14 @@ class VerifierBase:
     # Move it when a change alters its scores (tests/test_behaviour_versions.py fingerprints them), never for a
     # refactor: the batches it steered stay cached.
     version = 1
+
+    @classmethod
+    def parameter_names(cls) -> tuple[str, ...] | None:
+        """The parameters it is built with (the config checks verifier.params against them); None: any."""
+        accepted = inspect.signature(cls.__init__).parameters
+        if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in accepted.values()):
+            return None
+        return tuple(name for name in accepted if name != "self")
 
     @classmethod
     def fit(cls, store, episode_ids: list[str], root, *, camera, k: int, steps: int, seed: int = 0):

@@ -35,7 +35,11 @@ from pathlib import Path
 import numpy as np
 
 from veritas_core.code_versions import model_token
+from veritas_core.envs.camera import PinholeCamera
 from veritas_core.hashing import content_hash
+from veritas_core.images import decode_png
+from veritas_core.perception.detector import ColorDetector
+from veritas_core.perception.grounding import ground_instruction
 from veritas_core.verifiers.base import Scores, VerifierBase, VerifierContext, project, register_verifier
 from veritas_core.verifiers.foresight import (
     GLOBAL,
@@ -45,6 +49,7 @@ from veritas_core.verifiers.foresight import (
     action_features,
     feature_dim,
     on_table,
+    roles_of,
     scene_features,
 )
 from veritas_core.verifiers.learned import save_learned_file
@@ -242,9 +247,6 @@ def store_decisions(store, episode_ids: list[str], camera, k: int, version: int 
                     detector=None) -> Decisions:  # fmt: skip
     """Every audited decision of the given episodes (the ones whose steps carry the lookahead's potentials);
     episodes without them (not audited) contribute nothing."""
-    from veritas_core.images import decode_png
-    from veritas_core.perception.detector import ColorDetector
-    from veritas_core.verifiers.foresight import roles_of
 
     detector = detector or ColorDetector()
     rows = {r["episode_id"]: r for r in store.episodes(version, frames=False).to_pylist()}
@@ -306,8 +308,6 @@ def fit_from_store(store, episode_ids: list[str], camera, root: Path,
 def load_counterfactual(path: str | Path):
     import torch
 
-    from veritas_core.envs.camera import PinholeCamera
-
     payload = torch.load(str(path), weights_only=False)
     return (Ensemble.from_state_dict(payload["model"]), PinholeCamera.from_dict(payload["camera"]), int(payload["k"]),
             payload["meta"])  # fmt: skip
@@ -353,14 +353,12 @@ class CounterfactualVerifier(VerifierBase):
             raise ValueError(f"counterfactual: rule must be one of {', '.join(RULES)}, got {rule!r}")
         if spread < 0 or margin < 0:
             raise ValueError(f"counterfactual: spread and margin must be >= 0, got {spread} and {margin}")
-        from veritas_core.perception.detector import ColorDetector
 
         self.model, self.model_camera, self.k, self.meta = load_counterfactual(model)
         self.rule, self.spread, self.margin = rule, float(spread), float(margin)
         self.detector = detector or ColorDetector()
 
     def reset(self, instruction, first_frame, plan, camera, state) -> None:
-        from veritas_core.perception.grounding import ground_instruction
 
         if camera is None or first_frame is None:
             raise ValueError("the counterfactual verifier needs the first frame and the verifier camera")

@@ -31,7 +31,11 @@ from pathlib import Path
 import numpy as np
 
 from veritas_core.code_versions import model_token
+from veritas_core.envs.camera import PinholeCamera
 from veritas_core.hashing import content_hash
+from veritas_core.images import decode_png
+from veritas_core.perception.detector import ColorDetector
+from veritas_core.perception.grounding import ground_instruction
 from veritas_core.verifiers.base import (
     Scores,
     VerifierBase,
@@ -267,7 +271,6 @@ def train_foresight(samples: Samples, settings: ForesightSettings = ForesightSet
 def episode_samples(steps: list[dict], camera, source: str, target: str, k: int, detector, size: float) -> Samples:
     """Samples for every step t of one episode (ordered rows) with t + k logged: the executed actions
     t .. t+k-1 are the "candidate", the frame and proprioception at t + k the outcome."""
-    from veritas_core.images import decode_png
 
     frames = [decode_png(r["frame_png"]) for r in steps]
     detections = [detector.detect(f, (source, target)) for f in frames]
@@ -293,7 +296,6 @@ def episode_samples(steps: list[dict], camera, source: str, target: str, k: int,
 
 def roles_of(episode: dict) -> tuple[str, str]:
     """(source, target) names: the plan's roles when the episode has a plan, else the instruction's grounding."""
-    from veritas_core.perception.grounding import ground_instruction
 
     if episode.get("plan_json"):
         plan = json.loads(episode["plan_json"])
@@ -307,7 +309,6 @@ def roles_of(episode: dict) -> tuple[str, str]:
 def store_samples(store, episode_ids: list[str], camera, k: int, version: int | None = None,
                   detector=None) -> Samples:  # fmt: skip
     """Training samples from whole store episodes (their logged frames and proprioception)."""
-    from veritas_core.perception.detector import ColorDetector
 
     detector = detector or ColorDetector()
     rows = {r["episode_id"]: r for r in store.episodes(version, frames=False).to_pylist()}
@@ -343,8 +344,6 @@ def fit_from_store(store, episode_ids: list[str], camera, root: Path,
 
 def load_foresight(path: str | Path):
     import torch
-
-    from veritas_core.envs.camera import PinholeCamera
 
     payload = torch.load(str(path), weights_only=False)
     return ForesightModel.from_state_dict(payload["model"]), PinholeCamera.from_dict(payload["camera"]), \
@@ -384,7 +383,6 @@ class ForesightVerifier(VerifierBase):
                              "episode store: veritas_core/verifiers/foresight.py)")  # fmt: skip
         if tau <= 0:
             raise ValueError(f"foresight: tau must be > 0, got {tau}")
-        from veritas_core.perception.detector import ColorDetector
 
         self.model, self.model_camera, self.k, self.meta = load_foresight(model)
         if release not in ("position", "head", "both"):

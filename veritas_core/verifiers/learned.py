@@ -24,7 +24,10 @@ import numpy as np
 
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.code_versions import model_token
+from veritas_core.data.lerobot_io import read_episodes
+from veritas_core.envs.camera import PinholeCamera
 from veritas_core.hashing import content_hash
+from veritas_core.images import decode_png
 
 
 @dataclass(frozen=True)
@@ -131,7 +134,6 @@ def train_iql(s, a, r, s_next, done, settings: IQLSettings = IQLSettings()) -> t
 
 def store_transitions(store, episode_ids: list[str], encoder, version: int | None = None):
     """(s, a, r, s', done, successes) from whole store episodes: reward 1 on a success's last step."""
-    from veritas_core.images import decode_png
 
     rows = store.episodes(version, frames=False).to_pylist()
     episodes = {r["episode_id"]: r for r in rows if r["episode_id"] in episode_ids}
@@ -278,8 +280,6 @@ def fit_scorer_from_dataset(dataset: Path, encoder, root: Path, settings: Scorer
     """Train on a LeRobot dataset's (state + environment state, action) frames; `<root>/learned/robomonkey-<id>.pt`.
     `encoder` is the one that computed the dataset's environment states, saved so the verifier computes the same."""
 
-    from veritas_core.data.lerobot_io import read_episodes
-
     dataset = Path(dataset).resolve()
     model_id = content_hash({"dataset": dataset.name, "settings": asdict(settings), "encoder": encoder.to_dict(),
                              "code": model_token("robomonkey")})  # fmt: skip
@@ -304,8 +304,7 @@ def load_scorer(path: str | Path):
 
 
 def _encoder(payload: dict):
-    from veritas_core.envs.camera import PinholeCamera
-    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.generators.features import FeatureEncoder  # lazily: a cycle (generators -> config -> verifiers)
 
     return FeatureEncoder(camera=PinholeCamera.from_dict(payload["camera"]), instruction_dim=payload["instruction_dim"],
                           kind=payload.get("kind", "grounded"))  # fmt: skip

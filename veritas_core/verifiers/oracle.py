@@ -27,7 +27,7 @@ class OracleLookaheadVerifier(VerifierBase):
         self.lookahead = None
 
     def bind(self, env) -> None:
-        from veritas_core.envs.tabletop.potential import Lookahead
+        from veritas_core.envs.tabletop.potential import Lookahead  # lazily: registering it must not load MuJoCo
 
         if self.lookahead is None or self.lookahead.env is not env:
             self.lookahead = Lookahead(env)
@@ -38,7 +38,7 @@ class OracleLookaheadVerifier(VerifierBase):
         horizon = self.horizon or context.exec_horizon or chunks.shape[1]
         values, stages = self.lookahead.potentials(chunks, horizon)
         if self.stages_only:
-            from veritas_core.analysis.audit import stage_of
+            from veritas_core.analysis.audit import stage_of  # lazily: a cycle (analysis.audit imports verifiers)
 
             values = stage_of(values).astype(float)
         return Scores(values, {"stage": stages, "horizon": horizon})

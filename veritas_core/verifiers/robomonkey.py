@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from veritas_core.verifiers.base import Scores, VerifierBase, VerifierContext, register_verifier
+from veritas_core.verifiers.learned import load_scorer
 
 CONTINUOUS = slice(0, 6)  # dx, dy, dz, droll, dpitch, dyaw; index 6 is the gripper command
 
@@ -24,7 +25,6 @@ class RoboMonkeyVerifier(VerifierBase):
     proposes = True
 
     def __init__(self, model: str | None = None, k: int = 16, seed: int = 0, min_std: float = 1e-3) -> None:
-        from veritas_core.verifiers.learned import load_scorer
 
         if not model:
             raise ValueError("the robomonkey verifier needs model=<path to a robomonkey-*.pt file>")

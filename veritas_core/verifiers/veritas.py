@@ -119,6 +119,10 @@ class VeritasVerifier(VerifierBase):
     needs_plan = True
     config_params = ("alpha", "tau")
 
+    @classmethod
+    def parameter_names(cls) -> tuple[str, ...]:
+        return (*OPTION_NAMES, "preset", "alpha", "tau")
+
     def __init__(self, alpha: float = 0.5, tau: float = 20.0, preset: str | None = "paper", **options) -> None:
         """`preset` names a record of PRESETS (None: the paper's form); `options` are VeritasOptions fields set on
         top of it."""

@@ -10,12 +10,12 @@ from __future__ import annotations
 import numpy as np
 
 from veritas_core.verifiers.base import Scores, VerifierBase, VerifierContext, register_verifier
+from veritas_core.verifiers.learned import load_model
 
 
 @register_verifier("vgps")
 class VGPSVerifier(VerifierBase):
     def __init__(self, model: str | None = None, beta: float = 0.0, seed: int = 0) -> None:
-        from veritas_core.verifiers.learned import load_model
 
         if not model:
             raise ValueError("the vgps verifier needs model=<path to a vgps-*.pt file> (verifiers/learned.py)")
