@@ -273,3 +273,27 @@ def test_commands_that_steer_find_the_learned_verifier_a_lineage_trained_or_say_
     result = CliRunner().invoke(app, ["eval", "-c", str(config), "--checkpoint", str(tmp_path / base)])
     assert result.exit_code == 1 and "veritas flywheel -c CONFIG --until 1" in result.output
     assert not (tmp_path / "empty" / "store").exists()  # before any episode
+
+
+def test_a_command_that_steers_trains_the_learned_verifier_on_the_labels_the_store_holds(tiny_pretrain, tmp_path):
+    """No lineage steered the checkpoint with a model, but the store holds its audited collection episodes: the
+    command trains the counterfactual student on them (the same model when asked again) instead of refusing."""
+    from flows.cli.rollouts import _with_learned_model
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.pipeline import flywheel
+    from veritas_core.steering.condition import Condition
+
+    checkpoint = str(tiny_pretrain[2].checkpoint)
+    settings = {"generator": {"kind": "lerobot", "checkpoint": checkpoint}, "experiments": {"foresight_steps": 20},
+                "verifier": {"name": "counterfactual"}}  # fmt: skip
+    experiment = ExperimentConfig.model_validate(tiny(tmp_path) | settings)
+    flywheel.rollouts(experiment, checkpoint, "stack_cube", purpose="collect", condition="first_sample:n=2,audit=true",
+                      round_k=1, root=tmp_path, workers=0)  # fmt: skip
+    condition = Condition.parse(_with_learned_model(experiment, Path(checkpoint)))
+    model = condition.verifier_params["model"]
+    assert condition.name == "steered" and model.startswith("learned/counterfactual-") and (tmp_path / model).is_file()
+    assert Condition.parse(_with_learned_model(experiment, Path(checkpoint))) == condition  # reused, not retrained
+    plain = ExperimentConfig.model_validate(tiny(tmp_path / "plain") | settings)  # unaudited episodes only
+    flywheel.rollouts(plain, checkpoint, "stack_cube", purpose="collect", condition="base", round_k=1,
+                      root=tmp_path / "plain", workers=0)  # fmt: skip
+    assert flywheel.learned_from_store(plain, checkpoint, tmp_path / "plain") is None  # no simulator labels there

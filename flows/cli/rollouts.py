@@ -50,8 +50,9 @@ def _rollout_batches(experiment, checkpoint: Path | None, *, purpose: str, condi
 
 def _with_learned_model(experiment, checkpoint: Path) -> str:
     """The config's steering; for a learned verifier given no model, with the newest one a lineage of the data root
-    steered this checkpoint with (said on stderr), or an exit before any episode naming the command that makes
-    one."""
+    steered this checkpoint with, else one trained on the labels the store holds for it (said on stderr), or an
+    exit before any episode naming the command that makes one."""
+    from veritas_core.pipeline.flywheel import learned_from_store
     from veritas_core.pipeline.lineage import latest_learned_model
     from veritas_core.pipeline.versions import checkpoint_id
     from veritas_core.verifiers.base import verifier_class
@@ -61,9 +62,16 @@ def _with_learned_model(experiment, checkpoint: Path) -> str:
         return "steered"
     found = latest_learned_model(experiment.data_root, name, checkpoint)
     if found is None:
+        trained = learned_from_store(experiment, checkpoint, experiment.data_root)
+        if trained is not None:
+            typer.echo(f"{name}: no lineage steered {checkpoint_id(checkpoint)} with one; trained {trained['model']} "
+                       f"on the {trained['episodes']} collection episodes the store holds for it "
+                       f"({len(trained['batches'])} batches)", err=True)  # fmt: skip
+            return str(Condition.of("steered", model=trained["model"]))
         typer.echo(f"error: the {name} verifier is learned and no model in {experiment.data_root} was trained for "
-                   f"{checkpoint_id(checkpoint)}: `veritas flywheel -c CONFIG --until 1` trains one (round 1's), "
-                   f"or name one with --set verifier.params.model=learned/{name}-<id>.pt", err=True)  # fmt: skip
+                   f"{checkpoint_id(checkpoint)}, nor does its store hold the labels to train one: `veritas flywheel "
+                   f"-c CONFIG --until 1` makes both (round 1's), or name one with --set "
+                   f"verifier.params.model=learned/{name}-<id>.pt", err=True)  # fmt: skip
         raise typer.Exit(1)
     # on stderr, whatever quiet says: a --json reader's stdout stays JSON, and which model steered is never silent
     typer.echo(f"{name}: model {found['model']} (lineage {found['lineage']}, round {found['round']}, the newest "
@@ -104,7 +112,11 @@ def rollout(
     json_out: JsonFlag = False,
 ) -> None:
     """Steered rollouts (Best-of-N with the config's verifier) into the episode store, with MCAP logs: success
-    per task with 95% CIs and the store version. A batch already in the store is not run again."""
+    per task with 95% CIs and the store version. A batch already in the store is not run again.
+
+    A learned verifier given no model (verifier.params.model) steers with the newest one a lineage of the data root
+    steered that checkpoint with, else one trained on the labels the store holds for it, named on stderr; with
+    neither, it exits before any episode, naming the command that makes one."""
     experiment = _load_or_exit(config, set_)
     report = _rollout_batches(experiment, checkpoint, purpose="eval" if evaluation else "collect",
                               condition="steered", episodes=episodes_per_task, round_=round_, repeat=repeat,
@@ -127,7 +139,11 @@ def evaluate(
     json_out: JsonFlag = False,
 ) -> None:
     """Evaluate (checkpoint, the config's verifier, N, H) on the fixed evaluation layouts (the 24 fixed
-    configurations, then evaluate.seed, disjoint from collection seeds) into the store as split "eval"."""
+    configurations, then evaluate.seed, disjoint from collection seeds) into the store as split "eval".
+
+    A learned verifier given no model (verifier.params.model) steers with the newest one a lineage of the data root
+    steered that checkpoint with, else one trained on the labels the store holds for it, named on stderr; with
+    neither, it exits before any episode, naming the command that makes one."""
     rollout(config, set_, checkpoint, episodes_per_task, evaluation=True, repeat=repeat, workers=workers,
             json_out=json_out)  # fmt: skip
 

@@ -39,7 +39,7 @@ from veritas_core.steering.conditions import batch_specs, refuse_privileged_coll
 from veritas_core.training.finetune import finetune as run_finetune
 from veritas_core.training.finetune import lineage_chain, resolve_device
 from veritas_core.verifiers import make_verifier
-from veritas_core.verifiers.base import verifier_class
+from veritas_core.verifiers.base import VerifierBase, verifier_class
 from veritas_core.verifiers.learned import IQLSettings, ScorerSettings, fit_from_store, fit_scorer_from_dataset
 
 
@@ -338,3 +338,26 @@ def collection_audit(store_root: str, store_version: int, batch_ids: list[str]) 
     metrics = audit_metrics(steps)
     kept = ("decisions", "kendall_tau", "kendall_tau_ci95", "argmax_agreement", "regret", "selection_efficiency")
     return {k: metrics[k] for k in kept}
+
+
+def learned_from_store(config: ExperimentConfig, checkpoint: str | Path, root: Path) -> dict | None:
+    """A model of the config's learned verifier trained on the labels the store already holds for `checkpoint`:
+    its collection episodes (the audited ones, for a verifier that learns from simulator labels). What `veritas
+    eval` and `rollout` fall back on when no lineage steered the checkpoint with one; None when the store holds no
+    such episodes or the verifier is not trained on the store. The model is named by its episodes, so asking again
+    reuses it."""
+    cls = verifier_class(config.verifier.name)
+    if not cls.learned or getattr(cls.fit, "__func__", None) is getattr(VerifierBase.fit, "__func__", None):
+        return None
+    store = EpisodeStore(Path(root) / "store")
+    if not store.exists():
+        return None
+    wanted = checkpoint_id(checkpoint)
+    rows = [r for r in store.episodes(frames=False).to_pylist()
+            if r["split"] == "train" and r["checkpoint_id"] == wanted and r["batch_id"]
+            and (not cls.sim_labels or (r.get("audit_s") or 0) > 0)]  # fmt: skip
+    if not rows:
+        return None
+    batches = sorted({r["batch_id"] for r in rows})
+    model = train_learned_verifier(config, config.verifier.name, str(store.root), store.version(), batches, root)
+    return model | {"batches": batches}
