@@ -331,7 +331,6 @@ def flywheel(config: dict, command: str = "", until: int | None = None, add: int
 
 def publish_lineage(line: Lineage, experiment: ExperimentConfig) -> dict:
     """The lineage's report (success per round, plot) on disk and as one Prefect artifact, redrawn every round."""
-
     written = write_lineage_report(line.name, lineage_rows(line.load()), line.folder,
                                    experiment.evaluate.episodes_per_task)  # fmt: skip
     markdown = written["markdown"]

@@ -74,7 +74,6 @@ def _outputs(task: str, result, root: Path) -> list[tuple[str, Path]]:
 
 def output_problem(task: str, result, root: Path) -> str | None:
     """What is wrong with the outputs a cached result of `task` names, or None (see the module docstring)."""
-
     for kind, path in _outputs(task, result, root):
         if kind == "dataset":
             problem = dataset_problem(path)
@@ -157,7 +156,6 @@ def data_root_of(config: dict) -> Path:
 @task(name="pretrain", **CACHED)
 def pretrain_task(config: dict) -> str:
     """The base checkpoint: the configured LeRobot checkpoint, or the embedded policy (trained once, by id)."""
-
     experiment = _config(config)
     checkpoint = str(resolve_checkpoint(experiment, workers=experiment.rollout.workers, on_progress=progress_log()))
     say(f"base checkpoint {versions.checkpoint_id(checkpoint)} ({checkpoint})")
@@ -282,7 +280,6 @@ def finetune_task(config: dict, checkpoint: str, dataset: str) -> dict:
 
 @task(name="report", **CACHED)
 def report_task(config: dict, summary: dict) -> dict:
-
     out = data_root_of(config) / "reports" / f"{summary['config_name']}-{summary['summary_id']}"
     written = write_round_report(summary, out, overlays=_config(config).flywheel.report_overlays)
     say(f"round {summary['round']} report {written['report']}")
@@ -292,7 +289,6 @@ def report_task(config: dict, summary: dict) -> dict:
 @task(name="experiment-report", **CACHED)
 def experiment_report_task(config: dict, experiment: str, evaluated: list[dict], meta: dict) -> dict:
     """Tables, paired differences, calibration (verifier comparison), plots and report.md of one experiment."""
-
     parsed = _config(config)
     store = evaluated[0]["store"]
     numbers = summarise_conditions(store, evaluated, calibrate=meta.get("calibrate", False),
@@ -342,13 +338,11 @@ def train_robomonkey_task(config: dict, checkpoint: str) -> dict:
 @task(name="auto-subsets", **CACHED)
 def auto_subsets_task(config: dict, selection_path: str, selection_id: str, checkpoint: str, sizes: list[int]) -> dict:
     """K -> the dataset of the first K verified successes per task (mixed as the fine-tune is configured)."""
-
     return auto_subsets(_config(config), selection_path, checkpoint, sizes, data_root_of(config))
 
 
 @task(name="expert-subsets", **CACHED)
 def expert_subsets_task(config: dict, checkpoint: str, sizes: list[int], workers: int = 0) -> dict:
     """K -> the dataset of K scripted-expert demonstrations per task on fresh layouts."""
-
     return expert_subsets(_config(config), checkpoint, sizes, data_root_of(config), workers=workers,
                           on_progress=progress_log())  # fmt: skip

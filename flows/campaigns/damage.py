@@ -46,13 +46,11 @@ def _truncate(path: Path, keep: float = 0.5) -> None:
 
 
 def _store_ids(store: Path) -> set[str]:
-
     return set(EpisodeStore(store).episodes(frames=False).column("episode_id").to_pylist())
 
 
 def _store_case(root: Path, damage) -> dict:
     """Damage the store, check it, repair it where that is safe, and account for every committed episode."""
-
     store = root / "store"
     before = _store_ids(store)
     victim, repairable = damage(store)
@@ -90,7 +88,6 @@ def _deleted_log_entry(store: Path):
 
 
 def _truncated_mcap(store: Path):
-
     rows = EpisodeStore(store).episodes(frames=False).to_pylist()
     victim = Path(sorted(r["mcap_path"] for r in rows if r["mcap_path"])[0])
     _truncate(victim)
@@ -100,7 +97,6 @@ def _truncated_mcap(store: Path):
 def _root_case(root: Path, damage, *, reader=None, rerun: list[str] | None = None) -> dict:
     """Damage a dataset or checkpoint, then check the whole root, and (`reader`) run the step that reads it;
     with `rerun` (the command that built the root), apply the fix the check names and check again."""
-
     victim, folder = damage(root)
     report, _ = check_data_root(root)
     named = [f for f in report.errors() if f.where in (str(victim), str(folder))]
@@ -123,7 +119,6 @@ def _root_case(root: Path, damage, *, reader=None, rerun: list[str] | None = Non
 def _apply_fix(root: Path, folder: Path, rerun: list[str]) -> dict:
     """The fix a dataset or checkpoint finding names: delete the folder, rerun the command as it was (no flag:
     the cached step whose output it was rebuilds it). Which steps ran again, not Cached, is read from the log."""
-
     before = len(_store_ids(root / "store"))
     shutil.rmtree(folder)
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
@@ -171,7 +166,6 @@ def _truncated_weights(root: Path):
 
 
 def _finetune_on(root: Path, dataset: Path) -> None:
-
     finetune(_base_checkpoint(root), dataset, root / "scratch", steps=2, lr=1e-4, batch_size=4)
 
 
@@ -216,7 +210,6 @@ def _full_disk_case(root: Path, workdir: Path, step: str) -> dict:
     """`step` ("export" or "fine-tune") on a data root whose disk fills mid-build: a DiskFullError naming the
     folder and the fix, nothing under the final name, what was there before untouched, and the same call
     building it once space is freed."""
-
     store = EpisodeStore(root / "store")
     ids = tuple(sorted(_store_ids(root / "store")))
     base = _base_checkpoint(root)

@@ -47,7 +47,6 @@ def set_at(tree: dict, path: tuple[str, ...], value) -> dict:
 
 def fuzz_bases() -> list[dict]:
     """The schema's defaults, with and without a pretraining corpus (which has validators of its own)."""
-
     base = ExperimentConfig.model_validate({"name": "fuzz"}).model_dump(mode="json")
     return [base, {**base, "pretrain": {**base["pretrain"], "corpus": {"pairs": "all"}}}]
 
@@ -90,7 +89,6 @@ def _value_at(tree: dict, path: tuple[str, ...]):
 
 def used_first(config) -> None:
     """What every run does with a config before any episode: each must work on an accepted config."""
-
     if ExperimentConfig.model_validate(config.model_dump(mode="json")) != config:
         raise FuzzCrash("the accepted config does not round-trip")
     config_hash(config)

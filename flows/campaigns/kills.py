@@ -204,7 +204,6 @@ def _differences(a, b, where: str = "") -> list[str]:
 
 def episode_accounting(result: dict) -> dict:
     """Against the final summaries: every batch's episodes once, none lost, none under an unnamed batch."""
-
     summaries = round_summaries(result)
     batches = {b["batch_id"]: b["trials"] for s in summaries for b in [*s["collect"], *s["eval_batches"]]}
     rows = EpisodeStore(summaries[0]["store"]).episodes(frames=False).to_pylist()
@@ -350,7 +349,6 @@ def server_restart_case(workdir: Path, *, config: str = "configs/smoke.yaml", af
                         down_s: float = 10.0, timeout: float = 1200.0, on_event=print) -> dict:  # fmt: skip
     """The Prefect server a flywheel reports to stops `after_s` seconds into its flow and comes back on the same
     port (same database) `down_s` later: does the run finish, and is its data whole?"""
-
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     root = workdir / "restart"

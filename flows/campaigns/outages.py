@@ -26,7 +26,6 @@ from veritas_core.planning.stand_in_endpoint import StandInEndpoint
 
 def _planned_apart(result: dict) -> dict:
     """Episodes without a plan in the store, and as the round reports count them."""
-
     summaries = round_summaries(result)
     batches = {b["batch_id"]: b for s in summaries for b in [*s["collect"], *s["eval_batches"]]}
     rows = [r for r in EpisodeStore(summaries[0]["store"]).episodes(frames=False).to_pylist()
@@ -41,7 +40,6 @@ def _planned_apart(result: dict) -> dict:
 
 def _vlm_outage_case(workdir: Path, name: str, fault, *, config: str, overrides: tuple[str, ...],
                      timeout: float) -> dict:  # fmt: skip
-
     root = workdir / name.replace(" ", "-")
     with StandInEndpoint() as vlm, CampaignServer(workdir / f"prefect-{root.name}") as server:
         planner = ("planner.kind=openai", f"planner.base_url={vlm.base_url}", "planner.model=offline-stand-in",

@@ -195,7 +195,6 @@ def replay_scores(store, episode_ids: list[str], make, camera_of, planner=None, 
     one (not the replayed verifier's choices), so this measures ranking agreement with the oracle, not success.
     Returns step-like rows (episode_id, decision, scores, oracle, chosen = the replayed argmax) for
     `audit_metrics`. `camera_of(task)` gives the verifier camera of a task."""
-
     episodes = {r["episode_id"]: r for r in store.episodes(version, frames=False).to_pylist()}
     columns = ["decision", "state", "action", "frame_png", "candidates", "oracle"]
     steps = store.steps(list(episode_ids), version, columns=columns).to_pylist()

@@ -125,7 +125,6 @@ def summarise_conditions(store_root: str, evaluated: list[dict], *, calibrate: b
 def audit_conditions(store: EpisodeStore, rows_of: dict[str, list[dict]]) -> dict[str, dict]:
     """Per audited condition (its steps carry the privileged lookahead's potentials): veritas_core.analysis.audit's
     metrics per task and overall."""
-
     out = {}
     for label, rows in rows_of.items():
         if not rows or rows[0]["n"] < 2:
@@ -140,7 +139,6 @@ def audit_conditions(store: EpisodeStore, rows_of: dict[str, list[dict]]) -> dic
 def efficiencies(rows_of: dict[str, list[dict]], reference: str | None) -> dict[str, dict]:
     """Per condition, the share of the privileged oracle's steering gain it gets, (verifier - base) / (oracle -
     base), per task and overall, paired on episode specs; empty without an oracle_lookahead condition."""
-
     oracle = next((label for label, rows in rows_of.items() if rows and rows[0]["verifier"] == "oracle_lookahead"),
                   None)  # fmt: skip
     if oracle is None or reference not in rows_of:

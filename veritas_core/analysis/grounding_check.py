@@ -56,7 +56,6 @@ def _ending(episode: dict) -> str:
 
 def _first_frame_detections(steps: list[dict]) -> dict:
     """The detector's objects in an episode's first logged frame (its steps in t order)."""
-
     return detect_objects(decode_png(steps[0]["frame_png"]))
 
 
@@ -126,7 +125,6 @@ def reach_check(store, episodes: list[dict]) -> dict:
     in view that is neither source nor target), as found by the detector in the episode's first frame; per ending
     (`wrong_object` or any other): median closest approach in pixels, and the share of episodes that came within
     REACHED_PX of the source."""
-
     per_group: dict[str, dict[str, list[float]]] = {}
     for episode, steps in _steps_of(store, episodes, ["ee_px", "frame_png"]):
         group = _ending(episode)
@@ -161,7 +159,6 @@ def reach_check(store, episodes: list[dict]) -> dict:
 def clutter_check(store, episodes: list[dict]) -> dict:
     """Grasp and success rates of episodes whose source starts beside a distractor (a distractor's centroid within
     CLUTTER_PX of the source's in the first frame, by the detector) and of the rest; 95% Clopper-Pearson intervals."""
-
     split: dict[str, list[dict]] = {"near": [], "far": []}
     for episode, steps in _steps_of(store, episodes, ["frame_png"]):
         if not steps:
@@ -193,7 +190,6 @@ def sweep_check(store, episodes: list[dict]) -> dict:
     the share of them whose tips went below its top (a sweep), and the median lowest clearance (tip minus top, cm).
     The pixel test ignores parallax: a point above the table projects away from the camera, by under 2 px at the
     objects' heights here, so the box margin covers it."""
-
     per_group: dict[str, dict[str, list[float]]] = {}
     for episode, steps in _steps_of(store, episodes, ["ee_px", "state", "frame_png"]):
         if not steps:
@@ -234,7 +230,6 @@ def moved_check(store, episodes: list[dict]) -> dict:
     ends `wrong_object`. Here the detector compares each object's centroid in the first and the final frame; the
     object other than the source that moved most is the target or a distractor. Per ending: wrong-object endings by
     which moved most, and across all episodes, how many moved a distractor more than MOVED_PX (camera only)."""
-
     wrong = {"target": 0, "distractor": 0, "unseen": 0}
     distractor_moved = 0
     counted = 0

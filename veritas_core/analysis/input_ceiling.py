@@ -29,7 +29,6 @@ STAGES = ("failed", "reach", "grasped", "released", "success")
 
 def scene_state(env) -> np.ndarray:
     """The privileged state of a TabletopEnv now: what the lookahead's potential is computed from."""
-
     d, task = env.data, env.task
     source, target = env.model.body(task.source).id, env.model.body(task.target).id
     state = env.observe_state()
@@ -46,7 +45,6 @@ def scene_state(env) -> np.ndarray:
 def resimulate(store, episode_ids: list[str], version: int | None = None) -> tuple[dict, dict]:
     """({(episode id, decision): scene_state at the decision's first step}, fidelity: the largest gap between
     replayed and logged proprioception, per episode). Episodes are replayed in their own env per task."""
-
     episodes = {r["episode_id"]: r for r in store.episodes(version, frames=False).to_pylist()}
     steps = store.steps(list(episode_ids), version, columns=["t", "decision", "state", "action", "candidates"])
     by_episode: dict[str, list[dict]] = {}
@@ -87,7 +85,6 @@ def input_ceiling(store, train_ids: list[str], test_ids: list[str], camera, vers
                   steps: int = 2000, seed: int = 0) -> dict:  # fmt: skip
     """The student and the privileged-input student trained on `train_ids`' audited decisions, scored on
     `test_ids`' (see the module docstring)."""
-
     settings = CounterfactualSettings(steps=steps, seed=seed)
     out: dict = {"privileged": True, "settings": {"steps": steps, "members": settings.members, "k": settings.k}}
     data, states, fidelity = {}, {}, {}

@@ -60,7 +60,6 @@ def plot_success(table: dict[str, dict[str, dict]], path: Path, title: str) -> P
 def trace_overlays(store_root: str, batch_ids: list[str], out_dir: Path, count: int) -> list[Path]:
     """The plan and the executed end-effector path on the first frame, for up to `count` steered episodes
     (successes and failures alternately, so both are seen)."""
-
     store = EpisodeStore(store_root)
     rows = [r for r in batch_rows(store, batch_ids) if r["plan_json"]]
     wins, losses = [r for r in rows if r["success"]], [r for r in rows if not r["success"]]

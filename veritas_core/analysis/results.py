@@ -412,7 +412,6 @@ def _ablation_table(result: dict) -> list[str]:
 
 def _failure_table(result: dict) -> list[str]:
     """Episodes by how they ended, per condition, over all tasks (veritas_core/analysis/taxonomy.py)."""
-
     failures = result.get("failures") or {}
     if not failures:
         return []

@@ -199,7 +199,6 @@ def replay_store(store, episode_ids: list[str], model_path: str, version: int | 
     """The replay on the audited decisions of `episode_ids`, scored by the counterfactual model at `model_path`.
     `trace`: {(episode id, decision): the trace verifier's scores of its candidates} (`trace_scores`) to measure
     the trace combined with the student (`trace_combination`)."""
-
     model, camera, k, meta = load_counterfactual(model_path)
     decisions = store_decisions(store, episode_ids, camera, k, version)
     if len(decisions) == 0:
@@ -228,7 +227,6 @@ def trace_scores(store, episode_ids: list[str], version: int | None, camera, pla
                  preset: str | None = None) -> dict[tuple[str, int], np.ndarray]:  # fmt: skip
     """VERITAS (the paper form, or a preset such as `informative`) replayed on the logged decisions: its scores
     per decision."""
-
     make = lambda: make_verifier("veritas", preset=preset)  # noqa: E731
     rows = replay_scores(store, episode_ids, make, lambda task: camera, planner, version)
     return {(r["episode_id"], r["decision"]): np.asarray(r["scores"], dtype=float) for r in rows}
@@ -270,7 +268,6 @@ def label_scaling(store, train_sets: dict[str, list[str]], test_ids: list[str], 
                   steps: int = 2000, seed: int = 0) -> dict:  # fmt: skip
     """The counterfactual student trained on each of `train_sets` (name -> audited episode ids), all scored on the
     same held-out audited decisions: does it rank better with more simulator labels?"""
-
     settings = CounterfactualSettings(steps=steps, seed=seed)
     test = store_decisions(store, test_ids, camera, settings.k, version)
     out = {"test_decisions": len(test), "test_episodes": len(set(test.episode)), "students": {}}

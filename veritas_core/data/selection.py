@@ -49,7 +49,6 @@ class OfflineJudge:
     stand_in = True
 
     def __call__(self, final_rgb: np.ndarray, instruction: str) -> bool:
-
         g = ground_instruction(instruction)
         found = ColorDetector().detect(final_rgb, (g.source, g.target))
         src, tgt = found[g.source], found[g.target]

@@ -93,7 +93,6 @@ class EpisodeStore:
     def append(self, records: list, **columns) -> int:
         """Commit whole episodes (`steering.EpisodeRecord`s); `columns` fill episode fields the records lack
         (round, split, config_hash, checkpoint_id, ...). Returns the new store version."""
-
         if not records:
             raise StoreError("nothing to append")
         # One append at a time across threads and processes: two writers creating a fresh store at once both

@@ -97,7 +97,6 @@ def expert_success_report(
     """Expert success per task on the fixed configurations (all 24, or the first `fixed`) and on `seeds` random
     layouts, with 95% CIs and the failures listed. Jobs are (task, a third of the layouts) on spawned workers.
     `corpus`: every pretraining-corpus pair instead of the evaluation tasks, each episode by a styled operator."""
-
     tasks = CORPUS if corpus else TASKS
     jobs = []
     for name, task in tasks.items():

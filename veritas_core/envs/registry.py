@@ -33,7 +33,6 @@ def make_env(task: str, *, env: str = "tabletop", **options: Any) -> Env:
 
 
 def task_names(env: str = "tabletop") -> list[str]:
-
     if env != "tabletop":
         raise ValueError(f"unknown env {env!r}")
     return list(TASKS)

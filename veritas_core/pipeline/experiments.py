@@ -19,7 +19,6 @@ def steering_experiment(config, checkpoint: str, conditions: dict[str, str], *, 
     """The plain policy `base_seeds` times and each condition (label -> condition, see
     `steering.conditions.steer_settings`) `steer_seeds` times on the evaluation layouts, every repeat a batch of its own
     (cached, resumable); steered runs are paired with the plain run of the same layout and seed set."""
-
     if steer_seeds > base_seeds:
         raise ValueError("steer_seeds must be <= base_seeds: every steered run needs its paired base run")
     tasks = config.sim.tasks

@@ -73,20 +73,24 @@ def rollout_part(config: ExperimentConfig, checkpoint: str, task: str, *, purpos
     """Job `part` of `parts` of a batch (its episodes part, part + parts, ...), run in this process into the store
     under the batch's id, skipping its episodes already there. The whole batch (`rollouts`) then finds every
     episode in the store and runs none: the same episodes as one process running the batch, whatever ran them."""
-
     if not 0 <= part < parts:
         raise ValueError(f"part {part} of {parts}: expected 0 <= part < parts")
     store = EpisodeStore(Path(root) / "store")
     batch_id, settings = _batch_settings(config, checkpoint, task, purpose, condition, round_k, root, repeat)
     specs = batch_specs(config, task, purpose, round_k, repeat)[part::parts]
     with exclusive(Path(root) / "locks" / f"{batch_id}.part{part}of{parts}.lock"):
-        done = {(r["label"], r["sample_seed"]) for r in batch_rows(store, [batch_id])}
-        todo = [s for s in specs if (s.label, s.sample_seed) not in done]
+        _, todo = _missing(store, batch_id, specs)
         if todo:
             counted = (lambda what, n, total: on_progress(f"{purpose} {condition} {task} part {part + 1}/{parts} "
                                                           f"{what}", n, total)) if on_progress else None  # fmt: skip
             run_batch(settings, todo, store, workers=0, per_job=len(todo), on_progress=counted)
     return {"batch_id": batch_id, "part": part, "parts": parts, "episodes": len(specs), "ran": len(todo)}
+
+
+def _missing(store, batch_id: str, specs: list) -> tuple[set, list]:
+    """(label, sample seed) of the batch's episodes already in the store, and the specs still to run."""
+    done = {(r["label"], r["sample_seed"]) for r in batch_rows(store, [batch_id])}
+    return done, [s for s in specs if (s.label, s.sample_seed) not in done]
 
 
 def _batch_settings(config: ExperimentConfig, checkpoint: str, task: str, purpose: str, condition: str,
@@ -106,13 +110,11 @@ def rollouts(config: ExperimentConfig, checkpoint: str, task: str, *, purpose: s
              root: Path, workers: int = 1, repeat: int = 0, on_progress=None) -> dict:  # fmt: skip
     """Run one batch into `<root>/store` (skipping its episodes already there); its summary. Every episode of
     every command runs here: `repeat` k samples the same layouts with the k-th seed set (see rollout.py)."""
-
     store = EpisodeStore(Path(root) / "store")
     batch_id, settings = _batch_settings(config, checkpoint, task, purpose, condition, round_k, root, repeat)
     specs = batch_specs(config, task, purpose, round_k, repeat)
     with exclusive(Path(root) / "locks" / f"{batch_id}.lock"):  # the same batch asked twice at once runs once
-        done = {(r["label"], r["sample_seed"]) for r in batch_rows(store, [batch_id])}
-        todo = [s for s in specs if (s.label, s.sample_seed) not in done]
+        done, todo = _missing(store, batch_id, specs)
         if todo:
             label = f"{purpose} {condition} {task}" + (f" (repeat {repeat})" if repeat else "")
             counted = (lambda what, n, total: on_progress(f"{label} {what}", n, total)) if on_progress else None
@@ -156,7 +158,6 @@ def rollout_report(config: ExperimentConfig, checkpoint: str, *, purpose: str, c
 
 def select(store_root: str, store_version: int, batch_ids: list[str], rule: str, root: Path) -> dict:
     """Success filtering over the round's collection batches, pinned to a store version."""
-
     selection = select_episodes(EpisodeStore(store_root), rule=rule, version=store_version, batches=batch_ids)
     path = Path(root) / "selections" / f"{selection.selection_id}.json"
     if not path.is_file():
@@ -166,7 +167,6 @@ def select(store_root: str, store_version: int, batch_ids: list[str], rule: str,
 
 
 def load_selection(path: str | Path):
-
     payload = json.loads(Path(path).read_text())
     return Selection(payload["selection_id"], payload["store_version"], payload["rule"], payload["filters"],
                      tuple(payload["episode_ids"]), payload.get("judged")), payload["store"]  # fmt: skip
@@ -175,7 +175,6 @@ def load_selection(path: str | Path):
 def pretraining_dataset(config: ExperimentConfig, checkpoint: str | Path) -> Path:
     """The data to mix into a fine-tune: the configured dataset, else the demonstrations at the root of the
     checkpoint's lineage (the embedded base)."""
-
     if config.finetune.mix_dataset is not None:
         return Path(config.finetune.mix_dataset)
     root = lineage_chain(Path(checkpoint))[-1]
@@ -184,10 +183,15 @@ def pretraining_dataset(config: ExperimentConfig, checkpoint: str | Path) -> Pat
     return Path(root["dataset"])
 
 
-def checkpoint_cameras(checkpoint: str | Path) -> list[str]:
-    """The camera inputs a LeRobot checkpoint reads (its config's VISUAL input features), read without loading it."""
-    config = json.loads((Path(checkpoint) / "config.json").read_text())
-    return sorted(k for k, f in (config.get("input_features") or {}).items() if (f or {}).get("type") == "VISUAL")
+def checkpoint_inputs(checkpoint: str | Path) -> dict:
+    """A LeRobot checkpoint's input features (its config.json's), read without loading it."""
+    return json.loads((Path(checkpoint) / "config.json").read_text()).get("input_features") or {}
+
+
+def checkpoint_cameras(checkpoint: str | Path, inputs: dict | None = None) -> list[str]:
+    """The camera inputs a LeRobot checkpoint reads (its VISUAL input features)."""
+    inputs = checkpoint_inputs(checkpoint) if inputs is None else inputs
+    return sorted(k for k, f in inputs.items() if (f or {}).get("type") == "VISUAL")
 
 
 def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, root: Path) -> dict:
@@ -198,14 +202,14 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
 
     selection, store_root = load_selection(selection_path)
     encoder, looked = find_encoder(Path(checkpoint))
-    cameras = checkpoint_cameras(checkpoint)
+    inputs = checkpoint_inputs(checkpoint)
+    cameras = checkpoint_cameras(checkpoint, inputs)
     labels = config.flywheel.action_labels
     store = EpisodeStore(store_root)
     if encoder is None:
         # A policy trained elsewhere on a camera and proprioception (ACT, diffusion, a VLA): D_auto holds what it
         # reads, camera, state and action, its frame under each camera key it was trained with (the suite has one
         # camera, which the generator adapter gives it under those keys too), and no encoder is needed.
-        inputs = json.loads((Path(checkpoint) / "config.json").read_text()).get("input_features") or {}
         if OBS_ENV_STATE in inputs or not cameras:
             need = (
                 f"it reads {OBS_ENV_STATE}, which only a veritas_encoder.json computes"
@@ -244,7 +248,6 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
 
 
 def finetune(config: ExperimentConfig, checkpoint: str, dataset: str, root: Path, on_progress=None) -> dict:
-
     f = config.finetune
     model = run_finetune(Path(checkpoint), Path(dataset), Path(root), steps=f.steps, lr=f.lr,
                          batch_size=f.batch_size, seed=config.seed, config_hash=config_hash(config),
@@ -257,7 +260,6 @@ def train_value_baseline(config: ExperimentConfig, checkpoint: str, store_root: 
                          batch_ids: list[str], root: Path) -> dict:  # fmt: skip
     """The V-GPS-style Q-function, trained with IQL on the given (collection) batches' episodes and their
     success labels; features from the checkpoint's encoder."""
-
     store = EpisodeStore(store_root)
     rows = batch_rows(store, batch_ids, store_version)
     encoder = FeatureEncoder.load(checkpoint)
@@ -271,7 +273,6 @@ def train_value_baseline(config: ExperimentConfig, checkpoint: str, store_root: 
 def train_action_scorer(config: ExperimentConfig, checkpoint: str, root: Path) -> dict:
     """The RoboMonkey-style action scorer, trained on the pretraining demonstrations (their states with
     perturbed actions ranked by distance to the demonstrated action)."""
-
     encoder = FeatureEncoder.load(checkpoint)
     if encoder is None:
         raise ValueError(f"{checkpoint} has no feature encoder: the RoboMonkey baseline needs the embedded features")
@@ -282,7 +283,6 @@ def train_action_scorer(config: ExperimentConfig, checkpoint: str, root: Path) -
 
 def verifier_camera(config: ExperimentConfig):
     """The verifier camera of the config's suite (fixed across its tasks)."""
-
     env = make_env(config.sim.tasks[0], image_size=config.sim.image_size, render=False)
     try:
         return env.camera
@@ -295,7 +295,6 @@ def train_learned_verifier(config: ExperimentConfig, name: str, store_root: str,
     """A learned verifier (`learned = True`, e.g. foresight) trained on the given batches' episodes; its model
     file named relative to the data root, as conditions name it (`foresight:model=learned/...`). `options` go to
     its `fit` (the counterfactual student's `inputs`)."""
-
     cls = verifier_class(name)
     if not cls.learned:
         raise ValueError(f"verifier {name!r} is not trained on the episode store")
@@ -315,7 +314,6 @@ def replay_audit(config: ExperimentConfig, store_root: str, store_version: int, 
     """A verifier replayed offline on the logged candidates of audited batches (the same decisions for every
     verifier asked): its rank agreement with the lookahead (veritas_core.analysis.audit.audit_metrics, overall),
     which is how input ablations and the two learned routes are compared on equal decisions."""
-
     store = EpisodeStore(store_root)
     rows = batch_rows(store, batch_ids, store_version)
     camera = verifier_camera(config)
@@ -331,7 +329,6 @@ def collection_audit(store_root: str, store_version: int, batch_ids: list[str]) 
     """How well the verifier that collected ranked its own candidates: its logged scores against the privileged
     lookahead's potentials of the same candidates, on the audited decisions of the collection batches (decisions
     it was not trained on: a learned verifier is trained before the round collects)."""
-
     store = EpisodeStore(store_root)
     ids = [r["episode_id"] for r in batch_rows(store, batch_ids, store_version)]
     steps = store.steps(ids, store_version, columns=["decision", "chosen", "scores", "oracle"]).to_pylist()
@@ -347,7 +344,7 @@ def learned_from_store(config: ExperimentConfig, checkpoint: str | Path, root: P
     such episodes or the verifier is not trained on the store. The model is named by its episodes, so asking again
     reuses it."""
     cls = verifier_class(config.verifier.name)
-    if not cls.learned or getattr(cls.fit, "__func__", None) is getattr(VerifierBase.fit, "__func__", None):
+    if not cls.learned or cls.fit.__func__ is VerifierBase.fit.__func__:  # not trained on the store (vgps)
         return None
     store = EpisodeStore(Path(root) / "store")
     if not store.exists():

@@ -95,7 +95,6 @@ def config_changes(old: dict, new: dict, prefix: str = "", defaults: dict | None
 def round_key(experiment: ExperimentConfig, checkpoint_in: str, round_k: int, history: list, earlier: list,
               code: dict) -> str:  # fmt: skip
     """What decides a round's results: walking a finished round again is all Cached exactly when this is unchanged."""
-
     return content_hash({"config": lineage_config(experiment), "checkpoint_in": checkpoint_id(checkpoint_in),
                          "round": round_k, "history": history, "earlier": earlier, "code": code})  # fmt: skip
 
@@ -225,7 +224,6 @@ def lineage_rows(manifest: dict) -> list[dict]:
     verified successes kept, D_auto's size, the learned verifier's ranking quality on the decisions it collected
     (Kendall tau against the privileged lookahead, when the collection was audited), distillation efficiency
     (fine-tuned unsteered - parent unsteered) / (parent steered - parent unsteered), and each phase's wall time."""
-
     rows = []
     for entry in manifest["rounds"]:
         summary = json.loads(Path(entry["summary"]).read_text())
@@ -265,7 +263,6 @@ def latest_learned_model(root: Path, verifier: str, checkpoint: str | Path) -> d
     round that collected with it, or that evaluated it steered (a round's fine-tuned checkpoint is evaluated with its
     round's model). {"model", "lineage", "round", "finished"}, or None: what `veritas eval` and `rollout` use when
     the config names a learned verifier and no model."""
-
     wanted, best = checkpoint_id(checkpoint), None
     for manifest in sorted((Path(root) / LINEAGES).glob("*/manifest.json")):
         try:

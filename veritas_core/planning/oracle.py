@@ -36,7 +36,6 @@ PHASE_WAYPOINTS = {
 def expert_path(env, snapshot=None) -> list[tuple[str, np.ndarray]]:
     """[(phase, TCP position)] of the noise-free expert from the env's current state (or `snapshot`), run in a
     render-free shadow env until it idles or the episode ends."""
-
     shadow = TabletopEnv(env.task.name, image_size=env.image_size, render=False)
     try:
         shadow.restore(snapshot or env.snapshot())

@@ -36,7 +36,6 @@ class StandInAnswers:
     """The offline planner's answer to each prompt, from the frame and instruction alone."""
 
     def __init__(self, task: str = "stack_cube") -> None:
-
         self.task = task  # any task of the suite: they share the camera
         self.planner = OfflinePlanner()
         self._cameras: dict[int, object] = {}
@@ -51,7 +50,6 @@ class StandInAnswers:
             return self._cameras[size]
 
     def answer(self, prompt: str, rgb: np.ndarray) -> str:
-
         found = INSTRUCTION.search(prompt)
         if found is None:
             raise ValueError("no 'Instruction: ...' line in the prompt")

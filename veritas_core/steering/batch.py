@@ -55,7 +55,6 @@ class SteerSettings:
     def privileged(self) -> bool:
         """Whether the verifier or the planner reads simulator state (a reference, never a data-selection rule
         unless a config allows it)."""
-
         cls = verifier_class(self.verifier)
         return cls.privileged or (cls.needs_plan and self.planner.get("kind") == "oracle")
 
@@ -63,7 +62,6 @@ class SteerSettings:
     def from_config(cls, experiment, checkpoint: str, mcap_dir: str | None, meta: dict) -> SteerSettings:
         """The experiment's steering: its verifier (the section fields it declares in `config_params`, then params),
         N, horizon, planner and generator noise scale."""
-
         v = experiment.verifier
         params = {**{k: getattr(v, k) for k in verifier_class(v.name).config_params}, **v.params}
         return cls(str(checkpoint), experiment.steer.n, experiment.steer.exec_horizon, v.name, params,
@@ -146,7 +144,6 @@ def shared_pool(workers: int, *, broken: ProcessPoolExecutor | None = None) -> P
     first episode, and a flywheel round's 24 batches each started one (about 23 s of a 42 s evaluation batch
     on the quickstart). `broken`: a pool a killed worker broke, replaced by a new one unless another thread
     replaced it already."""
-
     with _SHARED_LOCK:
         pool = _SHARED.get(workers)
         if pool is None or pool is broken or _lost_a_worker(pool):
@@ -205,7 +202,6 @@ def run_batch(
     `on_progress` gets ("episodes", committed, total) after each commit (see veritas_core.progress).
     `shared`: the jobs go to this process's `shared_pool(workers)`, kept across batches, instead of a pool
     started for this batch and stopped after it."""
-
     jobs = split_jobs(specs, per_job)
     rows: list[dict] = []
     version = store.version()

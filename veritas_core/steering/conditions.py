@@ -17,7 +17,6 @@ PURPOSES = ("collect", "eval")
 
 def batch_specs(config: ExperimentConfig, task: str, purpose: str, round_k: int, repeat: int = 0):
     """The episodes of a batch. `repeat` k runs the same layouts with the k-th set of sampling seeds."""
-
     if purpose == "collect":  # new random layouts every round (round k starts at seed + 10,000 k)
         return collection_episodes(task, config.rollout.episodes_per_task, config.rollout.seed + 10_000 * round_k,
                                    repeat)  # fmt: skip

@@ -77,7 +77,6 @@ def select_best(scores: np.ndarray) -> int:
 
 
 def _auditor(env):
-
     return Lookahead(env)
 
 

@@ -128,7 +128,6 @@ def grounding_labels(instructions) -> dict[str, list[int]]:
     train the slot attention with the flow loss alone, and the grounding the corpus taught erodes round by round
     (the student-collecting rounds: wrong-object endings 3 -> 24 of 200; none on the one task whose instruction
     the corpus file held)."""
-
     known: dict[str, list[int]] = {}
     for name, spec in CORPUS.items():
         slots = [SCENE_CLASSES.index(spec.source), SCENE_CLASSES.index(spec.target)]
@@ -182,7 +181,6 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
     (`<root>/checkpoints/ft-<id>/pretrained_model`, reused when the same inputs were trained before).
     `on_progress` gets lerobot-train's steps (see veritas_core.progress); `device` is lerobot-train's (resolved:
     cpu, cuda, ...)."""
-
     FinetuneRun = _finetune_run_class()
     base, dataset = Path(base).resolve(), Path(dataset).resolve()
     check_inputs(base, dataset)

@@ -30,7 +30,6 @@ EXPERT_SEED_OFFSET = 90_000  # rollout.seed + 90,000: past 9 collection rounds (
 
 
 def _mixed(config: ExperimentConfig, dataset: Path, checkpoint: str, root: Path) -> Path:
-
     fraction = config.finetune.mix_pretrain_fraction
     if fraction == 0:
         return dataset
@@ -40,7 +39,6 @@ def _mixed(config: ExperimentConfig, dataset: Path, checkpoint: str, root: Path)
 def auto_subsets(config: ExperimentConfig, selection_path: str, checkpoint: str, sizes: list[int],
                  root: Path) -> dict[str, dict]:  # fmt: skip
     """K -> {dataset to train on, episodes per task actually available}."""
-
     selection, store_root = load_selection(selection_path)
     store = EpisodeStore(store_root)
     rows = [r for r in store.episodes(selection.store_version, frames=False).to_pylist()
@@ -70,7 +68,6 @@ SUBSET_FILE = "veritas_subset.json"  # episodes per task in an expert subset, be
 def expert_subsets(config: ExperimentConfig, checkpoint: str, sizes: list[int], root: Path,
                    workers: int = 0, on_progress=None) -> dict[str, dict]:  # fmt: skip
     """K -> {dataset to train on, episodes per task}: the first K of max(sizes) expert demos per task."""
-
     encoder = FeatureEncoder.load(checkpoint)
     first_seed = config.rollout.seed + EXPERT_SEED_OFFSET
     collected: dict[str, list] = {}

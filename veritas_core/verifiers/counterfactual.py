@@ -247,7 +247,6 @@ def store_decisions(store, episode_ids: list[str], camera, k: int, version: int 
                     detector=None) -> Decisions:  # fmt: skip
     """Every audited decision of the given episodes (the ones whose steps carry the lookahead's potentials);
     episodes without them (not audited) contribute nothing."""
-
     detector = detector or ColorDetector()
     rows = {r["episode_id"]: r for r in store.episodes(version, frames=False).to_pylist()}
     steps = store.steps(list(episode_ids), version, columns=["state", "frame_png", "candidates", "oracle"])
@@ -285,7 +284,6 @@ def fit_from_store(store, episode_ids: list[str], camera, root: Path,
                    version: int | None = None) -> Path:  # fmt: skip
     """Train on the audited decisions of the given episodes; `<root>/learned/counterfactual-<id>.pt` (reused when
     it exists). Named by the episodes, settings, camera and code, not by where the store lives."""
-
     ids = sorted(episode_ids)
     model_id = content_hash({"episodes": ids, "settings": asdict(settings), "camera": camera.to_dict(),
                              "code": model_token("counterfactual")})  # fmt: skip
@@ -359,7 +357,6 @@ class CounterfactualVerifier(VerifierBase):
         self.detector = detector or ColorDetector()
 
     def reset(self, instruction, first_frame, plan, camera, state) -> None:
-
         if camera is None or first_frame is None:
             raise ValueError("the counterfactual verifier needs the first frame and the verifier camera")
         if (camera.width, camera.height) != (self.model_camera.width, self.model_camera.height):

@@ -271,7 +271,6 @@ def train_foresight(samples: Samples, settings: ForesightSettings = ForesightSet
 def episode_samples(steps: list[dict], camera, source: str, target: str, k: int, detector, size: float) -> Samples:
     """Samples for every step t of one episode (ordered rows) with t + k logged: the executed actions
     t .. t+k-1 are the "candidate", the frame and proprioception at t + k the outcome."""
-
     frames = [decode_png(r["frame_png"]) for r in steps]
     detections = [detector.detect(f, (source, target)) for f in frames]
     states = [np.asarray(r["state"], dtype=float) for r in steps]
@@ -296,7 +295,6 @@ def episode_samples(steps: list[dict], camera, source: str, target: str, k: int,
 
 def roles_of(episode: dict) -> tuple[str, str]:
     """(source, target) names: the plan's roles when the episode has a plan, else the instruction's grounding."""
-
     if episode.get("plan_json"):
         plan = json.loads(episode["plan_json"])
         roles = {o["role"]: o["name"] for o in plan.get("objects", [])}
@@ -309,7 +307,6 @@ def roles_of(episode: dict) -> tuple[str, str]:
 def store_samples(store, episode_ids: list[str], camera, k: int, version: int | None = None,
                   detector=None) -> Samples:  # fmt: skip
     """Training samples from whole store episodes (their logged frames and proprioception)."""
-
     detector = detector or ColorDetector()
     rows = {r["episode_id"]: r for r in store.episodes(version, frames=False).to_pylist()}
     steps = store.steps(list(episode_ids), version, columns=["state", "action", "frame_png"]).to_pylist()
@@ -327,7 +324,6 @@ def fit_from_store(store, episode_ids: list[str], camera, root: Path,
     """Train on the given store episodes; `<root>/learned/foresight-<id>.pt` (reused when it exists). Named by
     the episodes, the settings, the camera and the code, not the store's path or version: the same episodes are
     the same data wherever the store lives."""
-
     ids = sorted(episode_ids)
     model_id = content_hash({"episodes": ids, "settings": asdict(settings), "camera": camera.to_dict(),
                              "code": model_token("foresight")})  # fmt: skip

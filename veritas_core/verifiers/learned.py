@@ -134,7 +134,6 @@ def train_iql(s, a, r, s_next, done, settings: IQLSettings = IQLSettings()) -> t
 
 def store_transitions(store, episode_ids: list[str], encoder, version: int | None = None):
     """(s, a, r, s', done, successes) from whole store episodes: reward 1 on a success's last step."""
-
     rows = store.episodes(version, frames=False).to_pylist()
     episodes = {r["episode_id"]: r for r in rows if r["episode_id"] in episode_ids}
     steps = store.steps(list(episode_ids), version, columns=["state", "action", "frame_png"]).to_pylist()
@@ -160,7 +159,6 @@ def store_transitions(store, episode_ids: list[str], encoder, version: int | Non
 def fit_from_store(store, episode_ids: list[str], encoder, root: Path, settings: IQLSettings = IQLSettings(),
                    version: int | None = None) -> Path:  # fmt: skip
     """Train on the given store episodes and write `<root>/learned/vgps-<id>.pt` (reused when it exists)."""
-
     ids = sorted(episode_ids)
     # Not the store version: episodes are immutable, so the same ids are the same data at any later version.
     model_id = content_hash({"store": str(store.root), "episodes": ids,
@@ -279,7 +277,6 @@ def train_action_scorer(s, a, settings: ScorerSettings = ScorerSettings()) -> tu
 def fit_scorer_from_dataset(dataset: Path, encoder, root: Path, settings: ScorerSettings = ScorerSettings()) -> Path:
     """Train on a LeRobot dataset's (state + environment state, action) frames; `<root>/learned/robomonkey-<id>.pt`.
     `encoder` is the one that computed the dataset's environment states, saved so the verifier computes the same."""
-
     dataset = Path(dataset).resolve()
     model_id = content_hash({"dataset": dataset.name, "settings": asdict(settings), "encoder": encoder.to_dict(),
                              "code": model_token("robomonkey")})  # fmt: skip

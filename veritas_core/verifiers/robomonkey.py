@@ -25,7 +25,6 @@ class RoboMonkeyVerifier(VerifierBase):
     proposes = True
 
     def __init__(self, model: str | None = None, k: int = 16, seed: int = 0, min_std: float = 1e-3) -> None:
-
         if not model:
             raise ValueError("the robomonkey verifier needs model=<path to a robomonkey-*.pt file>")
         if k < 0:

@@ -16,7 +16,6 @@ from veritas_core.verifiers.learned import load_model
 @register_verifier("vgps")
 class VGPSVerifier(VerifierBase):
     def __init__(self, model: str | None = None, beta: float = 0.0, seed: int = 0) -> None:
-
         if not model:
             raise ValueError("the vgps verifier needs model=<path to a vgps-*.pt file> (verifiers/learned.py)")
         if beta < 0:
