@@ -16,6 +16,8 @@ def test_the_cli_reference_is_generated_from_the_cli_and_current():
     from flows.cli.reference import PAGE, render
 
     page = render()
+    # Nothing on the page depends on where the checkout lies (CI's clone is elsewhere).
+    assert str(ROOT) not in page, "docs/cli.md names this checkout's absolute path"
     assert PAGE.read_text() == page, "docs/cli.md is out of date: run `veritas reference` and commit it"
     leaves = []
 

@@ -14,7 +14,8 @@ import typer
 
 from flows.cli.common import app
 
-PAGE = Path(__file__).resolve().parents[2] / "docs" / "cli.md"
+REPO = Path(__file__).resolve().parents[2]
+PAGE = REPO / "docs" / "cli.md"
 INTRO = """\
 # The `veritas` command
 
@@ -65,6 +66,9 @@ def _option_rows(command) -> list[str]:
         if record is None or "--help" in record[0]:
             continue
         names, text = record
+        # A default under the checkout prints as an absolute path, which differs on every clone (CI's checkout
+        # is not this one): the page shows it relative to the repository.
+        text = text.replace(f"{REPO}/", "")
         rows.append(f"| `{_cell(names)}` | {_cell(text)} |")
     return rows
 
