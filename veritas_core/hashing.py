@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from pathlib import Path
 from typing import Any
 
 PACKAGE_ROOT = Path(__file__).resolve().parent
+# A checkpoint this project wrote: its folder is named by its kind and its content id.
+OWN_CHECKPOINT = re.compile(r"^(pretrain|ft)-[0-9a-f]{16}$")
 
 
 def content_hash(payload: Any, length: int = 16) -> str:
@@ -34,3 +37,13 @@ def source_hash(*subpackages: str, exclude: tuple[str, ...] = ()) -> str:
             digest.update(str(path.relative_to(PACKAGE_ROOT)).encode())
             digest.update(path.read_bytes())
     return digest.hexdigest()[:16]
+
+
+def checkpoint_id(checkpoint: str | Path) -> str:
+    """Content-addressed checkpoints live at .../<kind>-<hash>/pretrained_model; anything else is named by a hash
+    of its resolved path. (lerobot-train's own layout, .../checkpoints/last/pretrained_model, would otherwise name
+    every user's checkpoint "last", and their rollout batches would share one cache key.)"""
+    path = Path(checkpoint)
+    if path.name == "pretrained_model" and OWN_CHECKPOINT.match(path.parent.name):
+        return path.parent.name
+    return content_hash(str(path.resolve()))

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import inspect
 import json
+import shlex
+import sys
+import typing
 from enum import Enum
 from pathlib import Path
 from typing import Annotated
@@ -17,11 +21,15 @@ from flows.cli.common import (
     _load_or_exit,
     _prefect_server,
     _print_json,
+    _print_table,
     _progress,
     _show,
     app,
     console,
 )
+from flows.cli.reference import _first_sentence
+from veritas_core.analysis.registry import AnalysisError, AnalysisInputError, analyses, run_analysis
+from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.steering.condition import Condition, ConditionError
 
 experiment_app = typer.Typer(help="Experiments behind the published figures (slow; seeds and CIs reported).",
@@ -175,416 +183,87 @@ def experiment_results(
                f"({section.count('### ')} experiments); picture {plotted}")  # fmt: skip
 
 
-def _replay_report(name: str, experiment, version: int | None, out: Path | None, report: dict,
-                   command: str | None = None, **meta) -> dict:  # fmt: skip
-    """A replay's summary: what it is, the config, the store version and the command as typed (shell-quoted, so it
-    runs as recorded), then `meta` and the report; written atomically to `out` when given."""
-    import shlex
-    import sys
-
-    report = {"experiment": name, "config": experiment.name, **meta, "store_version": version,
-              "command": f"veritas experiment {command or name} " + shlex.join(sys.argv[3:]), **report}  # fmt: skip
-    if out:
-        from veritas_core.atomic_io import atomic_write_bytes
-
-        atomic_write_bytes(out, json.dumps(report, indent=1).encode())
-    return report
+# --- the registered analyses (veritas_core/analysis/registry.py): one command each, built from its inputs ------
 
 
-def _cell(value: float | None, interval, digits: int) -> str:
-    text = "-" if value is None else f"{value:.{digits}f}"
-    if interval and interval[0] is not None:
-        text += f" [{interval[0]:.{digits}f}, {interval[1]:.{digits}f}]"
-    return text
+def _option(field, description: str):
+    """The typer parameter (annotation, default) for one input field: repeatable lists, --x/--no-x flags, and
+    `None` for anything not typed, so that pydantic's default applies and its validation names the field."""
+    annotation = field.annotation
+    origin = typing.get_origin(annotation)
+    if origin is list:
+        return Annotated[annotation | None, typer.Option(help=description)], None
+    if field.is_required():
+        return Annotated[annotation, typer.Option(help=description)], inspect.Parameter.empty
+    if annotation is bool:
+        return Annotated[bool, typer.Option(help=description)], field.default
+    # in parentheses: typer's rich help reads square brackets as markup
+    shown = "" if field.default is None else f" (default: {field.default})"
+    return Annotated[annotation | None, typer.Option(help=description + shown)], None
 
 
-@experiment_app.command("replay-selection")
-def experiment_replay_selection(
-    config: ConfigPath,
-    model: Annotated[str, typer.Option(help="the counterfactual model as conditions name it (learned/...pt)")],
-    set_: SetOption = None,
-    checkpoint: Annotated[str | None, typer.Option(help="only episodes of this checkpoint id")] = None,
-    split: Annotated[str | None, typer.Option(help="only this split: test, or eval (the development layouts)")] = None,
-    batch: Annotated[list[str] | None, typer.Option(help="only these batch ids (repeatable)")] = None,
-    n: Annotated[list[int] | None, typer.Option(help="candidate counts to replay (repeatable; default 2 4 8)")] = None,
-    trace: Annotated[bool, typer.Option(help="also the paper's trace score combined with the student's")] = False,
-    trace_preset: Annotated[str | None, typer.Option(help="the trace's VERITAS preset (e.g. informative)")] = None,
-    out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/)")] = None,
-    json_out: JsonFlag = False,
-) -> None:
-    """Selection rules (argmax, lcb, worst, conservative, soft best-of-N, adaptive N) replayed offline on the
-    audited decisions a counterfactual model steered: each rule's potential gain over the policy's own sample,
-    harm, and candidates drawn (veritas_core/analysis/selection_replay.py). Decision-level, not success."""
-    from veritas_core.analysis.selection_replay import replay_store, steered_episodes, trace_scores
-    from veritas_core.data.store import EpisodeStore
+def _analysis_command(analysis):
+    """`veritas experiment NAME`: validate the inputs, run the analysis on the config's store, write the summary
+    (with the command as typed) and draw its tables. The same body for every analysis."""
+    fields = analysis.inputs.model_fields
 
-    experiment = _load_or_exit(config, set_)
-    store = EpisodeStore(experiment.data_root / "store")
-    version = store.version()
-    episodes = steered_episodes(store, model, checkpoint, split, batch, version)
-    try:
-        traced = None
-        if trace:  # the paper form, planned by the config's planner (the offline stand-in by default)
-            from veritas_core.pipeline.flywheel import verifier_camera
-            from veritas_core.planning.planners import make_planner
+    def command(**values) -> None:
+        config, set_, out, json_out = (values.pop(k) for k in ("config", "set_", "out", "json_out"))
+        experiment = _load_or_exit(config, set_)
+        try:
+            summary = run_analysis(analysis.name, experiment, {k: v for k, v in values.items() if v is not None})
+        except AnalysisInputError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+        except AnalysisError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1) from None
+        # shell-quoted, so the recorded command runs as typed
+        summary["command"] = f"veritas experiment {analysis.name} " + shlex.join(sys.argv[3:])
+        if out:
+            atomic_write_bytes(out, json.dumps(summary, indent=1).encode())
+        if json_out:
+            _print_json(summary)
+            return
+        for table in analysis.tables(summary):
+            _print_table(table.title, table.columns, table.rows)
+        for line in analysis.notes(summary):
+            console.print(line, highlight=False, markup=False)
 
-            planner = make_planner(experiment.planner, cache_dir=experiment.data_root / "vlm_cache")
-            traced = trace_scores(store, episodes, version, verifier_camera(experiment), planner, trace_preset)
-        report = replay_store(store, episodes, str(experiment.data_root / model), version,
-                              n_values=tuple(n or (2, 4, 8)), trace=traced)  # fmt: skip
-    except (ValueError, FileNotFoundError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
-    report = _replay_report("selection-replay", experiment, version, out, report, "replay-selection",
-                            checkpoint=checkpoint,
-                            trace_verifier=("veritas" + (f":preset={trace_preset}" if trace_preset else ""))
-                            if trace else None, split=split, batches=sorted(batch or []),
-                            model_path=model)  # fmt: skip
+    keyword = inspect.Parameter.KEYWORD_ONLY
+    parameters = [inspect.Parameter("config", keyword, annotation=ConfigPath),
+                  inspect.Parameter("set_", keyword, annotation=SetOption, default=None)]  # fmt: skip
+    for name, field in fields.items():
+        annotation, default = _option(field, field.description or name)
+        parameters.append(inspect.Parameter(name, keyword, annotation=annotation, default=default))
+    out_help = "write the JSON summary here (e.g. under results/audit/)"
+    parameters += [inspect.Parameter("out", keyword, annotation=Annotated[Path | None, typer.Option(help=out_help)],
+                                     default=None),
+                   inspect.Parameter("json_out", keyword, annotation=JsonFlag, default=False)]  # fmt: skip
+    command.__signature__ = inspect.Signature(parameters)
+    command.__doc__ = analysis.description
+    command.__name__ = f"experiment_{analysis.name.replace('-', '_')}"
+    return command
+
+
+for _analysis in analyses().values():
+    experiment_app.command(_analysis.name)(_analysis_command(_analysis))
+
+
+@experiment_app.command("analyses")
+def experiment_analyses(json_out: JsonFlag = False) -> None:
+    """The registered analyses of the store (each also a `veritas experiment NAME` command): what each reads and
+    the inputs it takes."""
+    listing = {name: {"summary": _first_sentence(a.description),
+                      "inputs": {k: {"type": str(f.annotation).replace("typing.", ""),
+                                     "default": None if f.is_required() else f.default,
+                                     "required": f.is_required(), "help": f.description}
+                                 for k, f in a.inputs.model_fields.items()}}
+               for name, a in analyses().items()}  # fmt: skip
     if json_out:
-        _print_json(report)
+        _print_json(listing)
         return
-    for count, entry in report["by_n"].items():
-        table = Table(title=f"n = {count}: {entry['decisions']} decisions of {entry['episodes']} episodes, "
-                            f"oracle gain {entry['oracle_gain']:.3f}")  # fmt: skip
-        for column in ("rule", "gain [95% CI]", "efficiency [95% CI]", "harm", "stage up", "stage down", "drawn"):
-            table.add_column(column)
-        for rule, m in entry["rules"].items():
-            table.add_row(rule, _cell(m["gain"], m["gain_ci95"], 3), _cell(m["efficiency"], m["efficiency_ci95"], 2),
-                          f"{m['harm']:.3f}", f"{m['stage_up']:.3f}", f"{m['stage_down']:.3f}",
-                          f"{m['drawn']:.1f}")  # fmt: skip
-        _show(table)
-    if report["trace"]:
-        table = Table(title=f"student + w x trace (argmax), {report['trace']['decisions']} decisions at n = N")
-        for column in ("combination", "gain [95% CI]", "efficiency [95% CI]", "harm", "kendall tau"):
-            table.add_column(column)
-        for label, m in report["trace"].items():
-            if label != "decisions":
-                table.add_row(label, _cell(m["gain"], m["gain_ci95"], 3),
-                              _cell(m["efficiency"], m["efficiency_ci95"], 2), f"{m['harm']:.3f}",
-                              f"{m['kendall_tau']:.3f}")  # fmt: skip
-        _show(table)
-
-
-@experiment_app.command("input-ceiling")
-def experiment_input_ceiling(
-    config: ConfigPath,
-    checkpoint: Annotated[str, typer.Option(help="checkpoint id whose audited episodes are used")],
-    model: Annotated[str, typer.Option(help="held-out decisions: the audited episodes this model steered")],
-    test_split: Annotated[str, typer.Option(help="split of the held-out episodes")] = "test",
-    batch: Annotated[list[str] | None, typer.Option(help="only these held-out batch ids (repeatable)")] = None,
-    set_: SetOption = None,
-    steps: Annotated[int, typer.Option(help="gradient steps per ensemble member")] = 2000,
-    out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/)")] = None,
-) -> None:
-    """PRIVILEGED reference: the counterfactual student retrained with the simulator's scene state appended to
-    its inputs (re-simulated from the logged actions), against the student, on the same held-out decisions: which
-    link holds its ranking (veritas_core/analysis/input_ceiling.py). Trained on the checkpoint's audited plain
-    collection episodes (round 0), as the verifier comparison trains the student."""
-    from veritas_core.analysis.input_ceiling import input_ceiling
-    from veritas_core.analysis.selection_replay import steered_episodes
-    from veritas_core.data.store import EpisodeStore
-    from veritas_core.pipeline.flywheel import verifier_camera
-
-    experiment = _load_or_exit(config, set_)
-    store = EpisodeStore(experiment.data_root / "store")
-    version = store.version()
-    rows = store.episodes(version, frames=False).select(
-        ["episode_id", "checkpoint_id", "verifier", "n", "split", "audit_s", "round"]).to_pylist()  # fmt: skip
-    train = _audited_collection(rows, checkpoint, "0:first_sample")
-    test = steered_episodes(store, model, checkpoint, test_split, batch, version)
-    if not train or not test:
-        typer.echo(f"error: {len(train)} audited collection and {len(test)} held-out episodes found", err=True)
-        raise typer.Exit(1)
-    report = input_ceiling(store, train, test, verifier_camera(experiment), version, steps=steps)
-    report = _replay_report("input-ceiling", experiment, version, out, report, checkpoint=checkpoint,
-                            held_out={"model": model, "split": test_split, "batches": sorted(batch or [])})  # fmt: skip
-    table = Table(title=f"PRIVILEGED reference: {report['test_decisions']} held-out decisions, argmax at N")
-    for column in ("student", "kendall tau", "efficiency [95% CI]", "harm", "conservative: efficiency"):
-        table.add_column(column)
-    for name, m in report["students"].items():
-        a, c = m["argmax"], m["conservative"]
-        table.add_row(name, f"{m['kendall_tau']:.3f}", _cell(a["efficiency"], a["efficiency_ci95"], 2),
-                      f"{a['harm']:.3f}", _cell(c["efficiency"], c["efficiency_ci95"], 2))  # fmt: skip
-    _show(table)
-
-
-def _audited_collection(rows: list[dict], checkpoint: str, spec: str) -> list[str]:
-    """Episode ids of `ROUND:VERIFIER[+ROUND:VERIFIER...]`, audited collection episodes of `checkpoint`; a trailing
-    `/2` keeps every other episode (half the labels)."""
-    spec, half = (spec[:-2], True) if spec.endswith("/2") else (spec, False)
-    ids = []
-    for part in spec.split("+"):
-        round_k, _, verifier = part.partition(":")
-        ids += sorted(r["episode_id"] for r in rows
-                      if r["checkpoint_id"] == checkpoint and r["split"] == "train" and r["round"] == int(round_k)
-                      and r["verifier"] == verifier and (r["audit_s"] or 0) > 0)  # fmt: skip
-    return ids[::2] if half else ids
-
-
-@experiment_app.command("label-scaling")
-def experiment_label_scaling(
-    config: ConfigPath,
-    checkpoint: Annotated[str, typer.Option(help="checkpoint id whose audited collection episodes are used")],
-    train: Annotated[
-        list[str], typer.Option(help="NAME=ROUND:VERIFIER, several joined by +, a trailing /2 for half (repeatable)")
-    ],
-    test: Annotated[str, typer.Option(help="held-out ROUND:VERIFIER (other collection layouts)")] = "0:first_sample",
-    set_: SetOption = None,
-    out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/)")] = None,
-) -> None:
-    """The counterfactual student trained on growing sets of simulator labels (audited collection episodes of the
-    flywheel's rounds), all scored on the same held-out collection decisions of another round's layouts: does more
-    labelled data lift its ranking? Collection layouts only (veritas_core/analysis/selection_replay.py)."""
-    from veritas_core.analysis.selection_replay import label_scaling
-    from veritas_core.data.store import EpisodeStore
-    from veritas_core.pipeline.flywheel import verifier_camera
-
-    experiment = _load_or_exit(config, set_)
-    store = EpisodeStore(experiment.data_root / "store")
-    version = store.version()
-    rows = store.episodes(version, frames=False).select(
-        ["episode_id", "checkpoint_id", "verifier", "split", "audit_s", "round"]).to_pylist()  # fmt: skip
-    sets = {name: _audited_collection(rows, checkpoint, spec) for name, _, spec in (t.partition("=") for t in train)}
-    held_out = _audited_collection(rows, checkpoint, test)
-    empty = [name for name, ids in sets.items() if not ids] + ([] if held_out else ["--test"])
-    if empty:
-        typer.echo(f"error: no audited collection episodes for {', '.join(empty)}", err=True)
-        raise typer.Exit(1)
-    report = label_scaling(store, sets, held_out, verifier_camera(experiment), version)
-    report = _replay_report("label-scaling", experiment, version, out, report, checkpoint=checkpoint,
-                            train=train, test=test)  # fmt: skip
-    table = Table(title=f"student by labels: {report['test_decisions']} held-out decisions ({test}), argmax at N")
-    for column in ("trained on", "episodes", "kendall tau", "efficiency [95% CI]", "harm"):
-        table.add_column(column)
-    for name, m in report["students"].items():
-        a = m["argmax"]
-        table.add_row(name, str(m["train_episodes"]), f"{m['kendall_tau']:.3f}",
-                      _cell(a["efficiency"], a["efficiency_ci95"], 2), f"{a['harm']:.3f}")  # fmt: skip
-    _show(table)
-
-
-@experiment_app.command("reach-check")
-def experiment_reach_check(
-    config: ConfigPath,
-    checkpoint: Annotated[str, typer.Option(help="a checkpoint id (pretrain-... or ft-...) evaluated in the store")],
-    set_: SetOption = None,
-    out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/audit/)")] = None,
-) -> None:
-    """Where a policy's arm went in its unsteered (N = 1) episodes in the store: how they ended (taxonomy), how
-    close the end effector's logged pixel path came to the named source and to a distractor, and what a
-    wrong-object ending moved, all from the logged frames and proprioception (no simulator state). For any policy,
-    scene or not: a base rate near zero reads here as not reaching, or reaching and not grasping."""
-    from collections import Counter
-
-    from veritas_core.analysis.grounding_check import moved_check, reach_check
-    from veritas_core.analysis.taxonomy import failure_kind
-    from veritas_core.data.store import EpisodeStore, StoreError
-
-    experiment = _load_or_exit(config, set_)
-    store = EpisodeStore(experiment.data_root / "store")
-    try:
-        version = store.version()
-        rows = [e for e in store.episodes(version, frames=True).to_pylist()
-                if e["checkpoint_id"] == checkpoint and e["n"] == 1]  # fmt: skip
-    except StoreError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
-    if not rows:
-        typer.echo(f"error: no unsteered episodes of {checkpoint} in {store.root}", err=True)
-        raise typer.Exit(1)
-    report = {"episodes": len(rows), "successes": sum(bool(e["success"]) for e in rows),
-              "tasks": dict(Counter(e["task"] for e in rows)),
-              "endings": dict(Counter(failure_kind(e) for e in rows)),
-              "reach": reach_check(store, rows), "moved": moved_check(store, rows)}  # fmt: skip
-    report = _replay_report("reach-check", experiment, version, out, report, checkpoint=checkpoint)
-    table = Table(title=f"{checkpoint}: {report['successes']} of {report['episodes']} unsteered episodes succeeded")
-    for column in ("episodes ended", "episodes", "closest to the source (px, median)",
-                   "closest to a distractor (px, median)", "reached the source"):  # fmt: skip
-        table.add_column(column)
-    for group, m in report["reach"].items():
-        distractor = m["median_closest_to_distractor_px"]
-        table.add_row(group.replace("_", " "), str(m["episodes"]), f"{m['median_closest_to_source_px']:.1f}",
-                      "-" if distractor is None else f"{distractor:.1f}", f"{m['reached_source']:.2f}")  # fmt: skip
-    _show(table)
-    console.print("endings: " + ", ".join(f"{k} {v}" for k, v in sorted(report["endings"].items())), highlight=False)
-
-
-@experiment_app.command("compare-checkpoints")
-def experiment_compare_checkpoints(
-    config: ConfigPath,
-    a: Annotated[str, typer.Option(help="the reference checkpoint id (pretrain-... or ft-...)")],
-    b: Annotated[str, typer.Option(help="the checkpoint compared with it")],
-    split: Annotated[str, typer.Option(help="the store's split: eval (development layouts) or test")] = "eval",
-    set_: SetOption = None,
-    out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/extra/)")] = None,
-) -> None:
-    """Two policies' unsteered (N = 1) evaluation episodes in the store, paired by task, layout and sampling seed:
-    success(b) - success(a) per task with paired 95% bootstrap intervals. For a knob of the base policy (data,
-    augmentation, steps) measured on the same layouts, where two separate tables' intervals overlap and say less."""
-    from veritas_core.analysis.comparison import differences_of_rows
-    from veritas_core.analysis.stats import rate_with_interval
-    from veritas_core.data.store import EpisodeStore, StoreError
-
-    experiment = _load_or_exit(config, set_)
-    store = EpisodeStore(experiment.data_root / "store")
-    try:
-        version = store.version()
-        rows = store.episodes(version, frames=False).to_pylist()
-    except StoreError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
-    chosen = {name: [e for e in rows if e["checkpoint_id"] == name and e["n"] == 1 and e["split"] == split]
-              for name in (a, b)}  # fmt: skip
-    for name, episodes in chosen.items():
-        if not episodes:
-            typer.echo(f"error: no unsteered {split} episodes of {name} in {store.root}", err=True)
-            raise typer.Exit(1)
-    differences = differences_of_rows(chosen[a], chosen[b])
-    if not differences:
-        typer.echo(f"error: {a} and {b} share no (task, layout, sampling seed) in {store.root}", err=True)
-        raise typer.Exit(1)
-
-    # each rate over the paired layouts only, the episodes its difference counts
-    keyed = {name: {(e["task"], e["label"], e["sample_seed"]): bool(e["success"]) for e in episodes}
-             for name, episodes in chosen.items()}  # fmt: skip
-    shared = keyed[a].keys() & keyed[b].keys()
-
-    def rates(outcomes: dict[tuple, bool]) -> dict:
-        tasks = sorted({key[0] for key in shared})
-        table = {t: rate_with_interval(sum(outcomes[k] for k in shared if k[0] == t),
-                                       sum(1 for k in shared if k[0] == t)) for t in tasks}  # fmt: skip
-        table["overall"] = rate_with_interval(sum(outcomes[k] for k in shared), len(shared))
-        return table
-
-    report = {"split": split, "success": {a: rates(keyed[a]), b: rates(keyed[b])}, "difference": differences}
-    report = _replay_report("compare-checkpoints", experiment, version, out, report, a=a, b=b)
-    table = Table(title=f"unsteered success, {b} - {a}, paired on {split} layouts and sampling seeds")
-    for column in ("task", a, b, "difference [95%]"):
-        table.add_column(column)
-    for task, d in differences.items():
-        ra, rb = report["success"][a][task], report["success"][b][task]
-        table.add_row(task, f"{ra['rate']:.3f} ({ra['successes']}/{ra['trials']})",
-                      f"{rb['rate']:.3f} ({rb['successes']}/{rb['trials']})",
-                      f"{d['mean']:+.3f} [{d['ci95_low']:+.3f}, {d['ci95_high']:+.3f}]")  # fmt: skip
-    _show(table)
-
-
-@experiment_app.command("grounding-check")
-def experiment_grounding_check(
-    config: ConfigPath,
-    summary: Annotated[Path, typer.Option(help="a flywheel round's summary.json (in its report folder)")],
-    label: Annotated[str, typer.Option(help="whose evaluation episodes: a condition label of that round")] = (
-        "fine-tuned"
-    ),
-    decisions: Annotated[int, typer.Option(min=1, help="decisions read per episode, from its start")] = 6,
-    set_: SetOption = None,
-    out: Annotated[Path | None, typer.Option(help="write the JSON summary here (e.g. under results/audit/)")] = None,
-) -> None:
-    """Which objects a round's base and fine-tuned scene policies attend to on the logged frames of its evaluation
-    episodes, and how close each condition's arm came to the source and to a distractor, by how the episodes
-    ended, and whether a distractor started beside the source: a wrong-object ending with the named object attended
-    and reached is not a grounding failure (veritas_core/analysis/grounding_check.py). Reads no simulator state."""
-    from veritas_core.analysis.grounding_check import (
-        MOVED_PX,
-        attention_check,
-        clutter_check,
-        moved_check,
-        reach_check,
-        sweep_check,
-    )
-    from veritas_core.data.store import EpisodeStore
-
-    experiment = _load_or_exit(config, set_)
-    try:
-        round_summary = json.loads(Path(summary).read_text())
-        batches = round_summary["eval_batches"]
-        checkpoints = {
-            "base": Path(round_summary["checkpoint_in"]),
-            "fine-tuned": Path(round_summary["checkpoint_out"]),
-        }
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
-        typer.echo(f"error: {summary} is not a flywheel round's summary.json ({exc!r})", err=True)
-        raise typer.Exit(1) from None
-    ids = {b["batch_id"] for b in batches if b.get("label") == label}
-    if not ids:
-        labels = sorted({b.get("label") for b in batches})
-        typer.echo(f"error: no evaluation batches labelled {label!r} in {summary}; labels: {', '.join(labels)}",
-                   err=True)  # fmt: skip
-        raise typer.Exit(1)
-    store = EpisodeStore(experiment.data_root / "store")
-    version = store.version()
-    rows = store.episodes(version, frames=True).to_pylist()  # with the final frames, for what moved
-    episodes = [e for e in rows if e["batch_id"] in ids]
-    try:
-        report = attention_check(store, episodes, checkpoints, decisions=decisions)
-    except ValueError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
-    by_label = {b.get("label"): set() for b in batches}
-    for b in batches:
-        by_label[b.get("label")].add(b["batch_id"])
-    report["reach"] = {name: reach_check(store, [e for e in rows if e["batch_id"] in ids])
-                       for name, ids in by_label.items()}  # fmt: skip
-    report["clutter"] = {name: clutter_check(store, [e for e in rows if e["batch_id"] in ids])
-                         for name, ids in by_label.items()}  # fmt: skip
-    report["moved"] = {name: moved_check(store, [e for e in rows if e["batch_id"] in ids])
-                       for name, ids in by_label.items()}  # fmt: skip
-    report["sweep"] = {name: sweep_check(store, [e for e in rows if e["batch_id"] in ids])
-                       for name, ids in by_label.items()}  # fmt: skip
-    from veritas_core.pipeline.versions import checkpoint_id
-
-    report = _replay_report("grounding-check", experiment, version, out, report, label=label,
-                            checkpoints={k: checkpoint_id(v) for k, v in checkpoints.items()})  # fmt: skip
-    table = Table(title=f"slot attention on {report['episodes']} logged episodes ({label}), first {decisions} "
-                        f"decisions each")  # fmt: skip
-    for column in ("checkpoint", "episodes ended", "episodes", "decisions", "source right", "target right",
-                   "mean weight on the source"):  # fmt: skip
-        table.add_column(column)
-    for name, groups in report["attention"].items():
-        for group, m in groups.items():
-            cells = [m[k] for k in ("source_right", "target_right", "mean_source_weight")]
-            table.add_row(name, group.replace("_", " "), str(m["episodes"]), str(m["decisions"]),
-                          *("-" if v is None else f"{v:.3f}" for v in cells))  # fmt: skip
-    _show(table)
-    console.print(f"wrong-object endings that never grasped the source: {report['wrong_object_never_grasped']}",
-                  highlight=False)  # fmt: skip
-    reach = Table(title="where the arm went: the end effector's pixel path against the first frame's detections")
-    for column in ("episodes of", "episodes ended", "episodes", "closest to the source (px, median)",
-                   "closest to a distractor (px, median)", "reached the source"):  # fmt: skip
-        reach.add_column(column)
-    for name, groups in report["reach"].items():
-        for group, m in groups.items():
-            distractor = m["median_closest_to_distractor_px"]
-            reach.add_row(name, group.replace("_", " "), str(m["episodes"]), f"{m['median_closest_to_source_px']:.1f}",
-                          "-" if distractor is None else f"{distractor:.1f}", f"{m['reached_source']:.2f}")  # fmt: skip
-    _show(reach)
-    clutter = Table(title="the source beside a distractor at the start (detector, first frame) or not")
-    for column in ("episodes of", "source", "episodes", "grasped [95% CI]", "success", "wrong object"):
-        clutter.add_column(column)
-    for name, split in report["clutter"].items():
-        for where in ("near", "far"):
-            m = split[where]
-            clutter.add_row(name, f"{where} (<= {split['threshold_px']:.0f} px)" if where == "near" else where,
-                            str(m["episodes"]), _cell(m["grasped"], m["grasped_ci95"], 2),
-                            "-" if m["success"] is None else f"{m['success']:.2f}", str(m["wrong_object"]))  # fmt: skip
-    _show(clutter)
-    sweep = Table(title="low over a distractor: the finger tips' lowest height where the path crosses its box")
-    for column in ("episodes of", "episodes ended", "episodes", "passed over one", "below its top",
-                   "clearance (cm, median)"):  # fmt: skip
-        sweep.add_column(column)
-    for name, groups in report["sweep"].items():
-        for group, m in groups.items():
-            share, clearance = m["swept_share_of_passes"], m["median_clearance_cm"]
-            sweep.add_row(name, group.replace("_", " "), str(m["episodes"]), str(m["passed_over_a_distractor"]),
-                          f"{m['swept_a_distractor']}" + ("" if share is None else f" ({share:.2f})"),
-                          "-" if clearance is None else f"{clearance:.1f}")  # fmt: skip
-    _show(sweep)
-    moved = Table(title="what a wrong-object ending moved (detector, first against final frame)")
-    for column in ("episodes of", "wrong-object endings", "target moved most", "a distractor moved most",
-                   f"episodes that moved a distractor (> {MOVED_PX:.0f} px)"):  # fmt: skip
-        moved.add_column(column)
-    for name, m in report["moved"].items():
-        w = m["wrong_object_moved_most"]
-        moved.add_row(name, str(sum(w.values())), str(w["target"]), str(w["distractor"]),
-                      f"{m['moved_a_distractor']} of {m['episodes']}")  # fmt: skip
-    _show(moved)
+    rows = [(name, entry["summary"], ", ".join(("--" if i["required"] else "[--") + k.replace("_", "-")
+                                               + ("" if i["required"] else "]") for k, i in entry["inputs"].items()))
+            for name, entry in listing.items()]  # fmt: skip
+    _print_table("analyses of the store: veritas experiment NAME -c CONFIG ...", ("name", "what", "inputs"), rows)

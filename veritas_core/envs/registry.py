@@ -32,6 +32,15 @@ def make_env(task: str, *, env: str = "tabletop", **options: Any) -> Env:
     return ENV_REGISTRY[env](task, **options)
 
 
+def suite_camera(task: str, image_size: int, env: str = "tabletop"):
+    """The camera the verifiers project into: read off a built env of the suite (fixed across its tasks)."""
+    built = make_env(task, env=env, image_size=image_size, render=False)
+    try:
+        return built.camera
+    finally:
+        built.close()
+
+
 def task_names(env: str = "tabletop") -> list[str]:
     if env != "tabletop":
         raise ValueError(f"unknown env {env!r}")

@@ -28,7 +28,7 @@ from veritas_core.data.lerobot_io import IMAGE_KEY
 from veritas_core.data.selection import Selection, select_episodes
 from veritas_core.data.store import EpisodeStore, batch_rows
 from veritas_core.dataset_format import OBS_ENV_STATE
-from veritas_core.envs.registry import make_env
+from veritas_core.envs.registry import suite_camera
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline.versions import checkpoint_id, rollout_code
@@ -283,11 +283,7 @@ def train_action_scorer(config: ExperimentConfig, checkpoint: str, root: Path) -
 
 def verifier_camera(config: ExperimentConfig):
     """The verifier camera of the config's suite (fixed across its tasks)."""
-    env = make_env(config.sim.tasks[0], image_size=config.sim.image_size, render=False)
-    try:
-        return env.camera
-    finally:
-        env.close()
+    return suite_camera(config.sim.tasks[0], config.sim.image_size)
 
 
 def train_learned_verifier(config: ExperimentConfig, name: str, store_root: str, store_version: int,

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import hashlib
 import inspect
-import re
 from pathlib import Path
 
 from veritas_core import code_versions
 from veritas_core.generators.pretrain import recipe_version
-from veritas_core.hashing import PACKAGE_ROOT, content_hash, source_hash
+
+# checkpoint_id lives with the other content ids (analysis names checkpoints too); re-exported for the pipeline
+from veritas_core.hashing import OWN_CHECKPOINT, PACKAGE_ROOT, checkpoint_id, content_hash, source_hash  # noqa: F401
 from veritas_core.verifiers.base import verifier_class
 
 # The steps still keyed on their sources: a report is cheap to render again and must show what the code shows now;
@@ -49,14 +50,3 @@ def rollout_code(verifier: str, audit: bool = False) -> str:
 
 
 # The folder names this project gives the checkpoints it builds: a kind and a content hash.
-OWN_CHECKPOINT = re.compile(r"^(pretrain|ft)-[0-9a-f]{16}$")
-
-
-def checkpoint_id(checkpoint: str | Path) -> str:
-    """Content-addressed checkpoints live at .../<kind>-<hash>/pretrained_model; anything else is named by a hash
-    of its resolved path. (lerobot-train's own layout, .../checkpoints/last/pretrained_model, would otherwise name
-    every user's checkpoint "last", and their rollout batches would share one cache key.)"""
-    path = Path(checkpoint)
-    if path.name == "pretrained_model" and OWN_CHECKPOINT.match(path.parent.name):
-        return path.parent.name
-    return content_hash(str(path.resolve()))
