@@ -113,13 +113,18 @@ def experiment_run(
     """One of the paper's experiments as a Prefect flow (cached like the flywheel): its table with 95% CIs,
     paired differences, plots, report.md and UI artifacts. Sizes come from the config (configs/smoke.yaml runs
     every experiment tiny; configs/paper.yaml at the paper's scale)."""
-    experiment = _load_or_exit(config, set_)
+    _run_experiment(name.value, config, list(set_ or []), checkpoint, json_out)
+
+
+def _run_experiment(name: str, config: Path, overrides: list[str], checkpoint: Path | None, json_out: bool,
+                    config_as_written: str | None = None) -> None:  # fmt: skip
+    """Run experiment `name`; the report records the command with the config as the person wrote it."""
+    experiment = _load_or_exit(config, overrides)
     api = _prefect_server()
     from flows.experiments import EXPERIMENTS, command_line
     from flows.flywheel import task_runner
 
-    name = name.value
-    command = command_line(name, str(config), list(set_ or []))
+    command = command_line(name, config_as_written or str(config), overrides)
     try:
         run = EXPERIMENTS[name].with_options(task_runner=task_runner(experiment))
         result = run(experiment.model_dump(mode="json"), str(checkpoint) if checkpoint else None, command)
@@ -132,6 +137,67 @@ def experiment_run(
     console.print(result["markdown"], highlight=False, markup=False)
     console.print(f"report {result['report']}; Prefect: {api or 'temporary server (make ui to browse)'}",
                   highlight=False)  # fmt: skip
+
+
+@experiment_app.command("variants")
+def experiment_variants(
+    check: Annotated[
+        bool, typer.Option(help="also load each variant's config and compare it with its summary's")
+    ] = False,
+    json_out: JsonFlag = False,
+) -> None:
+    """The named experiment variants under configs/variants/ (the experiment, its profile, its overrides, the
+    committed summary it produced): what `veritas experiment variant NAME` runs. With --check, whether today's
+    profile still gives the config that summary recorded (`same`) or has moved since (`moved`)."""
+    from veritas_core.pipeline.variants import VariantError, check_variant, load_variants
+
+    try:
+        variants = load_variants()
+        listing = {}
+        for name, v in variants.items():
+            entry = {"experiment": v.experiment, "config": v.config, "set": v.overrides, "result": v.result,
+                     "description": v.description, "file": v.source}  # fmt: skip
+            if check:
+                check_variant(v)
+                same = v.matches_record()
+                entry["recorded_config"] = None if same is None else ("same" if same else "moved")
+            listing[name] = entry
+    except VariantError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    if json_out:
+        _print_json(listing)
+        return
+    columns = ("name", "experiment", "profile", "overrides", "summary", *(("recorded config",) if check else ()))
+    rows = [(name, e["experiment"], e["config"], str(len(e["set"])), e["result"] or "-",
+             *((e["recorded_config"] or "-",) if check else ())) for name, e in listing.items()]  # fmt: skip
+    _print_table(f"{len(rows)} experiment variants (configs/variants/)", columns, rows)
+
+
+@experiment_app.command("variant")
+def experiment_variant(
+    name: Annotated[str, typer.Argument(help="a variant's name (veritas experiment variants lists them)")],
+    set_: SetOption = None,
+    checkpoint: Annotated[Path | None, typer.Option(help="checkpoint to evaluate (default: the config's base)")] = None,
+    print_only: Annotated[bool, typer.Option("--print", help="print the command it stands for, run nothing")] = False,
+    json_out: JsonFlag = False,
+) -> None:
+    """Run a named experiment variant: `veritas experiment run` with its experiment, profile and overrides (then
+    any --set given here). The report records the expanded command, so it reruns without the variant file."""
+    from veritas_core.pipeline.variants import REPO, VariantError, check_variant, variant
+
+    try:
+        chosen = variant(name)
+        check_variant(chosen)
+    except VariantError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    extra = list(set_ or [])
+    if print_only:
+        typer.echo(chosen.command(extra))
+        return
+    _run_experiment(chosen.experiment, REPO / chosen.config, [*chosen.overrides, *extra], checkpoint, json_out,
+                    config_as_written=chosen.config)  # fmt: skip
 
 
 @experiment_app.command("recipes")
