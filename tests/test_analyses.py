@@ -74,7 +74,7 @@ def test_the_cli_says_which_input_is_wrong_and_exits_2(tmp_path):
     assert listing.exit_code == 0 and set(json.loads(listing.stdout)) >= SIX
 
 
-def _tiny_store(tmp_path):
+def _tiny_store(tmp_path, checkpoints=("pretrain-a",), outcomes=(True, False, True)):
     from decoys import ExpertAmongDecoys
 
     from veritas_core.data.store import EpisodeStore
@@ -87,14 +87,17 @@ def _tiny_store(tmp_path):
                                  EpisodeSpec("stack_cube", 0, None, sample_seed=0), n=2, exec_horizon=8)  # fmt: skip
     env.close()
     store = EpisodeStore(tmp_path / "store")
-    clones = []
-    for layout, success in enumerate([True, False, True]):
-        clone = copy.deepcopy(record)
-        clone.episode |= {"episode_id": f"e{layout}", "label": f"stack_cube/{layout}", "success": success, "n": 1}
-        for row in clone.steps:
-            row["episode_id"] = clone.episode["episode_id"]
-        clones.append(clone)
-    store.append(clones, batch_id="b0", round=0, split="eval", checkpoint_id="pretrain-a")
+    for k, checkpoint in enumerate(checkpoints):
+        clones = []
+        for layout, success in enumerate(outcomes[k] if isinstance(outcomes[0], tuple) else outcomes):
+            clone = copy.deepcopy(record)
+            kind = "fixed" if layout < 2 else "random"  # labels as the suite writes them
+            clone.episode |= {"episode_id": f"{checkpoint}-e{layout}", "label": f"stack_cube/{kind}/{layout}",
+                              "success": success, "n": 1}  # fmt: skip
+            for row in clone.steps:
+                row["episode_id"] = clone.episode["episode_id"]
+            clones.append(clone)
+        store.append(clones, batch_id=f"b{k}", round=0, split="eval", checkpoint_id=checkpoint)
     return store
 
 
@@ -144,3 +147,17 @@ def test_grounding_check_names_a_file_that_is_not_a_round_summary(tmp_path):
     not_a_summary = runner.invoke(app, ["experiment", "grounding-check", "-c", "configs/smoke.yaml", "--summary",
                                         str(tmp_path / "other.json"), "--set", root])  # fmt: skip
     assert not_a_summary.exit_code == 1 and "is not a flywheel round's summary.json" in not_a_summary.stderr
+
+
+def test_compare_checkpoints_pairs_on_the_fixed_or_the_random_layouts_alone(tmp_path):
+    _tiny_store(tmp_path, ("pretrain-a", "ft-b"), ((False, False, True, True), (True, True, False, False)))
+    experiment = load_config("configs/smoke.yaml", [f"runtime.data_root={tmp_path}"])
+    values = {"a": "pretrain-a", "b": "ft-b"}
+    every = run_analysis("compare-checkpoints", experiment, values)
+    fixed = run_analysis("compare-checkpoints", experiment, values | {"layouts": "fixed"})
+    random = run_analysis("compare-checkpoints", experiment, values | {"layouts": "random"})
+    assert every["difference"]["overall"]["mean"] == 0 and every["difference"]["overall"]["pairs"] == 4
+    assert fixed["difference"]["overall"]["mean"] == 1 and fixed["difference"]["overall"]["pairs"] == 2
+    assert random["difference"]["overall"]["mean"] == -1 and random["layouts"] == "random"
+    with pytest.raises(AnalysisInputError, match="layouts: Input should be 'all', 'fixed' or 'random'"):
+        validate_inputs("compare-checkpoints", values | {"layouts": "odd"})

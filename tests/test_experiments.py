@@ -418,3 +418,27 @@ def test_a_shoved_target_counts_as_wrong_object_and_the_camera_tells_it_from_a_d
     assert target["moved_a_distractor"] == 0
     assert distractor["wrong_object_moved_most"] == {"target": 0, "distractor": 1, "unseen": 0}
     assert distractor["moved_a_distractor"] == 1
+
+
+def test_the_chosen_recipe_reported_on_the_test_split_becomes_headline_figures(tmp_path):
+    """finetune_gain.round1.P.test and distillation_efficiency.round1.P from the committed test-split summary;
+    the efficiency is null, with the reason, where steering found nothing above the base."""
+    import shutil
+
+    from veritas_core.analysis.results import TEST_RECIPES, headline
+
+    repo = Path(__file__).resolve().parents[1]
+    for name in TEST_RECIPES.values():
+        shutil.copy(repo / "results" / f"{name}.json", tmp_path)
+    figures = {f["figure"]: f for f in headline(tmp_path)}
+    committed = json.loads((repo / "results" / "finetune-recipes-quickstart-test.json").read_text())
+    gain = figures["finetune_gain.round1.specialist.test"]
+    assert (
+        gain["split"] == "test" and gain["value"] == committed["differences"]["recipe config - base"]["overall"]["mean"]
+    )
+    efficiency = figures["distillation_efficiency.round1.specialist"]
+    steered = committed["differences"]["steered - base"]["overall"]["mean"]
+    if steered <= 0:
+        assert efficiency["value"] is None and "nothing above the base" in efficiency["undefined_because"]
+    else:
+        assert efficiency["value"] == pytest.approx(gain["value"] / steered, abs=0.01)

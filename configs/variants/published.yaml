@@ -363,3 +363,4 @@ finetune-recipes-quickstart-test:
   - evaluate.split=test
   - evaluate.episodes_per_task=50
   - experiments.finetune_recipes=[config]
+  result: results/finetune-recipes-quickstart-test.json

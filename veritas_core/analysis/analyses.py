@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 from collections import Counter
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 
@@ -330,6 +331,9 @@ class CompareCheckpointsInputs(AnalysisInputs):
     a: str = Field(description="the reference checkpoint id (pretrain-... or ft-...)")
     b: str = Field(description="the checkpoint compared with it")
     split: str = Field("eval", description="the store's split: eval (development layouts) or test")
+    layouts: Literal["all", "fixed", "random"] = Field(
+        "all", description="only the 24 fixed SimplerEnv layouts per task, only the random ones, or all"
+    )
 
 
 def _compare_tables(summary: dict) -> list[SummaryTable]:
@@ -349,7 +353,8 @@ def _compare_tables(summary: dict) -> list[SummaryTable]:
     ]
     return [
         SummaryTable(
-            f"unsteered success, {b} - {a}, paired on {summary['split']} layouts and sampling seeds",
+            f"unsteered success, {b} - {a}, paired on {summary['split']} layouts "
+            f"({summary.get('layouts', 'all')}) and sampling seeds",
             ("task", a, b, "difference [95%]"),
             rows,
         )
@@ -366,12 +371,22 @@ def compare_checkpoints(context, inputs: CompareCheckpointsInputs) -> dict:
 
     a, b, split = inputs.a, inputs.b, inputs.split
     rows = context.store.episodes(context.version, frames=False).to_pylist()
+
+    def of_layouts(label: str) -> bool:  # labels read TASK/fixed/INDEX or TASK/random/SEED
+        return inputs.layouts == "all" or f"/{inputs.layouts}/" in label
+
     chosen = {
-        name: [e for e in rows if e["checkpoint_id"] == name and e["n"] == 1 and e["split"] == split] for name in (a, b)
+        name: [
+            e
+            for e in rows
+            if e["checkpoint_id"] == name and e["n"] == 1 and e["split"] == split and of_layouts(e["label"])
+        ]
+        for name in (a, b)
     }
+    where = split if inputs.layouts == "all" else f"{split} ({inputs.layouts} layouts)"
     for name, episodes in chosen.items():
         if not episodes:
-            raise AnalysisError(f"no unsteered {split} episodes of {name} in {context.store.root}")
+            raise AnalysisError(f"no unsteered {where} episodes of {name} in {context.store.root}")
     differences = differences_of_rows(chosen[a], chosen[b])
     if not differences:
         raise AnalysisError(f"{a} and {b} share no (task, layout, sampling seed) in {context.store.root}")
@@ -395,6 +410,7 @@ def compare_checkpoints(context, inputs: CompareCheckpointsInputs) -> dict:
         "a": a,
         "b": b,
         "split": split,
+        "layouts": inputs.layouts,
         "success": {a: rates(keyed[a]), b: rates(keyed[b])},
         "difference": differences,
     }

@@ -162,6 +162,9 @@ TEST_SWEEPS = {"": "n-sweep-specialist-test", ".generalist": "n-sweep-generalist
 # was run as `--set name=generalist-rounds-student`, the counterfactual student collecting)
 BEST_ROUNDS = {"best.generalist": ("rounds-generalist-best", "rounds-generalist-rounds-student"),
                "best.specialist": ("rounds-specialist-best",), "best.pixels": ("rounds-pixels-best",)}  # fmt: skip
+# the chosen fine-tuning recipe (recipe `config`: the profile's own finetune section) on round 1's collection,
+# reported once on the test split: finetune_gain.round1.P.test and distillation_efficiency.round1.P
+TEST_RECIPES = {"specialist": "finetune-recipes-quickstart-test"}
 # the two learned routes on the same inputs: simulator labels (counterfactual) and own-log labels (foresight)
 ROUTES = {"student": "counterfactual", "foresight": "foresight"}
 
@@ -210,6 +213,29 @@ def _headline(results_dir: Path, comparisons: dict[str, str], profiles: dict[str
     for profile, candidates in BEST_ROUNDS.items():
         if summary := _first_summary(results_dir, candidates):
             figures += _split_of(summary, _rounds_figures(summary, profile))
+    for profile, name in TEST_RECIPES.items():
+        if summary := _first_summary(results_dir, (name,)):
+            figures += _split_of(summary, _recipe_figures(summary, profile))
+    return figures
+
+
+def _recipe_figures(r: dict, profile: str) -> list[dict]:
+    """`finetune_gain.round1.P.test` (the chosen recipe's policy unsteered minus the base, paired) and
+    `distillation_efficiency.round1.P`: (fine-tuned - base) / (steered - base), a point estimate, null with the
+    reason when steering found nothing to distil (steered not above base)."""
+    recipe = (r.get("recipes") or {}).get("config")
+    gain = (r["differences"].get("recipe config - base") or {}).get("overall")
+    steered = (r["differences"].get("steered - base") or {}).get("overall")
+    if not recipe or not gain:
+        return []
+    figures = [_figure(f"finetune_gain.round1.{profile}.test", gain["mean"], gain["ci95_low"], gain["ci95_high"],
+                       gain["pairs"], r["command"], checkpoint=recipe.get("checkpoint"))]  # fmt: skip
+    efficiency = recipe.get("distillation_efficiency")
+    why = None if efficiency is not None else (
+        f"steered - base is {steered['mean']:+.3f} [{steered['ci95_low']:+.3f}, {steered['ci95_high']:+.3f}]: "
+        "nothing above the base to distil" if steered else "no steered condition")  # fmt: skip
+    figures.append(_figure(f"distillation_efficiency.round1.{profile}", efficiency, None, None, gain["pairs"],
+                           r["command"], **({"undefined_because": why} if why else {})))  # fmt: skip
     return figures
 
 
