@@ -56,6 +56,7 @@ from veritas_core.pipeline.lineage import (
     lineage_rows,
     round_key,
 )
+from veritas_core.staging import SharedRootError, shared_lock_problem
 from veritas_core.steering.condition import Condition
 from veritas_core.verifiers.base import verifier_class
 
@@ -70,6 +71,14 @@ def task_runner(experiment: ExperimentConfig):
         from prefect_dask import DaskTaskRunner
 
         if runtime.dask_address:
+            # workers elsewhere commit to this data root under its flock locks: where those hold on one machine
+            # only, two workers could commit at once, so the run is refused before anything is written
+            if problem := shared_lock_problem(experiment.data_root):
+                raise SharedRootError(
+                    f"runtime.dask_address: {problem}; two workers could commit to the store at once. Put "
+                    "runtime.data_root on a filesystem whose locks hold across machines (NFSv4, Lustre, GPFS, "
+                    "CephFS), or run without a cluster"
+                )
             return DaskTaskRunner(address=runtime.dask_address)
         # No address: a LocalCluster of worker threads in this process (in-process transport: no ports opened).
         return DaskTaskRunner(cluster_kwargs={"n_workers": max(experiment.rollout.workers, 1),

@@ -346,45 +346,56 @@ def test_a_flywheel_killed_during_rollouts_resumes_without_duplicates(harness, t
     assert "## Trace overlays" in report.read_text() and list((report.parent / "overlays").glob("*.png"))
 
 
-def test_rollouts_fan_out_in_episode_jobs_on_a_dask_cluster_bound_to_localhost(
-    harness, tiny_pretrain, tmp_path, monkeypatch
+ALL_TASKS = ["spoon_on_towel", "carrot_on_plate", "stack_cube", "eggplant_in_basket"]
+
+
+def test_a_four_task_round_fans_out_in_episode_jobs_on_a_dask_cluster_bound_to_localhost(
+    harness, data_root, shared_builds, tmp_path, monkeypatch
 ):
+    """One whole round of the four-task suite (collection, D_auto, lerobot-train fine-tune, evaluation, report) on
+    a scheduler and two worker processes, every batch split into one-episode Dask jobs; then the same round on the
+    local runner: the same episodes (ids, outcomes, lengths), the same D_auto and the same fine-tuned checkpoint."""
+    from conftest import _pretrained_into
     from distributed import LocalCluster
     from prefect.settings import PREFECT_API_URL
 
-    from flows.flywheel import evaluate_flow, task_runner
+    from flows.flywheel import flywheel, task_runner
     from veritas_core.config import ExperimentConfig
     from veritas_core.data.store import EpisodeStore
 
+    four = ExperimentConfig.model_validate({**TINY, "name": "tiny-four", "sim": {"tasks": ALL_TASKS}})
+    checkpoint = str(_pretrained_into(four, data_root, shared_builds).checkpoint)
+    overrides = dict(sim={"tasks": ALL_TASKS}, generator={"kind": "lerobot", "checkpoint": checkpoint},
+                     rollout={"episodes_per_task": 2, "episodes_per_job": 1}, finetune={"mix_pretrain_fraction": 0.0},
+                     flywheel={"rounds": 1, "evaluate_steered": False})  # fmt: skip
     # Worker processes report their task runs to this test's Prefect server, not a temporary one each.
     monkeypatch.setenv("PREFECT_API_URL", PREFECT_API_URL.value())
-    checkpoint = str(tiny_pretrain[2].checkpoint)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None) as cluster:  # fmt: skip
         assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
-        config = tiny_flywheel(tmp_path, generator={"kind": "lerobot", "checkpoint": checkpoint},
+        config = tiny_flywheel(tmp_path / "dask", **overrides,
                                runtime={"task_runner": "dask", "dask_address": cluster.scheduler_address})  # fmt: skip
-        runner = task_runner(ExperimentConfig.model_validate(config))
-        assert type(runner).__name__ == "DaskTaskRunner"
-        result = evaluate_flow.with_options(task_runner=runner)(config, checkpoint)
+        assert type(task_runner(ExperimentConfig.model_validate(config))).__name__ == "DaskTaskRunner"
+        on_dask = flywheel(config)["rounds"][0]
         workers = {w["id"] for w in cluster.scheduler_info["workers"].values()}
-    table = result["success"]
-    assert set(table) == {"base", "steered"} and len(workers) == 2
-    assert all(table[c][t]["trials"] == 2 for c in table for t in ("stack_cube", "carrot_on_plate"))
-    on_dask = EpisodeStore(tmp_path / "store").episodes(frames=False).to_pylist()
-    assert len(on_dask) == 2 * 2 * 2  # 2 conditions x 2 tasks x 2 episodes
-    # episode-level jobs: each batch of 2 episodes ran as 2 Dask tasks of rollout.episodes_per_job = 1, so the 4
-    # batches were 8 jobs over the 2 workers, more jobs than sim tasks
-    parts = sorted(p.name for p in (tmp_path / "locks").glob("*.part*of2.lock"))
-    assert len(parts) == 8, parts
-    # the same episodes as the local runner: ids, outcomes and lengths
-    local_root = tmp_path / "local"
-    local = tiny_flywheel(local_root, generator={"kind": "lerobot", "checkpoint": checkpoint})
-    evaluate_flow(local, checkpoint)
-    on_local = EpisodeStore(local_root / "store").episodes(frames=False).to_pylist()
-    assert {(e["episode_id"], e["success"], e["length"]) for e in on_dask} == {
+    assert len(workers) == 2
+    episodes = EpisodeStore(tmp_path / "dask" / "store").episodes(frames=False).to_pylist()
+    # 4 tasks x 2 episodes, collected once and evaluated unsteered with the base and the fine-tuned policy
+    assert len(episodes) == 4 * 2 * 3 and {e["task"] for e in episodes} == set(ALL_TASKS)
+    # episode-level jobs: each 2-episode batch ran as 2 Dask tasks, 12 batches as 24 jobs over the 2 workers (more
+    # jobs than sim tasks: a cluster of more than four workers is used)
+    parts = sorted(p.name for p in (tmp_path / "dask" / "locks").glob("*.part*of2.lock"))
+    assert len(parts) == 24, parts
+
+    local = flywheel(tiny_flywheel(tmp_path / "local", **overrides))["rounds"][0]
+    on_local = EpisodeStore(tmp_path / "local" / "store").episodes(frames=False).to_pylist()
+    assert {(e["episode_id"], e["success"], e["length"]) for e in episodes} == {
         (e["episode_id"], e["success"], e["length"]) for e in on_local
     }
+    summaries = [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in (on_dask, local)]
+    selections = [summary["selection"] for summary in summaries]
+    assert selections[0]["episodes"] == 8 and selections[0]["selection_id"] == selections[1]["selection_id"]
+    assert Path(summaries[0]["checkpoint_out"]).parent.name == Path(summaries[1]["checkpoint_out"]).parent.name
 
 
 def test_schedule_validates_the_cron_and_needs_a_server(tmp_path, monkeypatch):

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import TINY
 
 # Each process asks for the same folder; a build takes long enough that the others arrive while it runs. Every
 # build appends to builds.log (outside the folder), so the test can count how many actually built.
@@ -252,3 +253,41 @@ def test_threads_creating_one_fresh_store_at_once_all_commit(tmp_path):
     assert errors == []
     assert sorted(store.episodes(frames=False).column("batch_id").to_pylist()) == [f"condition-{k}" for k in range(4)]
     assert check_store(tmp_path / "store").ok
+
+
+MOUNTS = """\
+/dev/sda1 / ext4 rw,relatime 0 0
+server:/export /shared nfs4 rw,vers=4.2,local_lock=none,addr=10.0.0.2 0 0
+server:/old /legacy nfs rw,vers=3,nolock,local_lock=all,addr=10.0.0.2 0 0
+bucket /mnt/bucket fuse.s3fs rw,nosuid,nodev 0 0
+server:/export/scratch /shared/scratch nfs rw,vers=4.1,local_lock=flock 0 0
+"""
+
+
+def test_a_data_root_whose_locks_hold_on_one_machine_only_is_named():
+    from veritas_core.staging import shared_lock_problem
+
+    assert shared_lock_problem(Path("/shared/veritas"), MOUNTS) is None  # NFSv4: flock holds across clients
+    assert shared_lock_problem(Path("/home/me/veritas"), MOUNTS) is None  # a local disk
+    legacy = shared_lock_problem(Path("/legacy/veritas"), MOUNTS)
+    assert "/legacy (NFS mounted local_lock=all, nolock)" in legacy and "this client only" in legacy
+    assert "(fuse.s3fs)" in shared_lock_problem(Path("/mnt/bucket/root"), MOUNTS)
+    # the longest mount point above the path decides: scratch is its own mount, with client-local flock
+    assert "/shared/scratch (NFS mounted local_lock=flock)" in shared_lock_problem(Path("/shared/scratch/r"), MOUNTS)
+    assert shared_lock_problem(Path("/shared/scratchy"), MOUNTS) is None  # a sibling, not inside it
+
+
+def test_a_cluster_run_on_such_a_data_root_is_refused_before_anything_is_written(tmp_path, monkeypatch):
+    from flows.flywheel import task_runner
+    from veritas_core import staging
+    from veritas_core.config import ExperimentConfig
+
+    config = ExperimentConfig.model_validate({**TINY, "runtime": {"task_runner": "dask", "data_root": str(tmp_path),
+                                                                  "dask_address": "tcp://10.0.0.5:8786"}})  # fmt: skip
+    assert type(task_runner(config)).__name__ == "DaskTaskRunner"  # this machine's /proc/mounts: a local disk
+    monkeypatch.setattr(staging, "read_mounts", lambda: f"bucket {tmp_path} fuse.gcsfuse rw 0 0\n")
+    with pytest.raises(staging.SharedRootError, match=r"runtime\.dask_address: .*fuse\.gcsfuse.*one machine only"):
+        task_runner(config)
+    assert list(tmp_path.iterdir()) == []
+    local = ExperimentConfig.model_validate({**TINY, "runtime": {"task_runner": "process", "data_root": str(tmp_path)}})
+    assert type(task_runner(local)).__name__ == "ThreadPoolTaskRunner"  # one machine: its locks are the ones used

@@ -100,3 +100,47 @@ def build_once(final: Path, build: Callable[[Path], None], *, complete: Callable
         finally:
             shutil.rmtree(work, ignore_errors=True)
     return True
+
+
+# Where flock holds on one machine only: object stores and remote shells mounted as files keep no cross-machine
+# lock, and an NFS mount with `nolock` or `local_lock=flock|all` takes flock locks in the client alone.
+LOCAL_ONLY_LOCK_FSTYPES = frozenset({"fuse.s3fs", "fuse.gcsfuse", "fuse.goofys", "fuse.mountpoint-s3", "fuse.rclone",
+                                     "fuse.blobfuse2", "fuse.sshfs", "9p"})  # fmt: skip
+MOUNTS = Path("/proc/mounts")
+
+
+class SharedRootError(ValueError):
+    """A data root that workers on several machines would share, on a filesystem whose locks do not hold there."""
+
+
+def read_mounts() -> str:
+    return MOUNTS.read_text() if MOUNTS.is_file() else ""
+
+
+def mount_of(path: Path, mounts: str) -> tuple[str, str, set[str]] | None:
+    """(mount point, filesystem type, options) of the mount that holds `path`: the longest mount point above it."""
+    target, best = str(Path(path).resolve()), None
+    for line in mounts.splitlines():
+        fields = line.split()
+        if len(fields) < 4:
+            continue
+        point = fields[1].replace("\\040", " ")
+        inside = target == point or target.startswith(point.rstrip("/") + "/")
+        if inside and (best is None or len(point) > len(best[0])):
+            best = (point, fields[2], set(fields[3].split(",")))
+    return best
+
+
+def shared_lock_problem(path: Path, mounts: str | None = None) -> str | None:
+    """Why workers on several machines sharing `path` could not rely on its flock locks (the store's append
+    lock, build_once, the lineage lock), or None where they can. `mounts`: /proc/mounts' text (read by default)."""
+    found = mount_of(path, read_mounts() if mounts is None else mounts)
+    if found is None:
+        return None
+    point, fstype, options = found
+    if fstype in LOCAL_ONLY_LOCK_FSTYPES:
+        return f"{path} is on {point} ({fstype}), where file locks hold on one machine only"
+    if fstype.startswith("nfs") and ("nolock" in options or options & {"local_lock=flock", "local_lock=all"}):
+        flags = ", ".join(sorted(options & {"nolock", "local_lock=flock", "local_lock=all"}))
+        return f"{path} is on {point} (NFS mounted {flags}), where flock locks hold in this client only"
+    return None

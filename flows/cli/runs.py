@@ -36,10 +36,20 @@ def _percent(rate: dict) -> str:
     return f"{rate['rate'] * 100:.0f} [{rate['ci95_low'] * 100:.0f}, {rate['ci95_high'] * 100:.0f}]"
 
 
+def _layouts_said(split: str, per_task: int, fixed: int = 24) -> str:
+    """Which evaluation layouts a table counts: the development split starts with SimplerEnv's 24 fixed layouts
+    per task, whose difficulty differs from the random ones the policies are trained and tested on."""
+    if split == "test":
+        return f"{per_task} random test layouts per task"
+    if per_task <= fixed:
+        return f"the {fixed} fixed layouts per task" if per_task == fixed else f"{per_task} fixed layouts per task"
+    return f"{fixed} fixed + {per_task - fixed} random layouts per task"
+
+
 def _print_round(report: str) -> None:
     summary, table = _round_rows(Path(report))
-    per_task = summary["eval_episodes_per_task"]
-    out = Table(title=f"round {summary['round']}: success % at the final step, 95% CI ({per_task} per task)")
+    layouts = _layouts_said(summary.get("split", "dev"), summary["eval_episodes_per_task"])
+    out = Table(title=f"round {summary['round']}: success % at the final step, 95% CI ({layouts})")
     out.add_column("task")
     for label in table:
         out.add_column(label)
@@ -68,11 +78,14 @@ def _print_round(report: str) -> None:
 def _run_flywheel(experiment, command: str = "", **lineage) -> dict:
     api = _prefect_server()
     from flows.flywheel import flywheel as flywheel_flow
+    from flows.flywheel import task_runner
     from veritas_core.pipeline.lineage import LineageConflict
+    from veritas_core.staging import SharedRootError
 
     try:
+        task_runner(experiment)  # a cluster on a data root whose locks would not hold: refused before the flow
         result = flywheel_flow(experiment.model_dump(mode="json"), command, **lineage)
-    except LineageConflict as exc:
+    except (LineageConflict, SharedRootError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     result["prefect_api"] = api
