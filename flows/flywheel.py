@@ -47,7 +47,7 @@ from veritas_core.config import ExperimentConfig, config_hash, config_warnings
 from veritas_core.data.store_check import require_whole_store
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline import versions
-from veritas_core.pipeline.flywheel import batch_parts, pretraining_dataset
+from veritas_core.pipeline.flywheel import batch_parts
 from veritas_core.pipeline.lineage import (
     Lineage,
     LineageConflict,
@@ -58,6 +58,7 @@ from veritas_core.pipeline.lineage import (
 )
 from veritas_core.staging import SharedRootError, shared_lock_problem
 from veritas_core.steering.condition import Condition
+from veritas_core.training.finetune import pretraining_dataset
 from veritas_core.verifiers.base import verifier_class
 
 

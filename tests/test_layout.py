@@ -55,6 +55,44 @@ def test_imports_run_one_way_between_the_packages():
     assert not offenders
 
 
+# The library's layers, lowest first: a module may import its own layer and those below. Flat modules take the
+# rank of what they define (shipped stores the checkpoints the generators train; doctor runs render_probe).
+LAYERS = ("hashing", "atomic_io", "code_versions", "dataset_format", "runtime_env", "progress", "images", "config",
+          "staging", "envs", "perception", "planning", "data", "generators", "shipped", "verifiers", "steering",
+          "training", "analysis", "render_probe", "doctor", "pipeline")  # fmt: skip
+# The imports that still climb, each with why (the issue that asked counted 14; analysis, training and verifiers
+# no longer reach up into pipeline, analysis or each other):
+CLIMBS = {
+    # config is read by every layer and validates what a person writes against the registries they hold
+    ("veritas_core/config.py", "veritas_core.envs.tabletop.corpus"): "corpus pairs named in pretrain.corpus",
+    ("veritas_core/config.py", "veritas_core.steering.condition"): "conditions parsed where they are written",
+    ("veritas_core/config.py", "veritas_core.training.recipes"): "recipes named in experiments.finetune_recipes",
+    ("veritas_core/config.py", "veritas_core.verifiers.base"): "a verifier's parameters checked by its class",
+    # D_auto's features are the policy's, computed by its encoder; the root check loads every checkpoint
+    ("veritas_core/data/export.py", "veritas_core.generators.features"): "the encoder computes D_auto's features",
+    ("veritas_core/data/root_check.py", "veritas_core.generators.lerobot_adapter"): "it loads every checkpoint",
+    # pretraining reuses a shipped base when its id is current
+    ("veritas_core/generators/pretrain.py", "veritas_core.shipped"): "a shipped base is reused, not retrained",
+}
+
+
+def test_the_library_imports_climb_only_where_listed():
+    rank = {name: i for i, name in enumerate(LAYERS)}
+    climbs = set()
+    for path in (ROOT / "veritas_core").rglob("*.py"):
+        parts = path.relative_to(ROOT / "veritas_core").with_suffix("").parts
+        source = parts[0]
+        for name in _imports(path):
+            if name.startswith("veritas_core."):
+                target = name.split(".")[1]
+                assert source in rank and target in rank, f"{path}: {source} or {target} has no layer in LAYERS"
+                if rank[target] > rank[source]:
+                    climbs.add((str(path.relative_to(ROOT)), name))
+    unexplained = climbs - set(CLIMBS)
+    assert not unexplained, f"imports that climb to a higher layer: {sorted(unexplained)}"
+    assert climbs == set(CLIMBS), f"listed but gone (remove them): {sorted(set(CLIMBS) - climbs)}"
+
+
 def _module_name(path: Path) -> str:
     parts = list(path.relative_to(ROOT).with_suffix("").parts)
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)

@@ -52,8 +52,7 @@ def test_a_snapshot_restored_into_another_env_continues_exactly(env):
 
 
 def test_the_stage_potential_orders_an_expert_episode_and_does_not_saturate_at_success(env):
-    from veritas_core.analysis.audit import stage_of
-    from veritas_core.envs.tabletop.potential import stage_potential
+    from veritas_core.envs.tabletop.potential import stage_of, stage_potential
 
     obs = env.reset(layout=0)
     expert = ScriptedExpert(env.task)
@@ -111,7 +110,8 @@ def test_the_oracle_planner_draws_the_experts_path_with_its_gripper_events(env):
 
 
 def test_kendall_tau_and_the_decision_metrics():
-    from veritas_core.analysis.audit import audit_metrics, kendall_tau_b, stage_of
+    from veritas_core.analysis.audit import audit_metrics, kendall_tau_b
+    from veritas_core.envs.tabletop.potential import stage_of
 
     assert kendall_tau_b([1, 2, 3], [10, 20, 30]) == pytest.approx(1.0)
     assert kendall_tau_b([3, 2, 1], [10, 20, 30]) == pytest.approx(-1.0)

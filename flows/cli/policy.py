@@ -66,7 +66,7 @@ def finetune(
     root = experiment.data_root
     if f.mix_pretrain_fraction > 0:
         from veritas_core.data.export import ExportError, mix_with_pretraining
-        from veritas_core.pipeline.flywheel import pretraining_dataset
+        from veritas_core.training.finetune import pretraining_dataset
 
         try:
             dataset = mix_with_pretraining(dataset, pretraining_dataset(experiment, base), f.mix_pretrain_fraction,

@@ -27,7 +27,7 @@ def sim_expert(
     json_out: JsonFlag = False,
 ) -> None:
     """Scripted-expert success per task on the 24 fixed configurations and on random seeds, with 95% CIs."""
-    from veritas_core.envs.expert_episodes import expert_success_report
+    from veritas_core.analysis.expert_check import expert_success_report
 
     report = expert_success_report(seeds=seeds, noise=noise, workers=workers, fixed=fixed, corpus=corpus)
     if json_out:

@@ -26,19 +26,12 @@ from collections import defaultdict
 
 import numpy as np
 
+from veritas_core.envs.tabletop.potential import stage_of
 from veritas_core.images import decode_png
 from veritas_core.planning.planners import PlanningFrame
 from veritas_core.planning.trace import Plan, PlanRejected
 from veritas_core.steering.episode import select_best
 from veritas_core.verifiers.base import ExecutedStep, VerifierContext
-
-# potential bands of envs/tabletop/potential.py: failed < 0 <= reach < 2 <= grasped < 5.5 <= released < 6 <= success
-STAGE_EDGES = (0.0, 2.0, 5.5, 6.0)
-
-
-def stage_of(potentials: np.ndarray) -> np.ndarray:
-    """0 failed, 1 reach, 2 grasped, 3 released over the target, 4 success."""
-    return np.searchsorted(np.asarray(STAGE_EDGES), np.asarray(potentials, dtype=float), side="right")
 
 
 def _finite(values) -> np.ndarray:

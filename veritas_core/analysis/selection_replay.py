@@ -46,7 +46,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from veritas_core.analysis.audit import kendall_tau_b, replay_scores, stage_of
+from veritas_core.analysis.audit import kendall_tau_b, replay_scores
+from veritas_core.envs.tabletop.potential import stage_of
 from veritas_core.verifiers import make_verifier
 from veritas_core.verifiers.counterfactual import (
     CounterfactualSettings,

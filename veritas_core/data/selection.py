@@ -13,8 +13,10 @@ dataset built from it can be cached on the id. Rules:
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -131,3 +133,10 @@ def select_episodes(
     # order, so its dataset, fine-tune and checkpoint ids match too.
     selection_id = content_hash({"rule": rule, "filters": filters, "episodes": [episode_key(r) for r in keep]})
     return Selection(selection_id, pinned, rule, filters, ids, judged)
+
+
+def load_selection(path: str | Path) -> tuple[Selection, str]:
+    """A selection written by the select step (selections/<id>.json), and the store it was read from."""
+    payload = json.loads(Path(path).read_text())
+    return Selection(payload["selection_id"], payload["store_version"], payload["rule"], payload["filters"],
+                     tuple(payload["episode_ids"]), payload.get("judged")), payload["store"]  # fmt: skip

@@ -25,7 +25,7 @@ from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.data.export import export_lerobot, mix_with_pretraining
 from veritas_core.data.lerobot_io import IMAGE_KEY
-from veritas_core.data.selection import Selection, select_episodes
+from veritas_core.data.selection import load_selection, select_episodes
 from veritas_core.data.store import EpisodeStore, batch_rows
 from veritas_core.dataset_format import OBS_ENV_STATE
 from veritas_core.envs.registry import suite_camera
@@ -37,7 +37,7 @@ from veritas_core.staging import exclusive
 from veritas_core.steering.batch import resolve_model_path, run_batch
 from veritas_core.steering.conditions import batch_specs, refuse_privileged_collection, steer_settings
 from veritas_core.training.finetune import finetune as run_finetune
-from veritas_core.training.finetune import lineage_chain, resolve_device
+from veritas_core.training.finetune import pretraining_dataset, resolve_device
 from veritas_core.verifiers import make_verifier
 from veritas_core.verifiers.base import VerifierBase, verifier_class
 from veritas_core.verifiers.learned import IQLSettings, ScorerSettings, fit_from_store, fit_scorer_from_dataset
@@ -164,23 +164,6 @@ def select(store_root: str, store_version: int, batch_ids: list[str], rule: str,
         atomic_write_bytes(path, json.dumps(selection.to_dict() | {"store": store_root}, indent=2).encode())
     return {"selection_id": selection.selection_id, "path": str(path), "episodes": len(selection.episode_ids),
             "store_version": store_version, "rule": rule}  # fmt: skip
-
-
-def load_selection(path: str | Path):
-    payload = json.loads(Path(path).read_text())
-    return Selection(payload["selection_id"], payload["store_version"], payload["rule"], payload["filters"],
-                     tuple(payload["episode_ids"]), payload.get("judged")), payload["store"]  # fmt: skip
-
-
-def pretraining_dataset(config: ExperimentConfig, checkpoint: str | Path) -> Path:
-    """The data to mix into a fine-tune: the configured dataset, else the demonstrations at the root of the
-    checkpoint's lineage (the embedded base)."""
-    if config.finetune.mix_dataset is not None:
-        return Path(config.finetune.mix_dataset)
-    root = lineage_chain(Path(checkpoint))[-1]
-    if root.get("kind") != "pretrain" or not root.get("dataset"):
-        raise ValueError(f"{checkpoint} was not pretrained here: set finetune.mix_dataset to mix pretraining data")
-    return Path(root["dataset"])
 
 
 def checkpoint_inputs(checkpoint: str | Path) -> dict:

@@ -266,3 +266,14 @@ def lineage_chain(checkpoint: Path) -> list[dict]:
         elif current:
             chain.append(current)
         return chain
+
+
+def pretraining_dataset(config, checkpoint: str | Path) -> Path:
+    """The data to mix into a fine-tune: the configured dataset (finetune.mix_dataset), else the demonstrations at
+    the root of the checkpoint's lineage (the embedded base)."""
+    if config.finetune.mix_dataset is not None:
+        return Path(config.finetune.mix_dataset)
+    root = lineage_chain(Path(checkpoint))[-1]
+    if root.get("kind") != "pretrain" or not root.get("dataset"):
+        raise ValueError(f"{checkpoint} was not pretrained here: set finetune.mix_dataset to mix pretraining data")
+    return Path(root["dataset"])

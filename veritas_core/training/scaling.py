@@ -19,12 +19,13 @@ from pathlib import Path
 from veritas_core.config import ExperimentConfig
 from veritas_core.data.export import export_lerobot, mix_with_pretraining
 from veritas_core.data.lerobot_io import is_dataset, write_dataset
+from veritas_core.data.selection import load_selection
 from veritas_core.data.store import EpisodeStore
 from veritas_core.generators.demos import collect_demos
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.hashing import content_hash
-from veritas_core.pipeline.flywheel import load_selection, pretraining_dataset
 from veritas_core.staging import build_once
+from veritas_core.training.finetune import pretraining_dataset
 
 EXPERT_SEED_OFFSET = 90_000  # rollout.seed + 90,000: past 9 collection rounds (10,000 layouts each)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from veritas_core.envs.tabletop.potential import stage_of
 from veritas_core.verifiers.base import Scores, VerifierBase, VerifierContext, register_verifier
 
 
@@ -38,7 +39,5 @@ class OracleLookaheadVerifier(VerifierBase):
         horizon = self.horizon or context.exec_horizon or chunks.shape[1]
         values, stages = self.lookahead.potentials(chunks, horizon)
         if self.stages_only:
-            from veritas_core.analysis.audit import stage_of  # lazily: a cycle (analysis.audit imports verifiers)
-
             values = stage_of(values).astype(float)
         return Scores(values, {"stage": stages, "horizon": horizon})

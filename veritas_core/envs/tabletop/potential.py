@@ -29,6 +29,16 @@ from veritas_core.envs.tabletop.expert import YAW_SYMMETRY, grasp_pose
 from veritas_core.envs.tabletop.scene import OBJECTS
 from veritas_core.envs.tabletop.success import MOVED
 
+# the potential's bands: failed < 0 <= reach < 2 <= grasped < 5.5 <= released < 6 <= success (the audit and the
+# privileged lookahead read a candidate's stage from them)
+STAGE_EDGES = (0.0, 2.0, 5.5, 6.0)
+
+
+def stage_of(potentials: np.ndarray) -> np.ndarray:
+    """0 failed, 1 reach, 2 grasped, 3 released over the target, 4 success."""
+    return np.searchsorted(np.asarray(STAGE_EDGES), np.asarray(potentials, dtype=float), side="right")
+
+
 REACH_SCALE_M = 0.10  # reaching earns exp(-distance / this): some credit for getting closer from anywhere
 LIFT_M = 0.03  # the source's bottom this far above its rest height counts as lifted
 CARRY_RANGE_M = 0.30  # source-to-target distance over which carrying earns its share
