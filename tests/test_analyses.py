@@ -4,6 +4,7 @@ it, inputs validated with the field named, and a new analysis runnable with no C
 import copy
 import json
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -41,7 +42,7 @@ def test_every_analysis_is_registered_and_is_one_command_with_its_inputs_as_opti
     for name, analysis in registered.items():
         command = commands[name]
         options = {p.name for p in command.params} - {"config", "set_", "out", "json_out"}
-        assert options == set(analysis.inputs.model_fields), name
+        assert options == set(analysis.inputs.fields()), name
         assert command.help.split()[:4] == analysis.description.split()[:4]
         assert analysis.tables and callable(analysis.run)
     # the CLI holds no analysis's body: every command of the six is the one generated from its record
@@ -52,9 +53,9 @@ def test_every_analysis_is_registered_and_is_one_command_with_its_inputs_as_opti
 def test_inputs_are_validated_with_the_field_named():
     with pytest.raises(AnalysisInputError, match=r"label-scaling: train: '200': expected NAME=ROUND:VERIFIER"):
         validate_inputs("label-scaling", {"checkpoint": "pretrain-a", "train": ["200"]})
-    with pytest.raises(AnalysisInputError, match=r"grounding-check: decisions: .*greater than or equal to 1"):
+    with pytest.raises(AnalysisInputError, match=r"grounding-check: decisions: 0 is fewer than one decision"):
         validate_inputs("grounding-check", {"summary": "x.json", "decisions": 0})
-    with pytest.raises(AnalysisInputError, match=r"compare-checkpoints: c: Extra inputs are not permitted"):
+    with pytest.raises(AnalysisInputError, match=r"compare-checkpoints: c: Unexpected keyword argument"):
         validate_inputs("compare-checkpoints", {"a": "pretrain-a", "b": "pretrain-b", "c": "pretrain-c"})
     with pytest.raises(AnalysisInputError, match=r"no analysis named 'reach'; registered: .*reach-check"):
         validate_inputs("reach", {})
@@ -105,6 +106,7 @@ def test_a_new_analysis_is_one_registered_function_and_runs_on_a_real_store(tmp_
     store = _tiny_store(tmp_path)
     monkeypatch.setattr(registry, "ANALYSES", dict(analyses()))  # the registration below stays in this test
 
+    @dataclass(frozen=True)
     class SuccessesInputs(AnalysisInputs):
         checkpoint: str
 

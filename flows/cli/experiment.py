@@ -252,14 +252,13 @@ def experiment_results(
 # --- the registered analyses (veritas_core/analysis/registry.py): one command each, built from its inputs ------
 
 
-def _option(field, description: str):
+def _option(field):
     """The typer parameter (annotation, default) for one input field: repeatable lists, --x/--no-x flags, and
-    `None` for anything not typed, so that pydantic's default applies and its validation names the field."""
-    annotation = field.annotation
-    origin = typing.get_origin(annotation)
-    if origin is list:
+    `None` for anything not typed, so that the field's default applies and validation names the field."""
+    annotation, description = field.annotation, field.description
+    if typing.get_origin(annotation) is list:
         return Annotated[annotation | None, typer.Option(help=description)], None
-    if field.is_required():
+    if field.required:
         return Annotated[annotation, typer.Option(help=description)], inspect.Parameter.empty
     if annotation is bool:
         return Annotated[bool, typer.Option(help=description)], field.default
@@ -271,7 +270,7 @@ def _option(field, description: str):
 def _analysis_command(analysis):
     """`veritas experiment NAME`: validate the inputs, run the analysis on the config's store, write the summary
     (with the command as typed) and draw its tables. The same body for every analysis."""
-    fields = analysis.inputs.model_fields
+    fields = analysis.inputs.fields()
 
     def command(**values) -> None:
         config, set_, out, json_out = (values.pop(k) for k in ("config", "set_", "out", "json_out"))
@@ -300,7 +299,7 @@ def _analysis_command(analysis):
     parameters = [inspect.Parameter("config", keyword, annotation=ConfigPath),
                   inspect.Parameter("set_", keyword, annotation=SetOption, default=None)]  # fmt: skip
     for name, field in fields.items():
-        annotation, default = _option(field, field.description or name)
+        annotation, default = _option(field)
         parameters.append(inspect.Parameter(name, keyword, annotation=annotation, default=default))
     out_help = "write the JSON summary here (e.g. under results/audit/)"
     parameters += [inspect.Parameter("out", keyword, annotation=Annotated[Path | None, typer.Option(help=out_help)],
@@ -321,10 +320,10 @@ def experiment_analyses(json_out: JsonFlag = False) -> None:
     """The registered analyses of the store (each also a `veritas experiment NAME` command): what each reads and
     the inputs it takes."""
     listing = {name: {"summary": _first_sentence(a.description),
-                      "inputs": {k: {"type": str(f.annotation).replace("typing.", ""),
-                                     "default": None if f.is_required() else f.default,
-                                     "required": f.is_required(), "help": f.description}
-                                 for k, f in a.inputs.model_fields.items()}}
+                      "inputs": {k: {"type": getattr(f.annotation, "__name__", None) if isinstance(f.annotation, type)
+                                     else str(f.annotation).replace("typing.", ""), "default": f.default,
+                                     "required": f.required, "help": f.description}
+                                 for k, f in a.inputs.fields().items()}}
                for name, a in analyses().items()}  # fmt: skip
     if json_out:
         _print_json(listing)

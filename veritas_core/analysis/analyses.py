@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
-
-from veritas_core.analysis.registry import AnalysisError, AnalysisInputs, SummaryTable, cell, register_analysis
+from veritas_core.analysis.registry import AnalysisError, AnalysisInputs, SummaryTable, cell, given, register_analysis
 
 
 def audited_collection(rows: list[dict], checkpoint: str, spec: str) -> list[str]:
@@ -48,26 +47,26 @@ def _collection_rows(context) -> list[dict]:
     return context.store.episodes(context.version, frames=False).select(columns).to_pylist()
 
 
-def _check_collection_spec(spec: str) -> str:
+def _check_collection_spec(name: str, spec: str) -> None:
     body = spec[:-2] if spec.endswith("/2") else spec
     for part in body.split("+"):
         round_k, colon, verifier = part.partition(":")
         if not (round_k.isdigit() and colon and verifier):
-            raise ValueError(f"{spec!r}: expected ROUND:VERIFIER (several joined by +, a trailing /2 for half)")
-    return spec
+            raise ValueError(f"{name}: {spec!r}: expected ROUND:VERIFIER (several joined by +, a trailing /2 for half)")
 
 
 # --- replay-selection ---------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
 class ReplaySelectionInputs(AnalysisInputs):
-    model: str = Field(description="the counterfactual model as conditions name it (learned/...pt)")
-    checkpoint: str | None = Field(None, description="only episodes of this checkpoint id")
-    split: str | None = Field(None, description="only this split: test, or eval (the development layouts)")
-    batch: list[str] = Field([], description="only these batch ids (repeatable)")
-    n: list[int] = Field([2, 4, 8], description="candidate counts to replay (repeatable; default 2 4 8)")
-    trace: bool = Field(False, description="also the paper's trace score combined with the student's")
-    trace_preset: str | None = Field(None, description="the trace's VERITAS preset (e.g. informative)")
+    model: str = given("the counterfactual model as conditions name it (learned/...pt)")
+    checkpoint: str | None = given("only episodes of this checkpoint id", None)
+    split: str | None = given("only this split: test, or eval (the development layouts)", None)
+    batch: list[str] = given("only these batch ids (repeatable)", [])
+    n: list[int] = given("candidate counts to replay (repeatable; default 2 4 8)", [2, 4, 8])
+    trace: bool = given("also the paper's trace score combined with the student's", False)
+    trace_preset: str | None = given("the trace's VERITAS preset (e.g. informative)", None)
 
 
 def _replay_tables(summary: dict) -> list[SummaryTable]:
@@ -140,12 +139,17 @@ def replay_selection(context, inputs: ReplaySelectionInputs) -> dict:
 # --- input-ceiling ------------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
 class InputCeilingInputs(AnalysisInputs):
-    checkpoint: str = Field(description="checkpoint id whose audited episodes are used")
-    model: str = Field(description="held-out decisions: the audited episodes this model steered")
-    test_split: str = Field("test", description="split of the held-out episodes")
-    batch: list[str] = Field([], description="only these held-out batch ids (repeatable)")
-    steps: int = Field(2000, ge=1, description="gradient steps per ensemble member")
+    checkpoint: str = given("checkpoint id whose audited episodes are used")
+    model: str = given("held-out decisions: the audited episodes this model steered")
+    test_split: str = given("split of the held-out episodes", "test")
+    batch: list[str] = given("only these held-out batch ids (repeatable)", [])
+    steps: int = given("gradient steps per ensemble member", 2000)
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ValueError(f"steps: {self.steps} is not a positive number of gradient steps")
 
 
 def _ceiling_tables(summary: dict) -> list[SummaryTable]:
@@ -192,27 +196,21 @@ def ceiling_of_inputs(context, inputs: InputCeilingInputs) -> dict:
 # --- label-scaling ------------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
 class LabelScalingInputs(AnalysisInputs):
-    checkpoint: str = Field(description="checkpoint id whose audited collection episodes are used")
-    train: list[str] = Field(
-        min_length=1, description="NAME=ROUND:VERIFIER, several joined by +, a trailing /2 for half (repeatable)"
-    )
-    test: str = Field("0:first_sample", description="held-out ROUND:VERIFIER (other collection layouts)")
+    checkpoint: str = given("checkpoint id whose audited collection episodes are used")
+    train: list[str] = given("NAME=ROUND:VERIFIER, several joined by +, a trailing /2 for half (repeatable)")
+    test: str = given("held-out ROUND:VERIFIER (other collection layouts)", "0:first_sample")
 
-    @field_validator("train")
-    @classmethod
-    def _named_sets(cls, train: list[str]) -> list[str]:
-        for item in train:
+    def __post_init__(self) -> None:
+        if not self.train:
+            raise ValueError("train: name at least one set of labelled episodes")
+        for item in self.train:
             name, equals, spec = item.partition("=")
             if not (name and equals):
-                raise ValueError(f"{item!r}: expected NAME=ROUND:VERIFIER")
-            _check_collection_spec(spec)
-        return train
-
-    @field_validator("test")
-    @classmethod
-    def _held_out(cls, test: str) -> str:
-        return _check_collection_spec(test)
+                raise ValueError(f"train: {item!r}: expected NAME=ROUND:VERIFIER")
+            _check_collection_spec("train", spec)
+        _check_collection_spec("test", self.test)
 
 
 def _scaling_tables(summary: dict) -> list[SummaryTable]:
@@ -258,8 +256,9 @@ def labels_and_ranking(context, inputs: LabelScalingInputs) -> dict:
 # --- reach-check --------------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
 class ReachCheckInputs(AnalysisInputs):
-    checkpoint: str = Field(description="a checkpoint id (pretrain-... or ft-...) evaluated in the store")
+    checkpoint: str = given("a checkpoint id (pretrain-... or ft-...) evaluated in the store")
 
 
 def _reach_rows(name: str | None, groups: dict) -> list[tuple[str, ...]]:
@@ -327,12 +326,13 @@ def reach_of_policy(context, inputs: ReachCheckInputs) -> dict:
 # --- compare-checkpoints ------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
 class CompareCheckpointsInputs(AnalysisInputs):
-    a: str = Field(description="the reference checkpoint id (pretrain-... or ft-...)")
-    b: str = Field(description="the checkpoint compared with it")
-    split: str = Field("eval", description="the store's split: eval (development layouts) or test")
-    layouts: Literal["all", "fixed", "random"] = Field(
-        "all", description="only the 24 fixed SimplerEnv layouts per task, only the random ones, or all"
+    a: str = given("the reference checkpoint id (pretrain-... or ft-...)")
+    b: str = given("the checkpoint compared with it")
+    split: str = given("the store's split: eval (development layouts) or test", "eval")
+    layouts: Literal["all", "fixed", "random"] = given(
+        "only the 24 fixed SimplerEnv layouts per task, only the random ones, or all", "all"
     )
 
 
@@ -419,10 +419,15 @@ def compare_checkpoints(context, inputs: CompareCheckpointsInputs) -> dict:
 # --- grounding-check ----------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
 class GroundingCheckInputs(AnalysisInputs):
-    summary: Path = Field(description="a flywheel round's summary.json (in its report folder)")
-    label: str = Field("fine-tuned", description="whose evaluation episodes: a condition label of that round")
-    decisions: int = Field(6, ge=1, description="decisions read per episode, from its start")
+    summary: Path = given("a flywheel round's summary.json (in its report folder)")
+    label: str = given("whose evaluation episodes: a condition label of that round", "fine-tuned")
+    decisions: int = given("decisions read per episode, from its start", 6)
+
+    def __post_init__(self) -> None:
+        if self.decisions < 1:
+            raise ValueError(f"decisions: {self.decisions} is fewer than one decision")
 
 
 def _grounding_tables(summary: dict) -> list[SummaryTable]:

@@ -2,26 +2,27 @@
 
 An analysis reads what rollouts logged (episodes, steps, audits, trained models) and returns a JSON-able summary;
 it runs no new episode (the experiments in flows/experiments.py do that). It is registered with its inputs, a
-pydantic model whose fields are what a person sets (validated, so an error names the field), and with the tables
-that show its summary, as plain rows: the CLI builds one `veritas experiment NAME` command per analysis from
-that record and renders the tables, so every analysis is run, summarised and shown by the same code. A new
-analysis is one function with `@register_analysis` in a module `veritas_core/analysis/analyses.py` imports, and
-one test.
+frozen dataclass whose fields are what a person sets (validated by pydantic, so an error names the field), and
+with the tables that show its summary, as plain rows: the CLI builds one `veritas experiment NAME` command per
+analysis from that record and renders the tables, so every analysis is run, summarised and shown by the same
+code. A new analysis is one function with `@register_analysis` in a module `veritas_core/analysis/analyses.py`
+imports, and one test.
 
-The CLI builds its commands from the registered inputs when it starts, so this module and the catalogue import
-only pydantic at load time; the store (pyarrow), MuJoCo and torch are imported when an analysis runs.
+The CLI builds its commands from the registered inputs when it starts, so the inputs are stdlib dataclasses and
+this module and the catalogue import nothing heavy at load time (pydantic models there added 0.18 s to
+`veritas --help`); pydantic, the store (pyarrow), MuJoCo and torch are imported when an analysis runs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
-
-from pydantic import BaseModel, ConfigDict, ValidationError
 
 if TYPE_CHECKING:
     from veritas_core.config import ExperimentConfig
@@ -36,10 +37,40 @@ class AnalysisInputError(AnalysisError):
     """The inputs themselves are wrong (a usage error): the message names each bad field."""
 
 
-class AnalysisInputs(BaseModel):
-    """The base of every analysis's inputs: frozen, and a field nobody declared is an error, not ignored."""
+def given(description: str, default: Any = dataclasses.MISSING) -> Any:
+    """An input field with its help text; a list default is copied for each instance."""
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata={"description": description})
+    return field(default=default, metadata={"description": description})
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+
+@dataclass(frozen=True)
+class InputField:
+    name: str
+    annotation: Any
+    required: bool
+    default: Any
+    description: str
+
+
+@dataclass(frozen=True)
+class AnalysisInputs:
+    """The base of every analysis's inputs (subclasses are `@dataclass(frozen=True)` too): a field nobody declared
+    is an error, not ignored; `__post_init__` checks what types cannot say, raising ValueError("FIELD: why")."""
+
+    __pydantic_config__: typing.ClassVar[dict] = {"extra": "forbid"}
+
+    @classmethod
+    def fields(cls) -> dict[str, InputField]:
+        hints = typing.get_type_hints(cls)
+        out = {}
+        for f in dataclasses.fields(cls):
+            required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            default = (
+                None if required else (f.default if f.default_factory is dataclasses.MISSING else f.default_factory())
+            )
+            out[f.name] = InputField(f.name, hints[f.name], required, default, f.metadata.get("description", f.name))
+        return out
 
 
 @dataclass(frozen=True)
@@ -133,15 +164,17 @@ def analyses() -> dict[str, Analysis]:
 
 
 def validate_inputs(name: str, values: dict) -> AnalysisInputs:
-    """`values` as the analysis's inputs; an AnalysisError naming each bad field otherwise."""
+    """`values` as the analysis's inputs; an AnalysisInputError naming each bad field otherwise."""
+    from pydantic import TypeAdapter, ValidationError  # when an analysis runs, not when the CLI starts
+
     known = analyses()
     if name not in known:
         raise AnalysisInputError(f"no analysis named {name!r}; registered: {', '.join(sorted(known))}")
     try:
-        return known[name].inputs.model_validate(values)
+        return TypeAdapter(known[name].inputs).validate_python(values)
     except ValidationError as exc:
         problems = "; ".join(
-            f"{'.'.join(map(str, e['loc'])) or 'inputs'}: {e['msg'].removeprefix('Value error, ')}"
+            ": ".join([*([".".join(map(str, e["loc"]))] if e["loc"] else []), e["msg"].removeprefix("Value error, ")])
             for e in exc.errors()
         )
         raise AnalysisInputError(f"{name}: {problems}") from None
@@ -158,7 +191,7 @@ def run_analysis(name: str, experiment: ExperimentConfig, values: dict) -> dict:
         "experiment": analysis.summary_name,
         "config": experiment.name,
         "store_version": context.version,
-        "inputs": inputs.model_dump(mode="json"),
+        "inputs": {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(inputs).items()},
         **summary,
     }
 
