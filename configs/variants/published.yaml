@@ -364,3 +364,16 @@ finetune-recipes-quickstart-test:
   - evaluate.episodes_per_task=50
   - experiments.finetune_recipes=[config]
   result: results/finetune-recipes-quickstart-test.json
+verifiers-generalist-base-check:
+  description: the shipped generalist base (pretrain-59e51fa3beb12996) unsteered on the test split
+  experiment: verifiers
+  config: configs/generalist.yaml
+  set:
+  - name=generalist-base-check
+  - evaluate.split=test
+  - experiments.verifiers=[base]
+  - experiments.vgps=false
+  - experiments.robomonkey=false
+  - experiments.foresight=false
+  - experiments.audit=false
+  result: results/verifiers-generalist-base-check.json
