@@ -229,3 +229,39 @@ def test_no_profile_repeats_what_its_base_profile_holds():
         same = [k for k in repeated(raw, base) if k not in ("name", "description")]
         assert not same, f"{path.name} repeats its base's {same}"
     assert extending >= 3  # generalist on paper, pixels on generalist, vlm on quickstart
+
+
+def test_a_policy_trained_elsewhere_is_checked_against_the_suite_when_the_config_loads(tmp_path):
+    """From its config.json alone (no weights loaded): state and action layout, RGB cameras at sim.image_size,
+    no input the suite lacks; each problem names the feature, and a checkpoint made later in the run is left to
+    the load-time check."""
+    import json
+
+    from veritas_core.config import ConfigError, load_config
+
+    def checkpoint(name: str, inputs: dict, action=(7,)) -> str:
+        folder = tmp_path / name
+        folder.mkdir()
+        features = {k: {"type": "VISUAL" if "images" in k else "STATE", "shape": list(v)} for k, v in inputs.items()}
+        outputs = {"action": {"type": "ACTION", "shape": list(action)}}
+        declared = {"type": "act", "input_features": features, "output_features": outputs}
+        (folder / "config.json").write_text(json.dumps(declared))
+        return f"generator.checkpoint={folder}"
+
+    fits = checkpoint("fits", {"observation.state": (7,), "observation.images.top": (3, 128, 128)})
+    assert load_config("configs/quickstart.yaml", ["generator.kind=lerobot", fits]).generator.kind == "lerobot"
+    small = checkpoint("small", {"observation.state": (7,), "observation.images.top": (3, 96, 96)})
+    with pytest.raises(ConfigError, match=r"observation\.images\.top has shape \(3, 96, 96\).*set sim\.image_size: 96"):
+        load_config("configs/quickstart.yaml", ["generator.kind=lerobot", small])
+    assert load_config("configs/quickstart.yaml", ["generator.kind=lerobot", small, "sim.image_size=96"])
+    other = checkpoint("other", {"observation.state": (8,), "observation.images.wrist": (1, 128, 128),
+                                 "observation.depth": (1,)}, action=(14,))  # fmt: skip
+    with pytest.raises(ConfigError) as error:
+        load_config("configs/quickstart.yaml", ["generator.kind=lerobot", other])
+    message = str(error.value)
+    assert "observation.state has shape (8,); this suite's state is (7,)" in message
+    assert "observation.images.wrist has shape (1, 128, 128); the suite's camera gives RGB frames" in message
+    assert "inputs this suite does not provide: observation.depth" in message
+    assert "action has shape (14,); this suite's robot takes (7,)" in message
+    later = f"generator.checkpoint={tmp_path / 'made-by-the-run'}"
+    assert load_config("configs/quickstart.yaml", ["generator.kind=lerobot", later]).generator.checkpoint

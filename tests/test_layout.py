@@ -50,7 +50,8 @@ def test_imports_run_one_way_between_the_packages():
         for package, banned in NEVER_IMPORTS.items()
         for path in (ROOT / "veritas_core" / package).rglob("*.py")
         for name in _imports(path)
-        if name.startswith(banned)
+        # whole module paths: veritas_core.data bans veritas_core.data.store, not veritas_core.dataset_format
+        if any(name == b or name.startswith(b + ".") for b in banned)
     ]
     assert not offenders
 

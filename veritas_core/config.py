@@ -18,6 +18,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from veritas_core.dataset_format import ACTION_DIM, STATE_DIM, feature_problems
 from veritas_core.hashing import content_hash
 from veritas_core.steering.condition import Condition
 from veritas_core.training.recipes import RECIPES
@@ -385,6 +386,19 @@ class ExperimentConfig(Section):
 
         return Path(self.runtime.data_root or data_root())
 
+    def _checkpoint_feature_problems(self) -> list[str]:
+        """A policy trained elsewhere is checked against the suite when the config loads, from its config.json:
+        its state and action layout, its cameras (RGB at sim.image_size) and no input the suite lacks. (Loading
+        it checks again, with its encoder's dimension.)"""
+        if self.generator.kind != "lerobot" or self.generator.checkpoint is None:
+            return []
+        declared = _declared_features(self.generator.checkpoint)
+        if declared is None:  # not there yet (made by a step of the run): checked when it loads
+            return []
+        inputs, action, images = declared
+        return feature_problems(inputs, action, state_dim=STATE_DIM, action_dim=ACTION_DIM, image_keys=images,
+                                image_size=self.sim.image_size)  # fmt: skip
+
     @model_validator(mode="after")
     def _horizon_fits_chunk(self) -> ExperimentConfig:
         if self.generator.chunk_length > self.pretrain.horizon:
@@ -397,6 +411,9 @@ class ExperimentConfig(Section):
                 f"steer.exec_horizon ({self.steer.exec_horizon}) cannot exceed generator.chunk_length "
                 f"({self.generator.chunk_length}): only sampled actions can be executed"
             )
+        if problems := self._checkpoint_feature_problems():
+            raise ValueError(f"generator.checkpoint {self.generator.checkpoint} was trained on other features: "
+                             + "; ".join(problems))  # fmt: skip
         corpus = self.pretrain.corpus
         if corpus is not None and not corpus.demo_counts(self.sim.tasks):
             raise ValueError(
@@ -404,6 +421,21 @@ class ExperimentConfig(Section):
                 "evaluation_tasks is held_out"
             )
         return self
+
+
+def _declared_features(checkpoint: Path) -> tuple[dict, tuple | None, tuple[str, ...]] | None:
+    """A LeRobot checkpoint's input shapes, action shape and camera inputs, as its config.json declares them (read
+    without loading the policy); None when there is no readable config.json there."""
+    import json
+
+    try:
+        declared = json.loads((Path(checkpoint) / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    inputs = {k: tuple(v.get("shape") or ()) for k, v in (declared.get("input_features") or {}).items()}
+    images = tuple(k for k, v in (declared.get("input_features") or {}).items() if v.get("type") == "VISUAL")
+    action = (declared.get("output_features") or {}).get("action")
+    return inputs, tuple(action.get("shape") or ()) if action else None, images
 
 
 def config_hash(config: BaseModel) -> str:

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Literal
 
 from veritas_core.analysis.registry import AnalysisError, AnalysisInputs, SummaryTable, cell, given, register_analysis
+from veritas_core.steering.condition import Condition
 
 
 def audited_collection(rows: list[dict], checkpoint: str, spec: str) -> list[str]:
@@ -132,8 +133,8 @@ def replay_selection(context, inputs: ReplaySelectionInputs) -> dict:
         )
     except (ValueError, FileNotFoundError) as exc:
         raise AnalysisError(str(exc)) from None
-    preset = f":preset={inputs.trace_preset}" if inputs.trace_preset else ""
-    return {"trace_verifier": f"veritas{preset}" if inputs.trace else None, **summary}
+    trace = Condition.of("veritas", **({"preset": inputs.trace_preset} if inputs.trace_preset else {}))
+    return {"trace_verifier": str(trace) if inputs.trace else None, **summary}
 
 
 # --- input-ceiling ------------------------------------------------------------------------------------------------

@@ -27,13 +27,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from veritas_core.dataset_format import OBS_ENV_STATE, OBS_STATE, feature_problems
 from veritas_core.envs.base import ACTION_DIM, STATE_DIM, Observation
 from veritas_core.envs.camera import PinholeCamera
 from veritas_core.generators.base import ChunkBatch, check_finite
 from veritas_core.generators.features import ENCODER_FILE, VERSION, FeatureEncoder
 
-OBS_STATE = "observation.state"
-OBS_ENV_STATE = "observation.environment_state"
 REQUIRED_FILES = ("config.json", "model.safetensors")
 
 
@@ -114,20 +113,11 @@ def check_features(checkpoint: Path, config, encoder: FeatureEncoder | None) -> 
     def shape(feature) -> tuple:
         return tuple(int(d) for d in feature.shape)
 
-    problems = []
-    inputs = dict(config.input_features)
-    if OBS_STATE in inputs and shape(inputs[OBS_STATE]) != (STATE_DIM,):
-        problems.append(f"{OBS_STATE} has shape {shape(inputs[OBS_STATE])}; this suite's state is ({STATE_DIM},)")
-    if OBS_ENV_STATE in inputs and encoder is not None and shape(inputs[OBS_ENV_STATE]) != (encoder.dim,):
-        problems.append(f"{OBS_ENV_STATE} has shape {shape(inputs[OBS_ENV_STATE])}; its veritas_encoder.json "
-                        f"computes ({encoder.dim},)")  # fmt: skip
-    unknown = sorted(set(inputs) - {OBS_STATE, OBS_ENV_STATE, *config.image_features})
-    if unknown:
-        problems.append(f"inputs this suite does not provide: {', '.join(unknown)}")
     action = config.action_feature
-    if action is None or shape(action) != (ACTION_DIM,):
-        given = shape(action) if action else None
-        problems.append(f"action has shape {given}; this suite's robot takes ({ACTION_DIM},)")
+    problems = feature_problems({k: shape(f) for k, f in config.input_features.items()},
+                                shape(action) if action else None, state_dim=STATE_DIM, action_dim=ACTION_DIM,
+                                image_keys=tuple(config.image_features),
+                                env_state_dim=encoder.dim if encoder is not None else None)  # fmt: skip
     if problems:
         raise CheckpointError(f"the checkpoint {checkpoint} ({config.type}) was trained on other features: "
                               + "; ".join(problems))  # fmt: skip
