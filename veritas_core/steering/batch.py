@@ -148,10 +148,21 @@ def shared_pool(workers: int, *, broken: ProcessPoolExecutor | None = None) -> P
         pool = _SHARED.get(workers)
         if pool is None or pool is broken or _lost_a_worker(pool):
             if pool is not None:
-                pool.shutdown(wait=False)
+                _tear_down(pool)
             pool = spawn_pool(workers, initializer=_keep_what_jobs_build)
             _SHARED[workers] = pool
         return pool
+
+
+def _tear_down(pool: ProcessPoolExecutor) -> None:
+    """Retire a pool that lost a worker. Its surviving workers are killed first: they are idle (a pool is replaced
+    between batches, and a job commits only whole episodes), and CPython 3.12's executor can otherwise deadlock
+    (seen in CI: its manager thread joins a survivor that never exits while holding the lock the pool's collection
+    callback waits for, so the thread that dropped the pool hung for good)."""
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        if process.exitcode is None:
+            process.kill()
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _lost_a_worker(pool: ProcessPoolExecutor) -> bool:
