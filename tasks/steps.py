@@ -25,7 +25,7 @@ from prefect import get_run_logger, task
 
 from veritas_core.analysis.comparison import summarise_conditions
 from veritas_core.analysis.report import write_experiment_report, write_round_report
-from veritas_core.config import ExperimentConfig
+from veritas_core.config import ExperimentConfig, config_key_record
 from veritas_core.data.root_check import checkpoint_problem, dataset_problem
 from veritas_core.generators import resolve_checkpoint
 from veritas_core.hashing import content_hash
@@ -46,7 +46,7 @@ TASK_STEP = {"experiment-report": "report", "audit-collection": "learned", "trai
 def content_key(context, parameters: dict) -> str:
     inputs = {k: v for k, v in parameters.items() if k not in HOW_NOT_WHAT}
     if isinstance(inputs.get("config"), dict):
-        inputs["config"] = {k: v for k, v in inputs["config"].items() if k != "runtime"}
+        inputs["config"] = config_key_record({k: v for k, v in inputs["config"].items() if k != "runtime"})
     step = TASK_STEP.get(context.task.name, context.task.name)
     return f"{context.task.name}-{content_hash({'inputs': inputs, 'code': versions.code_version(step)})}"
 

@@ -24,7 +24,9 @@ TINY = {
     "pretrain": {"demos_per_task": 2, "train_steps": 4, "batch_size": 8, "demo_noise": 0.3, "hidden_dim": 64},
 }
 # The same demonstrations, LeRobot's diffusion policy: the adapter must round-trip any lerobot-train checkpoint.
-TINY_DIFFUSION = {**TINY, "pretrain": {**TINY["pretrain"], "policy": "diffusion"}}
+# (hidden_dim is veritas_flow's: a diffusion section refuses it.)
+TINY_DIFFUSION = {**TINY, "pretrain": {**{k: v for k, v in TINY["pretrain"].items() if k != "hidden_dim"},
+                                       "policy": "diffusion"}}  # fmt: skip
 
 
 @pytest.fixture(scope="session")

@@ -122,6 +122,53 @@ def test_a_frame_shift_for_a_policy_that_reads_no_frames_is_refused(tmp_path):
     assert load_config(path, ["pretrain.observation=pixels"]).pretrain.image_shift_px == 4
 
 
+def test_each_policy_kind_has_its_own_pretraining_section(tmp_path):
+    """pretrain.policy picks the section: a setting of the other kind is refused, naming the key and its kind."""
+    from veritas_core.config import DiffusionPretrainConfig, FlowPretrainConfig
+
+    path = write(tmp_path, "name: x\n")
+    assert isinstance(load_config(path).pretrain, FlowPretrainConfig)  # no policy named: veritas_flow, as before
+    diffusion = load_config(path, ["pretrain.policy=diffusion", "pretrain.horizon=32"]).pretrain
+    assert isinstance(diffusion, DiffusionPretrainConfig) and diffusion.horizon == 32
+    assert not hasattr(diffusion, "hidden_dim") and not hasattr(load_config(path).pretrain, "horizon")
+    with pytest.raises(
+        ConfigError,
+        match=r"--set pretrain\.horizon=32: 'pretrain\.horizon' is a setting of "
+        r"pretrain\.policy: diffusion, not of this one \(allowed here: .*hidden_dim",
+    ):
+        load_config(path, ["pretrain.horizon=32"])
+    with pytest.raises(ConfigError, match=r"'pretrain\.hidden_dim' is a setting of pretrain\.policy: veritas_flow"):
+        load_config(path, ["pretrain.policy=diffusion", "pretrain.hidden_dim=8"])
+    with pytest.raises(
+        ConfigError,
+        match=r"--set pretrain\.policy=unet: pretrain\.policy: must be one of: "
+        r"veritas_flow, diffusion \(got 'unet'\)",
+    ):
+        load_config(path, ["pretrain.policy=unet"])
+    with pytest.raises(ConfigError, match=r"unknown key 'pretrain\.hidden_dimm'; did you mean 'hidden_dim'\?"):
+        load_config(path, ["pretrain.hidden_dimm=8"])
+    with pytest.raises(ConfigError, match=r"pretrain\.observation: scene needs pretrain\.policy: veritas_flow"):
+        load_config(path, ["pretrain.policy=diffusion", "pretrain.observation=scene"])
+    # chunk_length is bounded by the horizon only where there is one: veritas_flow samples chunk_length itself
+    assert load_config(path, ["generator.chunk_length=24"]).generator.chunk_length == 24
+    with pytest.raises(ConfigError, match=r"generator\.chunk_length \(24\) cannot exceed pretrain\.horizon \(16\)"):
+        load_config(path, ["pretrain.policy=diffusion", "generator.chunk_length=24"])
+
+
+def test_the_pretraining_key_reads_the_record_it_read_before_the_kinds_split(tmp_path):
+    """Keys (pretraining ids, config hashes, lineage records) read every kind's fields, the other kind's at its
+    defaults: the flat record they were computed from before, so no shipped base or earlier run is re-keyed."""
+    from veritas_core.config import pretrain_key_record
+
+    flow = load_config(write(tmp_path, "name: x\n")).pretrain
+    record = flow.key_record()
+    assert record["policy"] == "veritas_flow" and record["hidden_dim"] == 512
+    assert record["horizon"] == 16 and record["down_dims"] == [32, 64, 128]  # diffusion's defaults, fixed
+    assert pretrain_key_record(flow.model_dump(mode="json")) == record
+    diffusion = load_config(write(tmp_path, "name: x\n"), ["pretrain.policy=diffusion"]).pretrain
+    assert diffusion.key_record() == record | {"policy": "diffusion"}
+
+
 def test_openai_planner_needs_an_endpoint_and_never_a_key_in_the_file(tmp_path):
     with pytest.raises(ConfigError, match=r"planner\.base_url and planner\.model"):
         load_config(write(tmp_path, "name: x\nplanner:\n  kind: openai\n"))
@@ -251,17 +298,39 @@ def test_a_policy_trained_elsewhere_is_checked_against_the_suite_when_the_config
     fits = checkpoint("fits", {"observation.state": (7,), "observation.images.top": (3, 128, 128)})
     assert load_config("configs/quickstart.yaml", ["generator.kind=lerobot", fits]).generator.kind == "lerobot"
     small = checkpoint("small", {"observation.state": (7,), "observation.images.top": (3, 96, 96)})
-    with pytest.raises(ConfigError, match=r"observation\.images\.top has shape \(3, 96, 96\).*set sim\.image_size: 96"):
+    with pytest.raises(
+        ConfigError,
+        match=r"observation\.images\.top has shape \(3, 96, 96\); the suite gives "
+        r"\(3, 128, 128\): set generator\.features\.image_size: 96",
+    ):
         load_config("configs/quickstart.yaml", ["generator.kind=lerobot", small])
+    resized = load_config("configs/quickstart.yaml",
+                          ["generator.kind=lerobot", small, "generator.features.image_size=96"])  # fmt: skip
+    # the policy's frames at 96, the verifier's camera still at 128
+    assert resized.sim.image_size == 128 and resized.generator.features.layout().image_size == 96
     assert load_config("configs/quickstart.yaml", ["generator.kind=lerobot", small, "sim.image_size=96"])
     other = checkpoint("other", {"observation.state": (8,), "observation.images.wrist": (1, 128, 128),
                                  "observation.depth": (1,)}, action=(14,))  # fmt: skip
     with pytest.raises(ConfigError) as error:
         load_config("configs/quickstart.yaml", ["generator.kind=lerobot", other])
     message = str(error.value)
-    assert "observation.state has shape (8,); this suite's state is (7,)" in message
+    assert "observation.state has shape (8,); this suite's state is (7,): set generator.features.state" in message
     assert "observation.images.wrist has shape (1, 128, 128); the suite's camera gives RGB frames" in message
     assert "inputs this suite does not provide: observation.depth" in message
     assert "action has shape (14,); this suite's robot takes (7,)" in message
+    # generator.features: the state components it reads and its action order, checked against what it declares
+    four = checkpoint("four", {"observation.state": (4,), "observation.images.top": (3, 128, 128)})
+    reads = "generator.features.state=[x, y, z, gripper_opening]"
+    mapped = load_config("configs/quickstart.yaml", ["generator.kind=lerobot", four, reads])
+    assert mapped.generator.features.state == ("x", "y", "z", "gripper_opening")
+    with pytest.raises(ConfigError, match=r"observation\.state has shape \(4,\); this suite's state is \(7,\)"):
+        load_config("configs/quickstart.yaml", ["generator.kind=lerobot", four])
+    with pytest.raises(ConfigError, match=r"generator\.features: .*the action must name each of dx, .* once"):
+        load_config("configs/quickstart.yaml",
+                    ["generator.kind=lerobot", fits, "generator.features.action=[dx, dy]"])  # fmt: skip
+    with pytest.raises(ConfigError, match=r"generator\.features\.state\.1: Input should be 'x', 'y'"):
+        load_config("configs/quickstart.yaml", ["generator.kind=lerobot", fits, "generator.features.state=[x, q]"])
+    with pytest.raises(ConfigError, match=r"generator\.features maps a LeRobot policy trained elsewhere"):
+        load_config("configs/quickstart.yaml", ["generator.features.image_size=96"])
     later = f"generator.checkpoint={tmp_path / 'made-by-the-run'}"
     assert load_config("configs/quickstart.yaml", ["generator.kind=lerobot", later]).generator.checkpoint

@@ -334,6 +334,40 @@ def test_export_with_camera_frames_loads_in_lerobot(tiny_pretrain, tiny_store, m
         assert "moov atom" not in capfd.readouterr().err
 
 
+def test_an_export_in_a_policys_own_layout_holds_the_same_episodes_mapped(tiny_pretrain, tiny_store):
+    """generator.features for a policy trained elsewhere: the frames resized, the state components it reads in
+    its order, its action order. Frame for frame the same episodes as the suite's layout, mapped; its own name."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from veritas_core.data.export import ExportError, export_lerobot
+    from veritas_core.dataset_format import ACTION_NAMES, PolicyLayout
+    from veritas_core.generators.features import FeatureEncoder
+
+    root, store = tiny_store
+    layout = PolicyLayout(96, ("gripper_opening", "x", "y", "z"), ("gripper", *ACTION_NAMES[:-1]))
+    top = ("observation.images.top",)
+    plain = export_lerobot(store, every_episode(store), None, root, images="image", image_keys=top)
+    mapped = export_lerobot(store, every_episode(store), None, root, images="image", image_keys=top, layout=layout)
+    assert mapped.name != plain.name
+    a, b = (LeRobotDataset(f"local/{p.name}", root=p) for p in (plain, mapped))
+    assert b.meta.features["observation.state"]["shape"] == (4,) and len(a) == len(b)
+    assert b.meta.features["action"]["names"] == list(layout.action)
+    for i in (0, len(a) - 1):
+        np.testing.assert_allclose(b[i]["observation.state"].numpy(), a[i]["observation.state"].numpy()[[6, 0, 1, 2]])
+        np.testing.assert_allclose(b[i]["action"].numpy(), a[i]["action"].numpy()[[6, 0, 1, 2, 3, 4, 5]])
+        np.testing.assert_allclose(layout.suite_action(b[i]["action"].numpy()), a[i]["action"].numpy())
+        assert tuple(b[i]["observation.images.top"].shape) == (3, 96, 96)
+        # the resized frame is the same picture: its mean colour within a grey level of the full frame's
+        assert abs(float(b[i]["observation.images.top"].mean() - a[i]["observation.images.top"].mean())) < 1 / 255
+    assert "gripper_opening, x, y, z" in (mapped / "README.md").read_text()
+    with pytest.raises(ValueError, match=r"the action must name each of"):
+        PolicyLayout(action=("dx",))
+    encoder = FeatureEncoder.load(tiny_pretrain[2].checkpoint)  # the project's environment state keeps its layout
+    with pytest.raises(ExportError, match=r"a policy layout .* is for a camera-and-state policy"):
+        export_lerobot(store, every_episode(store), encoder, root, layout=layout)
+
+
 def test_mixing_pretraining_episodes_reaches_the_asked_frame_share(tiny_pretrain, tiny_store):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

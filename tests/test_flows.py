@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import TINY
 
@@ -225,19 +226,25 @@ FOREIGN_POLICIES = {
                   "drop_n_last_frames": "8", "down_dims": "[32,64]", "noise_scheduler_type": "DDIM",
                   "num_inference_steps": "4", "pretrained_backbone_weights": "null"},
 }  # fmt: skip
+# The diffusion one is trained elsewhere in its own layout too (generator.features): 96 x 96 frames, the position
+# and jaw of the state only, and the jaw first in its action.
+FOREIGN_LAYOUTS = {"diffusion": {"image_size": 96, "state": ["x", "y", "z", "gripper_opening"],
+                                 "action": ["gripper", "dx", "dy", "dz", "droll", "dpitch", "dyaw"]}}  # fmt: skip
 
 
 @pytest.mark.parametrize("kind", sorted(FOREIGN_POLICIES))
 def test_a_camera_and_state_policy_trained_elsewhere_runs_a_whole_round(harness, tiny_pretrain, tmp_path, kind):
     """ACT and diffusion, trained by plain lerobot-train on an export that holds only a camera (under a key of
     its own), state and action, with no veritas_encoder.json anywhere, run one whole flywheel round: steered
-    collection, D_auto with what they read, a lerobot-train fine-tune, evaluation and the report."""
+    collection, D_auto with what they read, a lerobot-train fine-tune, evaluation and the report. The diffusion
+    one reads and drives the suite in a layout of its own, mapped by generator.features: its D_auto is in it."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from flows.flywheel import flywheel
     from veritas_core.data.export import export_lerobot
     from veritas_core.data.selection import Selection
     from veritas_core.data.store import EpisodeStore
+    from veritas_core.dataset_format import PolicyLayout
     from veritas_core.generators.demos import OBS_ENV_STATE
     from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
     from veritas_core.pipeline.flywheel import checkpoint_cameras
@@ -250,8 +257,10 @@ def test_a_camera_and_state_policy_trained_elsewhere_runs_a_whole_round(harness,
                              meta={"round": 0, "split": "train"})  # fmt: skip
     run_batch(settings, collection_episodes("stack_cube", 2, 810_000), store, workers=0)
     ids = tuple(sorted(store.episodes().column("episode_id").to_pylist()))
+    layout = FOREIGN_LAYOUTS.get(kind)
     export = export_lerobot(store, Selection("elsewhere", store.version(), "all", {}, ids), None, source,
-                            images="video", image_keys=(FOREIGN_CAMERA,))  # fmt: skip
+                            images="video", image_keys=(FOREIGN_CAMERA,),
+                            layout=PolicyLayout.from_dict(layout) if layout else None)  # fmt: skip
     features = LeRobotDataset(f"local/{export.name}", root=export).meta.features
     assert OBS_ENV_STATE not in features and FOREIGN_CAMERA in features
     assert json.loads((export / "veritas_export.json").read_text())["encoder"] is None  # no encoder to find
@@ -260,7 +269,8 @@ def test_a_camera_and_state_policy_trained_elsewhere_runs_a_whole_round(harness,
     model = run_lerobot_train(run, source / "train.log")
     assert checkpoint_cameras(model) == [FOREIGN_CAMERA] and not list(model.parent.parent.rglob("veritas_encoder.json"))
 
-    config = tiny_flywheel(tmp_path / "data", generator={"kind": "lerobot", "checkpoint": str(model)},
+    generator = {"kind": "lerobot", "checkpoint": str(model)} | ({"features": layout} if layout else {})
+    config = tiny_flywheel(tmp_path / "data", generator=generator,
                            sim={"tasks": ["stack_cube"]}, rollout={"episodes_per_task": 1},
                            evaluate={"episodes_per_task": 1}, finetune={"mix_pretrain_fraction": 0.0},
                            flywheel={"rounds": 1, "lineage": f"foreign-{kind}"})  # fmt: skip
@@ -269,6 +279,29 @@ def test_a_camera_and_state_policy_trained_elsewhere_runs_a_whole_round(harness,
     trained_on = Path(summary["dataset"]["dataset"])
     features = LeRobotDataset(f"local/{trained_on.name}", root=trained_on).meta.features
     assert FOREIGN_CAMERA in features and OBS_ENV_STATE not in features  # D_auto holds what the policy reads
+    if layout:  # in the policy's own layout, as it was trained elsewhere
+        assert tuple(features[FOREIGN_CAMERA]["shape"][:2]) == (96, 96)
+        assert features["observation.state"]["names"] == layout["state"]
+        assert features["action"]["names"] == layout["action"]
+        # what it samples reaches the robot in the robot's order: read as if it acted in the suite's order, the
+        # same draws come out in its own order
+        import dataclasses
+
+        from veritas_core.dataset_format import ACTION_NAMES
+        from veritas_core.envs.registry import make_env
+        from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+
+        mapped = PolicyLayout.from_dict(layout)
+        env = make_env("stack_cube", image_size=128)
+        try:
+            obs = env.reset(layout=0)
+            robot = LeRobotGenerator(model, layout=mapped).sample(obs, env.instruction, 2, seed=3).actions
+            raw = LeRobotGenerator(model, layout=dataclasses.replace(mapped, action=ACTION_NAMES)).sample(
+                obs, env.instruction, 2, seed=3).actions  # fmt: skip
+        finally:
+            env.close()
+        np.testing.assert_allclose(robot, mapped.suite_action(raw), atol=1e-6)
+        assert not np.allclose(robot, raw)
     tuned = Path(result["checkpoint"])
     assert checkpoint_cameras(tuned) == [FOREIGN_CAMERA] and json.loads((tuned / "config.json").read_text())[
         "type"] == kind  # fmt: skip

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TINY
+from conftest import TINY, TINY_DIFFUSION
 
 from veritas_core.config import ExperimentConfig
 from veritas_core.data.lerobot_io import is_dataset
@@ -197,7 +197,7 @@ def test_lerobots_diffusion_pretrains_on_the_camera_and_is_steered(data_root, ob
     from veritas_core.generators.pretrain import pretrain
     from veritas_core.steering.batch import SteerSettings, run_batch
 
-    tiny = {**TINY["pretrain"], "observation": "pixels", "policy": "diffusion", "train_steps": 3, "batch_size": 4}
+    tiny = {**TINY_DIFFUSION["pretrain"], "observation": "pixels", "train_steps": 3, "batch_size": 4}
     config = ExperimentConfig.model_validate({**TINY, "pretrain": tiny})
     result = pretrain(config, workers=0, root=data_root)
     saved = json.loads((result.checkpoint / "config.json").read_text())

@@ -13,12 +13,12 @@ from __future__ import annotations
 import difflib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError, field_validator, model_validator
 
-from veritas_core.dataset_format import ACTION_DIM, STATE_DIM, feature_problems
+from veritas_core.dataset_format import ACTION_NAMES, STATE_NAMES, PolicyLayout, feature_problems
 from veritas_core.hashing import content_hash
 from veritas_core.steering.condition import Condition
 from veritas_core.training.recipes import RECIPES
@@ -78,13 +78,11 @@ class CorpusConfig(Section):
         return {n: c for n, c in counts.items() if c > 0}
 
 
-class PretrainConfig(Section):
+class _PretrainCommon(Section):
     """Scripted-expert demonstrations -> LeRobot dataset -> lerobot-train. The honest quality knobs live here:
-    the number of demonstrations, the demonstration noise and the training steps."""
+    the number of demonstrations, the demonstration noise and the training steps. Each policy kind adds its own
+    model's settings (FlowPretrainConfig, DiffusionPretrainConfig); `pretrain.policy` picks which."""
 
-    policy: Literal["veritas_flow", "diffusion"] = Field(
-        "veritas_flow", description="veritas_flow (flow-matching MLP, a LeRobot plugin) or LeRobot's diffusion U-Net"
-    )
     demos_per_task: int = Field(100, ge=1)
     demo_noise: float = Field(0.5, ge=0, description="scale of the expert's action noise and approach variation")
     demo_seed: int = Field(0, ge=0, description="first random-layout seed for demonstrations")
@@ -102,7 +100,19 @@ class PretrainConfig(Section):
     train_steps: int = Field(9000, ge=1)
     batch_size: int = Field(32, ge=1)
     lr: float = Field(1e-3, gt=0)
-    # veritas_flow
+    inference_steps: int = Field(10, ge=1, description="sampler steps (DDIM for diffusion, Euler for veritas_flow)")
+
+    def key_record(self) -> dict:
+        """What a pretraining (and a config hash) is keyed on: see pretrain_key_record."""
+        return pretrain_key_record(self.model_dump(mode="json"))
+
+
+class FlowPretrainConfig(_PretrainCommon):
+    """veritas_flow: the flow-matching MLP written to LeRobot's PreTrainedPolicy interface (a LeRobot plugin)."""
+
+    policy: Literal["veritas_flow"] = Field(
+        "veritas_flow", description="veritas_flow (flow-matching MLP, a LeRobot plugin) or LeRobot's diffusion U-Net"
+    )
     hidden_dim: int = Field(512, ge=8, description="veritas_flow MLP width: 3 layers of 512 are about 0.6 M params")
     num_layers: int = Field(3, ge=1)
     flow_draws_per_sample: int = Field(16, ge=1, description="flow-matching draws per loaded sample (free here)")
@@ -113,38 +123,109 @@ class PretrainConfig(Section):
         description="veritas_flow with pixels: training frames translated by up to this many pixels "
         "(the hand's pixel and grounding labels with them); 0 = none",
     )
-    # diffusion
+
+    @model_validator(mode="after")
+    def _shift_needs_pixels(self) -> FlowPretrainConfig:
+        if self.image_shift_px and self.observation != "pixels":
+            raise ValueError("pretrain.image_shift_px shifts veritas_flow's camera frames: it needs observation: "
+                             "pixels (diffusion's is image_crop_ratio)")  # fmt: skip
+        return self
+
+
+class DiffusionPretrainConfig(_PretrainCommon):
+    """LeRobot's own diffusion U-Net; reading the camera (observation: pixels), its ResNet-18 from scratch."""
+
+    policy: Literal["diffusion"] = "diffusion"
     down_dims: tuple[int, ...] = Field((32, 64, 128), min_length=1, description="U-Net widths: about 1.2 M params")
     horizon: int = Field(16, ge=2, description="actions the diffusion model predicts; the first chunk_length run")
-    inference_steps: int = Field(10, ge=1, description="sampler steps (DDIM for diffusion, Euler for veritas_flow)")
-    # diffusion reading the camera (observation: pixels): LeRobot's ResNet-18 trained from scratch. Its cost is set
-    # by the side it sees (0.64 s per step of 32 at 88 px, 0.98 s at 112 px, one thread here), so the frame is
-    # resized, then cropped at random in training (a shift augmentation) and in the centre at inference.
+    # Its cost is set by the side it sees (0.64 s per step of 32 at 88 px, 0.98 s at 112 px, one thread here), so
+    # the frame is resized, then cropped at random in training (a shift augmentation) and in the centre at inference.
     image_resize: int = Field(96, ge=16, description="diffusion with frames: the side the frame is resized to")
     image_crop_ratio: float = Field(0.92, gt=0, le=1, description="diffusion with frames: crop side / resized side")
 
     @model_validator(mode="after")
-    def _scene_needs_veritas_flow(self) -> PretrainConfig:
-        if self.observation == "scene" and self.policy != "veritas_flow":
+    def _scene_needs_veritas_flow(self) -> DiffusionPretrainConfig:
+        if self.observation == "scene":
             raise ValueError("pretrain.observation: scene needs pretrain.policy: veritas_flow (its learned "
                              "grounding over object slots)")  # fmt: skip
         return self
 
     @model_validator(mode="after")
-    def _shift_needs_pixel_flow(self) -> PretrainConfig:
-        if self.image_shift_px and (self.observation != "pixels" or self.policy != "veritas_flow"):
-            raise ValueError("pretrain.image_shift_px shifts veritas_flow's camera frames: it needs observation: "
-                             "pixels and policy: veritas_flow (diffusion's is image_crop_ratio)")  # fmt: skip
-        return self
-
-    @model_validator(mode="after")
-    def _horizon_fits_unet(self) -> PretrainConfig:
+    def _horizon_fits_unet(self) -> DiffusionPretrainConfig:
         factor = 2 ** len(self.down_dims)
-        if self.policy == "diffusion" and self.horizon % factor:
+        if self.horizon % factor:
             raise ValueError(
                 f"pretrain.horizon ({self.horizon}) must be a multiple of 2**len(pretrain.down_dims) = {factor}"
             )
         return self
+
+
+PRETRAIN_KINDS: dict[str, type[_PretrainCommon]] = {"veritas_flow": FlowPretrainConfig,
+                                                    "diffusion": DiffusionPretrainConfig}  # fmt: skip
+
+
+def _pretrain_kind(value: Any) -> str:
+    """The section's kind: its `policy` key, veritas_flow when it names none (the default before the union)."""
+    if isinstance(value, Mapping):
+        return value.get("policy", "veritas_flow")
+    return getattr(value, "policy", "veritas_flow")
+
+
+def pretrain_key_record(section: Mapping) -> dict:
+    """A pretraining section (dumped) as its keys read it: every kind's fields, the other kinds' at their defaults.
+    It is the flat record the keys were computed from before each kind had its own section, so the shipped bases
+    (quickstart, pixels, generalist) and every run built on them keep their ids; the other kinds' fields never
+    reach training, so their fixed defaults key nothing that differs."""
+    record: dict = {}
+    for kind in PRETRAIN_KINDS.values():
+        record |= kind.model_construct().model_dump(mode="json")
+    return record | dict(section)
+
+
+def config_key_record(dumped: Mapping) -> dict:
+    """A dumped experiment config as keys read it (config_hash, a lineage's record, the Prefect tasks' keys)."""
+    out = dict(dumped)
+    if isinstance(out.get("pretrain"), Mapping):
+        out["pretrain"] = pretrain_key_record(out["pretrain"])
+    return out
+
+
+# One section per policy kind, picked by `pretrain.policy`: a diffusion setting on a flow policy (or the reverse)
+# is an unknown key at load time, not a field that silently does nothing.
+PretrainConfig = Annotated[
+    Annotated[FlowPretrainConfig, Tag("veritas_flow")] | Annotated[DiffusionPretrainConfig, Tag("diffusion")],
+    Discriminator(
+        _pretrain_kind,
+        custom_error_type="pretrain_policy",
+        custom_error_message=f"must be one of: {', '.join(PRETRAIN_KINDS)}",
+    ),
+]
+
+
+StateName = Literal["x", "y", "z", "roll", "pitch", "yaw", "gripper_opening"]
+ActionName = Literal["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+
+
+class PolicyFeaturesConfig(Section):
+    """How a LeRobot policy trained elsewhere reads and drives the suite: its camera inputs get the suite's one
+    camera, resized to image_size; its state is the named components in its order; its action the named components
+    in its order. Checked against the checkpoint's config.json when the config loads, each mismatch named by its
+    feature; D_auto is exported in the same layout, so its fine-tune trains on what it reads."""
+
+    camera: Literal["front"] = Field("front", description="the suite camera every camera input of the policy gets")
+    image_size: int | None = Field(
+        None, ge=16, le=1024, description="the side the policy's frames are resized to; None: sim.image_size"
+    )
+    state: tuple[StateName, ...] = Field(STATE_NAMES, min_length=1, description="the state the policy reads, its order")
+    action: tuple[ActionName, ...] = Field(ACTION_NAMES, description="the policy's action components, its order")
+
+    @model_validator(mode="after")
+    def _a_layout(self) -> PolicyFeaturesConfig:
+        self.layout()  # its own checks: every action component once, no state component twice
+        return self
+
+    def layout(self) -> PolicyLayout:
+        return PolicyLayout(self.image_size, self.state, self.action)
 
 
 class GeneratorConfig(Section):
@@ -155,11 +236,15 @@ class GeneratorConfig(Section):
     chunk_length: int = Field(8, ge=1, description="H, actions per sampled chunk")
     noise_scale: float = Field(1.0, gt=0, description="diversity knob: scale of the sampler's initial noise")
     device: str = "cpu"
+    features: PolicyFeaturesConfig = PolicyFeaturesConfig()
 
     @model_validator(mode="after")
     def _lerobot_needs_checkpoint(self) -> GeneratorConfig:
         if self.kind == "lerobot" and self.checkpoint is None:
             raise ValueError("generator.kind 'lerobot' needs generator.checkpoint (a pretrained_model folder)")
+        if self.kind == "embedded" and not self.features.layout().identity:
+            raise ValueError("generator.features maps a LeRobot policy trained elsewhere (generator.kind: lerobot); "
+                             "the embedded policy reads the suite as it records")  # fmt: skip
         return self
 
 
@@ -367,7 +452,7 @@ class ExperimentConfig(Section):
     description: str = ""
     seed: int = Field(0, ge=0)
     sim: SimConfig = SimConfig()
-    pretrain: PretrainConfig = PretrainConfig()
+    pretrain: PretrainConfig = FlowPretrainConfig()
     generator: GeneratorConfig = GeneratorConfig()
     planner: PlannerConfig = PlannerConfig()
     verifier: VerifierConfig = VerifierConfig()
@@ -396,12 +481,15 @@ class ExperimentConfig(Section):
         if declared is None:  # not there yet (made by a step of the run): checked when it loads
             return []
         inputs, action, images = declared
-        return feature_problems(inputs, action, state_dim=STATE_DIM, action_dim=ACTION_DIM, image_keys=images,
-                                image_size=self.sim.image_size)  # fmt: skip
+        layout = self.generator.features.layout()
+        return feature_problems(inputs, action, state_dim=len(layout.state), action_dim=len(layout.action),
+                                image_keys=images, image_size=layout.image_size or self.sim.image_size,
+                                size_key="generator.features.image_size",
+                                state_key="generator.features.state")  # fmt: skip
 
     @model_validator(mode="after")
     def _horizon_fits_chunk(self) -> ExperimentConfig:
-        if self.generator.chunk_length > self.pretrain.horizon:
+        if isinstance(self.pretrain, DiffusionPretrainConfig) and self.generator.chunk_length > self.pretrain.horizon:
             raise ValueError(
                 f"generator.chunk_length ({self.generator.chunk_length}) cannot exceed pretrain.horizon "
                 f"({self.pretrain.horizon})"
@@ -442,8 +530,9 @@ def config_hash(config: BaseModel) -> str:
     """Content hash of a resolved config (or one section): the same settings give the same id. An experiment's
     `runtime` section (where the data root is, which task runner, how many torch threads) says where and how a
     run happens, not what it computes, so the same experiment on another data root or cluster keeps its ids."""
-    exclude = {"runtime"} if isinstance(config, ExperimentConfig) else None
-    return content_hash(config.model_dump(mode="json", exclude=exclude))
+    if isinstance(config, ExperimentConfig):
+        return content_hash(config_key_record(config.model_dump(mode="json", exclude={"runtime"})))
+    return content_hash(config.model_dump(mode="json"))
 
 
 # --- loading -------------------------------------------------------------------------------------------------
@@ -489,32 +578,67 @@ def _apply_override(raw: dict, path: tuple[str, ...], value: Any, text: str) -> 
     node[path[-1]] = value
 
 
-def _allowed_keys(model: type[BaseModel], loc: tuple) -> list[str]:
-    """The field names valid at `loc` (the parent of an offending key), for the error message."""
-    for part in loc:
-        field = model.model_fields.get(str(part)) if isinstance(part, str) else None
+def _tagged_members(annotation: Any) -> dict[str, type[BaseModel]]:
+    """{tag: section} of a union picked by a tag (the pretraining kinds), else {}."""
+    members = {}
+    for arm in get_args(annotation):
+        model, *metadata = get_args(arm) or (arm,)
+        tag = next((m.tag for m in metadata if isinstance(m, Tag)), None)
+        if tag is not None and isinstance(model, type) and issubclass(model, BaseModel):
+            members[tag] = model
+    return members
+
+
+def _walk(loc: tuple) -> tuple[tuple, type[BaseModel] | None, dict[str, type[BaseModel]]]:
+    """`loc` as a person writes it (a union's tag, which pydantic puts in the path, left out), the section it
+    ends in (None past a non-section) and, where that section is one kind of a tagged union, all its kinds."""
+    model: type[BaseModel] | None = ExperimentConfig
+    kinds: dict[str, type[BaseModel]] = {}
+    clean: list = []
+    parts = list(loc)
+    while parts:
+        part = parts.pop(0)
+        clean.append(part)
+        field = model.model_fields.get(str(part)) if model is not None and isinstance(part, str) else None
         annotation = field.annotation if field else None
-        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
-            return []
-        model = annotation
-    return list(model.model_fields)
+        sections = [a for a in get_args(annotation) if isinstance(a, type) and issubclass(a, BaseModel)]
+        if len(sections) == 1 and type(None) in get_args(annotation):  # an optional section (pretrain.corpus)
+            annotation = sections[0]
+        kinds = _tagged_members(annotation)
+        if kinds:  # pydantic's path names the kind next: step into it
+            model = kinds[parts.pop(0)] if parts and parts[0] in kinds else None
+        elif isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            model = annotation
+        else:
+            model, kinds = None, {}
+    return tuple(clean), model, kinds
 
 
 def _describe_errors(exc: ValidationError, source: str, overrides: Mapping[tuple[str, ...], str]) -> str:
     lines = []
     for error in exc.errors():
-        loc = tuple(error["loc"])
+        loc, got = tuple(error["loc"]), error.get("input")
+        if error["type"] == "pretrain_policy":  # the kind itself is wrong: say it of the key that names it
+            loc, got = (*loc, "policy"), got.get("policy") if isinstance(got, Mapping) else got
+        loc, section, kinds = _walk(loc[:-1]) if error["type"] == "extra_forbidden" else (*_walk(loc)[:1], None, {})
+        if error["type"] == "extra_forbidden":
+            loc = (*loc, error["loc"][-1])
         key = ".".join(str(p) for p in loc) or "(top level)"
         origin = next((f"--set {t}" for p, t in overrides.items() if loc[: len(p)] == p), source)
         if error["type"] == "extra_forbidden":
-            allowed = _allowed_keys(ExperimentConfig, loc[:-1])
+            allowed = list(section.model_fields) if section else []
+            owner = next((tag for tag, kind in kinds.items() if loc[-1] in kind.model_fields), None)
+            if owner is not None:
+                lines.append(f"{origin}: '{key}' is a setting of {'.'.join(map(str, loc[:-1]))}.policy: {owner}, "
+                             f"not of this one (allowed here: {', '.join(allowed)})")  # fmt: skip
+                continue
             hint = difflib.get_close_matches(str(loc[-1]), allowed, n=1)
             did_you_mean = f"; did you mean '{hint[0]}'?" if hint else ""
             lines.append(f"{origin}: unknown key '{key}'{did_you_mean} (allowed here: {', '.join(allowed)})")
         else:
-            got = f" (got {error['input']!r})" if error["type"] != "missing" else ""
+            shown = f" (got {got!r})" if error["type"] != "missing" and not isinstance(got, Mapping) else ""
             message = error["msg"].removeprefix("Value error, ")
-            lines.append(f"{origin}: {key}: {message}{got}")
+            lines.append(f"{origin}: {key}: {message}{shown}")
     return "invalid config:\n  " + "\n  ".join(lines)
 
 

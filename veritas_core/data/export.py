@@ -15,6 +15,7 @@ published).
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,7 @@ from veritas_core.data.lerobot_io import (
     read_frames,
     write_dataset,
 )
-from veritas_core.dataset_format import ACTION, FPS, IDLE_TAIL, OBS_ENV_STATE, OBS_STATE, Demo
+from veritas_core.dataset_format import ACTION, FPS, IDLE_TAIL, OBS_ENV_STATE, OBS_STATE, Demo, PolicyLayout
 from veritas_core.generators.features import FeatureEncoder
 from veritas_core.hashing import content_hash
 from veritas_core.images import decode_png
@@ -103,25 +104,29 @@ def chosen_chunks(rows: list[dict]) -> list[tuple[int, np.ndarray]]:
 
 
 def auto_dataset_name(selection_id: str, images: str = "none", actions: str = "executed",
-                      camera_state_keys: tuple[str, ...] | None = None) -> str:  # fmt: skip
+                      camera_state_keys: tuple[str, ...] | None = None,
+                      layout: PolicyLayout | None = None) -> str:  # fmt: skip
     """Named by the selection and by how its episodes are cut and labelled: a dataset exported under another rule
-    is never reused for this one. `camera_state_keys`: a camera-and-state dataset's image keys."""
+    is never reused for this one. `camera_state_keys`: a camera-and-state dataset's image keys; `layout`: a
+    policy's own frame size and state and action order (the identity keys nothing)."""
     recipe = {"selection": selection_id, "idle_tail": IDLE_TAIL}
     if actions != "executed":  # executed datasets keep the names they had before labels were a choice
         recipe |= {"actions": actions, "window": DENOISE_WINDOW}
     if camera_state_keys is not None:  # the datasets with the project's environment state keep their names
         recipe |= {"camera_state": list(camera_state_keys)}
+    if layout is not None and not layout.identity:
+        recipe |= {"layout": layout.to_dict()}
     recipe = content_hash(recipe)
     return f"auto-{recipe}" + ("" if images == "none" else f"-{images}")
 
 
 def export_lerobot(store, selection, encoder: FeatureEncoder | None, root: Path, *, repo_prefix: str = "local",
-                   images: str = "none", actions: str = "executed",
-                   image_keys: tuple[str, ...] = (IMAGE_KEY,)) -> Path:  # fmt: skip
+                   images: str = "none", actions: str = "executed", image_keys: tuple[str, ...] = (IMAGE_KEY,),
+                   layout: PolicyLayout | None = None) -> Path:  # fmt: skip
     """The LeRobot dataset of `selection` (a `selection.Selection`), built once and reused; `actions` is one of
     ACTION_LABELS. Without an `encoder` it holds camera, state and action only (no project environment state,
     no encoder to ship beside it): what a policy trained elsewhere on a camera and proprioception reads, its
-    frame under each of `image_keys`."""
+    frame under each of `image_keys`, in its `layout` (frame size, state and action components: generator.features)."""
     if images not in IMAGE_MODES:
         raise ExportError(f"unknown image mode {images!r}; modes: {', '.join(IMAGE_MODES)}")
     if encoder is None and images == "none":
@@ -132,33 +137,45 @@ def export_lerobot(store, selection, encoder: FeatureEncoder | None, root: Path,
         raise ExportError(
             f"selection {selection.selection_id} ({selection.rule}) holds no episodes: nothing to train on"
         )
+    layout = layout or PolicyLayout()
+    if encoder is not None and not layout.identity:
+        raise ExportError("a policy layout (generator.features) is for a camera-and-state policy: the project's "
+                          "environment state is computed from the suite as it records")  # fmt: skip
     keys = tuple(image_keys) if images != "none" else ()
-    name = auto_dataset_name(selection.selection_id, images, actions, keys if encoder is None else None)
+    name = auto_dataset_name(selection.selection_id, images, actions, keys if encoder is None else None, layout)
     final = Path(root) / "lerobot" / name
     repo_id = f"{repo_prefix}/{name}"
     env_dim = encoder.dim if encoder is not None else None
 
     def build(target: Path) -> None:
         demos, frames = _selected_episodes(store, selection, encoder, images, actions)
+        if not layout.identity:  # the policy's own frame size and component order
+            demos = [replace(d, states=layout.policy_state(d.states), actions=layout.policy_action(d.actions))
+                     for d in demos]  # fmt: skip
+            frames = [None if f is None else [layout.policy_frame(image) for image in f] for f in frames]
         lineage = {"selection": selection.to_dict() | {"judged": None}, "store": str(store.root),
                    "encoder": encoder.to_dict() if encoder is not None else None, "images": images,
                    "actions": actions}  # fmt: skip
+        if not layout.identity:
+            lineage["layout"] = layout.to_dict()
         if encoder is None or (keys and keys != (IMAGE_KEY,)):
             lineage["image_keys"] = list(keys)
         rows = {r["episode_id"]: r for r in store.episodes(selection.store_version, frames=False).to_pylist()}
         card = dataset_card(repo_id, demos, [rows[i] for i in selection.episode_ids], selection, env_dim,
-                            images, actions, frames[0][0].shape if images != "none" else None, keys)  # fmt: skip
+                            images, actions, frames[0][0].shape if images != "none" else None, keys,
+                            layout)  # fmt: skip
         files = {LINEAGE_FILE: json.dumps(lineage, indent=2).encode(), CARD_FILE: card.encode()}
         write_dataset(target, demos, repo_id, env_dim, frames=frames if images != "none" else None, mode=images,
-                      files=files, image_keys=keys or (IMAGE_KEY,))  # fmt: skip
+                      files=files, image_keys=keys or (IMAGE_KEY,), state_names=layout.state,
+                      action_names=layout.action)  # fmt: skip
 
     build_once(final, build, complete=is_dataset)
     return final
 
 
 def dataset_card(repo_id: str, demos: list[Demo], rows: list[dict], selection, env_dim: int | None, images: str,
-                 actions: str, image_shape: tuple | None,
-                 image_keys: tuple[str, ...] = (IMAGE_KEY,)) -> str:  # fmt: skip
+                 actions: str, image_shape: tuple | None, image_keys: tuple[str, ...] = (IMAGE_KEY,),
+                 layout: PolicyLayout | None = None) -> str:  # fmt: skip
     """The dataset's README.md, as a LeRobot dataset on the Hub carries one: its features with shapes, the rate,
     the camera, where its episodes come from (rounds, splits, checkpoints, the selection rule, the store version),
     and the policy settings its short episodes allow (a chunk longer than an episode leaves nothing to train on)."""
@@ -166,10 +183,15 @@ def dataset_card(repo_id: str, demos: list[Demo], rows: list[dict], selection, e
 
     lengths = sorted(len(d.actions) for d in demos)
     shortest, median = lengths[0], lengths[len(lengths) // 2]
-    features = [(OBS_STATE, "float32", "(7,)", "end-effector position (3), orientation (3), jaw opening (1)"),
+    layout = layout or PolicyLayout()
+    state_what, action_what = ", ".join(layout.state), ", ".join(layout.action)
+    if layout.identity:
+        state_what = "end-effector position (3), orientation (3), jaw opening (1)"
+        action_what = "end-effector motion deltas (6), jaw command (1)"
+    features = [(OBS_STATE, "float32", f"({len(layout.state)},)", state_what),
                 (OBS_ENV_STATE, "float32", f"({env_dim},)", "the camera's object detections, computed by the "
                  "encoder saved beside the checkpoint (a policy that reads only camera and state ignores it)"),
-                (ACTION, "float32", "(7,)", f"end-effector motion deltas (6), jaw command (1); {actions}")]  # fmt: skip
+                (ACTION, "float32", f"({len(layout.action)},)", f"{action_what}; {actions}")]  # fmt: skip
     if env_dim is None:  # camera, state and action only
         features = [f for f in features if f[0] != OBS_ENV_STATE]
     if image_shape is not None:

@@ -15,8 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from veritas_core.dataset_format import ACTION, FPS, OBS_ENV_STATE, OBS_STATE, Demo
-from veritas_core.envs.base import ACTION_NAMES, STATE_NAMES
+from veritas_core.dataset_format import ACTION, ACTION_NAMES, FPS, OBS_ENV_STATE, OBS_STATE, STATE_NAMES, Demo
 from veritas_core.images import decode_png
 
 IMAGE_KEY = "observation.images.front"
@@ -39,13 +38,16 @@ def is_dataset(path: Path) -> bool:
     return (meta / "info.json").is_file() and any((meta / "episodes").rglob("*.parquet"))
 
 
-def dataset_features(env_state_dim: int | None) -> dict:
+def dataset_features(
+    env_state_dim: int | None, state_names: tuple[str, ...] = STATE_NAMES, action_names: tuple[str, ...] = ACTION_NAMES
+) -> dict:
     """State, the project's environment state (left out when `env_state_dim` is None: a dataset for a policy
-    that reads only camera and state) and action."""
+    that reads only camera and state) and action, with the components named (a policy trained elsewhere may read
+    some of the state, and order either its own way: generator.features)."""
     features = {
-        OBS_STATE: {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
+        OBS_STATE: {"dtype": "float32", "shape": (len(state_names),), "names": list(state_names)},
         OBS_ENV_STATE: {"dtype": "float32", "shape": (env_state_dim,), "names": None},
-        ACTION: {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
+        ACTION: {"dtype": "float32", "shape": (len(action_names),), "names": list(action_names)},
     }
     if env_state_dim is None:
         del features[OBS_ENV_STATE]
@@ -55,7 +57,8 @@ def dataset_features(env_state_dim: int | None) -> dict:
 def write_dataset(target: Path, episodes: list[Demo], repo_id: str, env_state_dim: int | None, *,
                   frames: list[list[np.ndarray]] | None = None, mode: str = "none",
                   files: dict[str, bytes] | None = None,
-                  image_keys: tuple[str, ...] = (IMAGE_KEY,)) -> Path:  # fmt: skip
+                  image_keys: tuple[str, ...] = (IMAGE_KEY,), state_names: tuple[str, ...] = STATE_NAMES,
+                  action_names: tuple[str, ...] = ACTION_NAMES) -> Path:  # fmt: skip
     """`episodes` (with their camera frames unless mode is none) as a finalized LeRobot v3 dataset at `target`,
     which must not exist; `files` ({relative path: bytes}) are written inside it too (lineage, labels). The frame
     goes under each of `image_keys` (the suite has one camera; a policy names it as it was trained to); without
@@ -66,7 +69,7 @@ def write_dataset(target: Path, episodes: list[Demo], repo_id: str, env_state_di
         raise DatasetFormatError(f"unknown image mode {mode!r}; modes: {', '.join(IMAGE_MODES)}")
     if mode != "none" and frames is None:
         raise DatasetFormatError(f"image mode {mode!r} needs the camera frames")
-    features = dataset_features(env_state_dim)
+    features = dataset_features(env_state_dim, state_names, action_names)
     if mode != "none":
         h, w, c = frames[0][0].shape
         for key in image_keys:

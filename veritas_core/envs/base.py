@@ -12,11 +12,9 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from veritas_core.dataset_format import ACTION_DIM, STATE_DIM  # noqa: F401 - the robot's layout, recorded as is
+# the robot's layout, recorded as is
+from veritas_core.dataset_format import ACTION_DIM, ACTION_NAMES, STATE_DIM, STATE_NAMES  # noqa: F401
 from veritas_core.envs.camera import PinholeCamera
-
-ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
-STATE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper_opening")
 
 
 class InvalidActionError(ValueError):

@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from veritas_core.dataset_format import OBS_ENV_STATE, OBS_STATE, feature_problems
-from veritas_core.envs.base import ACTION_DIM, STATE_DIM, Observation
+from veritas_core.dataset_format import OBS_ENV_STATE, OBS_STATE, PolicyLayout, feature_problems
+from veritas_core.envs.base import Observation
 from veritas_core.envs.camera import PinholeCamera
 from veritas_core.generators.base import ChunkBatch, check_finite
 from veritas_core.generators.features import ENCODER_FILE, VERSION, FeatureEncoder
@@ -105,7 +105,13 @@ def encoder_from_spec(payload: dict, source: Path) -> FeatureEncoder:
                           kind=payload.get("kind", "grounded"))  # fmt: skip
 
 
-def check_features(checkpoint: Path, config, encoder: FeatureEncoder | None) -> None:
+def check_features(
+    checkpoint: Path,
+    config,
+    encoder: FeatureEncoder | None,
+    layout: PolicyLayout | None = None,
+    image_size: int | None = None,
+) -> None:
     """A policy trained on other inputs or outputs than this suite gives (another robot's state, another
     encoder's scene features, extra sensors) fails here, at load, naming the feature: not at its first forward
     pass deep inside torch, an hour into a flywheel."""
@@ -114,10 +120,14 @@ def check_features(checkpoint: Path, config, encoder: FeatureEncoder | None) -> 
         return tuple(int(d) for d in feature.shape)
 
     action = config.action_feature
+    layout = layout or PolicyLayout()
     problems = feature_problems({k: shape(f) for k, f in config.input_features.items()},
-                                shape(action) if action else None, state_dim=STATE_DIM, action_dim=ACTION_DIM,
-                                image_keys=tuple(config.image_features),
-                                env_state_dim=encoder.dim if encoder is not None else None)  # fmt: skip
+                                shape(action) if action else None, state_dim=len(layout.state),
+                                action_dim=len(layout.action), image_keys=tuple(config.image_features),
+                                image_size=layout.image_size or image_size,
+                                env_state_dim=encoder.dim if encoder is not None else None,
+                                size_key="generator.features.image_size",
+                                state_key="generator.features.state")  # fmt: skip
     if problems:
         raise CheckpointError(f"the checkpoint {checkpoint} ({config.type}) was trained on other features: "
                               + "; ".join(problems))  # fmt: skip
@@ -126,7 +136,15 @@ def check_features(checkpoint: Path, config, encoder: FeatureEncoder | None) -> 
 class LeRobotGenerator:
     """Samples action chunks from a LeRobot checkpoint (a `pretrained_model` folder)."""
 
-    def __init__(self, checkpoint: str | Path, *, device: str = "cpu", noise_scale: float = 1.0) -> None:
+    def __init__(
+        self,
+        checkpoint: str | Path,
+        *,
+        device: str = "cpu",
+        noise_scale: float = 1.0,
+        layout: PolicyLayout | None = None,
+    ) -> None:
+        """`layout`: how a policy trained elsewhere reads the suite (generator.features); None: as it records."""
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
@@ -146,7 +164,14 @@ class LeRobotGenerator:
                 f"(looked at: {'; '.join(looked)}): train it on a dataset this project exported, or copy the "
                 "veritas_encoder.json of the checkpoint that collected that dataset beside it"
             )
-        check_features(self.checkpoint, config, self.encoder)  # before the weights: their error names no feature
+        self.layout = layout or PolicyLayout()
+        if OBS_ENV_STATE in config.input_features and not self.layout.identity:
+            raise CheckpointError(
+                f"{self.checkpoint} reads {OBS_ENV_STATE}, computed by this project's encoder from "
+                "the suite as it records: generator.features maps only a camera-and-state policy"
+            )
+        # before the weights: their error names no feature
+        check_features(self.checkpoint, config, self.encoder, self.layout)
         try:
             config.device = device
             # LeRobot prints "Loading weights from local directory" on every load (every rollout worker): stdout
@@ -178,7 +203,8 @@ class LeRobotGenerator:
 
     def _frame(self, observation: Observation, instruction: str) -> dict:
         """One unbatched frame in LeRobot's keys, from the env observation."""
-        frame: dict = {OBS_STATE: torch.as_tensor(observation.state, dtype=torch.float32), "task": instruction}
+        state = self.layout.policy_state(observation.state)
+        frame: dict = {OBS_STATE: torch.as_tensor(state, dtype=torch.float32), "task": instruction}
         features = self.config.input_features
         if OBS_ENV_STATE in features:
             env_state = self.encoder.environment_state(observation.rgb, instruction, observation.ee_pos)
@@ -186,7 +212,8 @@ class LeRobotGenerator:
         for key in self.config.image_features:
             if observation.rgb is None:
                 raise ValueError(f"{self.checkpoint} needs camera images ({key}): create the env with render=True")
-            frame[key] = torch.as_tensor(observation.rgb).permute(2, 0, 1).float() / 255.0
+            rgb = self.layout.policy_frame(observation.rgb)
+            frame[key] = torch.as_tensor(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0
         return frame
 
     def _observed(self, frame: dict) -> dict:
@@ -271,4 +298,5 @@ class LeRobotGenerator:
                     chunks = self.policy.predict_action_chunk(self._tile(observed, n))
             actions = self.postprocessor(chunks)
         actions = check_finite(np.asarray(actions.detach().cpu().numpy(), dtype=np.float64))
+        actions = self.layout.suite_action(actions)  # the policy's component order -> the robot's
         return ChunkBatch(actions=actions[:, : self.chunk_length], seconds=time.perf_counter() - start)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from veritas_core.atomic_io import atomic_write_bytes
-from veritas_core.config import ExperimentConfig
+from veritas_core.config import ExperimentConfig, FlowPretrainConfig
 from veritas_core.data.lerobot_io import is_dataset, write_dataset
 from veritas_core.envs.tabletop.env import TabletopEnv
 from veritas_core.generators.base import LINEAGE_FILE, has_weights
@@ -65,7 +65,7 @@ def demo_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
 
 def pretrain_inputs(config: ExperimentConfig, encoder: FeatureEncoder) -> dict:
     return {
-        "pretrain": config.pretrain.model_dump(mode="json"),
+        "pretrain": config.pretrain.key_record(),
         "tasks": list(config.sim.tasks),
         "image_size": config.sim.image_size,
         "chunk_length": config.generator.chunk_length,
@@ -88,7 +88,7 @@ def policy_arguments(config: ExperimentConfig, encoder: FeatureEncoder) -> dict[
     """--policy.<key>=<value> for lerobot-train, by policy type and what the encoder gives it."""
     p = config.pretrain
     warmup = str(min(500, p.train_steps // 10))
-    if p.policy == "veritas_flow":
+    if isinstance(p, FlowPretrainConfig):
         return (
             {
                 "type": "veritas_flow",

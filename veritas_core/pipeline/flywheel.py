@@ -57,7 +57,8 @@ def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: s
                          "verifier": settings.verifier, "params": settings.verifier_params,
                          "planner": settings.planner, "noise": settings.noise_scale, "image": settings.image_size,
                          "audit": settings.audit, "specs": specs,
-                         "code": rollout_code(settings.verifier, settings.audit)})  # fmt: skip
+                         "code": rollout_code(settings.verifier, settings.audit)}
+                        | ({"features": settings.layout} if settings.layout else {}))  # fmt: skip
 
 
 def batch_parts(config: ExperimentConfig, task: str, purpose: str, round_k: int, repeat: int = 0) -> int:
@@ -203,7 +204,7 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
                              f"at: {'; '.join(looked)})")  # fmt: skip
         images = "video" if config.flywheel.export_images == "none" else config.flywheel.export_images
         auto = export_lerobot(store, selection, None, Path(root), images=images, actions=labels,
-                              image_keys=tuple(cameras))  # fmt: skip
+                              image_keys=tuple(cameras), layout=config.generator.features.layout())  # fmt: skip
         result = {"auto": str(auto), "dataset": str(auto), "with_images": str(auto),
                   "episodes": len(selection.episode_ids)}  # fmt: skip
         if config.finetune.mix_pretrain_fraction > 0:

@@ -33,7 +33,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from veritas_core.atomic_io import atomic_write_bytes
-from veritas_core.config import ExperimentConfig
+from veritas_core.config import ExperimentConfig, config_key_record
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline.versions import checkpoint_id
 
@@ -58,7 +58,7 @@ def lineage_name(experiment: ExperimentConfig, override: str | None = None) -> s
 
 def lineage_config(experiment: ExperimentConfig) -> dict:
     """The part of a config that decides what a lineage's rounds compute."""
-    dumped = experiment.model_dump(mode="json")
+    dumped = config_key_record(experiment.model_dump(mode="json"))
     for section, fields in NOT_LINEAGE.items():
         if fields is None:
             dumped.pop(section, None)

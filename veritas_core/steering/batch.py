@@ -18,6 +18,7 @@ from pathlib import Path
 
 from veritas_core.config import PlannerConfig
 from veritas_core.data.mcap_log import write_episode_mcap
+from veritas_core.dataset_format import PolicyLayout
 from veritas_core.envs.registry import make_env
 from veritas_core.envs.workers import spawn_pool
 from veritas_core.planning.planners import make_planner
@@ -50,6 +51,7 @@ class SteerSettings:
     audit: bool = False  # log the privileged lookahead's potential of every candidate (sim only)
     data_root: str | None = None  # where a learned verifier's relative `model=` path lives (not part of any key)
     device: str = "cpu"  # where the generator runs (generator.device): not part of any key, like the data root
+    layout: dict | None = None  # generator.features of a policy trained elsewhere (PolicyLayout); None: identity
 
     @property
     def privileged(self) -> bool:
@@ -62,12 +64,12 @@ class SteerSettings:
     def from_config(cls, experiment, checkpoint: str, mcap_dir: str | None, meta: dict) -> SteerSettings:
         """The experiment's steering: its verifier (the section fields it declares in `config_params`, then params),
         N, horizon, planner and generator noise scale."""
-        v = experiment.verifier
+        v, layout = experiment.verifier, experiment.generator.features.layout()
         params = {**{k: getattr(v, k) for k in verifier_class(v.name).config_params}, **v.params}
         return cls(str(checkpoint), experiment.steer.n, experiment.steer.exec_horizon, v.name, params,
                    experiment.planner.model_dump(mode="json"), experiment.generator.noise_scale,
-                   experiment.sim.image_size, mcap_dir, meta, v.audit,
-                   device=experiment.generator.device)  # fmt: skip
+                   experiment.sim.image_size, mcap_dir, meta, v.audit, device=experiment.generator.device,
+                   layout=None if layout.identity else layout.to_dict())  # fmt: skip
 
 
 def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
@@ -79,9 +81,12 @@ def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
     torch.set_num_threads(1)
     weights = Path(settings.checkpoint) / "model.safetensors"
     stamp = (weights.stat().st_size, weights.stat().st_mtime_ns) if weights.is_file() else None
+    layout = PolicyLayout.from_dict(settings.layout)
     generator = _kept(
-        ("generator", settings.checkpoint, stamp, settings.device, settings.noise_scale),
-        lambda: LeRobotGenerator(settings.checkpoint, device=settings.device, noise_scale=settings.noise_scale),
+        ("generator", settings.checkpoint, stamp, settings.device, settings.noise_scale, layout),
+        lambda: LeRobotGenerator(
+            settings.checkpoint, device=settings.device, noise_scale=settings.noise_scale, layout=layout
+        ),
     )
     env = _kept(("env", specs[0].task, settings.image_size),
                 lambda: make_env(specs[0].task, image_size=settings.image_size))  # fmt: skip
