@@ -47,7 +47,7 @@ from veritas_core.config import ExperimentConfig, config_hash, config_warnings
 from veritas_core.data.store_check import require_whole_store
 from veritas_core.hashing import content_hash
 from veritas_core.pipeline import versions
-from veritas_core.pipeline.flywheel import batch_parts
+from veritas_core.pipeline.flywheel import batch_parts, validation_verdict
 from veritas_core.pipeline.lineage import (
     Lineage,
     LineageConflict,
@@ -181,6 +181,17 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         # Phase 2: behaviour cloning on D_auto
         tuned = finetune(config, checkpoint, dataset["dataset"])["checkpoint"]
     phase("finetune")
+    validation, kept, validated = None, tuned, []
+    if tuned != checkpoint and experiment.finetune.validation_episodes_per_task:
+        # model selection on fresh collection layouts, never evaluation ones: the next round collects with the
+        # fine-tune only where it kept its parent's level there
+        parent_v, tuned_v = ([f.result() for f in batches(c, "validate", "base", round_k)] for c in (checkpoint, tuned))
+        validated = parent_v + tuned_v
+        validation = validation_verdict(parent_v, tuned_v)
+        paired = comparison.paired_differences(store, *validation["batches"].values())
+        validation["difference"] = paired.get("overall")  # fine-tuned - parent, the interval a reader weighs it by
+        kept = tuned if validation["keep"] else checkpoint
+        phase("validation")
 
     # Evaluation: before and after, unsteered and steered, on the same layouts and sampling seeds
     conditions = ["base"] + ([steered] if experiment.flywheel.evaluate_steered else [])
@@ -210,9 +221,10 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         "collect": collected, "selection": selection, "eval": comparison.success_table(evaluated),
         "eval_batches": evaluated, "differences": differences,
         "eval_episodes_per_task": experiment.evaluate.episodes_per_task, "eval_seed": experiment.evaluate.seed,
-        "split": experiment.evaluate.split, "checkpoint_in": checkpoint, "checkpoint_out": tuned,
+        "split": experiment.evaluate.split, "checkpoint_in": checkpoint, "checkpoint_out": kept,
+        "fine_tuned": tuned, "validation": validation,
         "dataset": dataset or {"auto": "none (no verified successes: not fine-tuned)", "dataset": "none"},
-        "store": store, "store_version": max(b["store_version"] for b in collected + evaluated),
+        "store": store, "store_version": max(b["store_version"] for b in collected + evaluated + validated),
         "mcap_dir": str(root / "mcap"), "command": command, "learned_verifier": learned,
         "collection_audit": audited, "d_auto_rule": experiment.flywheel.d_auto,
     }  # fmt: skip
@@ -222,7 +234,7 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     pointer = {"results": str(Path(written["report"]).parent / "summary.json"), "report": written["report"]}
     atomic_write_bytes(root / "experiments" / "flywheel" / f"latest-{experiment.name}.json",
                        json.dumps(pointer).encode())  # fmt: skip
-    return {"round": round_k, "checkpoint": tuned, "report": written["report"], "summary": summary,
+    return {"round": round_k, "checkpoint": kept, "report": written["report"], "summary": summary,
             "history": history + [[b["batch_id"], b["store_version"]] for b in collected],
             "collected": [b["batch_id"] for b in collected], "phase_seconds": seconds}  # fmt: skip
 

@@ -317,6 +317,7 @@ def test_a_flywheel_round_fine_tunes_a_camera_policy_on_its_own_frames(harness, 
 
     from flows.flywheel import flywheel
     from veritas_core.data.lerobot_io import IMAGE_KEY
+    from veritas_core.data.store import EpisodeStore
     from veritas_core.generators.lerobot_adapter import LeRobotGenerator
     from veritas_core.pipeline.flywheel import checkpoint_cameras
     from veritas_core.training.finetune import lineage_chain
@@ -327,11 +328,22 @@ def test_a_flywheel_round_fine_tunes_a_camera_policy_on_its_own_frames(harness, 
                            sim={"tasks": ["stack_cube"]}, rollout={"episodes_per_task": 1},
                            evaluate={"episodes_per_task": 1},
                            flywheel={"rounds": 1, "evaluate_steered": False, "lineage": "tiny-camera"},
-                           finetune={"mix_pretrain_fraction": 0.0})  # fmt: skip
+                           finetune={"mix_pretrain_fraction": 0.0, "validation_episodes_per_task": 2})  # fmt: skip
     result = flywheel(config)
     summary = json.loads((Path(result["rounds"][0]["report"]).parent / "summary.json").read_text())
     trained_on = Path(summary["dataset"]["dataset"])
     assert trained_on.name.endswith("-video") and trained_on == Path(summary["dataset"]["with_images"])
+    # the fine-tune was validated against its parent on fresh collection layouts, before the round's evaluation
+    validation = summary["validation"]
+    assert validation["trials"] == 2 and validation["keep"] == (validation["fine_tuned"] >= validation["parent"])
+    assert result["checkpoint"] == (summary["fine_tuned"] if validation["keep"] else summary["checkpoint_in"])
+    store = EpisodeStore(Path(summary["store"]))
+    episodes = store.episodes().to_pylist()
+    val = [e for e in episodes if e["split"] == "val"]
+    assert {e["batch_id"] for e in val} == {*validation["batches"]["parent"], *validation["batches"]["fine_tuned"]}
+    layouts = {split: {e["seed"] for e in episodes if e["split"] == split} for split in ("train", "val", "eval")}
+    assert len(val) == 4 and len(layouts["val"]) == 2 and not layouts["val"] & (layouts["train"] | layouts["eval"])
+    assert "Validation on 2 fresh collection layouts" in Path(result["rounds"][0]["report"]).read_text()
     assert IMAGE_KEY in LeRobotDataset(f"local/{trained_on.name}", root=trained_on).meta.camera_keys
     tuned = Path(result["checkpoint"])
     assert checkpoint_cameras(tuned) == [IMAGE_KEY] and LeRobotGenerator(tuned).encoder is not None

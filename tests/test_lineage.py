@@ -146,6 +146,46 @@ def test_the_lineage_report_plots_success_per_round(tmp_path):
     assert "![success per round](lineage.png)" in text and "| 1 | `ft-0000000000000001` | 35.0 [25, 45]" in text
     assert "0.75" in text and "+15.0 [+1.0, +20.0]" in text and Path(written["plot"]).stat().st_size > 1000
 
+    # a round whose fine-tune lost to its parent on the validation layouts keeps the parent: the lineage shows the
+    # parent's success for it, no gain, and says why
+    summary = json.loads(Path(manifest["rounds"][1]["summary"]).read_text())
+    parent = summary["checkpoint_in"]
+    summary |= {"checkpoint_out": parent, "fine_tuned": "/d/checkpoints/ft-00000000000000ff/pretrained_model",
+                "validation": {"parent": 9, "fine_tuned": 6, "trials": 20, "keep": False}}  # fmt: skip
+    Path(manifest["rounds"][1]["summary"]).write_text(json.dumps(summary))
+    manifest["rounds"][1]["checkpoint_out"] = parent
+    rows = lineage_rows(manifest)
+    assert rows[2]["checkpoint"] == "ft-0000000000000001" and rows[2]["unsteered"]["rate"] == 0.35
+    assert rows[2]["gain"] is None and rows[2]["distillation_efficiency"] == pytest.approx(0.0)
+    text = write_lineage_report("demo", rows, tmp_path / "lineage", per_task=5)["markdown"]
+    assert (
+        "Round 2: the fine-tune succeeded 6 times on 20 fresh collection layouts against its parent's 9, "
+        "unsteered; not kept: the parent carries on."
+    ) in text
+
+
+def test_a_fine_tune_is_kept_unless_it_lost_to_its_parent_on_fresh_collection_layouts():
+    """finetune.validation_episodes_per_task: the round's own collection seed range, past its collection, the same
+    layouts and sampling seeds for parent and fine-tune; ties keep the fine-tune."""
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.pipeline.flywheel import validation_verdict
+    from veritas_core.steering.conditions import batch_specs
+
+    def batches(*successes):
+        return [{"batch_id": f"b{i}", "successes": s, "trials": 5} for i, s in enumerate(successes)]
+
+    assert validation_verdict(batches(2, 3), batches(3, 2))["keep"]  # a tie keeps the new data
+    lost = validation_verdict(batches(2, 3), batches(1, 3))
+    assert not lost["keep"] and (lost["parent"], lost["fine_tuned"], lost["trials"]) == (5, 4, 10)
+    config = ExperimentConfig.model_validate({"name": "x", "rollout": {"episodes_per_task": 999},
+                                              "finetune": {"validation_episodes_per_task": 5}})  # fmt: skip
+    for k in (1, 2):
+        val = batch_specs(config, "stack_cube", "validate", k)
+        collect = {s.seed for r in (1, 2, 3) for s in batch_specs(config, "stack_cube", "collect", r)}
+        evaluation = {s.seed for s in batch_specs(config, "stack_cube", "eval", k)}
+        assert len(val) == 5 and all(s.layout is None for s in val)  # random layouts, as collection draws them
+        assert not {s.seed for s in val} & (collect | evaluation)
+
 
 def test_a_served_schedule_adds_a_round_a_run_and_keeps_what_it_made(harness, tiny_pretrain, tmp_path):
     """`veritas schedule` serves the continuing form: two triggered runs make rounds 1 and 2, round 2 fine-tuning

@@ -404,8 +404,8 @@ def test_generator_device_reaches_the_policy_in_every_rollout_worker(monkeypatch
     class Reached(Exception):
         pass
 
-    def fake_generator(checkpoint, *, device="cpu", noise_scale=1.0):
-        seen["device"] = device
+    def fake_generator(checkpoint, *, device="cpu", noise_scale=1.0, layout=None):
+        seen["device"], seen["layout"] = device, layout
         raise Reached
 
     monkeypatch.setattr(lerobot_adapter, "LeRobotGenerator", fake_generator)
@@ -413,7 +413,8 @@ def test_generator_device_reaches_the_policy_in_every_rollout_worker(monkeypatch
     settings = SteerSettings.from_config(experiment, "ckpt", None, {})
     with pytest.raises(Reached):
         steer_job(settings, [EpisodeSpec("stack_cube", 0, None, 0)])
-    assert settings.device == "cuda:1" and seen == {"device": "cuda:1"}
+    assert settings.device == "cuda:1" and seen["device"] == "cuda:1"
+    assert seen["layout"].identity  # no generator.features: the suite as it records
 
 
 def test_a_vlm_outage_mid_batch_marks_its_episodes_and_the_batch_finishes(tiny_pretrain, tmp_path):

@@ -11,6 +11,7 @@ its content hash, which later steps use as part of their cache keys.
 from __future__ import annotations
 
 import difflib
+import functools
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
@@ -182,11 +183,25 @@ def pretrain_key_record(section: Mapping) -> dict:
     return record | dict(section)
 
 
+# Settings added after keys were first recorded, keyed only when set away from their default: a release that adds
+# one re-keys no config hash, lineage or cached step that leaves it as it is.
+KEYED_WHEN_SET = (("generator", "features"), ("finetune", "validation_episodes_per_task"))
+
+
+@functools.cache
+def _defaults() -> dict:
+    return ExperimentConfig.model_validate({"name": "defaults"}).model_dump(mode="json")
+
+
 def config_key_record(dumped: Mapping) -> dict:
     """A dumped experiment config as keys read it (config_hash, a lineage's record, the Prefect tasks' keys)."""
     out = dict(dumped)
     if isinstance(out.get("pretrain"), Mapping):
         out["pretrain"] = pretrain_key_record(out["pretrain"])
+    for section, key in KEYED_WHEN_SET:
+        values = out.get(section)
+        if isinstance(values, Mapping) and key in values and values[key] == _defaults()[section][key]:
+            out[section] = {k: v for k, v in values.items() if k != key}
     return out
 
 
@@ -330,6 +345,13 @@ class FinetuneConfig(Section):
     device: str = Field(
         "auto", pattern=r"^(auto|cpu|mps|cuda(:\d+)?)$",
         description="lerobot-train's --policy.device: auto = cuda when torch sees a GPU, else cpu",
+    )  # fmt: skip
+    # Model selection on held-out collection layouts (the round's own seed range, never an evaluation or test
+    # layout): the ratchet's guard, so a fine-tune that lost what its parent could do is not what the next round
+    # collects with.
+    validation_episodes_per_task: int = Field(
+        0, ge=0, le=999, description="keep a round's fine-tune only when, unsteered, it succeeds at least as often as "
+        "its parent on this many fresh collection layouts per task (else the round keeps its parent); 0 = keep it",
     )  # fmt: skip
 
 

@@ -70,6 +70,14 @@ def _print_round(report: str) -> None:
         console.print(f"  with camera {dataset['with_images']}", highlight=False)
     if dataset.get("dataset") not in (None, dataset.get("auto"), dataset.get("with_images"), "none"):
         console.print(f"  trained on  {dataset['dataset']} (D_auto mixed with pretraining episodes)", highlight=False)
+    validation = summary.get("validation")
+    if validation:
+        verdict = "kept" if validation["keep"] else "not kept: the parent carries on"
+        console.print(
+            f"  validation  fine-tuned {validation['fine_tuned']}, parent {validation['parent']} of "
+            f"{validation['trials']} fresh collection layouts, unsteered: {verdict}",
+            highlight=False,
+        )
     console.print(f"  checkpoint  {summary['checkpoint_out']}", highlight=False)
     console.print(f"  MCAP logs   {summary['mcap_dir']}", highlight=False)
     console.print(f"  store       {summary['store']} (version {summary['store_version']})", highlight=False)
@@ -146,7 +154,7 @@ def rounds_show(config: ConfigPath, set_: SetOption = None, lineage: LineageOpti
     """The rounds of the config's flywheel lineage, one row each: checkpoint, verified successes kept, D_auto's
     size, unsteered and steered success on the evaluation layouts (95% intervals), the fine-tune's paired gain and
     distillation efficiency, the collecting verifier's Kendall tau, each phase's wall time."""
-    from veritas_core.analysis.lineage_report import number, percent, phase_seconds, signed
+    from veritas_core.analysis.lineage_report import number, percent, phase_seconds, signed, validation_notes
     from veritas_core.pipeline.lineage import Lineage, lineage_name, lineage_rows
 
     experiment = _load_or_exit(config, set_)
@@ -172,6 +180,8 @@ def rounds_show(config: ConfigPath, set_: SetOption = None, lineage: LineageOpti
                     number(r.get("verifier_tau")), number(r.get("verifier_efficiency")),
                     phases if r["round"] else "-")  # fmt: skip
     _show(out)
+    for note in validation_notes(rows):
+        console.print(f"  {note}", highlight=False)
     console.print(f"  report  {line.folder / 'report.md'}", highlight=False)
 
 

@@ -82,7 +82,20 @@ def lineage_markdown(name: str, rows: list[dict], plot: Path | None, per_task: i
                      f"{signed(r.get('gain'))} | {made} | {r.get('d_auto', '-') if r['round'] else '-'} | "
                      f"{number(r.get('distillation_efficiency'))} | {number(r.get('verifier_tau'))} | "
                      f"{number(r.get('verifier_efficiency'))} | {phases if r['round'] else '-'} |")  # fmt: skip
-    return "\n".join(lines) + "\n"
+    notes = validation_notes(rows)
+    return "\n".join(lines + (["", *notes] if notes else [])) + "\n"
+
+
+def validation_notes(rows: list[dict]) -> list[str]:
+    """One line per round whose fine-tune was validated (finetune.validation_episodes_per_task): kept or not."""
+    out = []
+    for r in rows:
+        v = r.get("validation")
+        if v:
+            verdict = "kept" if v["keep"] else "not kept: the parent carries on"
+            out.append(f"Round {r['round']}: the fine-tune succeeded {v['fine_tuned']} times on {v['trials']} fresh "
+                       f"collection layouts against its parent's {v['parent']}, unsteered; {verdict}.")  # fmt: skip
+    return out
 
 
 def write_lineage_report(name: str, rows: list[dict], folder: Path, per_task: int | None) -> dict:

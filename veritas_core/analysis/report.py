@@ -100,6 +100,16 @@ def round_markdown(summary: dict, plot: Path | None, overlays: list[Path], out_d
     sel = summary["selection"]
     lines += ["", f"Selection `{sel['selection_id']}` ({sel['rule']}, store version {sel['store_version']}): "
               f"{sel['episodes']} episodes -> D_auto.", ""]  # fmt: skip
+    validation = summary.get("validation")
+    if validation:
+        verdict = ("kept: the next round collects with it" if validation["keep"] else
+                   "not kept: its parent carries on, and the next round collects with the parent")  # fmt: skip
+        d = validation.get("difference")
+        paired = (f" ({d['mean'] * 100:+.1f} [{d['ci95_low'] * 100:+.1f}, {d['ci95_high'] * 100:+.1f}] points, paired)"
+                  if d else "")  # fmt: skip
+        lines += [f"Validation on {validation['trials']} fresh collection layouts (no evaluation layout), unsteered: "
+                  f"fine-tuned {validation['fine_tuned']}, parent {validation['parent']} successes{paired}; the "
+                  f"fine-tune is {verdict}.", ""]  # fmt: skip
     lines += ["## Evaluation", "", f"{summary['eval_episodes_per_task']} evaluation layouts per task "
               f"({layouts_of(summary)}), sampling seed 0.", ""]  # fmt: skip
     if summary["eval"]:
@@ -111,7 +121,8 @@ def round_markdown(summary: dict, plot: Path | None, overlays: list[Path], out_d
                   "end-effector path (magenta) on the first frame. Offline planner = VLM stand-in.", ""]  # fmt: skip
         lines += [f"![{p.stem}]({p.relative_to(out_dir)})" for p in overlays]
     lines += ["", "## Where things are", "", f"- base checkpoint: `{summary['checkpoint_in']}`",
-              f"- fine-tuned checkpoint: `{summary['checkpoint_out']}` (`veritas lineage` prints its chain)",
+              f"- fine-tuned checkpoint: `{summary.get('fine_tuned') or summary['checkpoint_out']}` (`veritas lineage` "
+              "prints its chain)", f"- the round's checkpoint: `{summary['checkpoint_out']}`",
               f"- D_auto: `{summary['dataset']['auto']}`", f"- trained on: `{summary['dataset']['dataset']}`",
               f"- episode store: `{summary['store']}` (version {summary['store_version']})",
               f"- MCAP logs: `{summary['mcap_dir']}` (one file per episode, named by episode id)"]  # fmt: skip

@@ -96,7 +96,31 @@ def summarise_round(summary: dict) -> dict:
         "checkpoint_out": _checkpoint_name(summary["checkpoint_out"]),
         "table": _rates(summary["eval"]), "differences": summary.get("differences", {}),
         "conditions": list(summary["eval"]), "privileged": [],
-    }  # fmt: skip
+    } | _validation(summary)  # fmt: skip
+
+
+def _validation_sentence(r: dict) -> str:
+    v = r.get("validation")
+    if not v:
+        return ""
+    d = v.get("difference") or {}
+    paired = f", {d['mean'] * 100:+.1f} [{d['ci95_low'] * 100:+.1f}, {d['ci95_high'] * 100:+.1f}] points" if d else ""
+    verdict = "kept" if v["keep"] else "not kept, so the round's checkpoint is its parent"
+    return (
+        f" Validation on {v['trials']} fresh collection layouts, unsteered: the fine-tune `{r['fine_tuned']}` "
+        f"{v['fine_tuned']} successes, its parent {v['parent']}{paired}; {verdict}."
+    )
+
+
+def _validation(summary: dict) -> dict:
+    """A validated round's verdict (finetune.validation_episodes_per_task) and the fine-tune it judged."""
+    validation = summary.get("validation")
+    if not validation:
+        return {}
+    return {
+        "fine_tuned": _checkpoint_name(summary["fine_tuned"]),
+        "validation": {k: validation.get(k) for k in ("parent", "fine_tuned", "trials", "keep", "difference")},
+    }
 
 
 def collect(experiments_root: Path, results_dir: Path, config_name: str | None = None) -> list[Path]:
@@ -477,8 +501,8 @@ def render_section(results_dir: Path) -> str:
             lines += [f"### flywheel round {r['round']} ({r['config']})", "",
                       f"Collection: {r['collected']} steered episodes ({r['verifier']}, N = {r['n']}) -> {r['kept']} "
                       f"kept ({r['selection_rule']}). Evaluation: {r['episodes_per_task']} layouts per task. "
-                      f"Planner: {r['planner']}. Checkpoints `{r['checkpoint_in']}` -> `{r['checkpoint_out']}`.",
-                      ""]  # fmt: skip
+                      f"Planner: {r['planner']}. Checkpoints `{r['checkpoint_in']}` -> `{r['checkpoint_out']}`."
+                      + _validation_sentence(r), ""]  # fmt: skip
         else:
             lines += [f"### {r['experiment']} ({r['config']})", "", r["description"],
                       f"{r['episodes_per_task']} evaluation layouts per task ({r.get('split', 'dev')} split), "

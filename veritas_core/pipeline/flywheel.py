@@ -51,7 +51,7 @@ def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: s
     the same episodes)."""
     settings = steer_settings(config, checkpoint, condition, None, {})
     specs = [(s.label, s.sample_seed) for s in batch_specs(config, task, purpose, round_k, repeat)]
-    collect_round = round_k if purpose == "collect" else None
+    collect_round = round_k if purpose in ("collect", "validate") else None
     return content_hash({"checkpoint": checkpoint_id(checkpoint), "task": task, "purpose": purpose,
                          "round": collect_round, "n": settings.n, "h": settings.exec_horizon,
                          "verifier": settings.verifier, "params": settings.verifier_params,
@@ -98,7 +98,8 @@ def _batch_settings(config: ExperimentConfig, checkpoint: str, task: str, purpos
                     round_k: int, root: Path, repeat: int):  # fmt: skip
     """A batch's id and the settings its episodes run under (refused here if it would collect privileged)."""
     batch_id = rollout_key(config, checkpoint, task, purpose, condition, round_k, repeat)
-    split = "train" if purpose == "collect" else ("test" if config.evaluate.split == "test" else "eval")
+    split = {"collect": "train", "validate": "val"}.get(purpose) or ("test" if config.evaluate.split == "test"
+                                                                      else "eval")  # fmt: skip
     meta = {"config_hash": config_hash(config), "checkpoint_id": checkpoint_id(checkpoint), "round": round_k,
             "split": split, "batch_id": batch_id}  # fmt: skip
     settings = replace(steer_settings(config, str(checkpoint), condition, str(Path(root) / "mcap"), meta),
@@ -176,6 +177,21 @@ def checkpoint_cameras(checkpoint: str | Path, inputs: dict | None = None) -> li
     """The camera inputs a LeRobot checkpoint reads (its VISUAL input features)."""
     inputs = checkpoint_inputs(checkpoint) if inputs is None else inputs
     return sorted(k for k, f in inputs.items() if (f or {}).get("type") == "VISUAL")
+
+
+def validation_verdict(parent: list[dict], tuned: list[dict]) -> dict:
+    """Whether a round keeps its fine-tune: its unsteered successes on the round's validation layouts (the same
+    layouts and seeds as its parent's, `parent`/`tuned` their batches) at least its parent's. Ties keep the fine-tune:
+    it holds the round's new data, and the lineage moves on with it."""
+    p, t = (sum(b["successes"] for b in batches) for batches in (parent, tuned))
+    trials = sum(b["trials"] for b in parent)
+    return {
+        "parent": p,
+        "fine_tuned": t,
+        "trials": trials,
+        "keep": t >= p,
+        "batches": {"parent": [b["batch_id"] for b in parent], "fine_tuned": [b["batch_id"] for b in tuned]},
+    }
 
 
 def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, root: Path) -> dict:

@@ -243,7 +243,8 @@ def lineage_rows(manifest: dict) -> list[dict]:
         rows.append({
             "round": entry["round"], "checkpoint": checkpoint_id(summary["checkpoint_out"]),
             "unsteered": unsteered, "steered": steered,
-            "gain": (summary["differences"].get("fine-tuned - base") or {}).get("overall"),
+            "gain": (summary["differences"].get("fine-tuned - base") or {}).get("overall") if tuned else None,
+            "validation": summary.get("validation"),
             "kept": summary["selection"]["episodes"],
             "d_auto": summary["dataset"].get("train_episodes", summary["dataset"].get("episodes")),
             "collected": sum(b["trials"] for b in summary["collect"]),

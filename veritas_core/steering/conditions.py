@@ -12,7 +12,10 @@ from veritas_core.steering.condition import Condition, ConditionError
 from veritas_core.steering.specs import collection_episodes, evaluation_episodes, test_split_episodes
 from veritas_core.verifiers.base import VERIFIER_REGISTRY
 
-PURPOSES = ("collect", "eval")
+PURPOSES = ("collect", "validate", "eval")
+# A round's validation layouts: collection layouts of its own seed range (round k's collection uses seed + 10,000 k
+# onwards, at most 1,000 of them per task), past anything it collects on.
+VALIDATION_OFFSET = 5_000
 
 
 def batch_specs(config: ExperimentConfig, task: str, purpose: str, round_k: int, repeat: int = 0):
@@ -20,6 +23,9 @@ def batch_specs(config: ExperimentConfig, task: str, purpose: str, round_k: int,
     if purpose == "collect":  # new random layouts every round (round k starts at seed + 10,000 k)
         return collection_episodes(task, config.rollout.episodes_per_task, config.rollout.seed + 10_000 * round_k,
                                    repeat)  # fmt: skip
+    if purpose == "validate":  # fresh collection layouts of the round, the same for parent and fine-tune: paired
+        first = config.rollout.seed + 10_000 * round_k + VALIDATION_OFFSET
+        return collection_episodes(task, config.finetune.validation_episodes_per_task, first, repeat)
     if purpose == "eval":  # the same layouts and sampling seeds for every checkpoint: paired comparisons
         if config.evaluate.split == "test":
             return test_split_episodes(task, config.evaluate.episodes_per_task, repeat)
