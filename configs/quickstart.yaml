@@ -30,13 +30,16 @@ steer:
 rollout:
   episodes_per_task: 10
 finetune:
-  # the `strong` recipe (veritas_core/training/recipes.py): the paper's 5e-5 for 500 steps hardly moves a policy
-  # pretrained at 1e-3 and lost 6 points on round 1; this one is +7.5 [+2, +13.5] over it, paired on 50
-  # development layouts per task (docs/experiments.md, `veritas experiment run finetune-recipes`)
+  # the `strong-interpolated` recipe (veritas_core/training/recipes.py): the paper's 5e-5 for 500 steps hardly
+  # moves a policy pretrained at 1e-3 and lost 6 points on round 1; lr 3e-4 for 2000 steps is +7.5 [+2, +13.5]
+  # over it, paired on 50 development layouts per task, but won on the fixed layouts and lost on random ones
+  # (test split: -14 [-22, -6]); pulled halfway back to its parent's weights it is +8.5 [+2, +15] over that on
+  # the development split and even with the base on the test split (docs/experiments.md)
   steps: 2000
   batch_size: 32
   lr: 3.0e-4
   mix_pretrain_fraction: 0.5   # half of the fine-tuning frames from the pretraining demos (D_auto alone: -11)
+  interpolate: 0.5             # the round's weights: half the fine-tune's, half its parent's
 evaluate:
   episodes_per_task: 24
 flywheel:

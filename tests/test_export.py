@@ -311,6 +311,42 @@ def test_finetuning_changes_the_policy_and_records_its_lineage(tiny_pretrain, ti
     assert finetune(base, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4) == tuned  # same inputs: reused
 
 
+def test_a_fine_tune_pulled_back_toward_its_parent_is_the_weighted_mean_of_both(tiny_pretrain, tiny_store, tmp_path):
+    """finetune.interpolate: weight-space interpolation (WiSE-FT) after the fine-tune, a checkpoint of its own in
+    the lineage chain, built once; its weights the weighted mean of parent's and fine-tune's, tensor by tensor."""
+    from safetensors.torch import load_file
+
+    from veritas_core.data.export import export_lerobot
+    from veritas_core.envs.tabletop.env import TabletopEnv
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.generators.lerobot_adapter import LeRobotGenerator
+    from veritas_core.training.finetune import finetune, interpolate, lineage_chain
+
+    root, store = tiny_store
+    base = tiny_pretrain[2].checkpoint
+    dataset = export_lerobot(store, every_episode(store), FeatureEncoder.load(base), root)
+    tuned = finetune(base, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4)
+    mixed = interpolate(base, tuned, 0.25, tmp_path)
+    assert mixed.parent.name.startswith("ft-") and mixed != tuned and interpolate(base, tuned, 0.25, tmp_path) == mixed
+    assert interpolate(base, tuned, 1.0, tmp_path) == tuned.resolve()
+    a, b, m = (load_file(str(p / "model.safetensors")) for p in (base, tuned, mixed))
+    moved = [k for k in m if m[k].is_floating_point() and not (a[k] == b[k]).all()]
+    assert moved  # the fine-tune moved some weights, and the mix sits a quarter of the way along
+    for k in moved:
+        assert (m[k] - (0.75 * a[k] + 0.25 * b[k])).abs().max() < 1e-6
+    chain = lineage_chain(mixed)
+    assert [c["kind"] for c in chain] == ["finetune", "pretrain"]
+    assert chain[0]["interpolate"] == 0.25 and chain[0]["steps"] == 3
+    env = TabletopEnv("stack_cube")
+    try:
+        batch = LeRobotGenerator(mixed).sample(env.reset(layout=0), env.instruction, 2, seed=0)
+    finally:
+        env.close()
+    assert batch.actions.shape == (2, 8, 7)
+    with pytest.raises(ValueError, match=r"the fine-tune's weight must be in \(0, 1\]"):
+        interpolate(base, tuned, 0.0, tmp_path)
+
+
 @pytest.mark.parametrize("mode", ["image", "video"])
 def test_export_with_camera_frames_loads_in_lerobot(tiny_pretrain, tiny_store, mode, capfd):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -185,7 +185,7 @@ def pretrain_key_record(section: Mapping) -> dict:
 
 # Settings added after keys were first recorded, keyed only when set away from their default: a release that adds
 # one re-keys no config hash, lineage or cached step that leaves it as it is.
-KEYED_WHEN_SET = (("generator", "features"), ("finetune", "validation_episodes_per_task"))
+KEYED_WHEN_SET = (("generator", "features"), ("finetune", "validation_episodes_per_task"), ("finetune", "interpolate"))
 
 
 @functools.cache
@@ -349,6 +349,10 @@ class FinetuneConfig(Section):
     # Model selection on held-out collection layouts (the round's own seed range, never an evaluation or test
     # layout): the ratchet's guard, so a fine-tune that lost what its parent could do is not what the next round
     # collects with.
+    interpolate: float = Field(
+        1.0, gt=0, le=1, description="the fine-tune's share of the round's weights, the rest its parent's "
+        "(weight-space interpolation toward the parent, after training); 1 = the fine-tune as trained",
+    )  # fmt: skip
     validation_episodes_per_task: int = Field(
         0, ge=0, le=999, description="keep a round's fine-tune only when, unsteered, it succeeds at least as often as "
         "its parent on this many fresh collection layouts per task (else the round keeps its parent); 0 = keep it",

@@ -59,7 +59,7 @@ finetune-recipes-quickstart:
   config: configs/quickstart.yaml
   set:
   - evaluate.episodes_per_task=50
-  - experiments.finetune_recipes=[config,paper,strong-no-replay,strong-all-choices,strong-chosen]
+  - experiments.finetune_recipes=[config,strong,paper,strong-no-replay,strong-all-choices,strong-chosen]
   result: results/finetune-recipes-quickstart.json
 n-sweep-generalist-foresight:
   description: n-sweep on the generalist, development split
@@ -355,14 +355,14 @@ verifiers-specialist:
   - experiments.audit=false
   result: results/verifiers-specialist.json
 finetune-recipes-quickstart-test:
-  description: the quickstart's fine-tuning recipe (strong) on round 1's collection, reported once on the test split
+  description: the quickstart's fine-tuning recipe (strong-interpolated) and strong, the one it replaced, on round 1's collection, reported once on the test split
   experiment: finetune-recipes
   config: configs/quickstart.yaml
   set:
   - name=quickstart-test
   - evaluate.split=test
   - evaluate.episodes_per_task=50
-  - experiments.finetune_recipes=[config]
+  - experiments.finetune_recipes=[config,strong]
   result: results/finetune-recipes-quickstart-test.json
 verifiers-generalist-base-check:
   description: the shipped generalist base (pretrain-59e51fa3beb12996) unsteered on the test split

@@ -37,7 +37,7 @@ from veritas_core.staging import exclusive
 from veritas_core.steering.batch import resolve_model_path, run_batch
 from veritas_core.steering.conditions import batch_specs, refuse_privileged_collection, steer_settings
 from veritas_core.training.finetune import finetune as run_finetune
-from veritas_core.training.finetune import pretraining_dataset, resolve_device
+from veritas_core.training.finetune import interpolate, pretraining_dataset, resolve_device
 from veritas_core.verifiers import make_verifier
 from veritas_core.verifiers.base import VerifierBase, verifier_class
 from veritas_core.verifiers.learned import IQLSettings, ScorerSettings, fit_from_store, fit_scorer_from_dataset
@@ -253,6 +253,8 @@ def finetune(config: ExperimentConfig, checkpoint: str, dataset: str, root: Path
                          batch_size=f.batch_size, seed=config.seed, config_hash=config_hash(config),
                          threads=config.runtime.torch_threads, device=resolve_device(f.device),
                          on_progress=on_progress)  # fmt: skip
+    if f.interpolate < 1:  # pulled back toward its parent in weight space (WiSE-FT)
+        model = interpolate(Path(checkpoint), model, f.interpolate, Path(root))
     return {"checkpoint": str(model), "parent": str(checkpoint), "dataset": str(dataset)}
 
 

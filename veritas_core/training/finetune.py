@@ -248,6 +248,44 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
     return final / "pretrained_model"
 
 
+def interpolate(parent: Path, tuned: Path, weight: float, root: Path) -> Path:
+    """A checkpoint whose weights are (1 - weight) x `parent`'s + weight x `tuned`'s (weight-space ensembling,
+    WiSE-FT, Wortsman et al. 2022): regularisation toward the parent after the fact, with no retraining. A fine-tune
+    on a few verified successes can win on layouts like them and lose on the rest (the specialist: +13.5 on the
+    fixed layouts, -9.6 on random ones); the interpolation keeps part of each. `tuned` must be a fine-tune of
+    `parent` (the same architecture; its normaliser statistics are the parent's, fine-tuning keeps them). Published
+    as `<root>/checkpoints/ft-<id>/pretrained_model`, a fine-tune of `parent` in the lineage chain."""
+    from safetensors.torch import load_file, save_file  # lazily: torch (import cost)
+
+    parent, tuned = Path(parent).resolve(), Path(tuned).resolve()
+    if not 0 < weight <= 1:
+        raise ValueError(f"the fine-tune's weight must be in (0, 1], got {weight}")
+    if weight == 1:
+        return tuned
+    of, parent_lineage = lineage_of(tuned), lineage_of(parent)
+    parent_id = parent_lineage.get("pretrain_id") or parent_lineage.get("finetune_id") or str(parent)
+    inputs = {"interpolate": weight, "fine_tune": of.get("finetune_id") or str(tuned), "parent": parent_id}
+    finetune_id = content_hash(inputs)
+    final = Path(root) / "checkpoints" / f"ft-{finetune_id}"
+
+    def build(target: Path) -> None:
+        a, b = load_file(str(parent / "model.safetensors")), load_file(str(tuned / "model.safetensors"))
+        if a.keys() != b.keys() or any(a[k].shape != b[k].shape for k in a):
+            raise ValueError(f"{tuned} is not a fine-tune of {parent}: their weights differ in names or shapes")
+        mixed = {k: ((1 - weight) * a[k] + weight * b[k]).to(b[k].dtype) if b[k].is_floating_point() else b[k]
+                 for k in b}  # fmt: skip
+        shutil.copytree(tuned, target / "pretrained_model", ignore=shutil.ignore_patterns("model.safetensors"))
+        save_file(mixed, str(target / "pretrained_model" / "model.safetensors"))
+        # the fine-tune's own inputs (steps, lr, ...) with the interpolation's: the chain says how it was made
+        lineage = {**of, "kind": "finetune", "finetune_id": finetune_id, "parent": str(parent),
+                   "parent_lineage": parent_lineage, "inputs": {**of.get("inputs", {}), **inputs},
+                   "interpolated_from": str(tuned)}  # fmt: skip
+        atomic_write_bytes(target / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
+
+    build_once(final, build, complete=has_weights)
+    return final / "pretrained_model"
+
+
 def lineage_chain(checkpoint: Path) -> list[dict]:
     """From `checkpoint` back to its pretraining: one entry per checkpoint, newest first."""
     chain, current = [], lineage_of(checkpoint)
@@ -258,7 +296,9 @@ def lineage_chain(checkpoint: Path) -> list[dict]:
                           "selection_id": selection.get("selection_id"), "rule": selection.get("rule"),
                           "store": current.get("store"), "store_version": selection.get("store_version"),
                           "episodes": len(selection.get("episode_ids", [])), "config_hash": current.get("config_hash"),
-                          "steps": current["inputs"]["steps"], "lr": current["inputs"]["lr"]})  # fmt: skip
+                          "steps": current["inputs"].get("steps"), "lr": current["inputs"].get("lr")}
+                         | ({"interpolate": current["inputs"]["interpolate"]} if "interpolate" in current["inputs"]
+                            else {}))  # fmt: skip
             current = current.get("parent_lineage") or {}
             continue
         if current.get("kind") == "pretrain":

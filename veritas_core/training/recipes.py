@@ -10,7 +10,9 @@ episodes.
 Measured on the quickstart's round 1 (21 verified successes of 40 steered episodes; 50 development layouts per
 task, paired on layout and sampling seed, 95% bootstrap; docs/experiments.md): `strong` against `paper` +7.5
 [+2, +13.5]; against the base +1.5 [-6.5, +10]. Without replay, with failed episodes, or with the chosen chunks,
-it loses 7 to 11 points to the base.
+it loses 7 to 11 points to the base. `strong-interpolated` (its weights pulled halfway back to the parent's)
+against `strong` +8.5 [+2, +15], against the base +10 [+3.5, +16.5]; on the test split, run once, 0 [-6, +6]
+against the base where `strong` was -14 [-22, -6].
 """
 
 from __future__ import annotations
@@ -47,7 +49,9 @@ def register(recipe: FinetuneRecipe) -> FinetuneRecipe:
     return recipe
 
 
-STRONG = {"steps": 2000, "lr": 3e-4, "mix_pretrain_fraction": 0.5}
+# The absolute recipes say they are not pulled back toward the parent (interpolate 1), so that a profile that
+# interpolates (the quickstart) still compares them as they were measured.
+STRONG = {"steps": 2000, "lr": 3e-4, "mix_pretrain_fraction": 0.5, "interpolate": 1.0}
 
 register(FinetuneRecipe("config", "the config's own finetune section, unchanged"))
 register(FinetuneRecipe("no-replay", "the config's, on D_auto alone (no pretraining replay)",
@@ -58,12 +62,16 @@ register(FinetuneRecipe(
 ))  # fmt: skip
 register(FinetuneRecipe(
     "paper", "the paper's learning rate (5e-5) for 500 steps, half of each batch from the pretraining data",
-    {"steps": 500, "lr": 5e-5, "mix_pretrain_fraction": 0.5},
+    {"steps": 500, "lr": 5e-5, "mix_pretrain_fraction": 0.5, "interpolate": 1.0},
 ))  # fmt: skip
 register(FinetuneRecipe(
     "strong", "the pretraining's scale of update: lr 3e-4 for 2000 steps, half of each batch from the "
     "pretraining data (after a warmup of 200 and a cosine decay, 5e-5 x 500 steps hardly moves a policy "
     "pretrained at 1e-3)", STRONG,
+))  # fmt: skip
+register(FinetuneRecipe(
+    "strong-interpolated", "as strong, then its weights pulled halfway back to its parent's (finetune.interpolate "
+    "0.5, WiSE-FT): the quickstart's recipe", {**STRONG, "interpolate": 0.5},
 ))  # fmt: skip
 register(FinetuneRecipe("strong-no-replay", "as strong, on D_auto alone (no pretraining replay)",
                         {**STRONG, "mix_pretrain_fraction": 0.0}))  # fmt: skip
