@@ -131,24 +131,20 @@ def test_each_policy_kind_has_its_own_pretraining_section(tmp_path):
     diffusion = load_config(path, ["pretrain.policy=diffusion", "pretrain.horizon=32"]).pretrain
     assert isinstance(diffusion, DiffusionPretrainConfig) and diffusion.horizon == 32
     assert not hasattr(diffusion, "hidden_dim") and not hasattr(load_config(path).pretrain, "horizon")
-    with pytest.raises(
-        ConfigError,
-        match=r"--set pretrain\.horizon=32: 'pretrain\.horizon' is a setting of "
-        r"pretrain\.policy: diffusion, not of this one \(allowed here: .*hidden_dim",
-    ):
-        load_config(path, ["pretrain.horizon=32"])
-    with pytest.raises(ConfigError, match=r"'pretrain\.hidden_dim' is a setting of pretrain\.policy: veritas_flow"):
-        load_config(path, ["pretrain.policy=diffusion", "pretrain.hidden_dim=8"])
-    with pytest.raises(
-        ConfigError,
-        match=r"--set pretrain\.policy=unet: pretrain\.policy: must be one of: "
-        r"veritas_flow, diffusion \(got 'unet'\)",
-    ):
-        load_config(path, ["pretrain.policy=unet"])
-    with pytest.raises(ConfigError, match=r"unknown key 'pretrain\.hidden_dimm'; did you mean 'hidden_dim'\?"):
-        load_config(path, ["pretrain.hidden_dimm=8"])
-    with pytest.raises(ConfigError, match=r"pretrain\.observation: scene needs pretrain\.policy: veritas_flow"):
-        load_config(path, ["pretrain.policy=diffusion", "pretrain.observation=scene"])
+    refused = {
+        ("pretrain.horizon=32",): r"--set pretrain\.horizon=32: 'pretrain\.horizon' is a setting of pretrain\.policy: "
+        r"diffusion, not of this one \(allowed here: .*hidden_dim",
+        ("pretrain.policy=diffusion", "pretrain.hidden_dim=8"): r"'pretrain\.hidden_dim' is a setting of "
+        r"pretrain\.policy: veritas_flow",
+        ("pretrain.policy=unet",): r"--set pretrain\.policy=unet: pretrain\.policy: must be one of: veritas_flow, "
+        r"diffusion \(got 'unet'\)",
+        ("pretrain.hidden_dimm=8",): r"unknown key 'pretrain\.hidden_dimm'; did you mean 'hidden_dim'\?",
+        ("pretrain.policy=diffusion", "pretrain.observation=scene"): r"pretrain\.observation: scene needs "
+        r"pretrain\.policy: veritas_flow",
+    }  # fmt: skip
+    for overrides, message in refused.items():
+        with pytest.raises(ConfigError, match=message):
+            load_config(path, list(overrides))
     # chunk_length is bounded by the horizon only where there is one: veritas_flow samples chunk_length itself
     assert load_config(path, ["generator.chunk_length=24"]).generator.chunk_length == 24
     with pytest.raises(ConfigError, match=r"generator\.chunk_length \(24\) cannot exceed pretrain\.horizon \(16\)"):
