@@ -346,13 +346,13 @@ class FinetuneConfig(Section):
         "auto", pattern=r"^(auto|cpu|mps|cuda(:\d+)?)$",
         description="lerobot-train's --policy.device: auto = cuda when torch sees a GPU, else cpu",
     )  # fmt: skip
-    # Model selection on held-out collection layouts (the round's own seed range, never an evaluation or test
-    # layout): the ratchet's guard, so a fine-tune that lost what its parent could do is not what the next round
-    # collects with.
     interpolate: float = Field(
         1.0, gt=0, le=1, description="the fine-tune's share of the round's weights, the rest its parent's "
         "(weight-space interpolation toward the parent, after training); 1 = the fine-tune as trained",
     )  # fmt: skip
+    # Model selection on held-out collection layouts (the round's own seed range, never an evaluation or test
+    # layout): the ratchet's guard, so a fine-tune that lost what its parent could do is not what the next round
+    # collects with.
     validation_episodes_per_task: int = Field(
         0, ge=0, le=999, description="keep a round's fine-tune only when, unsteered, it succeeds at least as often as "
         "its parent on this many fresh collection layouts per task (else the round keeps its parent); 0 = keep it",
@@ -646,9 +646,11 @@ def _describe_errors(exc: ValidationError, source: str, overrides: Mapping[tuple
         loc, got = tuple(error["loc"]), error.get("input")
         if error["type"] == "pretrain_policy":  # the kind itself is wrong: say it of the key that names it
             loc, got = (*loc, "policy"), got.get("policy") if isinstance(got, Mapping) else got
-        loc, section, kinds = _walk(loc[:-1]) if error["type"] == "extra_forbidden" else (*_walk(loc)[:1], None, {})
-        if error["type"] == "extra_forbidden":
-            loc = (*loc, error["loc"][-1])
+        if error["type"] == "extra_forbidden":  # the unknown key itself is no field: walk to its section
+            parent, section, kinds = _walk(loc[:-1])
+            loc = (*parent, loc[-1])
+        else:
+            loc, section, kinds = _walk(loc)[0], None, {}
         key = ".".join(str(p) for p in loc) or "(top level)"
         origin = next((f"--set {t}" for p, t in overrides.items() if loc[: len(p)] == p), source)
         if error["type"] == "extra_forbidden":

@@ -70,14 +70,10 @@ def _print_round(report: str) -> None:
         console.print(f"  with camera {dataset['with_images']}", highlight=False)
     if dataset.get("dataset") not in (None, dataset.get("auto"), dataset.get("with_images"), "none"):
         console.print(f"  trained on  {dataset['dataset']} (D_auto mixed with pretraining episodes)", highlight=False)
-    validation = summary.get("validation")
-    if validation:
-        verdict = "kept" if validation["keep"] else "not kept: the parent carries on"
-        console.print(
-            f"  validation  fine-tuned {validation['fine_tuned']}, parent {validation['parent']} of "
-            f"{validation['trials']} fresh collection layouts, unsteered: {verdict}",
-            highlight=False,
-        )
+    if summary.get("validation"):
+        from veritas_core.analysis.results import validation_line  # lazily, as the CLI's other library imports
+
+        console.print(f"  {validation_line(summary['validation'])}", highlight=False)
     console.print(f"  checkpoint  {summary['checkpoint_out']}", highlight=False)
     console.print(f"  MCAP logs   {summary['mcap_dir']}", highlight=False)
     console.print(f"  store       {summary['store']} (version {summary['store_version']})", highlight=False)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from veritas_core.analysis.results import _audit_table, _failure_table, summarise_experiment
+from veritas_core.analysis.results import _audit_table, _failure_table, summarise_experiment, validation_line
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.data.store import EpisodeStore, batch_rows
 from veritas_core.images import decode_png
@@ -100,16 +100,8 @@ def round_markdown(summary: dict, plot: Path | None, overlays: list[Path], out_d
     sel = summary["selection"]
     lines += ["", f"Selection `{sel['selection_id']}` ({sel['rule']}, store version {sel['store_version']}): "
               f"{sel['episodes']} episodes -> D_auto.", ""]  # fmt: skip
-    validation = summary.get("validation")
-    if validation:
-        verdict = ("kept: the next round collects with it" if validation["keep"] else
-                   "not kept: its parent carries on, and the next round collects with the parent")  # fmt: skip
-        d = validation.get("difference")
-        paired = (f" ({d['mean'] * 100:+.1f} [{d['ci95_low'] * 100:+.1f}, {d['ci95_high'] * 100:+.1f}] points, paired)"
-                  if d else "")  # fmt: skip
-        lines += [f"Validation on {validation['trials']} fresh collection layouts (no evaluation layout), unsteered: "
-                  f"fine-tuned {validation['fine_tuned']}, parent {validation['parent']} successes{paired}; the "
-                  f"fine-tune is {verdict}.", ""]  # fmt: skip
+    if summary.get("validation"):
+        lines += [validation_line(summary["validation"]), ""]
     lines += ["## Evaluation", "", f"{summary['eval_episodes_per_task']} evaluation layouts per task "
               f"({layouts_of(summary)}), sampling seed 0.", ""]  # fmt: skip
     if summary["eval"]:

@@ -99,17 +99,18 @@ def summarise_round(summary: dict) -> dict:
     } | _validation(summary)  # fmt: skip
 
 
-def _validation_sentence(r: dict) -> str:
-    v = r.get("validation")
-    if not v:
-        return ""
+def validation_line(v: dict) -> str:
+    """A validated round's verdict (finetune.validation_episodes_per_task), as the round report, the results page
+    and the CLI say it."""
     d = v.get("difference") or {}
-    paired = f", {d['mean'] * 100:+.1f} [{d['ci95_low'] * 100:+.1f}, {d['ci95_high'] * 100:+.1f}] points" if d else ""
-    verdict = "kept" if v["keep"] else "not kept, so the round's checkpoint is its parent"
-    return (
-        f" Validation on {v['trials']} fresh collection layouts, unsteered: the fine-tune `{r['fine_tuned']}` "
-        f"{v['fine_tuned']} successes, its parent {v['parent']}{paired}; {verdict}."
+    paired = (
+        f" ({d['mean'] * 100:+.1f} [{d['ci95_low'] * 100:+.1f}, {d['ci95_high'] * 100:+.1f}] points, paired)"
+        if d
+        else ""
     )
+    verdict = "kept" if v["keep"] else "not kept: its parent carries on, and the next round collects with the parent"
+    return (f"Validation on {v['trials']} fresh collection layouts (no evaluation layout), unsteered: fine-tuned "
+            f"{v['fine_tuned']}, parent {v['parent']} successes{paired}; the fine-tune is {verdict}.")  # fmt: skip
 
 
 def _validation(summary: dict) -> dict:
@@ -502,7 +503,8 @@ def render_section(results_dir: Path) -> str:
                       f"Collection: {r['collected']} steered episodes ({r['verifier']}, N = {r['n']}) -> {r['kept']} "
                       f"kept ({r['selection_rule']}). Evaluation: {r['episodes_per_task']} layouts per task. "
                       f"Planner: {r['planner']}. Checkpoints `{r['checkpoint_in']}` -> `{r['checkpoint_out']}`."
-                      + _validation_sentence(r), ""]  # fmt: skip
+                      + (f" {validation_line(r['validation'])} (fine-tune `{r['fine_tuned']}`)" if r.get("validation")
+                         else ""), ""]  # fmt: skip
         else:
             lines += [f"### {r['experiment']} ({r['config']})", "", r["description"],
                       f"{r['episodes_per_task']} evaluation layouts per task ({r.get('split', 'dev')} split), "

@@ -110,7 +110,6 @@ def check_features(
     config,
     encoder: FeatureEncoder | None,
     layout: PolicyLayout | None = None,
-    image_size: int | None = None,
 ) -> None:
     """A policy trained on other inputs or outputs than this suite gives (another robot's state, another
     encoder's scene features, extra sensors) fails here, at load, naming the feature: not at its first forward
@@ -124,7 +123,7 @@ def check_features(
     problems = feature_problems({k: shape(f) for k, f in config.input_features.items()},
                                 shape(action) if action else None, state_dim=len(layout.state),
                                 action_dim=len(layout.action), image_keys=tuple(config.image_features),
-                                image_size=layout.image_size or image_size,
+                                image_size=layout.image_size,
                                 env_state_dim=encoder.dim if encoder is not None else None,
                                 size_key="generator.features.image_size",
                                 state_key="generator.features.state")  # fmt: skip
