@@ -41,7 +41,7 @@ from tasks.steps import (
 )
 from veritas_core import code_versions
 from veritas_core.analysis import comparison
-from veritas_core.analysis.lineage_report import write_lineage_report
+from veritas_core.analysis.lineage_report import lineage_comparisons, lineage_summary, write_lineage_report
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash, config_warnings
 from veritas_core.data.store_check import require_whole_store
@@ -352,9 +352,17 @@ def flywheel(config: dict, command: str = "", until: int | None = None, add: int
 
 
 def publish_lineage(line: Lineage, experiment: ExperimentConfig) -> dict:
-    """The lineage's report (success per round, plot) on disk and as one Prefect artifact, redrawn every round."""
-    written = write_lineage_report(line.name, lineage_rows(line.load()), line.folder,
-                                   experiment.evaluate.episodes_per_task)  # fmt: skip
+    """The lineage's report (success per round, plot) on disk and as one Prefect artifact, and its summary (with
+    every round compared with the base and with round 1) where `veritas experiment results` finds it; all redrawn
+    every round."""
+    manifest, per_task = line.load(), experiment.evaluate.episodes_per_task
+    rows = lineage_rows(manifest)
+    written = write_lineage_report(line.name, rows, line.folder, per_task)
+    comparisons = lineage_comparisons(manifest, line.root / "store")
+    summary = atomic_write_bytes(line.folder / "summary.json", json.dumps(
+        lineage_summary(line.name, manifest, rows, comparisons, per_task), indent=1).encode())  # fmt: skip
+    atomic_write_bytes(line.root / "experiments" / "lineage" / f"latest-{line.name}.json",
+                       json.dumps({"results": str(summary)}).encode())  # fmt: skip
     markdown = written["markdown"]
     if written.get("plot"):
         encoded = base64.b64encode(Path(written["plot"]).read_bytes()).decode()

@@ -240,6 +240,21 @@ def test_a_served_schedule_adds_a_round_a_run_and_keeps_what_it_made(harness, ti
     assert shown.exit_code == 0, shown.output
     rows = json.loads(shown.stdout)["rounds"]
     assert [r["round"] for r in rows] == [0, 1, 2] and rows[2]["collected"] == 2 and rows[1]["seconds"]["finetune"] > 0
+    # the lineage's summary, where `veritas experiment results` finds it: every round against the base, paired on
+    # the same evaluation episodes (one here), into results/ and its headline without a machine path
+    from veritas_core.analysis.results import collect, headline, render_section
+
+    summary = json.loads((line.folder / "summary.json").read_text())
+    assert [r["round"] for r in summary["rounds"]] == [0, 1, 2] and summary["split"] == "dev"
+    assert set(summary["vs_base"]) == {"1", "2"} and summary["vs_base"]["2"]["pairs"] == 1
+    assert summary["steered_vs_round1"] == {"2": None}  # evaluate_steered is off here
+    written = collect(tmp_path / "experiments", tmp_path / "results")
+    assert [p.name for p in written if p.name.startswith("lineage-")] == ["lineage-tiny.json"]
+    assert str(tmp_path) not in (tmp_path / "results" / "lineage-tiny.json").read_text()
+    section = render_section(tmp_path / "results")
+    assert "### lineage tiny" in section and "| 2 | `" + rows[2]["checkpoint"] + "`" in section
+    figures = {f["figure"]: f for f in headline(tmp_path / "results", {}, {}, {}, {"tiny": ("lineage-tiny",)})}
+    assert figures["base_success.tiny.round2"]["value"] == rows[2]["unsteered"]["rate"]
     missing = CliRunner().invoke(app, ["rounds", "-c", str(path), "--lineage", "nobody"])
     assert missing.exit_code == 1 and "no lineage 'nobody'" in missing.output
 

@@ -4,6 +4,7 @@ whether the policy improved."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from veritas_core.analysis.report import save_png
@@ -96,6 +97,54 @@ def validation_notes(rows: list[dict]) -> list[str]:
             out.append(f"Round {r['round']}: the fine-tune succeeded {v['fine_tuned']} times on {v['trials']} fresh "
                        f"collection layouts against its parent's {v['parent']}, unsteered; {verdict}.")  # fmt: skip
     return out
+
+
+def _eval_ids(summary: dict, label: str) -> list[str]:
+    return [b["batch_id"] for b in summary.get("eval_batches", []) if b.get("label") == label]
+
+
+def lineage_comparisons(manifest: dict, store_root: str | Path) -> dict:
+    """Whether the wheel compounds, not only each round against its parent: paired on the evaluation layouts and
+    sampling seeds (95% bootstrap), every round's policy unsteered against the base's (`vs_base`), and steered
+    against round 1's policy steered (`steered_vs_round1`, rounds >= 2). A round whose fine-tune was not kept is
+    its parent's policy. Keyed by round (as text: JSON keys)."""
+    from veritas_core.analysis.comparison import paired_differences  # lazily: it reads the store
+
+    policies = []  # per round >= 1: (unsteered ids, steered ids) of the policy the round left
+    base = None
+    for entry in manifest["rounds"]:
+        summary = json.loads(Path(entry["summary"]).read_text())
+        if base is None:
+            base = _eval_ids(summary, "base")
+        tuned = summary["checkpoint_out"] != summary["checkpoint_in"]
+        policies.append((_eval_ids(summary, "fine-tuned" if tuned else "base"),
+                         _eval_ids(summary, "fine-tuned + steered" if tuned else "steered")))  # fmt: skip
+
+    def overall(a: list[str], b: list[str]) -> dict | None:
+        return paired_differences(str(store_root), a, b).get("overall") if a and b else None
+
+    round1_steered = policies[0][1] if policies else []
+    return {"vs_base": {str(k): overall(base or [], u) for k, (u, _) in enumerate(policies, start=1)},
+            "steered_vs_round1": {str(k): overall(round1_steered, s)
+                                  for k, (_, s) in enumerate(policies, start=1) if k >= 2}}  # fmt: skip
+
+
+# what results/ keeps of a lineage row: no machine paths
+SUMMARY_ROW_KEYS = ("round", "checkpoint", "unsteered", "steered", "gain", "kept", "collected", "d_auto",
+                    "collect_success", "verifier", "verifier_tau", "verifier_efficiency", "distillation_efficiency",
+                    "seconds", "finished")  # fmt: skip
+
+
+def lineage_summary(name: str, manifest: dict, rows: list[dict], comparisons: dict, per_task: int | None) -> dict:
+    """The lineage as one small JSON document (`<lineage folder>/summary.json`, copied into results/ by
+    `veritas experiment results`): its rounds, their comparisons with the base and with round 1, and how it was
+    made (the command, config hash and code version of its last round)."""
+    last = manifest["rounds"][-1] if manifest["rounds"] else {}
+    split = json.loads(Path(last["summary"]).read_text()).get("split", "dev") if last else "dev"
+    return {"experiment": "lineage", "config": name, "config_hash": last.get("config_hash"),
+            "code_version": last.get("code_version"), "command": last.get("command") or "veritas flywheel",
+            "episodes_per_task": per_task, "split": split, "sampling_seed": 0,
+            "rounds": [{k: r[k] for k in SUMMARY_ROW_KEYS if k in r} for r in rows], **comparisons}  # fmt: skip
 
 
 def write_lineage_report(name: str, rows: list[dict], folder: Path, per_task: int | None) -> dict:

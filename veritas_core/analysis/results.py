@@ -21,7 +21,7 @@ from veritas_core.steering.condition import Condition
 
 PRIVILEGED = ("oracle_lookahead",)  # verifier names whose conditions read simulator state
 RESULT_KEYS = ("successes", "trials", "rate", "ci95_low", "ci95_high")
-EXPERIMENT_ORDER = ("verifiers", "n-sweep", "flywheel", "horizon-sweep", "rounds", "data-scaling")
+EXPERIMENT_ORDER = ("verifiers", "n-sweep", "flywheel", "lineage", "horizon-sweep", "rounds", "data-scaling")
 
 
 def _rates(table: dict) -> dict:
@@ -134,7 +134,8 @@ def collect(experiments_root: Path, results_dir: Path, config_name: str | None =
         where = json.loads(pointer.read_text())
         full = json.loads(Path(where["results"]).read_text())
         name = pointer.parent.name
-        small = summarise_round(full) if name == "flywheel" else summarise_experiment(full)
+        # a lineage's summary is already the small one (analysis/lineage_report.py: lineage_summary)
+        small = {"flywheel": summarise_round, "lineage": dict}.get(name, summarise_experiment)(full)
         path = Path(results_dir) / f"{name}-{config}.json"
         written.append(atomic_write_bytes(path, (json.dumps(small, indent=1) + "\n").encode()))
     return written
@@ -190,16 +191,20 @@ BEST_ROUNDS = {"best.generalist": ("rounds-generalist-best", "rounds-generalist-
 # the chosen fine-tuning recipe (recipe `config`: the profile's own finetune section) on round 1's collection,
 # reported once on the test split: finetune_gain.round1.P.test and distillation_efficiency.round1.P
 TEST_RECIPES = {"specialist": "finetune-recipes-quickstart-test"}
+# long lineages (`veritas flywheel --until K`): base_success.P.roundK of the last round and
+# steering_gain.roundk_vs_round1.steered.P (round 3 and the last), whether the wheel compounds
+LINEAGES = {"pixels": ("lineage-pixels-showcase",)}
 # the two learned routes on the same inputs: simulator labels (counterfactual) and own-log labels (foresight)
 ROUTES = {"student": "counterfactual", "foresight": "foresight"}
 
 
 def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISONS,
              profiles: dict[str, tuple[str, ...]] = PROFILE_COMPARISONS,
-             rounds: dict[str, tuple[str, ...]] = PROFILE_ROUNDS) -> list[dict]:  # fmt: skip
+             rounds: dict[str, tuple[str, ...]] = PROFILE_ROUNDS,
+             lineages: dict[str, tuple[str, ...]] = LINEAGES) -> list[dict]:  # fmt: skip
     """Every headline figure, each with its `split` (dev or test); see `_headline`. A test-split figure takes its
     plain name, and a development figure of the same name is kept as NAME.dev."""
-    figures = _headline(results_dir, comparisons, profiles, rounds)
+    figures = _headline(results_dir, comparisons, profiles, rounds, lineages)
     tested = {f["figure"] for f in figures if f["split"] == "test"}
     for f in figures:
         if f["split"] != "test" and f["figure"] in tested:
@@ -212,7 +217,7 @@ def _split_of(summary: dict, figures: list[dict]) -> list[dict]:
 
 
 def _headline(results_dir: Path, comparisons: dict[str, str], profiles: dict[str, tuple[str, ...]],
-              rounds: dict[str, tuple[str, ...]]) -> list[dict]:  # fmt: skip
+              rounds: dict[str, tuple[str, ...]], lineages: dict[str, tuple[str, ...]]) -> list[dict]:  # fmt: skip
     """The headline figures (fractions) from the verifier comparisons `results/<name>.json`: the plain policy's
     success (from the first comparison present), then per comparison the gains of veritas, of every privileged
     reference and of the best non-privileged verifier (its name in "verifier"), its efficiency, Kendall tau with
@@ -241,6 +246,25 @@ def _headline(results_dir: Path, comparisons: dict[str, str], profiles: dict[str
     for profile, name in TEST_RECIPES.items():
         if summary := _first_summary(results_dir, (name,)):
             figures += _split_of(summary, _recipe_figures(summary, profile))
+    for profile, candidates in lineages.items():
+        if summary := _first_summary(results_dir, candidates):
+            figures += _split_of(summary, _lineage_figures(summary, profile))
+    return figures
+
+
+def _lineage_figures(r: dict, profile: str) -> list[dict]:
+    """`base_success.P.roundK`: the last round's policy unsteered; `steering_gain.roundk_vs_round1.steered.P`:
+    round k's policy steered minus round 1's steered, paired (k = 3 and the last round)."""
+    last = r["rounds"][-1] if r["rounds"] else None
+    if not last or not last["round"] or not last.get("unsteered"):
+        return []
+    u = last["unsteered"]
+    figures = [_figure(f"base_success.{profile}.round{last['round']}", u["rate"], u["ci95_low"], u["ci95_high"],
+                       u.get("trials"), r["command"], checkpoint=last["checkpoint"])]  # fmt: skip
+    for k in sorted({3, last["round"]}):
+        if d := (r.get("steered_vs_round1") or {}).get(str(k)):
+            figures.append(_figure(f"steering_gain.round{k}_vs_round1.steered.{profile}", d["mean"], d["ci95_low"],
+                                   d["ci95_high"], d["pairs"], r["command"]))  # fmt: skip
     return figures
 
 
@@ -488,6 +512,33 @@ def _calibration_lines(result: dict) -> list[str]:
     return ["", *lines] if lines else []
 
 
+def _lineage_section(r: dict) -> list[str]:
+    """A lineage's rounds: each policy's success, against the base (unsteered) and round 1 (steered), paired."""
+
+    def rate(x: dict | None) -> str:
+        return f"{x['rate']:.3f} [{x['ci95_low']:.2f}, {x['ci95_high']:.2f}]" if x else "-"
+
+    def num(v) -> str:
+        return "-" if v is None else f"{v:.2f}"
+
+    lines = [f"### lineage {r['config']}", "",
+             f"Round 0 is the base; round k fine-tuned round k-1's policy on its verified successes. "
+             f"{r['episodes_per_task']} evaluation layouts per task ({r['split']} split), the same in every round; "
+             "differences paired on layout and sampling seed.", "",
+             "| round | checkpoint | unsteered | steered | unsteered - base | steered - round 1 steered | "
+             "gain over parent | kept / collected | distillation efficiency |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for row in r["rounds"]:
+        k = str(row["round"])
+        made = f"{row['kept']} / {row['collected']}" if "kept" in row else "-"
+        lines.append(f"| {k} | `{row['checkpoint']}` | {rate(row.get('unsteered'))} | {rate(row.get('steered'))} | "
+                     f"{fmt_diff((r.get('vs_base') or {}).get(k))} | "
+                     f"{fmt_diff((r.get('steered_vs_round1') or {}).get(k))} | {fmt_diff(row.get('gain'))} | "
+                     f"{made} | {num(row.get('distillation_efficiency'))} |")  # fmt: skip
+    made_by = f"Command: `{r['command']}` (config hash `{r['config_hash']}`, code `{r['code_version']}`)."
+    return [*lines, "", made_by, ""]
+
+
 def render_section(results_dir: Path) -> str:
     """The README's results section, from `results/*.json` only."""
     results = load(results_dir)
@@ -498,6 +549,9 @@ def render_section(results_dir: Path) -> str:
              "(sim labels): learned from the simulator's labels, reading no simulator state when they score.",
              ""]  # fmt: skip
     for r in results:
+        if r["experiment"] == "lineage":
+            lines += _lineage_section(r)
+            continue
         if r["experiment"] == "flywheel":
             lines += [f"### flywheel round {r['round']} ({r['config']})", "",
                       f"Collection: {r['collected']} steered episodes ({r['verifier']}, N = {r['n']}) -> {r['kept']} "
