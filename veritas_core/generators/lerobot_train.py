@@ -17,8 +17,8 @@ STEP_COUNT = re.compile(rb"(\d+)/(\d+) \[")
 POLL_S = 2.0
 
 
-# Runs shorter than this start no loader process (TrainRun.num_workers): starting one costs about 16 s here (a
-# 2-step fine-tune took 36 s with it, 19 s without).
+# Runs shorter than this start no loader process (TrainRun.num_workers): starting them costs about 16 s here (a
+# 2-step fine-tune took 36 s with one, 19 s without).
 LOADER_MIN_STEPS = 200
 
 
@@ -37,16 +37,18 @@ class TrainRun:
     seed: int = 0
     policy_args: dict[str, str] = field(default_factory=dict)  # --policy.<key>=<value>
     init_from: Path | None = None  # a pretrained_model folder to fine-tune from (--policy.path)
-    # One loader process overlaps LeRobot's per-sample reads (about 3 ms each here: they, not the 1 M-parameter
-    # update, dominate a step) with the optimiser step on the other core. None: one for runs of LOADER_MIN_STEPS
-    # or more, none below, where starting it (about 16 s here: it imports torch and LeRobot) outlasts the run.
+    # Loader processes overlap LeRobot's per-sample reads (2-4 ms each for a frameless sample here, about 9 ms
+    # with a PNG frame) with the optimiser step. None: two for runs of LOADER_MIN_STEPS or more, none below, where
+    # starting them (about 16 s here: they import torch and LeRobot) outlasts the run. Two against one: 600 steps
+    # of the quickstart's fine-tune in 80.0 and 82.2 s against 86.2 and 88.1 s, side by side on a busy box, with
+    # bitwise the same weights (the sampler draws in the training process; no loader-side randomness).
     num_workers: int | None = None
 
     @property
     def loader_workers(self) -> int:
         if self.num_workers is not None:
             return self.num_workers
-        return 1 if self.steps >= LOADER_MIN_STEPS else 0
+        return 2 if self.steps >= LOADER_MIN_STEPS else 0
 
     def arguments(self) -> list[str]:
         args = [

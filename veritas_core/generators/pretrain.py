@@ -185,9 +185,6 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
             # the grounding labels train veritas_flow's heat maps: LeRobot's diffusion has no such loss
             policy_args=policy_arguments(config, encoder)
             | (grounding_arguments(dataset_root) if config.pretrain.policy == "veritas_flow" else {}),
-            # Reading a frame (PNG decode, LeRobot's item assembly) costs about 9 ms a sample: one loader process
-            # ran at 94% of a core while the update waited (3.3 steps/s at batch 32); two keep both cores busy.
-            num_workers=2 if encoder.reads_frames else None,
         )
         target.mkdir()
         model = run_lerobot_train(run, target / "train.log", threads=config.runtime.torch_threads,
