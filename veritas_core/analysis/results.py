@@ -254,13 +254,18 @@ def _headline(results_dir: Path, comparisons: dict[str, str], profiles: dict[str
 
 def _lineage_figures(r: dict, profile: str) -> list[dict]:
     """`base_success.P.roundK`: the last round's policy unsteered; `steering_gain.roundk_vs_round1.steered.P`:
-    round k's policy steered minus round 1's steered, paired (k = 3 and the last round)."""
+    round k's policy steered minus round 1's steered, paired (k = 3 and the last round);
+    `distillation_efficiency.round1.P`: round 1's (a point estimate, as the rows give it)."""
     last = r["rounds"][-1] if r["rounds"] else None
     if not last or not last["round"] or not last.get("unsteered"):
         return []
     u = last["unsteered"]
     figures = [_figure(f"base_success.{profile}.round{last['round']}", u["rate"], u["ci95_low"], u["ci95_high"],
                        u.get("trials"), r["command"], checkpoint=last["checkpoint"])]  # fmt: skip
+    first = next((row for row in r["rounds"] if row["round"] == 1), None)
+    if first and first.get("distillation_efficiency") is not None and first.get("gain"):
+        figures.append(_figure(f"distillation_efficiency.round1.{profile}", first["distillation_efficiency"], None,
+                               None, first["gain"]["pairs"], r["command"]))  # fmt: skip
     for k in sorted({3, last["round"]}):
         if d := (r.get("steered_vs_round1") or {}).get(str(k)):
             figures.append(_figure(f"steering_gain.round{k}_vs_round1.steered.{profile}", d["mean"], d["ci95_low"],
