@@ -412,6 +412,10 @@ def write_headline(results_dir: Path) -> Path:
 # --- the README section --------------------------------------------------------------------------------------------
 
 
+def _num(value, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
 def fmt_rate(r: dict) -> str:
     return f"{r['rate']:.2f} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}] ({r['successes']}/{r['trials']})"
 
@@ -458,14 +462,11 @@ def _audit_table(result: dict) -> list[str]:
         e = (efficiency.get(label) or {}).get("overall")
         eff = f"{e['efficiency']:+.2f} [{e['ci95_low']:+.2f}, {e['ci95_high']:+.2f}]" if e else "-"
 
-        def num(v, digits=2):
-            return "-" if v is None else f"{v:.{digits}f}"
-
         complete = a.get("trace_complete_among_failures")
-        lines.append(f"| {_label(result, label)} | {num(a['kendall_tau'])} | {num(a['argmax_agreement'])} "
-                     f"({num(a['argmax_agreement_random'])}) | {num(a['stage_pick_rate'])} "
-                     f"({num(a['stage_pick_rate_random'])}, {a['stage_deciding_decisions']} decisions) | "
-                     f"{num(a['tied_decisions'])} | {num(complete)} | {eff} |")  # fmt: skip
+        lines.append(f"| {_label(result, label)} | {_num(a['kendall_tau'])} | {_num(a['argmax_agreement'])} "
+                     f"({_num(a['argmax_agreement_random'])}) | {_num(a['stage_pick_rate'])} "
+                     f"({_num(a['stage_pick_rate_random'])}, {a['stage_deciding_decisions']} decisions) | "
+                     f"{_num(a['tied_decisions'])} | {_num(complete)} | {eff} |")  # fmt: skip
     return lines
 
 
@@ -475,18 +476,15 @@ def _ablation_table(result: dict) -> list[str]:
     if not ablations:
         return []
 
-    def num(v, digits=2):
-        return "-" if v is None else f"{v:.{digits}f}"
-
     lines = ["", f"Input ablations, replayed offline on the {ablations['decisions_of']} condition's audited decisions "
              f"(every verifier the same decisions, rule {ablations['rule']}; random choice in brackets):", "",
              "| verifier (inputs) | Kendall tau | argmax = oracle's | best stage at stage-deciding decisions | "
              "stage pairs ordered right | regret |", "|---|---|---|---|---|---|"]  # fmt: skip
     for label, a in ablations["inputs"].items():
-        lines.append(f"| {label} | {num(a['kendall_tau'])} | {num(a['argmax_agreement'])} "
-                     f"({num(a['argmax_agreement_random'])}) | {num(a['stage_pick_rate'])} "
-                     f"({num(a['stage_pick_rate_random'])}, {a['stage_deciding_decisions']} decisions) | "
-                     f"{num(a['stage_pair_accuracy'])} | {num(a['regret'], 3)} |")  # fmt: skip
+        lines.append(f"| {label} | {_num(a['kendall_tau'])} | {_num(a['argmax_agreement'])} "
+                     f"({_num(a['argmax_agreement_random'])}) | {_num(a['stage_pick_rate'])} "
+                     f"({_num(a['stage_pick_rate_random'])}, {a['stage_deciding_decisions']} decisions) | "
+                     f"{_num(a['stage_pair_accuracy'])} | {_num(a['regret'], 3)} |")  # fmt: skip
     return lines
 
 
@@ -523,9 +521,6 @@ def _lineage_section(r: dict) -> list[str]:
     def rate(x: dict | None) -> str:
         return f"{x['rate']:.3f} [{x['ci95_low']:.2f}, {x['ci95_high']:.2f}]" if x else "-"
 
-    def num(v) -> str:
-        return "-" if v is None else f"{v:.2f}"
-
     lines = [f"### lineage {r['config']}", "",
              f"Round 0 is the base; round k fine-tuned round k-1's policy on its verified successes. "
              f"{r['episodes_per_task']} evaluation layouts per task ({r['split']} split), the same in every round; "
@@ -539,7 +534,7 @@ def _lineage_section(r: dict) -> list[str]:
         lines.append(f"| {k} | `{row['checkpoint']}` | {rate(row.get('unsteered'))} | {rate(row.get('steered'))} | "
                      f"{fmt_diff((r.get('vs_base') or {}).get(k))} | "
                      f"{fmt_diff((r.get('steered_vs_round1') or {}).get(k))} | {fmt_diff(row.get('gain'))} | "
-                     f"{made} | {num(row.get('distillation_efficiency'))} |")  # fmt: skip
+                     f"{made} | {_num(row.get('distillation_efficiency'))} |")  # fmt: skip
     made_by = f"Command: `{r['command']}` (config hash `{r['config_hash']}`, code `{r['code_version']}`)."
     return [*lines, "", made_by, ""]
 
