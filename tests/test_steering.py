@@ -181,6 +181,49 @@ def test_mcap_file_reads_back_with_schemas_and_counts(env, tmp_path):
     assert not list(tmp_path.glob(".*.tmp"))
 
 
+def test_an_episode_rendering_only_what_it_reads_is_the_same_episode_with_fewer_frames(env, tmp_path):
+    """evaluate.frames = decisions: the frames the verifier and generator read at each decision and the final one
+    are rendered, the rest skipped. Rendering never touches the physics, so the episode is the same step for step,
+    its kept frames byte for byte; its MCAP file carries the frames it has."""
+    from mcap.reader import make_reader
+
+    from veritas_core.data.mcap_log import write_episode_mcap
+    from veritas_core.planning.planners import OfflinePlanner
+    from veritas_core.steering.episode import _renders_on_demand
+    from veritas_core.verifiers import make_verifier
+
+    spec = EpisodeSpec("carrot_on_plate", 0, None, sample_seed=3)
+    runs = {frames: run_steered_episode(env, ExpertAmongDecoys(env), make_verifier("veritas", depth_aware=True),
+                                        OfflinePlanner(), spec, n=4, exec_horizon=2, frames=frames)
+            for frames in ("every_step", "decisions")}  # fmt: skip
+    every, decisions = runs["every_step"], runs["decisions"]
+    assert env.render_rgb  # switched back on for the next episode
+    strip = ("frame_png",)
+    assert [{k: v for k, v in r.items() if k not in strip} for r in every.steps] == \
+        [{k: v for k, v in r.items() if k not in strip} for r in decisions.steps]  # fmt: skip
+    timing = ("reset_s", "sample_s", "verify_s", "act_s", "render_s")
+    assert {k: v for k, v in every.episode.items() if k not in timing} == \
+        {k: v for k, v in decisions.episode.items() if k not in timing}  # fmt: skip
+    first_of_decision = [i == 0 or s["decision"] != every.steps[i - 1]["decision"] for i, s in enumerate(every.steps)]
+    assert all(s["frame_png"] for s in every.steps)
+    assert [bool(s["frame_png"]) for s in decisions.steps] == first_of_decision and sum(first_of_decision) > 3
+    assert all(
+        a["frame_png"] == b["frame_png"]
+        for a, b, first in zip(every.steps, decisions.steps, first_of_decision, strict=True)
+        if first
+    )
+    path = write_episode_mcap(tmp_path / "d.mcap", decisions, env.camera, {"episode_id": "d"})
+    with path.open("rb") as stream:
+        summary = make_reader(stream).get_summary()
+    counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+    assert counts["/camera"] == decisions.episode["decisions"] and counts["/ee"] == decisions.episode["length"]
+    # a verifier that tracks objects through every frame gets every frame; an unknown setting is refused
+    assert not _renders_on_demand(env, make_verifier("heuristic"), "decisions")
+    assert _renders_on_demand(env, make_verifier("veritas"), "decisions")
+    with pytest.raises(ValueError, match="frames must be one of"):
+        _renders_on_demand(env, make_verifier("veritas"), "sometimes")
+
+
 def test_selection_rules_and_ids(env, tmp_path):
     from veritas_core.data.selection import OfflineJudge, select_episodes
     from veritas_core.data.store import EpisodeStore

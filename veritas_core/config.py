@@ -368,6 +368,14 @@ class EvaluateConfig(Section):
         description="dev: the fixed layouts then random ones from `seed` (what verifiers were developed "
         "on); test: random layouts from 9,000,000 only, shared with no other split, for the final comparison",
     )
+    frames: Literal["decisions", "every_step"] = Field(
+        "decisions",
+        description="the camera frames an evaluation (or validation) episode renders and stores: decisions = "
+        "those the policy, planner and verifier read (every exec_horizon steps) and the last; every_step = all, for "
+        "watching a whole episode in its MCAP file. The episodes are the same either way (rendering changes nothing "
+        "in the simulator), and rendering is half of a step. "
+        "Collection always keeps every frame (they are its dataset's)",
+    )
 
 
 class FlywheelConfig(Section):

@@ -59,6 +59,36 @@ def bench_sim(
                  ("rendering", "1 worker steps/s", "2 workers steps/s", "scaling 2/1"), rows)  # fmt: skip
 
 
+@bench_app.command("frames")
+def bench_frames(
+    config: Annotated[Path, typer.Option("--config", "-c", help="experiment whose base policy to evaluate")] = Path(
+        "configs/quickstart.yaml"
+    ),
+    episodes: Annotated[int, typer.Option(help="evaluation episodes per condition and round")] = 6,
+    rounds: Annotated[int, typer.Option(help="alternating rounds of the two conditions")] = 3,
+    json_out: JsonFlag = False,
+) -> None:
+    """An evaluation batch rendering every frame against one rendering only its decisions' frames
+    (evaluate.frames), side by side in this process: medians, their ratio, and whether the episodes are the same."""
+    from benchmarks import frames
+    from veritas_core.generators import resolve_checkpoint
+
+    experiment = _load_or_exit(config, None)
+    result = frames.run(str(resolve_checkpoint(experiment)), episodes=episodes, rounds=rounds,
+                        exec_horizon=experiment.steer.exec_horizon)  # fmt: skip
+    if json_out:
+        _print_json(result)
+        return
+    rows = [(name, f"{result['median_wall_s'][name]:.2f}", " ".join(f"{w:.2f}" for w in result["wall_s"][name]))
+            for name in ("every_step", "decisions")]  # fmt: skip
+    _print_table(f"evaluation frames, {episodes} episodes of {result['task']}, plain policy",
+                 ("frames", "median s", "each round s"), rows)  # fmt: skip
+    typer.echo(
+        f"decisions / every_step: {result['ratio_decisions_over_every_step']:.2f}x; same episodes: "
+        f"{result['same_episodes']}"
+    )
+
+
 @bench_app.command("generator")
 def bench_generator(
     config: Annotated[Path, typer.Option("--config", "-c", help="experiment whose generator to time")] = Path(

@@ -228,7 +228,8 @@ def replay_scores(store, episode_ids: list[str], make, camera_of, planner=None, 
                             "oracle": row["oracle"], "chosen": select_best(scores)})  # fmt: skip
             if i + 1 < len(rows):
                 after = rows[i + 1]
+                # None where an evaluation kept only its decisions' frames (evaluate.frames), as it ran
+                frame = decode_png(after["frame_png"]) if after["frame_png"] else None
                 verifier.observe(ExecutedStep(np.asarray(row["action"], dtype=float),
-                                              np.asarray(after["state"], dtype=float),
-                                              decode_png(after["frame_png"]), i + 1))  # fmt: skip
+                                              np.asarray(after["state"], dtype=float), frame, i + 1))  # fmt: skip
     return out

@@ -110,8 +110,9 @@ def write_episode_mcap(path: str | Path, record, camera, metadata: dict[str, str
         put("/trace", 0, trace_message)
         for step in record.steps:
             t = step["t"]
-            put("/camera", t, {"timestamp": _stamp(t), "frame_id": "verifier_camera", "format": "png",
-                               "data": base64.b64encode(step["frame_png"]).decode()})  # fmt: skip
+            if step["frame_png"]:  # an evaluation rendering only its decisions' frames has none between them
+                put("/camera", t, {"timestamp": _stamp(t), "frame_id": "verifier_camera", "format": "png",
+                                   "data": base64.b64encode(step["frame_png"]).decode()})  # fmt: skip
             state = step["state"]
             put("/ee", t, {"timestamp": _stamp(t), "parent_frame_id": "world", "child_frame_id": "tcp",
                            "translation": dict(zip("xyz", state[:3], strict=True)),

@@ -50,6 +50,7 @@ def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: s
     k+1's base, run once), nor on the condition's name ("steered" and "veritas" with the config's parameters are
     the same episodes)."""
     settings = steer_settings(config, checkpoint, condition, None, {})
+    frames = frames_of(config, purpose, settings.audit)
     specs = [(s.label, s.sample_seed) for s in batch_specs(config, task, purpose, round_k, repeat)]
     collect_round = round_k if purpose in ("collect", "validate") else None
     return content_hash({"checkpoint": checkpoint_id(checkpoint), "task": task, "purpose": purpose,
@@ -58,7 +59,15 @@ def rollout_key(config: ExperimentConfig, checkpoint: str, task: str, purpose: s
                          "planner": settings.planner, "noise": settings.noise_scale, "image": settings.image_size,
                          "audit": settings.audit, "specs": specs,
                          "code": rollout_code(settings.verifier, settings.audit)}
-                        | ({"features": settings.layout} if settings.layout else {}))  # fmt: skip
+                        | ({"features": settings.layout} if settings.layout else {})
+                        | ({"frames": frames} if frames != "every_step" else {}))  # fmt: skip
+
+
+def frames_of(config: ExperimentConfig, purpose: str, audit: bool) -> str:
+    """Which frames a batch renders and stores: an evaluation's and a validation's (scored, never trained on) as
+    evaluate.frames says; a collection's all of them (they are its dataset's and its learned verifier's), and an
+    audited batch's (it is there to replay any verifier offline, one that tracks every frame too)."""
+    return "every_step" if purpose == "collect" or audit else config.evaluate.frames
 
 
 def batch_parts(config: ExperimentConfig, task: str, purpose: str, round_k: int, repeat: int = 0) -> int:
@@ -104,6 +113,7 @@ def _batch_settings(config: ExperimentConfig, checkpoint: str, task: str, purpos
             "split": split, "batch_id": batch_id}  # fmt: skip
     settings = replace(steer_settings(config, str(checkpoint), condition, str(Path(root) / "mcap"), meta),
                        data_root=str(root))  # fmt: skip
+    settings = replace(settings, frames=frames_of(config, purpose, settings.audit))
     refuse_privileged_collection(config, settings, purpose, condition)
     return batch_id, settings
 

@@ -52,6 +52,7 @@ class SteerSettings:
     data_root: str | None = None  # where a learned verifier's relative `model=` path lives (not part of any key)
     device: str = "cpu"  # where the generator runs (generator.device): not part of any key, like the data root
     layout: dict | None = None  # generator.features of a policy trained elsewhere (PolicyLayout); None: identity
+    frames: str = "every_step"  # which camera frames are rendered and stored (steering/episode.py FRAME_POLICIES)
 
     @property
     def privileged(self) -> bool:
@@ -101,7 +102,7 @@ def steer_job(settings: SteerSettings, specs: list[EpisodeSpec]) -> list:
         verifier = make_verifier(settings.verifier, **params)
         record = run_steered_episode(
             env, generator, verifier, planner, spec, n=settings.n, exec_horizon=settings.exec_horizon,
-            meta=settings.meta, keep_frames=False, audit=settings.audit,
+            meta=settings.meta, keep_frames=False, audit=settings.audit, frames=settings.frames,
         )  # fmt: skip
         record.episode["verifier_params"] = json.dumps(settings.verifier_params, sort_keys=True)
         record.episode["planner"] = planner_config.kind if needs_plan else None

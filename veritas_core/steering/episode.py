@@ -12,6 +12,12 @@ numbers instead of vanishing from them.
 Audit (`audit=True`, simulation only): at every decision the privileged lookahead also scores every candidate
 (envs/tabletop/potential.py) and the potentials are logged beside the verifier's scores, without changing the
 choice: how often a verifier picks what a perfect short-horizon judge would (veritas_core/analysis/audit.py).
+
+Frames (`frames`): "every_step" renders and stores the camera frame before every step (a collection's frames are
+its LeRobot dataset's); "decisions" renders only the frames something reads, those the generator, planner and
+verifier see at each decision and the final one, and stores those. Rendering reads the simulator and never changes
+it, so the episode is the same step for step (tested); an evaluation spends half of each step rendering otherwise.
+A verifier that tracks objects through every frame (`reads_every_frame`) gets every frame either way.
 """
 
 from __future__ import annotations
@@ -80,10 +86,24 @@ def _auditor(env):
     return Lookahead(env)
 
 
+FRAME_POLICIES = ("every_step", "decisions")
+
+
+def _renders_on_demand(env, active, frames: str) -> bool:
+    """Whether this episode may skip the frames nobody reads: asked for, an env whose rendering can be switched
+    (the embedded suite's `render_rgb`), and a verifier that does not read every frame (one that does not say is
+    assumed to)."""
+    if frames not in FRAME_POLICIES:
+        raise ValueError(f"frames must be one of {', '.join(FRAME_POLICIES)}, got {frames!r}")
+    return frames == "decisions" and getattr(env, "render_rgb", False) and not getattr(active, "reads_every_frame",
+                                                                                       True)  # fmt: skip
+
+
 def _run_decisions(env, generator, active, auditor, spec, n, exec_horizon, keep_frames, episode_id, obs, steps,
-                   decisions, frames, timing):  # fmt: skip
+                   decisions, frames, timing, on_demand=False):  # fmt: skip
     """The decision loop of Algorithm 1 (sample, verify, select, execute and log) until the episode ends; returns
-    (the last step's result, the number of decisions, the last observation)."""
+    (the last step's result, the number of decisions, the last observation). `on_demand`: render only the
+    observation that starts the next decision."""
     decision, result = 0, None
     while True:
         batch = generator.sample(obs, env.instruction, n, seed=spec.sample_seed * 100_003 + decision)
@@ -117,6 +137,8 @@ def _run_decisions(env, generator, active, auditor, spec, n, exec_horizon, keep_
             })  # fmt: skip
             if keep_frames and obs.rgb is not None:
                 frames.append(obs.rgb)
+            if on_demand:
+                env.render_rgb = k == len(chunk) - 1
             t1 = time.perf_counter()
             result = env.step(action)
             step_s = time.perf_counter() - t1
@@ -155,6 +177,7 @@ def run_steered_episode(
     meta: dict | None = None,
     keep_frames: bool = True,
     audit: bool = False,
+    frames: str = "every_step",
 ) -> EpisodeRecord:
     if exec_horizon < 1:
         raise ValueError(f"exec_horizon must be >= 1, got {exec_horizon}")
@@ -183,14 +206,21 @@ def run_steered_episode(
         plan_error = plan_error or str(exc)
         active = make_verifier("first_sample")
         active.reset(env.instruction, obs.rgb, None, env.camera, obs.state)
-    steps, decisions, frames = [], [], []
+    on_demand = _renders_on_demand(env, active, frames)
+    steps, decisions, kept = [], [], []
     timing = {"sample_s": 0.0, "verify_s": 0.0, "act_s": 0.0, "render_s": 0.0, "audit_s": 0.0}
     try:
         result, decision, obs = _run_decisions(env, generator, active, auditor, spec, n, exec_horizon, keep_frames,
-                                               episode_id, obs, steps, decisions, frames, timing)  # fmt: skip
+                                               episode_id, obs, steps, decisions, kept, timing, on_demand)  # fmt: skip
     finally:
         if auditor is not None:
             auditor.close()
+        if on_demand:
+            env.render_rgb = True
+    if on_demand and obs.rgb is None:  # it ended inside a chunk: the final frame, rendered where it ended
+        start = time.perf_counter()
+        obs = env.observe()
+        timing["render_s"] += time.perf_counter() - start
     info = result.info
     complete = bool(active.trace_complete)
     episode = {
@@ -205,4 +235,4 @@ def run_steered_episode(
         "final_frame_png": encode_png(obs.rgb) if obs.rgb is not None else None,
         **(meta or {}),
     }  # fmt: skip
-    return EpisodeRecord(episode, steps, plan.to_dict() if plan else None, decisions, frames)
+    return EpisodeRecord(episode, steps, plan.to_dict() if plan else None, decisions, kept)

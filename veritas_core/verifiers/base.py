@@ -76,6 +76,7 @@ class Verifier(Protocol):
     privileged: bool
     learned: bool
     sim_labels: bool
+    reads_every_frame: bool
 
     def reset(self, instruction: str, first_frame: np.ndarray | None, plan: Plan | None,
               camera: PinholeCamera | None, state: np.ndarray) -> None: ...  # fmt: skip
@@ -99,6 +100,9 @@ class VerifierBase:
     privileged = False
     learned = False
     sim_labels = False
+    # reads the camera frame of every executed step in `observe` (a tracker), not only the decisions' frames in
+    # `score`: an evaluation that renders only the frames read (evaluate.frames) renders all of them for it
+    reads_every_frame = False
     # the verifier section's own fields it takes as parameters (verifier.alpha, verifier.tau), before verifier.params
     config_params: tuple[str, ...] = ()
     # how it scores, declared: part of the code version of the episodes it steers (veritas_core/code_versions.py).

@@ -66,6 +66,7 @@ def resolve_reference(ref: str, plan: Plan, tracked: dict[str, ObjectDetection])
 @register_verifier("vlm_constraints")
 class ConstraintsVerifier(VerifierBase):
     needs_plan = True
+    reads_every_frame = True  # its tracker follows the objects frame by frame
     config_params = ("alpha", "tau")
     needs_reference = True
 

@@ -79,6 +79,7 @@ class HeuristicState:
 @register_verifier("heuristic")
 class HeuristicVerifier(VerifierBase):
     needs_plan = True  # the plan's objects: which to track as source and target
+    reads_every_frame = True  # its tracker follows the objects frame by frame
 
     def __init__(
         self,
