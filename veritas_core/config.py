@@ -185,7 +185,9 @@ def pretrain_key_record(section: Mapping) -> dict:
 
 # Settings added after keys were first recorded, keyed only when set away from their default: a release that adds
 # one re-keys no config hash, lineage or cached step that leaves it as it is.
-KEYED_WHEN_SET = (("generator", "features"), ("finetune", "validation_episodes_per_task"), ("finetune", "interpolate"))
+# evaluate.frames decides no step but the evaluation batches, which carry it in their own ids (rollout_key).
+KEYED_WHEN_SET = (("generator", "features"), ("finetune", "validation_episodes_per_task"), ("finetune", "interpolate"),
+                  ("evaluate", "frames"))  # fmt: skip
 
 
 @functools.cache
