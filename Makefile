@@ -29,12 +29,16 @@ $(UV):
 	python3 -m venv .tools
 	.tools/bin/python -m pip install --quiet --disable-pip-version-check "uv==$(UV_VERSION)"
 
-# --compile-bytecode: where PYTHONDONTWRITEBYTECODE is set (this project's CI machines set it), no process ever
-# caches bytecode, so every spawned rollout worker, lerobot-train run and test worker compiled torch, LeRobot and
-# diffusers from source again (16 of a worker's 28 s to load a checkpoint, measured). uv compiles them once at
-# install (27 s on a fresh 2-core clone here, 5 s to check afterwards).
+# Bytecode: where PYTHONDONTWRITEBYTECODE is set (this project's CI machines set it), no process caches bytecode,
+# so every spawned rollout worker, lerobot-train run and test worker compiled torch, LeRobot and diffusers from
+# source again (16 of a worker's 28 s to load a checkpoint, measured). Compiling all 20,453 files at install
+# (`uv sync --compile-bytecode`) took 40 s of a fresh clone's `make demo`; the processes make starts import about
+# a fifth of them. So make lets them write the bytecode of what they import, into .venv and the project's
+# __pycache__ (both ignored by git): the first process to import a module compiles it once, every later one reads it.
+unexport PYTHONDONTWRITEBYTECODE
+
 sync: $(UV)  ## install the locked environment into .venv
-	$(UV) sync --locked --compile-bytecode
+	$(UV) sync --locked
 
 # pytest exits 5 when it collects nothing: that is "no tests", not a failure, so it is passed on as 0 here.
 test: sync  ## run the tests CI runs (everything not marked slow)
