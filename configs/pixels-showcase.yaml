@@ -8,5 +8,11 @@ description: Pixel generalist lineage, VERITAS (informative) collecting, as many
 verifier:
   params:
     preset: informative
+finetune:
+  # From round 4 on (2026-12-22): a round keeps its fine-tune only where, unsteered, it is at least at its parent's
+  # level on 50 fresh collection layouts per task, else the lineage moves on with the parent. Round 3's fine-tune
+  # lost 4.5 points to round 2's (development split); rounds 1-3 ran without it (their configs are in the
+  # lineage's manifest), so continuing them needed --allow-config-change once.
+  validation_episodes_per_task: 50
 flywheel:
   rounds: 6

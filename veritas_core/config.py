@@ -389,7 +389,8 @@ class FlywheelConfig(Section):
                                 "config's name); finished rounds are kept, never recomputed")  # fmt: skip
     d_auto: Literal["latest", "cumulative"] = Field(
         "latest", description="D_auto of round k: the verified successes of round k's collection (latest) or of "
-        "every round's so far (cumulative)"
+        "every round's so far (cumulative). Measured on the pixel lineage's round 2 (one collection, dev): "
+        "cumulative -4 [-9, +1] unsteered, +5 [-0.5, +10.5] steered (docs/experiments.md)"
     )  # fmt: skip
     selection_rule: Literal["sim_success", "verifier_complete", "vlm_judge", "all"] = Field(
         "sim_success", description="which episodes become D_auto; all = unfiltered (a baseline)"
