@@ -224,6 +224,37 @@ def test_an_episode_rendering_only_what_it_reads_is_the_same_episode_with_fewer_
         _renders_on_demand(env, make_verifier("veritas"), "sometimes")
 
 
+def test_evaluation_frames_key_only_the_batches_they_change():
+    """evaluate.frames moves the ids of the evaluation and validation batches it changes, and nothing else: a
+    collection, an audited batch and every batch under `every_step` keep the ids they had, and no config hash or
+    lineage name moves with the setting left at its default."""
+    from veritas_core.config import ExperimentConfig, config_hash, config_key_record
+    from veritas_core.pipeline.flywheel import frames_of, rollout_key
+
+    def config(**evaluate):
+        return ExperimentConfig.model_validate({"name": "q", "evaluate": evaluate})
+
+    decisions, every = config(), config(frames="every_step")
+    checkpoint = "checkpoints/pretrain-0fa1960c5b63b705/pretrained_model"
+    key = {
+        name: {
+            purpose: rollout_key(c, checkpoint, "carrot_on_plate", purpose, "base", 1)
+            for purpose in ("collect", "validate", "eval")
+        }
+        for name, c in (("d", decisions), ("e", every))
+    }
+    assert key["d"]["collect"] == key["e"]["collect"]
+    assert key["d"]["eval"] != key["e"]["eval"] and key["d"]["validate"] != key["e"]["validate"]
+    audited = "first_sample:n=5,audit=true"
+    assert rollout_key(decisions, checkpoint, "carrot_on_plate", "eval", audited, 0) == \
+        rollout_key(every, checkpoint, "carrot_on_plate", "eval", audited, 0)  # fmt: skip
+    assert frames_of(decisions, "collect", False) == frames_of(decisions, "eval", True) == "every_step"
+    assert frames_of(decisions, "eval", False) == "decisions"
+    # at its default the setting is not in the record keys read, so hashes recorded before it existed still hold
+    assert "frames" not in config_key_record(decisions.model_dump(mode="json"))["evaluate"]
+    assert config_hash(every) != config_hash(decisions)
+
+
 def test_selection_rules_and_ids(env, tmp_path):
     from veritas_core.data.selection import OfflineJudge, select_episodes
     from veritas_core.data.store import EpisodeStore
