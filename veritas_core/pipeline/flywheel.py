@@ -111,9 +111,8 @@ def _batch_settings(config: ExperimentConfig, checkpoint: str, task: str, purpos
                                                                       else "eval")  # fmt: skip
     meta = {"config_hash": config_hash(config), "checkpoint_id": checkpoint_id(checkpoint), "round": round_k,
             "split": split, "batch_id": batch_id}  # fmt: skip
-    settings = replace(steer_settings(config, str(checkpoint), condition, str(Path(root) / "mcap"), meta),
-                       data_root=str(root))  # fmt: skip
-    settings = replace(settings, frames=frames_of(config, purpose, settings.audit))
+    settings = steer_settings(config, str(checkpoint), condition, str(Path(root) / "mcap"), meta)
+    settings = replace(settings, data_root=str(root), frames=frames_of(config, purpose, settings.audit))
     refuse_privileged_collection(config, settings, purpose, condition)
     return batch_id, settings
 
