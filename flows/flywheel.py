@@ -168,11 +168,6 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     collected = [f.result() for f in batches(checkpoint, "collect", collect, round_k)]
     phase("collection")
     store = collected[0]["store"]
-    # What needs only the parent checkpoint (its evaluation, its validation batches) is submitted as soon as it can
-    # run: the audit, the selection, the export and the fine-tune that follow run in this process on one core, and
-    # the rollout processes take the other. An episode is the same whenever it runs; only the wall time moves.
-    conditions = ["base"] + ([steered] if experiment.flywheel.evaluate_steered else [])
-    parent_eval = {cond: batches(checkpoint, "eval", cond, 0) for cond in conditions}
     audited = None
     if verifier.sim_labels:
         audited = with_results(audit_collection_task, root)(config, store, max(b["store_version"] for b in collected),
@@ -180,22 +175,17 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     pooled = [b["batch_id"] for b in collected] + (list(earlier or []) if experiment.flywheel.d_auto == "cumulative"
                                                    else [])  # fmt: skip
     selection = select(config, store, max(b["store_version"] for b in collected), pooled)
-    dataset, tuned, parent_validation = None, checkpoint, None
+    dataset, tuned = None, checkpoint
     if selection["episodes"]:
-        if experiment.finetune.validation_episodes_per_task:
-            parent_validation = batches(checkpoint, "validate", "base", round_k)
         dataset = materialise(config, selection["path"], selection["selection_id"], checkpoint)
         # Phase 2: behaviour cloning on D_auto
         tuned = finetune(config, checkpoint, dataset["dataset"])["checkpoint"]
     phase("finetune")
-    # the fine-tune's batches, all submitted before any is awaited, so the pool never waits on the gate's verdict
-    tuned_validation = batches(tuned, "validate", "base", round_k) if parent_validation is not None else None
-    tuned_eval = {cond: batches(tuned, "eval", cond, 0) for cond in conditions} if tuned != checkpoint else {}
     validation, kept, validated = None, tuned, []
-    if tuned_validation is not None:
+    if tuned != checkpoint and experiment.finetune.validation_episodes_per_task:
         # model selection on fresh collection layouts, never evaluation ones: the next round collects with the
         # fine-tune only where it kept its parent's level there
-        parent_v, tuned_v = ([f.result() for f in fs] for fs in (parent_validation, tuned_validation))
+        parent_v, tuned_v = ([f.result() for f in batches(c, "validate", "base", round_k)] for c in (checkpoint, tuned))
         validated = parent_v + tuned_v
         validation = validation_verdict(parent_v, tuned_v)
         paired = comparison.paired_differences(store, *validation["batches"].values())
@@ -204,11 +194,12 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         phase("validation")
 
     # Evaluation: before and after, unsteered and steered, on the same layouts and sampling seeds
+    conditions = ["base"] + ([steered] if experiment.flywheel.evaluate_steered else [])
     labels = {(tuned, "base"): "fine-tuned", (tuned, steered): "fine-tuned + steered"}
     # not fine-tuned (no verified success to tune on): the checkpoint is only the base
     labels |= {(checkpoint, "base"): "base", (checkpoint, steered): "steered"}
-    futures = {labels[(checkpoint, cond)]: fs for cond, fs in parent_eval.items()}
-    futures |= {labels[(tuned, cond)]: fs for cond, fs in tuned_eval.items()}
+    futures = {labels[(c, cond)]: batches(c, "eval", cond, 0) for c in dict.fromkeys([checkpoint, tuned])
+               for cond in conditions}  # fmt: skip
     evaluated = [b | {"label": label} for label, fs in futures.items() for b in (f.result() for f in fs)]
     phase("evaluation")
     ids = {label: [b["batch_id"] for b in evaluated if b["label"] == label] for label in futures}
