@@ -442,3 +442,21 @@ def test_the_chosen_recipe_reported_on_the_test_split_becomes_headline_figures(t
         assert efficiency["value"] is None and "nothing above the base" in efficiency["undefined_because"]
     else:
         assert efficiency["value"] == pytest.approx(gain["value"] / steered, abs=0.01)
+
+
+def test_a_learned_verifier_lineage_gives_its_round_1_and_3_efficiency_as_headline_figures(tmp_path):
+    """efficiency.learned.roundK from the collecting verifier's audit of round K's collection, with its tau and
+    the layouts it was measured on; rounds without an audit (a verifier that reads no labels) give none."""
+    from veritas_core.analysis.results import LEARNED_LINEAGES, headline
+
+    rows = [{"round": 0, "verifier_efficiency": None}]
+    rows += [{"round": k, "verifier": "counterfactual", "verifier_efficiency": e, "verifier_tau": t, "collected": 40}
+             for k, e, t in ((1, 0.31, 0.30), (2, None, None), (3, 0.42, 0.36))]  # fmt: skip
+    summary = {"experiment": "lineage", "config": "quickstart", "split": "dev", "command": "veritas flywheel",
+               "rounds": rows, "vs_base": {}, "steered_vs_round1": {}}  # fmt: skip
+    (tmp_path / f"{LEARNED_LINEAGES[0]}.json").write_text(json.dumps(summary))
+    figures = {f["figure"]: f for f in headline(tmp_path, {}, {}, {}, {})}
+    assert set(figures) == {"efficiency.learned.round1", "efficiency.learned.round3"}
+    third = figures["efficiency.learned.round3"]
+    assert third["value"] == 0.42 and third["kendall_tau"] == 0.36 and third["split"] == "dev"
+    assert third["verifier"] == "counterfactual" and third["measured_on"] == "round 3's collection layouts"

@@ -190,10 +190,13 @@ BEST_ROUNDS = {"best.generalist": ("rounds-generalist-best", "rounds-generalist-
                "best.specialist": ("rounds-specialist-best",), "best.pixels": ("rounds-pixels-best",)}  # fmt: skip
 # the chosen fine-tuning recipe (recipe `config`: the profile's own finetune section) on round 1's collection,
 # reported once on the test split: finetune_gain.round1.P.test and distillation_efficiency.round1.P
-TEST_RECIPES = {"specialist": "finetune-recipes-quickstart-test"}
+TEST_RECIPES = {"specialist": "finetune-recipes-quickstart-test", "pixels": "finetune-recipes-pixels-showcase-test"}
 # long lineages (`veritas flywheel --until K`): base_success.P.roundK of the last round and
 # steering_gain.roundk_vs_round1.steered.P (round 3 and the last), whether the wheel compounds
 LINEAGES = {"pixels": ("lineage-pixels-showcase",)}
+# lineages collected by a learned verifier retrained every round: efficiency.learned.roundK (K = 1, 3) from the
+# audit of round K's collection (`veritas flywheel -c configs/quickstart.yaml --until 3`: the counterfactual student)
+LEARNED_LINEAGES = ("lineage-quickstart",)
 # the two learned routes on the same inputs: simulator labels (counterfactual) and own-log labels (foresight)
 ROUTES = {"student": "counterfactual", "foresight": "foresight"}
 
@@ -249,6 +252,23 @@ def _headline(results_dir: Path, comparisons: dict[str, str], profiles: dict[str
     for profile, candidates in lineages.items():
         if summary := _first_summary(results_dir, candidates):
             figures += _split_of(summary, _lineage_figures(summary, profile))
+    if summary := _first_summary(results_dir, LEARNED_LINEAGES):
+        figures += _learned_lineage_figures(summary)
+    return figures
+
+
+def _learned_lineage_figures(r: dict) -> list[dict]:
+    """`efficiency.learned.roundK` (K = 1, 3): the share of the privileged lookahead's headroom over a random pick
+    that the collecting learned verifier's choices took, on round K's audited collection. Those are the round's own
+    fresh collection layouts, decisions the verifier was not trained on (it is retrained before the round
+    collects): not the test split (so `split` is dev), and the figure says which layouts it was measured on."""
+    figures = []
+    for row in r["rounds"]:
+        if row["round"] in (1, 3) and row.get("verifier_efficiency") is not None:
+            figures.append(_figure(f"efficiency.learned.round{row['round']}", row["verifier_efficiency"], None,
+                                   None, row.get("collected"), r["command"], verifier=row.get("verifier"),
+                                   kendall_tau=row.get("verifier_tau"), split="dev",
+                                   measured_on=f"round {row['round']}'s collection layouts"))  # fmt: skip
     return figures
 
 
