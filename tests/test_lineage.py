@@ -352,3 +352,15 @@ def test_a_command_that_steers_trains_the_learned_verifier_on_the_labels_the_sto
     flywheel.rollouts(plain, checkpoint, "stack_cube", purpose="collect", condition="base", round_k=1,
                       root=tmp_path / "plain", workers=0)  # fmt: skip
     assert flywheel.learned_from_store(plain, checkpoint, tmp_path / "plain") is None  # no simulator labels there
+
+
+def test_a_lineage_summary_names_the_command_that_builds_it_to_its_last_round():
+    """The recorded `veritas flywheel` command with --until K (a config's flywheel.rounds need not be K); an
+    experiment's own command is left as it ran."""
+    from veritas_core.analysis.lineage_report import rebuild_command
+
+    flywheel_round = {"round": 3, "command": "veritas flywheel -c configs/quickstart.yaml --set seed=1"}
+    assert rebuild_command(flywheel_round) == "veritas flywheel -c configs/quickstart.yaml --set seed=1 --until 3"
+    experiment = {"round": 2, "command": "veritas experiment run rounds -c configs/generalist.yaml"}
+    assert rebuild_command(experiment) == experiment["command"]
+    assert rebuild_command({}) == "veritas flywheel"

@@ -142,9 +142,18 @@ def lineage_summary(name: str, manifest: dict, rows: list[dict], comparisons: di
     last = manifest["rounds"][-1] if manifest["rounds"] else {}
     split = json.loads(Path(last["summary"]).read_text()).get("split", "dev") if last else "dev"
     return {"experiment": "lineage", "config": name, "config_hash": last.get("config_hash"),
-            "code_version": last.get("code_version"), "command": last.get("command") or "veritas flywheel",
+            "code_version": last.get("code_version"), "command": rebuild_command(last),
             "episodes_per_task": per_task, "split": split, "sampling_seed": 0,
             "rounds": [{k: r[k] for k in SUMMARY_ROW_KEYS if k in r} for r in rows], **comparisons}  # fmt: skip
+
+
+def rebuild_command(last_round: dict) -> str:
+    """The command that builds the lineage up to its last round: the round's own command (config and --set
+    options, as `veritas flywheel` records them) with `--until K`, since a config's flywheel.rounds need not be K."""
+    command = last_round.get("command") or "veritas flywheel"
+    if not last_round or not command.startswith("veritas flywheel"):
+        return command
+    return f"{command} --until {last_round['round']}"
 
 
 def write_lineage_report(name: str, rows: list[dict], folder: Path, per_task: int | None) -> dict:
