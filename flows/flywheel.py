@@ -27,6 +27,7 @@ from prefect.artifacts import create_link_artifact, create_markdown_artifact, cr
 
 from flows.naming import named_after
 from tasks.steps import (
+    audit_by_replay_task,
     audit_collection_task,
     data_root_of,
     finetune_task,
@@ -143,35 +144,41 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         seconds[name] = seconds.get(name, 0.0) + time.perf_counter() - clock
         clock = time.perf_counter()
 
+    earlier_audit = None
     if verifier.learned:
         # A verifier trained on simulator labels (counterfactual) learns from audited episodes: its bootstrap draws
-        # N candidates and executes the plain policy's own, and its collection is audited too when a later round
-        # learns from it, so every round adds labels (the audit never changes a choice; the last round's would be
-        # read by nothing, at 3x an unaudited episode's cost).
+        # N candidates and executes the plain policy's own, audited as it runs (it is read at once). A round's
+        # collection runs unaudited (the audit never changes a choice, at 3x an episode's cost) and is audited by
+        # deterministic replay when a later round first reads its labels: here, before the verifier retrains.
         plain = str(Condition.of("first_sample", n=experiment.steer.n, audit=True)) if verifier.sim_labels else "base"
         if not history:
             bootstrap = [f.result() for f in batches(checkpoint, "collect", plain, round_k)]
             history = [[b["batch_id"], b["store_version"]] for b in bootstrap]
             phase("collection")
+        store_path, audits = str(root / "store"), None
+        if verifier.sim_labels:
+            replay = with_results(audit_by_replay_task, root)
+            pool = experiment.rollout.workers if workers else 0
+            replays = [f.result() for f in [replay.submit(config, store_path, v, [b], pool) for b, v in history]]
+            audits = sorted(r["audit_id"] for r in replays if r["audit_id"]) or None
+            if round_k > 1:  # the last round's collection, audited only now: its collecting verifier's ranking
+                last = history[-len(tasks) :]  # history: the bootstrap, then each round's batches, one per task
+                last_audits = sorted(r["audit_id"] for r in replays[-len(tasks) :] if r["audit_id"]) or None
+                earlier_audit = {"round": round_k - 1} | with_results(audit_collection_task, root)(
+                    config, store_path, max(v for _, v in last), [b for b, _ in last], last_audits
+                )
         # read at the version the batches were committed in, not the latest (which a rerun's later commits move):
         # the same history is the same cached model
-        learned = with_results(train_verifier_task, root)(config, experiment.verifier.name, str(root / "store"),
+        learned = with_results(train_verifier_task, root)(config, experiment.verifier.name, store_path,
                                                            max(v for _, v in history),
-                                                           [batch for batch, _ in history])  # fmt: skip
-        with_model = Condition.of("steered", model=learned["model"])
-        steered = str(with_model)
-        # a lineage can always be continued, so every sim-labelled collection is audited: the next round's labels
-        collect = str(with_model.with_options(audit=True)) if verifier.sim_labels else steered
+                                                           [batch for batch, _ in history], None, audits)  # fmt: skip
+        steered = collect = str(Condition.of("steered", model=learned["model"]))
         phase("verifier")
 
     # Phase 1: steered rollouts with the current generator, then success filtering into D_auto
     collected = [f.result() for f in batches(checkpoint, "collect", collect, round_k)]
     phase("collection")
     store = collected[0]["store"]
-    audited = None
-    if verifier.sim_labels:
-        audited = with_results(audit_collection_task, root)(config, store, max(b["store_version"] for b in collected),
-                                                            [b["batch_id"] for b in collected])  # fmt: skip
     pooled = [b["batch_id"] for b in collected] + (list(earlier or []) if experiment.flywheel.d_auto == "cumulative"
                                                    else [])  # fmt: skip
     selection = select(config, store, max(b["store_version"] for b in collected), pooled)
@@ -226,7 +233,9 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         "dataset": dataset or {"auto": "none (no verified successes: not fine-tuned)", "dataset": "none"},
         "store": store, "store_version": max(b["store_version"] for b in collected + evaluated + validated),
         "mcap_dir": str(root / "mcap"), "command": command, "learned_verifier": learned,
-        "collection_audit": audited, "d_auto_rule": experiment.flywheel.d_auto,
+        # a sim-labelled collection is audited by replay when the next round starts, and reported in its summary
+        "collection_audit": None, "earlier_collection_audit": earlier_audit,
+        "d_auto_rule": experiment.flywheel.d_auto,
     }  # fmt: skip
     summary["summary_id"] = content_hash(summary)
     written = report(config, summary)

@@ -37,14 +37,18 @@ from veritas_core.training.scaling import auto_subsets, expert_subsets
 
 # Parameters that say how to run a step, not what it computes: never part of a cache key.
 HOW_NOT_WHAT = ("workers",)
+# Parameters added to a task after its results were first keyed: left out of the key while None (their default),
+# so a call that does not use one keeps the key it always had and its cached result.
+ADDED_LATER = ("audits",)
 # Task name -> the library step whose version keys its results (veritas_core.pipeline.versions.code_version).
-TASK_STEP = {"experiment-report": "report", "audit-collection": "learned", "train-vgps": "learned",
-             "train-robomonkey": "learned", "train-verifier": "learned", "replay-audit": "learned",
-             "auto-subsets": "scaling", "expert-subsets": "scaling"}  # fmt: skip
+TASK_STEP = {"experiment-report": "report", "audit-collection": "learned", "audit-by-replay": "learned",
+             "train-vgps": "learned", "train-robomonkey": "learned", "train-verifier": "learned",
+             "replay-audit": "learned", "auto-subsets": "scaling", "expert-subsets": "scaling"}  # fmt: skip
 
 
 def content_key(context, parameters: dict) -> str:
-    inputs = {k: v for k, v in parameters.items() if k not in HOW_NOT_WHAT}
+    inputs = {k: v for k, v in parameters.items()
+              if k not in HOW_NOT_WHAT and not (k in ADDED_LATER and v is None)}  # fmt: skip
     if isinstance(inputs.get("config"), dict):
         inputs["config"] = config_key_record({k: v for k, v in inputs["config"].items() if k != "runtime"})
     step = TASK_STEP.get(context.task.name, context.task.name)
@@ -250,9 +254,23 @@ def select_task(config: dict, store: str, store_version: int, batch_ids: list[st
     return selection
 
 
+@task(name="audit-by-replay", **CACHED)
+def audit_by_replay_task(config: dict, store: str, store_version: int, batch_ids: list[str], workers: int = 0) -> dict:
+    """The lookahead's labels of the batches' unaudited episodes, by deterministic replay (a collection is
+    audited when a later round first reads it, not while it runs)."""
+    result = flywheel.audit_by_replay(_config(config), store, store_version, sorted(batch_ids), workers,
+                                      on_progress=progress_log())  # fmt: skip
+    if result["replayed"]:
+        say(f"audited {result['replayed']} of {result['episodes']} episodes by replay: {result['decisions']} "
+            f"decisions in {result['seconds']:.0f} s")  # fmt: skip
+    return result
+
+
 @task(name="audit-collection", **CACHED)
-def audit_collection_task(config: dict, store: str, store_version: int, batch_ids: list[str]) -> dict:
-    """The collecting verifier's ranking quality on its audited collection (Kendall tau with the lookahead)."""
+def audit_collection_task(config: dict, store: str, store_version: int, batch_ids: list[str],
+                          audits: list[str] | None = None) -> dict:  # fmt: skip
+    """The collecting verifier's ranking quality on its audited collection (Kendall tau with the lookahead).
+    `audits`: the replay audits that labelled it (None: audited at collection)."""
     metrics = flywheel.collection_audit(store, store_version, sorted(batch_ids))
     say(f"collecting verifier on {metrics['decisions']} audited decisions: Kendall tau {metrics['kendall_tau']}")
     return metrics
@@ -310,9 +328,10 @@ def train_vgps_task(config: dict, checkpoint: str, store: str, store_version: in
 
 @task(name="train-verifier", **CACHED)
 def train_verifier_task(config: dict, verifier: str, store: str, store_version: int, batch_ids: list[str],
-                        options: dict | None = None) -> dict:  # fmt: skip
+                        options: dict | None = None, audits: list[str] | None = None) -> dict:  # fmt: skip
     """A learned verifier (foresight, counterfactual) trained on the batches' episodes: its model path, relative to
-    the data root. `options`: its fit's options (the counterfactual's `inputs`)."""
+    the data root. `options`: its fit's options (the counterfactual's `inputs`); `audits`: the replay audits
+    that labelled some of the episodes (their labels are inputs too; None: all audited at collection)."""
     model = flywheel.train_learned_verifier(_config(config), verifier, store, store_version, sorted(batch_ids),
                                             data_root_of(config), options)  # fmt: skip
     say(f"{verifier} trained on {len(batch_ids)} batches at store v{store_version}: {model['model']}")

@@ -102,9 +102,9 @@ def artifact_keys() -> set[str]:
 def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain):
     """The whole chain twice over, steered by a learned verifier, which the flywheel retrains every round on the
     grown store: the counterfactual student, trained on simulator labels, so its bootstrap (the plain policy's own
-    sample among N audited candidates) and its steered collection are audited for the next round's labels (foresight
-    collects through the same train-verifier task); the last round's collection, which nothing learns from, is
-    not. Then the same call again, every task Cached."""
+    sample among N audited candidates) is audited as it runs, and each steered collection runs unaudited and is
+    audited by replay when the next round starts (foresight collects through the same train-verifier task); the
+    last round's collection, which nothing has read yet, is not. Then the same call again, every task Cached."""
     import logging
 
     from flows.flywheel import flywheel
@@ -139,9 +139,13 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert models[0]["episodes"] == 2 * 2 and models[1]["episodes"] == 2 * 2 * 2
     assert models[0]["model"] != models[1]["model"]
     assert all(b["verifier"] == "counterfactual" and b["sim_labels"] for s in summaries for b in s["collect"])
-    # every sim-labelled collection is audited: a lineage may always be continued, and its next round learns from it
-    assert [{"audit=true" in b["condition"] for b in s["collect"]} for s in summaries] == [{True}, {True}]
-    assert all(s["collection_audit"]["decisions"] > 0 for s in summaries)
+    # a steered collection runs unaudited; round 2 audits round 1's by replay before it learns from it, and
+    # reports round 1's collecting verifier there
+    assert [{"audit=true" in b["condition"] for b in s["collect"]} for s in summaries] == [{False}, {False}]
+    assert summaries[0]["earlier_collection_audit"] is None and summaries[1]["collection_audit"] is None
+    assert summaries[1]["earlier_collection_audit"]["round"] == 1
+    assert summaries[1]["earlier_collection_audit"]["decisions"] > 0
+    assert said.count("audited 2 of 2 episodes by replay") == 2  # one batch per task
     meta = json.loads((Path(config["runtime"]["data_root"]) / models[0]["model"]).with_suffix(".json").read_text())
     assert meta["episodes"] == 2 * 2 and meta["decisions"] > 0
     chain = lineage_chain(Path(result["checkpoint"]))
@@ -169,9 +173,13 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     train = [(e["batch_id"], e["label"], e["sample_seed"]) for e in episodes if e["batch_id"] in collected]
     assert len(collected) == 2 * 2 and len(train) == len(set(train)) == 2 * 2 * 2  # 2 rounds x 2 tasks x 2 episodes
     store = EpisodeStore(Path(config["runtime"]["data_root"]) / "store")
-    ids = [e["episode_id"] for e in episodes if e["batch_id"] in collected]
+    round1 = {b["batch_id"] for b in summaries[0]["collect"]}
+    ids = [e["episode_id"] for e in episodes if e["batch_id"] in round1]
     steps = store.steps(ids, columns=["oracle"]).to_pylist()
     assert steps and all(s["oracle"] is not None and len(s["oracle"]) == 2 for s in steps)  # N labels a decision
+    assert store.audited_ids(ids) == set(ids)  # labelled by replay, not while collecting
+    last = [e["episode_id"] for e in episodes if e["batch_id"] in collected - round1]
+    assert not store.audited_ids(last)
     count = len(episodes)
 
     start = time.perf_counter()

@@ -141,6 +141,19 @@ def test_the_lineage_report_plots_success_per_round(tmp_path):
     assert rows[0]["unsteered"]["rate"] == 0.2 and rows[0]["steered"]["rate"] == 0.4
     assert rows[1]["unsteered"]["rate"] == 0.35 and rows[1]["distillation_efficiency"] == pytest.approx(0.75)
     assert rows[2]["distillation_efficiency"] == pytest.approx(2 / 3) and rows[2]["verifier_tau"] == 0.4
+    # a collection audited by replay when the next round started: its tau is in that round's summary, and the
+    # last round's stays blank until a round after it runs
+    for k, fields in (
+        (1, {"collection_audit": None}),
+        (2, {"collection_audit": None, "earlier_collection_audit": {"round": 1, "kendall_tau": 0.3}}),
+    ):
+        path = Path(manifest["rounds"][k - 1]["summary"])
+        path.write_text(json.dumps(json.loads(path.read_text()) | fields))
+    replayed = lineage_rows(manifest)
+    assert replayed[1]["verifier_tau"] == 0.3 and replayed[2]["verifier_tau"] is None
+    for k in (1, 2):
+        path = Path(manifest["rounds"][k - 1]["summary"])
+        path.write_text(json.dumps(json.loads(path.read_text()) | {"collection_audit": {"kendall_tau": 0.4}}))
     written = write_lineage_report("demo", rows, tmp_path / "lineage", per_task=5)
     text = Path(written["report"]).read_text()
     assert "![success per round](lineage.png)" in text and "| 1 | `ft-0000000000000001` | 35.0 [25, 45]" in text

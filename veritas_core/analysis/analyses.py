@@ -38,14 +38,18 @@ def audited_collection(rows: list[dict], checkpoint: str, spec: str) -> list[str
             and r["split"] == "train"
             and r["round"] == int(round_k)
             and r["verifier"] == verifier
-            and (r["audit_s"] or 0) > 0
+            and r["audited"]
         )
     return ids[::2] if half else ids
 
 
 def _collection_rows(context) -> list[dict]:
+    from veritas_core.data.store import audited_ids
+
     columns = ["episode_id", "checkpoint_id", "verifier", "split", "audit_s", "round"]
-    return context.store.episodes(context.version, frames=False).select(columns).to_pylist()
+    rows = context.store.episodes(context.version, frames=False).select(columns).to_pylist()
+    audited = audited_ids(context.store, rows)  # at collection or by replay since
+    return [r | {"audited": r["episode_id"] in audited} for r in rows]
 
 
 def _check_collection_spec(name: str, spec: str) -> None:

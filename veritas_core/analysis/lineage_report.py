@@ -68,7 +68,8 @@ def lineage_markdown(name: str, rows: list[dict], plot: Path | None, per_task: i
              "the base policy. Gain: the round's fine-tuned policy against its parent, unsteered, paired on "
              "layout and sampling seed (95% bootstrap). Distillation efficiency: (fine-tuned unsteered - parent "
              "unsteered) / (parent steered - parent unsteered). Tau: the collecting verifier's Kendall tau with "
-             "the privileged lookahead on the decisions it collected (audited collections only); verifier "
+             "the privileged lookahead on the decisions it collected (a collection is audited by replay when "
+             "the next round starts, so the last round's is blank until then); verifier "
              "efficiency: the share of the lookahead's headroom over a random pick that its choices took there.",
              ""]  # fmt: skip
     if plot:

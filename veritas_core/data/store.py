@@ -1,4 +1,4 @@
-"""The episode store: two Delta Lake tables of Parquet files (`episodes`, `steps`) under one folder.
+"""The episode store: Delta Lake tables of Parquet files (`episodes`, `steps`, `audits`) under one folder.
 
 - Every write is one atomic Delta commit per table. Steps are committed first, then the episode rows that refer
   to them (with the steps table version they landed in): an episode is in the store exactly when its row is in
@@ -6,6 +6,11 @@
 - The store version is the `episodes` table's Delta version; `EpisodeStore(path).episodes(version=v)` reads the
   store as it was (time travel), and `steps(...)` for those episodes reads the steps table at the version they
   were committed in.
+- `audits` holds the privileged lookahead's potentials of episodes that ran unaudited and were audited later by
+  deterministic replay (veritas_core/steering/replay_audit.py): one row per decision. `steps(...)` fills a step's
+  null `oracle` from it, so every reader of the labels sees an episode audited at collection and one audited by
+  replay alike. An audit row is a fact about its episode (the replay reproduces it step for step, or refuses), so
+  it is read at the latest version whatever store version the steps are read at.
 - Any Delta or Parquet reader works: DuckDB (`delta_scan`), Polars (`pl.read_delta`), HF `datasets`
   (`Dataset.from_parquet(store.parquet_files("episodes"))`).
 
@@ -44,6 +49,10 @@ STEP_SCHEMA = pa.schema([
     # audit only: the privileged lookahead's potential of each candidate (null when not audited)
     ("oracle", pa.list_(pa.float64())),
 ])  # fmt: skip
+AUDIT_SCHEMA = pa.schema([
+    ("episode_id", pa.string()), ("decision", pa.int32()), ("oracle", pa.list_(pa.float64())),
+    ("method", pa.string()),  # how the potentials were obtained: "replay" (deterministic re-simulation)
+])  # fmt: skip
 
 
 class StoreError(RuntimeError):
@@ -77,6 +86,7 @@ class EpisodeStore:
         self.root = Path(root)
         self.episodes_path = self.root / "episodes"
         self.steps_path = self.root / "steps"
+        self.audits_path = self.root / "audits"
 
     def exists(self) -> bool:
         """True once the first commit is in the log. delta-rs creates `_delta_log/` and writes the first commit
@@ -162,7 +172,9 @@ class EpisodeStore:
         steps_version = max(episodes.column("steps_version").to_pylist(), default=None)
         schema = STEP_SCHEMA
         if columns is not None:
-            schema = pa.schema([f for f in STEP_SCHEMA if f.name in {"episode_id", "t", *columns}])
+            # the audits are joined on (episode, decision): read the decision whenever the labels are asked for
+            joined = {"decision"} if "oracle" in columns else set()
+            schema = pa.schema([f for f in STEP_SCHEMA if f.name in {"episode_id", "t", *columns, *joined}])
         if not wanted:
             return schema.empty_table()
         # Filter in the reader, never after: the steps table holds every camera frame of every episode (GBs once
@@ -172,13 +184,66 @@ class EpisodeStore:
         wanted_filter = [("episode_id", "in", sorted(set(wanted)))]
         table = delta.to_pyarrow_table(columns=_present(delta, schema.names), filters=wanted_filter,
                                        engine="datafusion")  # fmt: skip
-        return _as_schema(table, schema).sort_by([("episode_id", "ascending"), ("t", "ascending")])
+        table = _as_schema(table, schema).sort_by([("episode_id", "ascending"), ("t", "ascending")])
+        return self._with_audits(table) if "oracle" in schema.names else table
+
+    def append_audits(self, rows: list[dict]) -> int | None:
+        """Commit audit rows (AUDIT_SCHEMA) of episodes not audited yet; rows of an episode already audited are
+        left out, so a replay killed and run again never labels a decision twice. Returns the audits table's
+        version (None when nothing was new)."""
+        from deltalake import DeltaTable, write_deltalake
+
+        with exclusive(self.root / ".locks" / "append.lock"):
+            done = self.audited_ids({r["episode_id"] for r in rows})
+            fresh = [{name: r.get(name) for name in AUDIT_SCHEMA.names} for r in rows if r["episode_id"] not in done]
+            if not fresh:
+                return None
+            write_deltalake(str(self.audits_path), pa.Table.from_pylist(fresh, schema=AUDIT_SCHEMA), mode="append")
+            return DeltaTable(str(self.audits_path)).version()
+
+    def audits(self, episode_ids: list[str] | set[str] | None = None) -> pa.Table:
+        """Audit rows (all, or of the given episodes), empty when nothing was ever audited by replay."""
+        from deltalake import DeltaTable
+
+        if not DeltaTable.is_deltatable(str(self.audits_path)):
+            return AUDIT_SCHEMA.empty_table()
+        delta = DeltaTable(str(self.audits_path))
+        filters = None if episode_ids is None else [("episode_id", "in", sorted(set(episode_ids)))]
+        if filters is not None and not filters[0][2]:
+            return AUDIT_SCHEMA.empty_table()
+        return _as_schema(delta.to_pyarrow_table(filters=filters, engine="datafusion"), AUDIT_SCHEMA)
+
+    def audited_ids(self, episode_ids: list[str] | set[str] | None = None) -> set[str]:
+        """The episodes (of those given) that the audits table labels."""
+        return set(self.audits(episode_ids).column("episode_id").to_pylist())
+
+    def _with_audits(self, table: pa.Table) -> pa.Table:
+        """`table` (step rows with `decision` and `oracle`) with each null oracle filled from the audits table."""
+        oracle = table.column("oracle").to_pylist()
+        missing = {e for e, o in zip(table.column("episode_id").to_pylist(), oracle, strict=True) if o is None}
+        if not missing:
+            return table
+        audited = {(r["episode_id"], r["decision"]): r["oracle"] for r in self.audits(missing).to_pylist()}
+        if not audited:
+            return table
+        keys = zip(table.column("episode_id").to_pylist(), table.column("decision").to_pylist(), strict=True)
+        filled = [o if o is not None else audited.get(key) for o, key in zip(oracle, keys, strict=True)]
+        index = table.schema.get_field_index("oracle")
+        return table.set_column(index, "oracle", pa.array(filled, pa.list_(pa.float64())))
 
     def parquet_files(self, table: str = "episodes", version: int | None = None) -> list[str]:
         from deltalake import DeltaTable
 
         path = self.episodes_path if table == "episodes" else self.steps_path
         return DeltaTable(str(path), version=version).file_uris()
+
+
+def audited_ids(store, rows: list[dict]) -> set[str]:
+    """Ids of the episode rows whose decisions carry the lookahead's labels: audited at collection (they spent
+    audit time) or by replay since (the audits table)."""
+    inline = {r["episode_id"] for r in rows if (r.get("audit_s") or 0) > 0}
+    rest = {r["episode_id"] for r in rows} - inline
+    return inline | (store.audited_ids(rest) if rest else set())
 
 
 def batch_rows(store, batch_ids: list[str], version: int | None = None) -> list[dict]:

@@ -26,7 +26,7 @@ from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.data.export import export_lerobot, mix_with_pretraining
 from veritas_core.data.lerobot_io import IMAGE_KEY
 from veritas_core.data.selection import load_selection, select_episodes
-from veritas_core.data.store import EpisodeStore, batch_rows
+from veritas_core.data.store import EpisodeStore, audited_ids, batch_rows
 from veritas_core.dataset_format import OBS_ENV_STATE
 from veritas_core.envs.registry import suite_camera
 from veritas_core.generators.features import FeatureEncoder
@@ -344,6 +344,24 @@ def collection_audit(store_root: str, store_version: int, batch_ids: list[str]) 
     return {k: metrics[k] for k in kept}
 
 
+def audit_by_replay(config: ExperimentConfig, store_root: str, store_version: int, batch_ids: list[str],
+                    workers: int = 0, on_progress=None) -> dict:  # fmt: skip
+    """Label the batches' unaudited episodes with the lookahead's potentials by deterministic replay
+    (steering/replay_audit.py): what a round collected unaudited, audited when a later round first reads it.
+    `audit_id` names the labels (None when every episode was audited at collection, so that reading them keys
+    nothing new)."""
+    from veritas_core.steering.replay_audit import replay_audit
+
+    store = EpisodeStore(store_root)
+    rows = batch_rows(store, batch_ids, store_version)
+    replayed = replay_audit(store, rows, store_version, image_size=config.sim.image_size, workers=workers,
+                            on_progress=on_progress)  # fmt: skip
+    inline = sum(1 for r in rows if (r.get("audit_s") or 0) > 0)
+    audit_id = None if inline == len(rows) else content_hash({"batches": sorted(batch_ids), "version": store_version,
+                                                               "method": "replay"})  # fmt: skip
+    return replayed | {"audit_id": audit_id, "audited_at_collection": inline}
+
+
 def learned_from_store(config: ExperimentConfig, checkpoint: str | Path, root: Path) -> dict | None:
     """A model of the config's learned verifier trained on the labels the store already holds for `checkpoint`:
     its collection episodes (the audited ones, for a verifier that learns from simulator labels). What `veritas
@@ -357,9 +375,14 @@ def learned_from_store(config: ExperimentConfig, checkpoint: str | Path, root: P
     if not store.exists():
         return None
     wanted = checkpoint_id(checkpoint)
-    rows = [r for r in store.episodes(frames=False).to_pylist()
-            if r["split"] == "train" and r["checkpoint_id"] == wanted and r["batch_id"]
-            and (not cls.sim_labels or (r.get("audit_s") or 0) > 0)]  # fmt: skip
+    rows = [
+        r
+        for r in store.episodes(frames=False).to_pylist()
+        if r["split"] == "train" and r["checkpoint_id"] == wanted and r["batch_id"]
+    ]
+    if cls.sim_labels:  # labelled at collection or by replay since
+        audited = audited_ids(store, rows)
+        rows = [r for r in rows if r["episode_id"] in audited]
     if not rows:
         return None
     batches = sorted({r["batch_id"] for r in rows})

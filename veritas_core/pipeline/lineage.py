@@ -225,8 +225,8 @@ def lineage_rows(manifest: dict) -> list[dict]:
     (Kendall tau against the privileged lookahead, when the collection was audited), distillation efficiency
     (fine-tuned unsteered - parent unsteered) / (parent steered - parent unsteered), and each phase's wall time."""
     rows = []
-    for entry in manifest["rounds"]:
-        summary = json.loads(Path(entry["summary"]).read_text())
+    summaries = [json.loads(Path(entry["summary"]).read_text()) for entry in manifest["rounds"]]
+    for i, (entry, summary) in enumerate(zip(manifest["rounds"], summaries, strict=True)):
         table = summary["eval"]
         if not rows:
             rows.append({"round": 0, "checkpoint": checkpoint_id(entry["checkpoint_in"]),
@@ -238,7 +238,10 @@ def lineage_rows(manifest: dict) -> list[dict]:
         efficiency = None
         if unsteered and parent_u and parent_s and parent_s["rate"] > parent_u["rate"]:  # else nothing to distil
             efficiency = (unsteered["rate"] - parent_u["rate"]) / (parent_s["rate"] - parent_u["rate"])
-        audit = summary.get("collection_audit") or {}
+        # audited while it collected (older rounds), or by replay when the next round started (None until then)
+        audit = summary.get("collection_audit") or (
+            (summaries[i + 1].get("earlier_collection_audit") or {}) if i + 1 < len(summaries) else {}
+        )
         learned = summary.get("learned_verifier") or {}
         rows.append({
             "round": entry["round"], "checkpoint": checkpoint_id(summary["checkpoint_out"]),

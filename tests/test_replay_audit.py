@@ -1,0 +1,92 @@
+"""The audit by deterministic replay: a collection run unaudited, labelled later, carries the labels an audit
+while it ran would have logged, and the store's readers find them."""
+
+from __future__ import annotations
+
+import copy
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from decoys import ExpertAmongDecoys
+
+from veritas_core.steering.episode import EpisodeSpec, run_steered_episode
+
+
+@pytest.fixture(scope="module")
+def env():
+    from veritas_core.envs.tabletop.env import TabletopEnv
+
+    e = TabletopEnv("carrot_on_plate", image_size=128)
+    yield e
+    e.close()
+
+
+def episode(env, audit: bool, layout: int = 0):
+    from veritas_core.planning.planners import OfflinePlanner
+    from veritas_core.verifiers import make_verifier
+
+    spec = EpisodeSpec("carrot_on_plate", layout, None, sample_seed=layout)
+    return run_steered_episode(env, ExpertAmongDecoys(env), make_verifier("veritas", depth_aware=True),
+                               OfflinePlanner(), spec, n=4, exec_horizon=1, audit=audit,
+                               meta={"batch_id": f"b{int(audit)}"})  # fmt: skip
+
+
+def test_a_replay_labels_every_decision_as_the_audit_while_collecting_did(env, tmp_path):
+    from veritas_core.data.store import EpisodeStore, audited_ids
+    from veritas_core.steering.replay_audit import replay_audit
+
+    inline, plain = episode(env, audit=True), episode(env, audit=False)
+    # the audit never changes a choice: the same actions, the same outcome
+    assert [s["action"] for s in inline.steps] == [s["action"] for s in plain.steps]
+    assert plain.episode["success"] and plain.episode["audit_s"] == 0
+    store = EpisodeStore(tmp_path / "store")
+    version = store.append([inline, plain], round=1, split="train")
+    rows = store.episodes(frames=False).to_pylist()
+    plain_id = plain.episode["episode_id"]
+    assert audited_ids(store, rows) == {inline.episode["episode_id"]}
+    assert all(s["oracle"] is None for s in store.steps([plain_id], columns=["oracle"]).to_pylist())
+
+    result = replay_audit(store, rows, version, image_size=128)
+    assert result["replayed"] == 1 and result["decisions"] == plain.episode["decisions"]
+    assert audited_ids(store, rows) == {r["episode_id"] for r in rows}
+    replayed = store.steps([plain_id], columns=["oracle"]).to_pylist()  # every step row of a decision, as inline
+    assert [s["oracle"] for s in replayed] == [s["oracle"] for s in inline.steps]
+    assert replayed[0]["decision"] == 0  # the join's column is read with the labels
+    # a second replay finds nothing to do, and labels are never written twice
+    assert replay_audit(store, rows, version, image_size=128)["replayed"] == 0
+    assert store.append_audits([{"episode_id": plain_id, "decision": 0, "oracle": [0.0] * 4}]) is None
+    assert len(store.audits([plain_id])) == plain.episode["decisions"]
+    # readers that never ask for the labels read no audits (and no decision column they did not ask for)
+    assert store.steps([plain_id], columns=["action"]).column_names == ["episode_id", "t", "action"]
+
+
+def test_a_replay_that_leaves_the_logged_states_refuses(env):
+    from veritas_core.envs.tabletop.env import TabletopEnv
+    from veritas_core.steering.replay_audit import ReplayDiverged, replay_audit_episode
+
+    record = episode(env, audit=False, layout=3)
+    steps = copy.deepcopy(record.steps)
+    steps[1]["action"] = (np.asarray(steps[1]["action"]) + np.array([0.02, 0, 0, 0, 0, 0, 0])).tolist()
+    shadow = TabletopEnv("carrot_on_plate", image_size=128, render=False)
+    try:
+        assert len(replay_audit_episode(shadow, record.episode, record.steps)) == record.episode["decisions"]
+        with pytest.raises(ReplayDiverged, match=r"at step 2 \(proprioception off by"):
+            replay_audit_episode(shadow, record.episode, steps)
+        lied = record.episode | {"success": not record.episode["success"]}
+        with pytest.raises(ReplayDiverged, match="logged success"):
+            replay_audit_episode(shadow, lied, record.steps)
+    finally:
+        shadow.close()
+
+
+def test_a_parameter_added_later_keys_nothing_while_it_is_left_at_none():
+    """train-verifier and audit-collection took `audits` after their results were keyed: a call without replay
+    audits keeps the key (and the cached model) it had; one with them is keyed on them."""
+    from tasks.steps import content_key
+
+    context = SimpleNamespace(task=SimpleNamespace(name="train-verifier"))
+    before = {"verifier": "counterfactual", "store": "/s", "store_version": 3, "batch_ids": ["a"], "options": None}
+    assert content_key(context, before | {"audits": None}) == content_key(context, before)
+    assert content_key(context, before | {"audits": ["x"]}) != content_key(context, before)
+    assert content_key(context, before | {"options": {}}) != content_key(context, before)  # only listed ones
