@@ -33,7 +33,7 @@ def episode(env, audit: bool, layout: int = 0):
 
 
 def test_a_replay_labels_every_decision_as_the_audit_while_collecting_did(env, tmp_path):
-    from veritas_core.data.store import EpisodeStore, audited_ids
+    from veritas_core.data.store import EpisodeStore, Store, audited_ids
     from veritas_core.steering.replay_audit import replay_audit
 
     inline, plain = episode(env, audit=True), episode(env, audit=False)
@@ -41,6 +41,7 @@ def test_a_replay_labels_every_decision_as_the_audit_while_collecting_did(env, t
     assert [s["action"] for s in inline.steps] == [s["action"] for s in plain.steps]
     assert plain.episode["success"] and plain.episode["audit_s"] == 0
     store = EpisodeStore(tmp_path / "store")
+    assert isinstance(store, Store)  # the protocol the pipeline reads and writes through
     version = store.append([inline, plain], round=1, split="train")
     rows = store.episodes(frames=False).to_pylist()
     plain_id = plain.episode["episode_id"]

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import pyarrow as pa
 
@@ -59,6 +60,33 @@ class StoreError(RuntimeError):
     pass
 
 
+@runtime_checkable
+class Store(Protocol):
+    """What the pipeline reads and writes episodes through (EpisodeStore is the Delta Lake one): whole episodes
+    appended atomically under a new version, read back as they were at any version."""
+
+    root: Path
+
+    def exists(self) -> bool: ...
+
+    def version(self) -> int | None: ...
+
+    def append(self, records: list, **columns) -> int:
+        """Commit whole episodes (`steering.EpisodeRecord`s), `columns` filling the fields they lack; the version."""
+        ...
+
+    def episodes(self, version: int | None = None, *, frames: bool = True) -> pa.Table: ...
+
+    def steps(self, episode_ids: list[str] | None = None, version: int | None = None,
+              columns: list[str] | None = None) -> pa.Table: ...  # fmt: skip
+
+    def append_audits(self, rows: list[dict]) -> int | None:
+        """Commit audit-by-replay labels of episodes not labelled yet (AUDIT_SCHEMA rows)."""
+        ...
+
+    def audited_ids(self, episode_ids: list[str] | set[str] | None = None) -> set[str]: ...
+
+
 def _as_schema(table: pa.Table, schema: pa.Schema) -> pa.Table:
     """The table in the declared types (Delta's datafusion reader returns string_view / binary_view columns);
     columns added to the schema after a store was written read as nulls in its older rows."""
@@ -80,7 +108,7 @@ def _is_commit(name: str) -> bool:
 
 
 class EpisodeStore:
-    """Protocol-sized: `append(records, **columns) -> version`, `episodes(version)`, `steps(ids, version)`."""
+    """The `Store` on Delta Lake (the module docstring)."""
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
