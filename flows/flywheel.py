@@ -285,10 +285,15 @@ def round_code(experiment: ExperimentConfig) -> dict:
     only while these are unchanged, so that walking it is all Cached and never recomputes it under other code."""
     verifier = experiment.verifier.name
     steps = {step: versions.code_version(step) for step in versions.DECLARED_STEPS} | code_versions.ROUND_KEY_FIXED
-    return {"steps": steps,
+    code = {"steps": steps,
             "rollouts": sorted({versions.rollout_code(verifier), versions.rollout_code(verifier, audit=True),
                                 versions.rollout_code("first_sample"),
                                 versions.rollout_code("first_sample", audit=True)})}  # fmt: skip
+    if verifier_class(verifier).sim_labels:
+        # Since 2026-12-22 a sim-labelled round collects unaudited (audited by replay in the next round): other
+        # batches than the rounds recorded before ran, so those are kept as recorded rather than walked again
+        code["collection_audit"] = "replay"
+    return code
 
 
 @flow(name="flywheel", flow_run_name=named_after("flywheel"))

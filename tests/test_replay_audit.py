@@ -91,3 +91,17 @@ def test_a_parameter_added_later_keys_nothing_while_it_is_left_at_none():
     assert content_key(context, before | {"audits": None}) == content_key(context, before)
     assert content_key(context, before | {"audits": ["x"]}) != content_key(context, before)
     assert content_key(context, before | {"options": {}}) != content_key(context, before)  # only listed ones
+
+
+def test_rounds_recorded_when_collections_were_audited_inline_are_kept_as_recorded():
+    """A sim-labelled round now runs other batches (its collection unaudited): its key moves, so a lineage whose
+    rounds collected audited keeps them as recorded instead of walking them again into other rounds. A lineage
+    collecting with any other verifier ran the same batches before and after: its keys stay."""
+    from flows.flywheel import round_code
+    from veritas_core.config import ExperimentConfig
+
+    def code(verifier: str) -> dict:
+        return round_code(ExperimentConfig.model_validate({"name": "q", "verifier": {"name": verifier}}))
+
+    assert code("counterfactual")["collection_audit"] == "replay"
+    assert "collection_audit" not in code("veritas") and "collection_audit" not in code("foresight")
