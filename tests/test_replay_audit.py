@@ -105,3 +105,18 @@ def test_rounds_recorded_when_collections_were_audited_inline_are_kept_as_record
 
     assert code("counterfactual")["collection_audit"] == "replay"
     assert "collection_audit" not in code("veritas") and "collection_audit" not in code("foresight")
+
+
+def test_an_analysis_of_a_collection_not_audited_yet_says_so():
+    """label-scaling and the input ceiling read ROUND:VERIFIER collections' labels: a round's collection with none
+    yet (the last round's, until the next round replays it) is named, not read as no episodes."""
+    from veritas_core.analysis.analyses import audited_collection
+    from veritas_core.analysis.registry import AnalysisError
+
+    row = {"checkpoint_id": "pt-1", "split": "train", "verifier": "counterfactual"}
+    rows = [row | {"episode_id": "a", "round": 1, "audited": True}, row | {"episode_id": "b", "round": 2,
+                                                                            "audited": False}]  # fmt: skip
+    assert audited_collection(rows, "pt-1", "1:counterfactual") == ["a"]
+    with pytest.raises(AnalysisError, match="2:counterfactual: 1 collection episodes of pt-1, none audited yet"):
+        audited_collection(rows, "pt-1", "1:counterfactual+2:counterfactual")
+    assert audited_collection(rows, "pt-1", "3:counterfactual") == []  # nothing collected: nothing to say

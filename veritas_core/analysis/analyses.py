@@ -31,15 +31,14 @@ def audited_collection(rows: list[dict], checkpoint: str, spec: str) -> list[str
     ids = []
     for part in spec.split("+"):
         round_k, _, verifier = part.partition(":")
-        ids += sorted(
-            r["episode_id"]
-            for r in rows
-            if r["checkpoint_id"] == checkpoint
-            and r["split"] == "train"
-            and r["round"] == int(round_k)
-            and r["verifier"] == verifier
-            and r["audited"]
-        )
+        mine = [r for r in rows if r["checkpoint_id"] == checkpoint and r["split"] == "train"
+                and r["round"] == int(round_k) and r["verifier"] == verifier]  # fmt: skip
+        if mine and not any(r["audited"] for r in mine):
+            raise AnalysisError(
+                f"{part}: {len(mine)} collection episodes of {checkpoint}, none audited yet "
+                "(a round's collection is audited by replay when the next round starts)"
+            )
+        ids += sorted(r["episode_id"] for r in mine if r["audited"])
     return ids[::2] if half else ids
 
 
