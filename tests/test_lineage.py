@@ -377,3 +377,12 @@ def test_a_lineage_summary_names_the_command_that_builds_it_to_its_last_round():
     experiment = {"round": 2, "command": "veritas experiment run rounds -c configs/generalist.yaml"}
     assert rebuild_command(experiment) == experiment["command"]
     assert rebuild_command({}) == "veritas flywheel"
+    # the command a round records names a lineage given by --lineage (the demo's among them), or its rebuild
+    # would build the config's default lineage instead
+    from pathlib import Path
+
+    from flows.cli.runs import flywheel_command
+
+    recorded = flywheel_command(Path("configs/quickstart.yaml"), ["seed=1"], "quickstart-demo-5caff4fd")
+    assert recorded == "veritas flywheel -c configs/quickstart.yaml --set seed=1 --lineage quickstart-demo-5caff4fd"
+    assert flywheel_command(Path("c.yaml"), None, None) == "veritas flywheel -c c.yaml"

@@ -79,6 +79,15 @@ def _print_round(report: str) -> None:
     console.print(f"  store       {summary['store']} (version {summary['store_version']})", highlight=False)
 
 
+def flywheel_command(config: Path, set_: list[str] | None, lineage: str | None) -> str:
+    """The `veritas flywheel` command a lineage's rounds record (without --until/--add: the lineage's summary adds
+    --until K, veritas_core/analysis/lineage_report.py rebuild_command), with --lineage when one was named."""
+    import shlex
+
+    return " ".join(["veritas flywheel -c", shlex.quote(str(config)), *(f"--set {shlex.quote(o)}" for o in set_ or []),
+                     *([f"--lineage {shlex.quote(lineage)}"] if lineage else [])])  # fmt: skip
+
+
 def _run_flywheel(experiment, command: str = "", **lineage) -> dict:
     api = _prefect_server()
     from flows.flywheel import flywheel as flywheel_flow
@@ -119,15 +128,11 @@ def flywheel(
     """The flywheel as Prefect flows (Algorithm 1): steered rollouts -> success filter -> LeRobot dataset -> BC
     fine-tune -> evaluation -> report, every step cached across runs. Each run continues the config's lineage:
     finished rounds are kept, new rounds fine-tune the last one's checkpoint (`veritas rounds` shows them)."""
-    import shlex
-
     if until is not None and add is not None:
         typer.echo("error: --until and --add both say how far to go: give one", err=True)
         raise typer.Exit(2)
     experiment = _load_or_exit(config, set_)
-    command = " ".join(
-        ["veritas flywheel -c", shlex.quote(str(config)), *(f"--set {shlex.quote(o)}" for o in set_ or [])]
-    )
+    command = flywheel_command(config, set_, lineage)
     result = _run_flywheel(experiment, command, until=until, add=add, lineage=lineage,
                            allow_config_change=allow_config_change)  # fmt: skip
     if json_out:
@@ -275,7 +280,8 @@ def demo(config: ConfigPath = Path("configs/quickstart.yaml"), set_: SetOption =
     # The demo shows what this config does: a lineage named by it, so a changed quickstart (a new release) runs
     # its own round instead of refusing to continue one built under the old config; `veritas flywheel` continues.
     name = lineage_named_by_config(experiment, "demo")
-    result = _run_flywheel(experiment, lineage=name)
+    # recorded as the command that builds the same round, so the lineage's summary names one that rebuilds it
+    result = _run_flywheel(experiment, flywheel_command(config, set_, name), lineage=name)
     for r in result["rounds"]:
         _print_round(r["report"])
     console.print(f"\nLineage {name}: `veritas rounds -c {config} --lineage {name}` prints it round by round; "
