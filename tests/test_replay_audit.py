@@ -33,7 +33,7 @@ def episode(env, audit: bool, layout: int = 0):
 
 
 def test_a_replay_labels_every_decision_as_the_audit_while_collecting_did(env, tmp_path):
-    from veritas_core.data.store import EpisodeStore, Store, audited_ids
+    from veritas_core.data.store import EpisodeStore, Store, labelled_ids
     from veritas_core.steering.replay_audit import replay_audit
 
     inline, plain = episode(env, audit=True), episode(env, audit=False)
@@ -45,12 +45,12 @@ def test_a_replay_labels_every_decision_as_the_audit_while_collecting_did(env, t
     version = store.append([inline, plain], round=1, split="train")
     rows = store.episodes(frames=False).to_pylist()
     plain_id = plain.episode["episode_id"]
-    assert audited_ids(store, rows) == {inline.episode["episode_id"]}
+    assert labelled_ids(store, rows) == {inline.episode["episode_id"]}
     assert all(s["oracle"] is None for s in store.steps([plain_id], columns=["oracle"]).to_pylist())
 
     result = replay_audit(store, rows, version, image_size=128)
     assert result["replayed"] == 1 and result["decisions"] == plain.episode["decisions"]
-    assert audited_ids(store, rows) == {r["episode_id"] for r in rows}
+    assert labelled_ids(store, rows) == {r["episode_id"] for r in rows}
     replayed = store.steps([plain_id], columns=["oracle"]).to_pylist()  # every step row of a decision, as inline
     assert [s["oracle"] for s in replayed] == [s["oracle"] for s in inline.steps]
     assert replayed[0]["decision"] == 0  # the join's column is read with the labels

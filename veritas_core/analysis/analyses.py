@@ -43,11 +43,11 @@ def audited_collection(rows: list[dict], checkpoint: str, spec: str) -> list[str
 
 
 def _collection_rows(context) -> list[dict]:
-    from veritas_core.data.store import audited_ids
+    from veritas_core.data.store import labelled_ids
 
     columns = ["episode_id", "checkpoint_id", "verifier", "split", "audit_s", "round"]
     rows = context.store.episodes(context.version, frames=False).select(columns).to_pylist()
-    audited = audited_ids(context.store, rows)  # at collection or by replay since
+    audited = labelled_ids(context.store, rows)  # at collection or by replay since
     return [r | {"audited": r["episode_id"] in audited} for r in rows]
 
 

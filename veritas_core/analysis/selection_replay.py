@@ -47,7 +47,7 @@ from dataclasses import replace
 import numpy as np
 
 from veritas_core.analysis.audit import kendall_tau_b, replay_scores
-from veritas_core.data.store import audited_ids
+from veritas_core.data.store import labelled_ids
 from veritas_core.envs.tabletop.potential import stage_of
 from veritas_core.verifiers import make_verifier
 from veritas_core.verifiers.counterfactual import (
@@ -240,7 +240,7 @@ def steered_episodes(store, model: str, checkpoint: str | None = None, split: st
     optionally of one checkpoint id, one split (`test`, `eval` for the development layouts) and some batches."""
     rows = store.episodes(version, frames=False).select(
         ["episode_id", "batch_id", "checkpoint_id", "verifier_params", "split", "audit_s"]).to_pylist()  # fmt: skip
-    audited = audited_ids(store, rows)  # at collection or by replay since
+    audited = labelled_ids(store, rows)  # at collection or by replay since
     return [r["episode_id"] for r in rows
             if model in (r["verifier_params"] or "") and r["episode_id"] in audited
             and (checkpoint is None or r["checkpoint_id"] == checkpoint) and (split is None or r["split"] == split)

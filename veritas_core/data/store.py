@@ -266,7 +266,7 @@ class EpisodeStore:
         return DeltaTable(str(path), version=version).file_uris()
 
 
-def audited_ids(store, rows: list[dict]) -> set[str]:
+def labelled_ids(store, rows: list[dict]) -> set[str]:
     """Ids of the episode rows whose decisions carry the lookahead's labels: audited at collection (they spent
     audit time) or by replay since (the audits table)."""
     inline = {r["episode_id"] for r in rows if (r.get("audit_s") or 0) > 0}

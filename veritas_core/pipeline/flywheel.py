@@ -26,7 +26,7 @@ from veritas_core.config import ExperimentConfig, config_hash
 from veritas_core.data.export import export_lerobot, mix_with_pretraining
 from veritas_core.data.lerobot_io import IMAGE_KEY
 from veritas_core.data.selection import load_selection, select_episodes
-from veritas_core.data.store import EpisodeStore, audited_ids, batch_rows
+from veritas_core.data.store import EpisodeStore, batch_rows, labelled_ids
 from veritas_core.dataset_format import OBS_ENV_STATE
 from veritas_core.envs.registry import suite_camera
 from veritas_core.generators.features import FeatureEncoder
@@ -356,10 +356,10 @@ def audit_by_replay(config: ExperimentConfig, store_root: str, store_version: in
     rows = batch_rows(store, batch_ids, store_version)
     replayed = replay_audit(store, rows, store_version, image_size=config.sim.image_size, workers=workers,
                             on_progress=on_progress)  # fmt: skip
-    inline = sum(1 for r in rows if (r.get("audit_s") or 0) > 0)
-    audit_id = None if inline == len(rows) else content_hash({"batches": sorted(batch_ids), "version": store_version,
-                                                               "method": "replay"})  # fmt: skip
-    return replayed | {"audit_id": audit_id, "audited_at_collection": inline}
+    by_replay = store.audited_ids({r["episode_id"] for r in rows})  # now or by an earlier replay
+    audit_id = content_hash({"batches": sorted(batch_ids), "version": store_version, "method": "replay"}) \
+        if by_replay else None  # fmt: skip
+    return replayed | {"audit_id": audit_id, "audited_at_collection": len(rows) - len(by_replay)}
 
 
 def learned_from_store(config: ExperimentConfig, checkpoint: str | Path, root: Path) -> dict | None:
@@ -381,7 +381,7 @@ def learned_from_store(config: ExperimentConfig, checkpoint: str | Path, root: P
         if r["split"] == "train" and r["checkpoint_id"] == wanted and r["batch_id"]
     ]
     if cls.sim_labels:  # labelled at collection or by replay since
-        audited = audited_ids(store, rows)
+        audited = labelled_ids(store, rows)
         rows = [r for r in rows if r["episode_id"] in audited]
     if not rows:
         return None

@@ -76,9 +76,9 @@ def replay_job(task: str, image_size: int, episodes: list[dict], steps: dict[str
 
 def unaudited(store, rows: list[dict]) -> list[dict]:
     """The episode rows that carry no audit: not audited at collection (no audit time) nor by replay since."""
-    from veritas_core.data.store import audited_ids
+    from veritas_core.data.store import labelled_ids
 
-    done = audited_ids(store, rows)
+    done = labelled_ids(store, rows)
     return [r for r in rows if r["episode_id"] not in done]
 
 
