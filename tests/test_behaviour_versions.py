@@ -26,6 +26,12 @@ PLAIN = {"first_sample": ("first_sample", {}), "random": ("random", {"seed": 3})
          "veritas": ("veritas", {}), "veritas-informative": ("veritas", {"preset": "informative"}),
          "vlm_constraints": ("vlm_constraints", {}), "oracle_lookahead": ("oracle_lookahead", {})}  # fmt: skip
 LEARNED = ("counterfactual", "foresight", "vgps", "robomonkey")
+# Tensors a model's loss leaves undetermined, kept out of its fingerprint. The counterfactual student's ranking loss
+# is unchanged by adding a constant to one decision's scores, so its output biases get no gradient but rounding
+# noise, which Adam scales into whole steps, and its hidden biases nearly none where a unit is on for every
+# candidate of a decision: on an AMD EPYC box they came out up to 18% apart from an Intel one's, every weight
+# matrix within 1e-5. The weights still fingerprint its training.
+UNDETERMINED = {"counterfactual": ".bias"}
 
 
 def batch_fingerprint(store, episode_ids: list[str]) -> dict[str, float]:
@@ -43,8 +49,9 @@ def batch_fingerprint(store, episode_ids: list[str]) -> dict[str, float]:
     return out
 
 
-def model_fingerprint(path: Path) -> dict[str, float]:
-    """Projections of every tensor a learned verifier's file holds."""
+def model_fingerprint(path: Path, undetermined: str | None = None) -> dict[str, float]:
+    """Projections of every tensor a learned verifier's file holds (but those whose names end with
+    `undetermined`)."""
     import torch
 
     payload = torch.load(path, map_location="cpu", weights_only=False)
@@ -52,6 +59,8 @@ def model_fingerprint(path: Path) -> dict[str, float]:
 
     def walk(prefix: str, value) -> None:
         if isinstance(value, torch.Tensor):
+            if undetermined and prefix.endswith(undetermined):
+                return
             out[prefix] = round(fingerprints.projection(prefix, value.detach().double().numpy()), 8)
         elif isinstance(value, dict):
             for key in sorted(value, key=str):
@@ -124,7 +133,8 @@ def behaviour(tiny_pretrain, tmp_path_factory):
         "robomonkey": fit_scorer_from_dataset(pretrained.dataset, encoder, root, ScorerSettings(steps=20, hidden=32)),
     }
     for kind, path in models.items():
-        out[f"model-{kind}"] = ({"model": code_versions.MODEL_VERSIONS[kind]}, model_fingerprint(path), 0.0)
+        fingerprint = model_fingerprint(path, UNDETERMINED.get(kind))
+        out[f"model-{kind}"] = ({"model": code_versions.MODEL_VERSIONS[kind]}, fingerprint, 0.0)
         steer(kind, kind, {"model": str(path)}, collection_episodes("stack_cube", 1, 720_000))
 
     steps = store.steps(audited, columns=["episode_id", "decision", "chosen", "scores", "oracle"]).to_pylist()
