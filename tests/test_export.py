@@ -622,3 +622,36 @@ def test_bench_export_measures_what_frames_cost_beside_a_frameless_dataset(tiny_
     assert set(report["modes"]) == {"none", "image", "video"} and report["modes"]["none"]["episodes"] == 2
     assert len({m["frames"] for m in report["modes"].values()}) == 1  # the same frames, three ways
     assert report["ratios_over_none"]["image"]["disk"] > 1 and report["ratios_over_none"]["video"]["disk"] > 1
+
+
+def test_a_fine_tune_with_ema_is_its_own_checkpoint_and_says_so_to_lerobot_train(tiny_pretrain, tiny_store, tmp_path):
+    """finetune.ema_decay reaches lerobot-train as --policy.ema_decay, keys the fine-tune only when set (the
+    fine-tunes made without it keep their ids), and is refused, naming the setting, on a policy without it."""
+    import json
+
+    from veritas_core.data.export import export_lerobot
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.training.finetune import FinetuneInputError, finetune, lineage_of
+
+    root, store = tiny_store
+    base = tiny_pretrain[2].checkpoint
+    dataset = export_lerobot(store, every_episode(store), FeatureEncoder.load(base), root)
+    plain = finetune(base, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4)
+    averaged = finetune(base, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4, ema_decay=0.9)
+    assert averaged != plain and "ema_decay" not in lineage_of(plain)["inputs"]
+    record = lineage_of(averaged)
+    assert record["inputs"]["ema_decay"] == 0.9 and "--policy.ema_decay=0.9" in record["lerobot_train_args"]
+    assert json.loads((averaged / "config.json").read_text())["ema_decay"] == 0.9
+    # a fine-tune of the averaged checkpoint without EMA says 0, so the parent's saved setting is not inherited
+    child = finetune(averaged, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4)
+    assert "--policy.ema_decay=0.0" in lineage_of(child)["lerobot_train_args"]
+    assert json.loads((child / "config.json").read_text())["ema_decay"] == 0.0
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    for item in base.iterdir():
+        if item.is_file():
+            (foreign / item.name).write_bytes(item.read_bytes())
+    config = json.loads((foreign / "config.json").read_text())
+    (foreign / "config.json").write_text(json.dumps({**config, "type": "diffusion"}))
+    with pytest.raises(FinetuneInputError, match=r"finetune\.ema_decay is for the embedded veritas_flow"):
+        finetune(foreign, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4, ema_decay=0.9)

@@ -487,3 +487,49 @@ def test_a_checkpoint_trained_on_other_features_is_refused_at_load_naming_them(t
     message = str(err.value)
     assert "observation.state has shape (14,)" in message and "observation.environment_state has shape (99,)" in message
     assert "observation.wrist_force" in message and str(other) in message
+
+
+def test_ema_saves_the_moving_average_started_at_the_loaded_weights_and_trains_on_its_own(tmp_path):
+    """ema_decay: lerobot-train's `policy.update()` after each optimiser step moves the average; the file saved
+    holds d^3 w0 + (1-d)(d^2 w1 + d w2 + w3) after three steps, and the live weights stay the trained ones."""
+    import torch
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from safetensors.torch import load_file
+
+    from veritas_core.generators.flow_policy.configuration_veritas_flow import VeritasFlowConfig
+    from veritas_core.generators.flow_policy.modeling_veritas_flow import VeritasFlowPolicy
+
+    decay = 0.5
+    config = VeritasFlowConfig(chunk_size=2, n_action_steps=2, hidden_dim=16, num_layers=1, ema_decay=decay)
+    config.input_features = {"observation.state": PolicyFeature(FeatureType.STATE, (3,))}
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
+    torch.manual_seed(0)
+    policy = VeritasFlowPolicy(config)
+    policy.train()
+    optimizer = torch.optim.SGD(policy.parameters(), lr=0.1)
+    batch = {"observation.state": torch.randn(8, 3), "action": torch.randn(8, 2, 2)}
+    snapshots = [{k: v.detach().clone() for k, v in policy.named_parameters()}]
+    for _ in range(3):
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        policy.update()
+        snapshots.append({k: v.detach().clone() for k, v in policy.named_parameters()})
+    policy.save_pretrained(tmp_path)
+    saved = load_file(str(tmp_path / "model.safetensors"))
+    w = snapshots
+    for name in w[0]:
+        expected = decay**3 * w[0][name] + (1 - decay) * (decay**2 * w[1][name] + decay * w[2][name] + w[3][name])
+        assert torch.allclose(saved[name], expected, atol=1e-6), name
+        assert torch.equal(dict(policy.named_parameters())[name].detach(), w[3][name])  # training goes on from its own
+    assert not torch.equal(saved["velocity.0.weight"], w[3]["velocity.0.weight"])
+    plain = VeritasFlowPolicy(VeritasFlowConfig(chunk_size=2, n_action_steps=2, hidden_dim=16, num_layers=1,
+                                                input_features=config.input_features,
+                                                output_features=config.output_features))  # fmt: skip
+    plain.train()
+    plain.forward(batch)
+    plain.update()  # no average without ema_decay: update does nothing, the saved file is the weights
+    assert plain._ema is None
+    with pytest.raises(ValueError, match="ema_decay must be in"):
+        VeritasFlowConfig(ema_decay=1.0)

@@ -187,7 +187,7 @@ def pretrain_key_record(section: Mapping) -> dict:
 # one re-keys no config hash, lineage or cached step that leaves it as it is.
 # evaluate.frames decides no step but the evaluation batches, which carry it in their own ids (rollout_key).
 KEYED_WHEN_SET = (("generator", "features"), ("finetune", "validation_episodes_per_task"), ("finetune", "interpolate"),
-                  ("evaluate", "frames"))  # fmt: skip
+                  ("finetune", "ema_decay"), ("evaluate", "frames"))  # fmt: skip
 
 
 @functools.cache
@@ -351,6 +351,11 @@ class FinetuneConfig(Section):
     interpolate: float = Field(
         1.0, gt=0, le=1, description="the fine-tune's share of the round's weights, the rest its parent's "
         "(weight-space interpolation toward the parent, after training); 1 = the fine-tune as trained",
+    )  # fmt: skip
+    ema_decay: float = Field(
+        0.0, ge=0, lt=1, description="the round's weights are the exponential moving average of the fine-tune's "
+        "over its optimiser steps, started at the parent's (which keeps a share ema_decay ** steps); 0 = the "
+        "weights of the last step. The embedded veritas_flow policy only",
     )  # fmt: skip
     # Model selection on held-out collection layouts (the round's own seed range, never an evaluation or test
     # layout): the ratchet's guard, so a fine-tune that lost what its parent could do is not what the next round

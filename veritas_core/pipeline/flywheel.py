@@ -261,7 +261,7 @@ def finetune(config: ExperimentConfig, checkpoint: str, dataset: str, root: Path
     model = run_finetune(Path(checkpoint), Path(dataset), Path(root), steps=f.steps, lr=f.lr,
                          batch_size=f.batch_size, seed=config.seed, config_hash=config_hash(config),
                          threads=config.runtime.torch_threads, device=resolve_device(f.device),
-                         on_progress=on_progress)  # fmt: skip
+                         ema_decay=f.ema_decay, on_progress=on_progress)  # fmt: skip
     if f.interpolate < 1:  # pulled back toward its parent in weight space (WiSE-FT)
         model = interpolate(Path(checkpoint), model, f.interpolate, Path(root))
     return {"checkpoint": str(model), "parent": str(checkpoint), "dataset": str(dataset)}

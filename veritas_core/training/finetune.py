@@ -175,14 +175,21 @@ def lineage_of(checkpoint: Path) -> dict:
 
 
 def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, batch_size: int, seed: int = 0,
-             config_hash: str | None = None, threads: int = 1, device: str = "cpu",
+             config_hash: str | None = None, threads: int = 1, device: str = "cpu", ema_decay: float = 0.0,
              on_progress=None) -> Path:  # fmt: skip
     """Fine-tune `base` on the exported LeRobot dataset `dataset`; returns the new pretrained_model folder
     (`<root>/checkpoints/ft-<id>/pretrained_model`, reused when the same inputs were trained before).
     `on_progress` gets lerobot-train's steps (see veritas_core.progress); `device` is lerobot-train's (resolved:
-    cpu, cuda, ...)."""
+    cpu, cuda, ...); `ema_decay` > 0 saves the moving average of the weights (a veritas_flow base only)."""
     FinetuneRun = _finetune_run_class()
     base, dataset = Path(base).resolve(), Path(dataset).resolve()
+    if not 0 <= ema_decay < 1:
+        raise FinetuneInputError(f"ema_decay must be in [0, 1), got {ema_decay}")
+    if ema_decay and (base / "config.json").is_file():
+        kind = json.loads((base / "config.json").read_text()).get("type")
+        if kind != "veritas_flow":  # the moving average lives in the embedded policy (its `update` hook)
+            raise FinetuneInputError(f"finetune.ema_decay is for the embedded veritas_flow policy; {base} is a "
+                                     f"{kind!r} checkpoint: set finetune.ema_decay to 0")  # fmt: skip
     check_inputs(base, dataset)
     export = (
         json.loads((dataset / "veritas_export.json").read_text()) if (dataset / "veritas_export.json").is_file() else {}
@@ -197,6 +204,8 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
     if device != "cpu":  # another device computes other weights; the CPU's ids stay as they were
         inputs["device"] = device
     base_config = json.loads((base / "config.json").read_text())
+    if ema_decay:  # keyed only when set: the fine-tunes made without it keep their ids
+        inputs["ema_decay"] = ema_decay
     if _trains_grounding(base_config):  # never reuse a tune made without its data's labels; others keep their ids
         inputs["grounding_labels"] = "dataset instructions"
     finetune_id = content_hash(inputs)
@@ -215,9 +224,12 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
         (view / "meta" / "stats.json").write_text(json.dumps(stats))
         plugin = FLOW_PLUGIN if base_config.get("type") == "veritas_flow" else None
         labels = _write_grounding_labels(base_config, view)
+        policy_args = _grounding_arguments(base_config, labels)
+        if ema_decay or base_config.get("ema_decay"):  # said either way: a parent's saved setting is not inherited
+            policy_args["ema_decay"] = str(ema_decay)
         run = FinetuneRun(view, f"local/{dataset.name}", work / "train", steps=steps, batch_size=batch_size, lr=lr,
                           seed=seed, init_from=base, plugin=plugin, device=device,
-                          policy_args=_grounding_arguments(base_config, labels))  # fmt: skip
+                          policy_args=policy_args)  # fmt: skip
         target.mkdir()
         model = run_lerobot_train(run, target / "train.log", threads=threads, on_progress=on_progress)
         shutil.move(str(model), target / "pretrained_model")

@@ -73,6 +73,10 @@ register(FinetuneRecipe(
     "strong-interpolated", "as strong, then its weights pulled halfway back to its parent's (finetune.interpolate "
     "0.5, WiSE-FT): the quickstart's recipe", {**STRONG, "interpolate": 0.5},
 ))  # fmt: skip
+register(FinetuneRecipe(
+    "strong-ema", "as strong, its weights the moving average over the steps (finetune.ema_decay 0.999, started "
+    "at the parent's, which keeps 13.5% after 2000 steps)", {**STRONG, "ema_decay": 0.999},
+))  # fmt: skip
 register(FinetuneRecipe("strong-no-replay", "as strong, on D_auto alone (no pretraining replay)",
                         {**STRONG, "mix_pretrain_fraction": 0.0}))  # fmt: skip
 register(FinetuneRecipe(

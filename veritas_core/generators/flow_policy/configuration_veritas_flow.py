@@ -47,6 +47,11 @@ class VeritasFlowConfig(PreTrainedConfig):
             true. A fixed camera sees each layout's objects at one place only; the shift makes the encoder find
             them by what they look like rather than where the demonstrations put them (DrQ's augmentation). 0:
             the frames as rendered. Inference never shifts.
+        ema_decay: training only. With 0 < ema_decay < 1 the weights saved are an exponential moving average
+            of the trained ones, updated after every optimiser step (Polyak averaging) and started from the
+            weights training began from: a fine-tune's parent keeps a share ema_decay ** steps of the result
+            (0.999 over 2000 steps: 13.5%), so the average is also a pull toward the parent. 0: the weights as
+            trained at the last step.
     """
 
     n_obs_steps: int = 1
@@ -67,6 +72,7 @@ class VeritasFlowConfig(PreTrainedConfig):
     grounding_loss_weight: float = 1.0
     grounding_labels_path: str | None = None
     image_shift_px: int = 0
+    ema_decay: float = 0.0
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -96,6 +102,8 @@ class VeritasFlowConfig(PreTrainedConfig):
         if self.image_keypoints and (self.scene_tokens < 1 or self.image_channels < 1):
             raise ValueError(f"veritas_flow pixel input needs scene_tokens >= 1 and image_channels >= 1, got "
                              f"{self.scene_tokens}, {self.image_channels}")  # fmt: skip
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"veritas_flow ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.image_shift_px < 0:
             raise ValueError(f"veritas_flow image_shift_px must be >= 0, got {self.image_shift_px}")
         if (

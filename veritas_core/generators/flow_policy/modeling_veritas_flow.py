@@ -236,9 +236,38 @@ class VeritasFlowPolicy(PreTrainedPolicy):
         # (frames, 6) image positions of each demonstration frame's named objects, for the pixel encoder
         located = self.pixels is not None and path is not None and path.endswith(".npy") and Path(path).is_file()
         self._located = torch.from_numpy(np.load(path)) if located else None
+        # config.ema_decay: the moving average of the parameters, by name; started at the first training forward
+        # (after from_pretrained has loaded the weights training begins from), kept out of the state dict so
+        # that only the saved file carries it
+        self._ema: dict[str, Tensor] | None = None
 
     def get_optim_params(self) -> dict:
         return self.parameters()
+
+    @torch.no_grad()
+    def update(self) -> None:
+        """After each optimiser step (lerobot-train calls a policy's `update`): the moving average moves toward
+        the new weights."""
+        if self._ema is None:
+            return
+        decay = self.config.ema_decay
+        for name, parameter in self.named_parameters():
+            self._ema[name].mul_(decay).add_(parameter.detach(), alpha=1 - decay)
+
+    def _save_pretrained(self, save_directory, state_dict=None) -> None:
+        """With a moving average, the saved weights are the average: swapped in for the save, then back, so
+        that training goes on from its own weights."""
+        if self._ema is None or state_dict is not None:
+            return super()._save_pretrained(save_directory, state_dict)
+        with torch.no_grad():
+            trained = {name: p.detach().clone() for name, p in self.named_parameters()}
+            for name, parameter in self.named_parameters():
+                parameter.copy_(self._ema[name])
+            try:
+                super()._save_pretrained(save_directory)
+            finally:
+                for name, parameter in self.named_parameters():
+                    parameter.copy_(trained[name])
 
     def reset(self) -> None:
         self._queue.clear()
@@ -290,6 +319,8 @@ class VeritasFlowPolicy(PreTrainedPolicy):
         return {**batch, self.image_key: moved.reshape(image.shape), OBS_ENV_STATE: flat.reshape(env.shape)}, offset
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        if self.training and self.config.ema_decay and self._ema is None:
+            self._ema = {name: p.detach().clone() for name, p in self.named_parameters()}
         batch, offset = self.shifted(batch)
         # the grounding output is the scene policy's slot logits per role, or the pixel policy's found positions
         condition, grounding = self._condition_and_grounding(batch)
