@@ -270,6 +270,8 @@ def test_a_served_schedule_adds_a_round_a_run_and_keeps_what_it_made(harness, ti
     assert figures["base_success.tiny.round2"]["value"] == rows[2]["unsteered"]["rate"]
     missing = CliRunner().invoke(app, ["rounds", "-c", str(path), "--lineage", "nobody"])
     assert missing.exit_code == 1 and "no lineage 'nobody'" in missing.output
+    unaudited = CliRunner().invoke(app, ["rounds", "-c", str(path), "--audit"])  # VERITAS collected: no labels
+    assert unaudited.exit_code == 1 and "learns no simulator labels" in unaudited.output
 
     with pytest.raises(LineageConflict, match=r"finetune\.steps"):
         flywheel(config | {"finetune": {**config["finetune"], "steps": 3}})

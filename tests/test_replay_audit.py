@@ -120,3 +120,59 @@ def test_an_analysis_of_a_collection_not_audited_yet_says_so():
     with pytest.raises(AnalysisError, match="2:counterfactual: 1 collection episodes of pt-1, none audited yet"):
         audited_collection(rows, "pt-1", "1:counterfactual+2:counterfactual")
     assert audited_collection(rows, "pt-1", "3:counterfactual") == []  # nothing collected: nothing to say
+
+
+def test_the_last_rounds_collection_is_audited_on_request_and_the_next_round_finds_its_labels(env, tmp_path):
+    """`veritas rounds --audit`: the last round's unaudited collection replayed now, its collecting verifier's tau
+    recorded on the round's manifest entry (the lineage's rows show it), asked again it is read, not replayed; the
+    labels are the store's, so the next round's replay finds nothing to do. Refused while a run holds the lineage,
+    and for a verifier that learns no simulator labels."""
+    import json
+
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.data.store import EpisodeStore, batch_rows
+    from veritas_core.pipeline.flywheel import audit_by_replay, audit_last_round, collection_audit
+    from veritas_core.pipeline.lineage import Lineage, LineageBusy, lineage_rows
+
+    record = episode(env, audit=False, layout=2)
+    store = EpisodeStore(tmp_path / "store")
+    version = store.append([record], round=1, split="train")
+    config = ExperimentConfig.model_validate({"name": "replayed", "sim": {"image_size": 128}})
+    line = Lineage(tmp_path, "replayed")
+    line.start(config, "/base")
+    rate = {"rate": 1.0, "successes": 1, "trials": 1}
+    summary = {
+        "verifier": "counterfactual",
+        "collect": [{"batch_id": "b0", "store_version": version, "trials": 1, "successes": 1}],
+        "eval": {"base": {"overall": rate}},
+        "checkpoint_in": "/base",
+        "checkpoint_out": "/base",
+        "differences": {},
+        "selection": {"episodes": 1},
+        "dataset": {"episodes": 1},
+        "collection_audit": None,
+    }
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    line.record({"round": 1, "checkpoint_in": "/base", "checkpoint_out": "/base",
+                 "summary": str(tmp_path / "summary.json"), "report": "r.md"})  # fmt: skip
+    assert lineage_rows(line.load())[1]["verifier_tau"] is None  # no round after it has audited it
+
+    with line.hold(2), pytest.raises(LineageBusy, match="lineage replayed is held by pid"):
+        audit_last_round(config, line)
+    audited = audit_last_round(config, line)
+    assert audited["round"] == 1 and audited["decisions"] == record.episode["decisions"]
+    assert audited["kendall_tau"] is not None
+    assert audited == {"round": 1, "method": "replay, on request"} | collection_audit(str(tmp_path / "store"),
+                                                                                      version, ["b0"])  # fmt: skip
+    assert lineage_rows(line.load())[1]["verifier_tau"] == audited["kendall_tau"]
+    assert audit_last_round(config, line) == audited  # recorded: read back, not replayed
+    rows = batch_rows(store, ["b0"], version)
+    assert audit_by_replay(config, str(tmp_path / "store"), version, ["b0"])["replayed"] == 0  # the next round's
+    assert len(store.audits([rows[0]["episode_id"]])) == record.episode["decisions"]
+
+    (tmp_path / "summary.json").write_text(json.dumps(summary | {"verifier": "veritas"}))
+    manifest = line.load()
+    manifest["rounds"][0].pop("collection_audit")
+    line._write(manifest)
+    with pytest.raises(ValueError, match="learns no simulator labels"):
+        audit_last_round(config, line)

@@ -151,12 +151,15 @@ def flywheel(
 
 @app.command("rounds")
 def rounds_show(config: ConfigPath, set_: SetOption = None, lineage: LineageOption = None,
-                json_out: JsonFlag = False) -> None:  # fmt: skip
+                json_out: JsonFlag = False,
+                audit: Annotated[bool, typer.Option("--audit", help="first audit the last round's collection by "
+                                                    "replay (what the next round would do), so that its collecting "
+                                                    "verifier's tau shows now")] = False) -> None:  # fmt: skip
     """The rounds of the config's flywheel lineage, one row each: checkpoint, verified successes kept, D_auto's
     size, unsteered and steered success on the evaluation layouts (95% intervals), the fine-tune's paired gain and
     distillation efficiency, the collecting verifier's Kendall tau, each phase's wall time."""
     from veritas_core.analysis.lineage_report import number, percent, phase_seconds, signed, validation_notes
-    from veritas_core.pipeline.lineage import Lineage, lineage_name, lineage_rows
+    from veritas_core.pipeline.lineage import Lineage, LineageBusy, lineage_name, lineage_rows
 
     experiment = _load_or_exit(config, set_)
     line = Lineage(experiment.data_root, lineage_name(experiment, lineage))
@@ -165,6 +168,18 @@ def rounds_show(config: ConfigPath, set_: SetOption = None, lineage: LineageOpti
         typer.echo(f"error: no lineage {line.name!r} in {experiment.data_root} (run `veritas flywheel -c {config}`)",
                    err=True)  # fmt: skip
         raise typer.Exit(1)
+    if audit:
+        from veritas_core.pipeline.flywheel import audit_last_round
+
+        try:
+            found = audit_last_round(experiment, line, workers=experiment.rollout.workers)
+        except (ValueError, LineageBusy) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1) from None
+        if not json_out:
+            console.print(f"round {found['round']}'s collection: {found['decisions']} audited decisions, Kendall tau "
+                          f"{number(found.get('kendall_tau'))}", highlight=False)  # fmt: skip
+        manifest = line.load()
     rows = lineage_rows(manifest)
     if json_out:
         _print_json({"lineage": line.name, "folder": str(line.folder), "rounds": rows})

@@ -362,6 +362,37 @@ def audit_by_replay(config: ExperimentConfig, store_root: str, store_version: in
     return replayed | {"audit_id": audit_id, "audited_at_collection": len(rows) - len(by_replay)}
 
 
+def audit_last_round(config: ExperimentConfig, line, workers: int = 0, on_progress=None) -> dict:
+    """The last finished round's collection audited now, by the replay the next round would run (its labels go to
+    the store's audits table, so that round finds them there and replays nothing), and its collecting verifier's
+    ranking quality recorded on the round's manifest entry, where the lineage's rows read it. Without it a
+    lineage's last round shows no tau until a round after it runs. The audit already recorded, if any, is returned
+    as it is. Raises ValueError for a lineage with no rounds, or a verifier that learns no simulator labels (its
+    collection is never audited), and LineageBusy while a run holds the lineage."""
+    rounds = line.rounds()
+    if not rounds:
+        raise ValueError(f"lineage {line.name} has no finished round to audit")
+    entry = rounds[-1]
+    summary = json.loads(Path(entry["summary"]).read_text())
+    k = entry["round"]
+    recorded = summary.get("collection_audit") or entry.get("collection_audit")
+    if recorded:
+        return {"round": k} | recorded
+    if not verifier_class(summary["verifier"]).sim_labels:
+        raise ValueError(f"lineage {line.name}: round {k} collected with {summary['verifier']!r}, which learns no "
+                         "simulator labels; its collection is not audited")  # fmt: skip
+    store_root = str(line.root / "store")
+    with line.hold(k, wait=False, doing=f"auditing round {k}'s collection"):
+        for batch in summary["collect"]:
+            audit_by_replay(config, store_root, batch["store_version"], [batch["batch_id"]], workers, on_progress)
+        version = max(b["store_version"] for b in summary["collect"])
+        metrics = {"round": k, "method": "replay, on request"} | collection_audit(
+            store_root, version, sorted(b["batch_id"] for b in summary["collect"])
+        )
+        line.annotate(k, "collection_audit", metrics)
+    return metrics
+
+
 def learned_from_store(config: ExperimentConfig, checkpoint: str | Path, root: Path) -> dict | None:
     """A model of the config's learned verifier trained on the labels the store already holds for `checkpoint`:
     its collection episodes (the audited ones, for a verifier that learns from simulator labels). What `veritas

@@ -49,6 +49,10 @@ class LineageConflict(ValueError):
     """The run's config is not the lineage's, and it did not ask to continue under a new one."""
 
 
+class LineageBusy(RuntimeError):
+    """Another run holds the lineage's lock, and this one asked not to wait."""
+
+
 def lineage_name(experiment: ExperimentConfig, override: str | None = None) -> str:
     name = override or experiment.flywheel.lineage or experiment.name
     if not name or any(c in name for c in "/\\\0") or name.startswith("."):
@@ -156,10 +160,12 @@ class Lineage:
         atomic_write_bytes(self.manifest_path, json.dumps(manifest, indent=2).encode())
 
     @contextlib.contextmanager
-    def hold(self, target: int, on_wait=None) -> Iterator[None]:
+    def hold(self, target: int, on_wait=None, wait: bool = True, doing: str | None = None) -> Iterator[None]:
         """The lineage's lock, across processes and machines that share the data root's filesystem (flock: the
         kernel releases it if the holder dies, so a killed run never leaves the lineage locked). A second run
-        waits, then finds the rounds the first one finished: two runs started at once make one round k+1."""
+        waits, then finds the rounds the first one finished: two runs started at once make one round k+1.
+        `wait=False`: LineageBusy, naming the holder, instead of waiting. `doing`: what the holder says it does
+        (default: advancing to round `target`)."""
         import fcntl
 
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -167,13 +173,15 @@ class Lineage:
             try:
                 fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
+                holder = (self.folder / "lock.holder").read_text() if (self.folder / "lock.holder").is_file() \
+                    else "another run"  # fmt: skip
+                if not wait:
+                    raise LineageBusy(f"lineage {self.name} is held by {holder}") from None
                 if on_wait:
-                    holder = (self.folder / "lock.holder").read_text() if (self.folder / "lock.holder").is_file() \
-                        else "another run"  # fmt: skip
                     on_wait(f"lineage {self.name} is being advanced by {holder}: waiting for it")
                 fcntl.flock(handle, fcntl.LOCK_EX)
             try:
-                holder = f"pid {os.getpid()} on {socket.gethostname()} since {now()} (to round {target})"
+                holder = f"pid {os.getpid()} on {socket.gethostname()} since {now()} ({doing or f'to round {target}'})"
                 atomic_write_bytes(self.folder / "lock.holder", holder.encode())
                 yield
             finally:
@@ -209,6 +217,16 @@ class Lineage:
         manifest["rounds"].append(entry | {"finished": now()})
         self._write(manifest)
 
+    def annotate(self, round_k: int, field: str, value) -> None:
+        """Add what was measured of a finished round after it finished (its collection's audit, when no later
+        round has audited it yet); the round's summary, keyed and content-addressed, stays as written. Under
+        the lineage's lock (hold)."""
+        manifest = self.load()
+        if not 1 <= round_k <= len(manifest["rounds"]):
+            raise ValueError(f"lineage {self.name} has no finished round {round_k}")
+        manifest["rounds"][round_k - 1][field] = value
+        self._write(manifest)
+
 
 def now() -> str:
     return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
@@ -238,9 +256,13 @@ def lineage_rows(manifest: dict) -> list[dict]:
         efficiency = None
         if unsteered and parent_u and parent_s and parent_s["rate"] > parent_u["rate"]:  # else nothing to distil
             efficiency = (unsteered["rate"] - parent_u["rate"]) / (parent_s["rate"] - parent_u["rate"])
-        # audited while it collected (older rounds), or by replay when the next round started (None until then)
-        audit = summary.get("collection_audit") or (
-            (summaries[i + 1].get("earlier_collection_audit") or {}) if i + 1 < len(summaries) else {}
+        # audited while it collected (older rounds), by replay when the next round started, or by replay on
+        # request (`veritas rounds --audit`, recorded on the round's manifest entry); None until one of them
+        audit = (
+            summary.get("collection_audit")
+            or ((summaries[i + 1].get("earlier_collection_audit") or {}) if i + 1 < len(summaries) else {})
+            or entry.get("collection_audit")
+            or {}
         )
         learned = summary.get("learned_verifier") or {}
         rows.append({
