@@ -16,6 +16,14 @@ pretrain:
     rare_demos: 3
 steer:
   n: 8
+finetune:
+  # the `strong-interpolated` recipe (veritas_core/training/recipes.py): lr 3e-4 for 2000 steps, then the weights
+  # pulled halfway back to the parent's. On round 1's collection (the counterfactual student collecting, 85 verified
+  # successes of 200), paired on 50 development layouts per task: +14 [+7, +21] over the base where the paper's
+  # 5e-5 (recipe `paper-lr`, this profile's until 2026-12-24) was +3 [-5, +11]; +11.5 [+5, +18.5] over it, on the
+  # random layouts as on the fixed ones (docs/experiments.md)
+  lr: 3.0e-4
+  interpolate: 0.5
 experiments:
   verifiers: [base, veritas, oracle_lookahead]
   # the auto data's collection is rollout.episodes_per_task per task (the paper profile's 250 were sized for the

@@ -19,6 +19,13 @@ rollout:
   # Fine-tuning mixes half of each batch from the pretraining demonstrations, frames included, as the generalist's
   # (D_auto alone hurt).
   episodes_per_task: 150
+finetune:
+  # the paper's 5e-5 for 2000 steps, half of each batch replayed (recipe `paper-lr`), as the generalist's until
+  # 2026-12-24: `strong-interpolated`, the generalist's now, was +6 [+1, +11] over it on the pixel lineage's round 1
+  # on the development split and even with it on the test split (0 [-5, +5.5]); configs/pixels-showcase-interpolated.yaml
+  # is the lineage that asks whether it holds later rounds
+  lr: 5.0e-5
+  interpolate: 1.0
 flywheel:
   # D_auto (and its pretraining mix) with the frames as PNG, not video: this policy's update is cheap, so reads
   # set the fine-tune's pace (one random read 2.3 ms from PNG against 9.8 ms from MP4: results/bench/export.json)

@@ -65,6 +65,11 @@ register(FinetuneRecipe(
     {"steps": 500, "lr": 5e-5, "mix_pretrain_fraction": 0.5, "interpolate": 1.0},
 ))  # fmt: skip
 register(FinetuneRecipe(
+    "paper-lr", "the paper's learning rate (5e-5) for 2000 steps, half of each batch from the pretraining data: "
+    "the generalist profile's recipe until 2026-12-24, the pixel profile's still",
+    {"steps": 2000, "lr": 5e-5, "mix_pretrain_fraction": 0.5, "interpolate": 1.0},
+))  # fmt: skip
+register(FinetuneRecipe(
     "strong", "the pretraining's scale of update: lr 3e-4 for 2000 steps, half of each batch from the "
     "pretraining data (after a warmup of 200 and a cosine decay, 5e-5 x 500 steps hardly moves a policy "
     "pretrained at 1e-3)", STRONG,
