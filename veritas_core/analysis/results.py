@@ -190,7 +190,8 @@ BEST_ROUNDS = {"best.generalist": ("rounds-generalist-best", "rounds-generalist-
                "best.specialist": ("rounds-specialist-best",), "best.pixels": ("rounds-pixels-best",)}  # fmt: skip
 # the chosen fine-tuning recipe (recipe `config`: the profile's own finetune section) on round 1's collection,
 # reported once on the test split: finetune_gain.round1.P.test and distillation_efficiency.round1.P
-TEST_RECIPES = {"specialist": "finetune-recipes-quickstart-test", "generalist": "finetune-recipes-generalist-recipes-test",
+TEST_RECIPES = {"specialist": "finetune-recipes-quickstart-test",
+                "generalist": "finetune-recipes-generalist-recipes-test",
                 "pixels": "finetune-recipes-pixels-showcase-test"}  # fmt: skip
 # long lineages (`veritas flywheel --until K`): base_success.P.roundK of the last round and
 # steering_gain.roundk_vs_round1.steered.P (round 3 and the last), whether the wheel compounds
