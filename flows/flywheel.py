@@ -42,7 +42,7 @@ from tasks.steps import (
 )
 from veritas_core import code_versions
 from veritas_core.analysis import comparison
-from veritas_core.analysis.lineage_report import lineage_comparisons, lineage_summary, write_lineage_report
+from veritas_core.analysis.lineage_report import write_lineage_files
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash, config_warnings
 from veritas_core.data.store_check import require_whole_store
@@ -54,7 +54,6 @@ from veritas_core.pipeline.lineage import (
     LineageConflict,
     lineage_config,
     lineage_name,
-    lineage_rows,
     round_key,
 )
 from veritas_core.staging import SharedRootError, shared_lock_problem
@@ -369,14 +368,7 @@ def publish_lineage(line: Lineage, experiment: ExperimentConfig) -> dict:
     """The lineage's report (success per round, plot) on disk and as one Prefect artifact, and its summary (with
     every round compared with the base and with round 1) where `veritas experiment results` finds it; all redrawn
     every round."""
-    manifest, per_task = line.load(), experiment.evaluate.episodes_per_task
-    rows = lineage_rows(manifest)
-    written = write_lineage_report(line.name, rows, line.folder, per_task)
-    comparisons = lineage_comparisons(manifest, line.root / "store")
-    summary = atomic_write_bytes(line.folder / "summary.json", json.dumps(
-        lineage_summary(line.name, manifest, rows, comparisons, per_task), indent=1).encode())  # fmt: skip
-    atomic_write_bytes(line.root / "experiments" / "lineage" / f"latest-{line.name}.json",
-                       json.dumps({"results": str(summary)}).encode())  # fmt: skip
+    written = write_lineage_files(line, experiment.evaluate.episodes_per_task)
     markdown = written["markdown"]
     if written.get("plot"):
         encoded = base64.b64encode(Path(written["plot"]).read_bytes()).decode()

@@ -140,7 +140,7 @@ def test_the_last_rounds_collection_is_audited_on_request_and_the_next_round_fin
     config = ExperimentConfig.model_validate({"name": "replayed", "sim": {"image_size": 128}})
     line = Lineage(tmp_path, "replayed")
     line.start(config, "/base")
-    rate = {"rate": 1.0, "successes": 1, "trials": 1}
+    rate = {"rate": 1.0, "successes": 1, "trials": 1, "ci95_low": 0.2, "ci95_high": 1.0}
     summary = {
         "verifier": "counterfactual",
         "collect": [{"batch_id": "b0", "store_version": version, "trials": 1, "successes": 1}],
@@ -165,6 +165,11 @@ def test_the_last_rounds_collection_is_audited_on_request_and_the_next_round_fin
     assert audited == {"round": 1, "method": "replay, on request"} | collection_audit(str(tmp_path / "store"),
                                                                                       version, ["b0"])  # fmt: skip
     assert lineage_rows(line.load())[1]["verifier_tau"] == audited["kendall_tau"]
+    from veritas_core.analysis.lineage_report import write_lineage_files
+
+    write_lineage_files(line, per_task=1)  # what `veritas rounds --audit` redraws: the summary carries the tau
+    written = json.loads((line.folder / "summary.json").read_text())
+    assert written["rounds"][1]["verifier_tau"] == audited["kendall_tau"] and (line.folder / "report.md").is_file()
     assert audit_last_round(config, line) == audited  # recorded: read back, not replayed
     rows = batch_rows(store, ["b0"], version)
     assert audit_by_replay(config, str(tmp_path / "store"), version, ["b0"])["replayed"] == 0  # the next round's

@@ -195,10 +195,11 @@ TEST_RECIPES = {"specialist": "finetune-recipes-quickstart-test",
                 "pixels": "finetune-recipes-pixels-showcase-test"}  # fmt: skip
 # long lineages (`veritas flywheel --until K`): base_success.P.roundK of the last round and
 # steering_gain.roundk_vs_round1.steered.P (round 3 and the last), whether the wheel compounds
-LINEAGES = {"pixels": ("lineage-pixels-showcase",)}
+LINEAGES = {"generalist": ("lineage-generalist-student",), "pixels": ("lineage-pixels-showcase",)}
 # lineages collected by a learned verifier retrained every round: efficiency.learned.roundK (K = 1, 3) from the
 # audit of round K's collection (`veritas flywheel -c configs/quickstart.yaml --until 3`: the counterfactual student)
-LEARNED_LINEAGES = ("lineage-quickstart",)
+# (the generalist's first: 200 collection episodes a round against the quickstart's 40)
+LEARNED_LINEAGES = ("lineage-generalist-student", "lineage-quickstart")
 # the two learned routes on the same inputs: simulator labels (counterfactual) and own-log labels (foresight)
 ROUTES = {"student": "counterfactual", "foresight": "foresight"}
 
