@@ -42,7 +42,6 @@ from tasks.steps import (
 )
 from veritas_core import code_versions
 from veritas_core.analysis import comparison
-from veritas_core.analysis.lineage_report import write_lineage_files
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash, config_warnings
 from veritas_core.data.store_check import require_whole_store
@@ -55,6 +54,7 @@ from veritas_core.pipeline.lineage import (
     lineage_config,
     lineage_name,
     round_key,
+    write_lineage_files,
 )
 from veritas_core.staging import SharedRootError, shared_lock_problem
 from veritas_core.steering.condition import Condition

@@ -165,7 +165,7 @@ def test_the_last_rounds_collection_is_audited_on_request_and_the_next_round_fin
     assert audited == {"round": 1, "method": "replay, on request"} | collection_audit(str(tmp_path / "store"),
                                                                                       version, ["b0"])  # fmt: skip
     assert lineage_rows(line.load())[1]["verifier_tau"] == audited["kendall_tau"]
-    from veritas_core.analysis.lineage_report import write_lineage_files
+    from veritas_core.pipeline.lineage import write_lineage_files
 
     write_lineage_files(line, per_task=1)  # what `veritas rounds --audit` redraws: the summary carries the tau
     written = json.loads((line.folder / "summary.json").read_text())

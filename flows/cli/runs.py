@@ -179,7 +179,7 @@ def rounds_show(config: ConfigPath, set_: SetOption = None, lineage: LineageOpti
         if not json_out:
             console.print(f"round {found['round']}'s collection: {found['decisions']} audited decisions, Kendall tau "
                           f"{number(found.get('kendall_tau'))}", highlight=False)  # fmt: skip
-        from veritas_core.analysis.lineage_report import write_lineage_files
+        from veritas_core.pipeline.lineage import write_lineage_files
 
         write_lineage_files(line, experiment.evaluate.episodes_per_task)  # the report and summary show it too
         manifest = line.load()

@@ -164,22 +164,3 @@ def write_lineage_report(name: str, rows: list[dict], folder: Path, per_task: in
     markdown = lineage_markdown(name, rows, plot, per_task)
     report = atomic_write_bytes(folder / "report.md", markdown.encode())
     return {"report": str(report), "plot": str(plot) if plot else None, "markdown": markdown}
-
-
-def write_lineage_files(line, per_task: int | None) -> dict:
-    """The lineage's report (success per round, its plot) and its summary (every round against the base and
-    against round 1, paired) written again from the manifest, and the pointer `veritas experiment results` follows
-    to the summary: what a round redraws when it finishes, and `veritas rounds --audit` when it adds a measurement.
-    Returns write_lineage_report's paths and Markdown."""
-    from veritas_core.pipeline.lineage import lineage_rows  # lazily: the pipeline imports the analysis
-
-    manifest = line.load()
-    rows = lineage_rows(manifest)
-    written = write_lineage_report(line.name, rows, line.folder, per_task)
-    comparisons = lineage_comparisons(manifest, line.root / "store")
-    summary = line.folder / "summary.json"
-    atomic_write_bytes(summary, json.dumps(lineage_summary(line.name, manifest, rows, comparisons, per_task),
-                                           indent=1).encode())  # fmt: skip
-    atomic_write_bytes(line.root / "experiments" / "lineage" / f"latest-{line.name}.json",
-                       json.dumps({"results": str(summary)}).encode())  # fmt: skip
-    return written

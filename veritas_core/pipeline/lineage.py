@@ -310,3 +310,22 @@ def latest_learned_model(root: Path, verifier: str, checkpoint: str | Path) -> d
             if best is None or (found["finished"], found["round"]) > (best["finished"], best["round"]):
                 best = found
     return best
+
+
+def write_lineage_files(line, per_task: int | None) -> dict:
+    """The lineage's report (success per round, its plot) and its summary (every round against the base and
+    against round 1, paired) written again from the manifest, and the pointer `veritas experiment results` follows
+    to the summary: what a round redraws when it finishes, and `veritas rounds --audit` when it adds a measurement.
+    Returns write_lineage_report's paths and Markdown."""
+    from veritas_core.analysis.lineage_report import lineage_comparisons, lineage_summary, write_lineage_report
+
+    manifest = line.load()
+    rows = lineage_rows(manifest)
+    written = write_lineage_report(line.name, rows, line.folder, per_task)
+    comparisons = lineage_comparisons(manifest, line.root / "store")
+    summary = line.folder / "summary.json"
+    atomic_write_bytes(summary, json.dumps(lineage_summary(line.name, manifest, rows, comparisons, per_task),
+                                           indent=1).encode())  # fmt: skip
+    atomic_write_bytes(line.root / "experiments" / "lineage" / f"latest-{line.name}.json",
+                       json.dumps({"results": str(summary)}).encode())  # fmt: skip
+    return written
