@@ -117,10 +117,13 @@ def artifact_key(*parts: object) -> str:
 
 @flow(name="flywheel-round", flow_run_name=named_after("flywheel"))
 def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "",
-                   history: list[list] | None = None, earlier: list[str] | None = None) -> dict:  # fmt: skip
+                   history: list[list] | None = None, earlier: list[str] | None = None,
+                   base: str | None = None) -> dict:  # fmt: skip
     """One round. `history`: [batch id, store version] of the collection batches of the rounds before, the data
     a learned verifier is retrained on (with a plain-policy bootstrap batch in round 1). `earlier`: the earlier
-    rounds' collection batches, whose verified successes join D_auto when flywheel.d_auto is cumulative."""
+    rounds' collection batches, whose verified successes join D_auto when flywheel.d_auto is cumulative. `base`:
+    the lineage's base, which the fine-tune starts from when flywheel.finetune_from is base (else the checkpoint
+    that collected)."""
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     select, materialise, finetune, report = (
@@ -182,10 +185,11 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
                                                    else [])  # fmt: skip
     selection = select(config, store, max(b["store_version"] for b in collected), pooled)
     dataset, tuned = None, checkpoint
+    start = base if experiment.flywheel.finetune_from == "base" and base else checkpoint
     if selection["episodes"]:
-        dataset = materialise(config, selection["path"], selection["selection_id"], checkpoint)
+        dataset = materialise(config, selection["path"], selection["selection_id"], start)
         # Phase 2: behaviour cloning on D_auto
-        tuned = finetune(config, checkpoint, dataset["dataset"])["checkpoint"]
+        tuned = finetune(config, start, dataset["dataset"])["checkpoint"]
     phase("finetune")
     validation, kept, validated = None, tuned, []
     if tuned != checkpoint and experiment.finetune.validation_episodes_per_task:
@@ -236,6 +240,8 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
         "collection_audit": None, "earlier_collection_audit": earlier_audit,
         "d_auto_rule": experiment.flywheel.d_auto,
     }  # fmt: skip
+    if tuned != checkpoint and start != checkpoint:  # only then: a parent-started round's summary id is as it was
+        summary["finetuned_from"] = start
     summary["summary_id"] = content_hash(summary)
     written = report(config, summary)
     publish(summary, written, round_k)
@@ -344,7 +350,7 @@ def flywheel(config: dict, command: str = "", until: int | None = None, add: int
                 kept.append(k)
             else:
                 result = flywheel_round.with_options(task_runner=task_runner(experiment))(
-                    config, checkpoint, k, command, history, earlier
+                    config, checkpoint, k, command, history, earlier, manifest["base_checkpoint"]
                 )
                 if recorded is None:
                     line.record({

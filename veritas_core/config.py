@@ -187,7 +187,7 @@ def pretrain_key_record(section: Mapping) -> dict:
 # one re-keys no config hash, lineage or cached step that leaves it as it is.
 # evaluate.frames decides no step but the evaluation batches, which carry it in their own ids (rollout_key).
 KEYED_WHEN_SET = (("generator", "features"), ("finetune", "validation_episodes_per_task"), ("finetune", "interpolate"),
-                  ("finetune", "ema_decay"), ("evaluate", "frames"))  # fmt: skip
+                  ("finetune", "ema_decay"), ("evaluate", "frames"), ("flywheel", "finetune_from"))  # fmt: skip
 
 
 @functools.cache
@@ -396,6 +396,14 @@ class FlywheelConfig(Section):
         "latest", description="D_auto of round k: the verified successes of round k's collection (latest) or of "
         "every round's so far (cumulative). Measured on the pixel lineage's round 2 (one collection, dev): "
         "cumulative -4 [-9, +1] unsteered, +5 [-0.5, +10.5] steered (docs/experiments.md)"
+    )  # fmt: skip
+    # Fine-tuning each round from the base on every round's successes (with d_auto cumulative) rather than from the
+    # parent: a round's policy is then one fine-tune away from the base, however many rounds ran, so what later
+    # rounds change is the data, not how far the weights have walked.
+    finetune_from: Literal["parent", "base"] = Field(
+        "parent", description="the weights round k's fine-tune starts from (and finetune.interpolate pulls back "
+        "toward): round k-1's checkpoint (parent, Algorithm 1) or the lineage's base (base; round k still collects "
+        "with round k-1's checkpoint, and is compared with it)",
     )  # fmt: skip
     selection_rule: Literal["sim_success", "verifier_complete", "vlm_judge", "all"] = Field(
         "sim_success", description="which episodes become D_auto; all = unfiltered (a baseline)"

@@ -114,7 +114,10 @@ def round_markdown(summary: dict, plot: Path | None, overlays: list[Path], out_d
         lines += [f"![{p.stem}]({p.relative_to(out_dir)})" for p in overlays]
     lines += ["", "## Where things are", "", f"- base checkpoint: `{summary['checkpoint_in']}`",
               f"- fine-tuned checkpoint: `{summary.get('fine_tuned') or summary['checkpoint_out']}` (`veritas lineage` "
-              "prints its chain)", f"- the round's checkpoint: `{summary['checkpoint_out']}`",
+              "prints its chain)"]
+    if summary.get("finetuned_from"):  # flywheel.finetune_from base: fine-tuned from the lineage's base
+        lines += [f"- fine-tuned from the lineage's base `{summary['finetuned_from']}`, not from the checkpoint that collected (above)"]
+    lines += [f"- the round's checkpoint: `{summary['checkpoint_out']}`",
               f"- D_auto: `{summary['dataset']['auto']}`", f"- trained on: `{summary['dataset']['dataset']}`",
               f"- episode store: `{summary['store']}` (version {summary['store_version']})",
               f"- MCAP logs: `{summary['mcap_dir']}` (one file per episode, named by episode id)"]  # fmt: skip
