@@ -214,6 +214,26 @@ def test_a_two_round_flywheel_runs_then_reruns_all_cached(harness, tiny_pretrain
     assert sorted(name.split("-")[0] for name, state in states if state != "Cached") == ["finetune", "materialise"]
 
 
+def test_a_round_fine_tuned_from_the_base_learns_every_rounds_successes(harness, tiny_pretrain):
+    """flywheel.finetune_from base, with d_auto cumulative: round 2 collects with round 1's checkpoint and is
+    compared with it, but fine-tunes the lineage's base on both rounds' verified successes, so each round's policy is
+    one fine-tune away from the base however many rounds ran."""
+    from flows.flywheel import flywheel
+    from veritas_core.training.finetune import lineage_chain
+
+    config = tiny_flywheel(tiny_pretrain[1], flywheel={"finetune_from": "base", "d_auto": "cumulative",
+                                                      "evaluate_steered": False, "lineage": "tiny-from-base"})  # fmt: skip
+    result = flywheel(config)
+    summaries = [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in result["rounds"]]
+    base = summaries[0]["checkpoint_in"]
+    assert summaries[1]["checkpoint_in"] == summaries[0]["checkpoint_out"] != base  # round 1's collects round 2
+    assert summaries[1]["finetuned_from"] == base and "finetuned_from" not in summaries[0]  # round 1's parent is base
+    assert [c["kind"] for c in lineage_chain(Path(result["checkpoint"]))] == ["finetune", "pretrain"]
+    assert summaries[1]["dataset"]["episodes"] == 2 * summaries[0]["dataset"]["episodes"] == 2 * 2 * 2
+    assert f"fine-tuned from the lineage's base `{base}`" in Path(result["rounds"][1]["report"]).read_text()
+    assert "fine-tuned - base" in summaries[1]["differences"]  # still against the checkpoint that collected
+
+
 KILL_DURING_ROLLOUTS = """
 import json, sys
 from veritas_core.runtime_env import apply_project_env
@@ -221,6 +241,7 @@ apply_project_env()
 from flows.flywheel import flywheel
 flywheel(json.loads(sys.argv[1]))
 """
+
 
 
 # LeRobot's ACT and diffusion, small and from scratch (no hub weights), on what a policy trained elsewhere reads:
@@ -238,6 +259,7 @@ FOREIGN_POLICIES = {
 # and jaw of the state only, and the jaw first in its action.
 FOREIGN_LAYOUTS = {"diffusion": {"image_size": 96, "state": ["x", "y", "z", "gripper_opening"],
                                  "action": ["gripper", "dx", "dy", "dz", "droll", "dpitch", "dyaw"]}}  # fmt: skip
+
 
 
 @pytest.mark.parametrize("kind", sorted(FOREIGN_POLICIES))
