@@ -349,8 +349,9 @@ class FinetuneConfig(Section):
         description="lerobot-train's --policy.device: auto = cuda when torch sees a GPU, else cpu",
     )  # fmt: skip
     interpolate: float = Field(
-        1.0, gt=0, le=1, description="the fine-tune's share of the round's weights, the rest its parent's "
-        "(weight-space interpolation toward the parent, after training); 1 = the fine-tune as trained",
+        1.0, gt=0, le=1, description="the fine-tune's share of the round's weights, the rest those it started from "
+        "(its parent's, or the base's under flywheel.finetune_from base: weight-space interpolation, after "
+        "training); 1 = the fine-tune as trained",
     )  # fmt: skip
     ema_decay: float = Field(
         0.0, ge=0, lt=1, description="the round's weights are the exponential moving average of the fine-tune's "
