@@ -219,6 +219,7 @@ def test_a_round_fine_tuned_from_the_base_learns_every_rounds_successes(harness,
     compared with it, but fine-tunes the lineage's base on both rounds' verified successes, so each round's policy is
     one fine-tune away from the base however many rounds ran."""
     from flows.flywheel import flywheel
+    from veritas_core.pipeline.lineage import Lineage, lineage_rows
     from veritas_core.training.finetune import lineage_chain
 
     config = tiny_flywheel(tiny_pretrain[1], flywheel={"finetune_from": "base", "d_auto": "cumulative",
@@ -232,6 +233,8 @@ def test_a_round_fine_tuned_from_the_base_learns_every_rounds_successes(harness,
     assert summaries[1]["dataset"]["episodes"] == 2 * summaries[0]["dataset"]["episodes"] == 2 * 2 * 2
     assert f"fine-tuned from the lineage's base `{base}`" in Path(result["rounds"][1]["report"]).read_text()
     assert "fine-tuned - base" in summaries[1]["differences"]  # still against the checkpoint that collected
+    rows = lineage_rows(Lineage(tiny_pretrain[1], "tiny-from-base").load())
+    assert [(r["kept"], r["d_auto"]) for r in rows[1:]] == [(4, 4), (4, 8)]  # each round's own, and D_auto's
 
 
 KILL_DURING_ROLLOUTS = """

@@ -242,7 +242,7 @@ def lineage_rows(manifest: dict) -> list[dict]:
     verified successes kept, D_auto's size, the learned verifier's ranking quality on the decisions it collected
     (Kendall tau against the privileged lookahead, when the collection was audited), distillation efficiency
     (fine-tuned unsteered - parent unsteered) / (parent steered - parent unsteered), and each phase's wall time."""
-    rows = []
+    rows, kept_before = [], 0
     summaries = [json.loads(Path(entry["summary"]).read_text()) for entry in manifest["rounds"]]
     for i, (entry, summary) in enumerate(zip(manifest["rounds"], summaries, strict=True)):
         table = summary["eval"]
@@ -265,12 +265,15 @@ def lineage_rows(manifest: dict) -> list[dict]:
             or {}
         )
         learned = summary.get("learned_verifier") or {}
+        # a cumulative D_auto's selection holds every round's kept episodes so far: this round's are the rest
+        kept = summary["selection"]["episodes"] - (kept_before if summary.get("d_auto_rule") == "cumulative" else 0)
+        kept_before += kept
         rows.append({
             "round": entry["round"], "checkpoint": checkpoint_id(summary["checkpoint_out"]),
             "unsteered": unsteered, "steered": steered,
             "gain": (summary["differences"].get("fine-tuned - base") or {}).get("overall") if tuned else None,
             "validation": summary.get("validation"),
-            "kept": summary["selection"]["episodes"],
+            "kept": kept,
             "d_auto": summary["dataset"].get("train_episodes", summary["dataset"].get("episodes")),
             "collected": sum(b["trials"] for b in summary["collect"]),
             "collect_success": sum(b["successes"] for b in summary["collect"]) / max(
