@@ -655,3 +655,27 @@ def test_a_fine_tune_with_ema_is_its_own_checkpoint_and_says_so_to_lerobot_train
     (foreign / "config.json").write_text(json.dumps({**config, "type": "diffusion"}))
     with pytest.raises(FinetuneInputError, match=r"finetune\.ema_decay is for the embedded veritas_flow"):
         finetune(foreign, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4, ema_decay=0.9)
+
+
+
+def test_a_fine_tune_takes_steps_in_proportion_to_its_verified_successes_when_asked(tmp_path):
+    """finetune.steps_per_episode: max(steps, ceil(rate x the successes D_auto was exported from)); a pretraining
+    mix adds no episode to the count, and a dataset exported elsewhere counts its own episodes. Unset, `steps`,
+    and the config keys as they did before the setting existed."""
+    from veritas_core.config import ExperimentConfig, config_hash
+    from veritas_core.pipeline.flywheel import finetune_steps
+
+    mixed, foreign = tmp_path / "mix", tmp_path / "foreign"
+    for folder, episodes in ((mixed, 545), (foreign, 30)):
+        (folder / "meta").mkdir(parents=True)
+        (folder / "meta" / "info.json").write_text(json.dumps({"total_episodes": episodes}))
+    (mixed / "veritas_export.json").write_text(json.dumps({"selection": {"episode_ids": [f"e{i}" for i in range(305)]},
+                                                           "mix": {"pretraining_episodes": 240}}))  # fmt: skip
+    plain = ExperimentConfig.model_validate({"name": "t", "finetune": {"steps": 2000}})
+    scaled = ExperimentConfig.model_validate({"name": "t", "finetune": {"steps": 2000, "steps_per_episode": 20}})
+    assert finetune_steps(plain, mixed) == 2000
+    assert finetune_steps(scaled, mixed) == 6100 and finetune_steps(scaled, foreign) == 2000  # the floor
+    assert finetune_steps(scaled.model_copy(update={"finetune": scaled.finetune.model_copy(
+        update={"steps_per_episode": 100.5})}), foreign) == 3015  # fmt: skip
+    explicit = ExperimentConfig.model_validate({"name": "t", "finetune": {"steps": 2000, "steps_per_episode": 0}})
+    assert config_hash(explicit) == config_hash(plain) != config_hash(scaled)

@@ -187,7 +187,8 @@ def pretrain_key_record(section: Mapping) -> dict:
 # one re-keys no config hash, lineage or cached step that leaves it as it is.
 # evaluate.frames decides no step but the evaluation batches, which carry it in their own ids (rollout_key).
 KEYED_WHEN_SET = (("generator", "features"), ("finetune", "validation_episodes_per_task"), ("finetune", "interpolate"),
-                  ("finetune", "ema_decay"), ("evaluate", "frames"), ("flywheel", "finetune_from"))  # fmt: skip
+                  ("finetune", "ema_decay"), ("evaluate", "frames"), ("flywheel", "finetune_from"),
+                  ("finetune", "steps_per_episode"))  # fmt: skip
 
 
 @functools.cache
@@ -336,6 +337,12 @@ class FinetuneConfig(Section):
     """Behaviour cloning on D_auto (Algorithm 1, Phase 2)."""
 
     steps: int = Field(2000, ge=1)
+    # A cumulative D_auto grows every round; a fixed step count then gives each verified success fewer passes
+    # (the generalist's round 3, 305 successes: 2000 steps 0.39 unsteered, 6000 steps 0.45, paired +6 [+1, +11]).
+    steps_per_episode: float = Field(
+        0.0, ge=0, le=10_000, description="when > 0, the fine-tune takes max(steps, steps_per_episode x D_auto's "
+        "verified successes) optimiser steps, so a larger D_auto gets as many passes; 0 = always `steps`",
+    )  # fmt: skip
     lr: float = Field(5e-5, gt=0, description="the paper's fine-tuning learning rate")
     batch_size: int = Field(64, ge=1)
     mix_pretrain_fraction: float = Field(

@@ -16,6 +16,7 @@ veritas_core/steering/conditions.py; the code versions that key cached results a
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -256,9 +257,28 @@ def materialise(config: ExperimentConfig, selection_path: str, checkpoint: str, 
     return result
 
 
+def finetune_steps(config: ExperimentConfig, dataset: str | Path) -> int:
+    """finetune.steps, or steps_per_episode x the verified successes D_auto holds where that is more."""
+    f = config.finetune
+    if not f.steps_per_episode:
+        return f.steps
+    return max(f.steps, math.ceil(f.steps_per_episode * auto_episodes(Path(dataset))))
+
+
+def auto_episodes(dataset: Path) -> int:
+    """The verified successes a dataset was exported from (its selection, before any pretraining mix); a dataset
+    exported elsewhere: its episodes."""
+    record = dataset / "veritas_export.json"
+    if record.is_file():
+        selection = json.loads(record.read_text()).get("selection") or {}
+        if "episode_ids" in selection:
+            return len(selection["episode_ids"])
+    return int(json.loads((dataset / "meta" / "info.json").read_text())["total_episodes"])
+
+
 def finetune(config: ExperimentConfig, checkpoint: str, dataset: str, root: Path, on_progress=None) -> dict:
     f = config.finetune
-    model = run_finetune(Path(checkpoint), Path(dataset), Path(root), steps=f.steps, lr=f.lr,
+    model = run_finetune(Path(checkpoint), Path(dataset), Path(root), steps=finetune_steps(config, dataset), lr=f.lr,
                          batch_size=f.batch_size, seed=config.seed, config_hash=config_hash(config),
                          threads=config.runtime.torch_threads, device=resolve_device(f.device),
                          ema_decay=f.ema_decay, on_progress=on_progress)  # fmt: skip
