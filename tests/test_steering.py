@@ -463,6 +463,18 @@ def test_eval_command_runs_the_evaluation_layouts_as_split_eval(tiny_pretrain, t
     assert result.exit_code == 0, result.output
     rows = EpisodeStore(tmp_path / "store").episodes().to_pylist()
     assert {r["split"] for r in rows} == {"eval"} and {r["layout"] for r in rows} == {0}  # fixed configuration 0
+    # --plain: the plain policy, the very batch a flywheel round's unsteered condition runs (its id and its n)
+    from veritas_core.config import load_config
+    from veritas_core.pipeline.flywheel import rollout_key
+
+    plain = CliRunner().invoke(app, [*args, "--plain"])
+    assert plain.exit_code == 0, plain.output
+    report = json.loads(plain.stdout)
+    experiment = load_config(config).model_copy(update={"evaluate": load_config(config).evaluate.model_copy(
+        update={"episodes_per_task": 1})})  # fmt: skip
+    ckpt = str(tiny_pretrain[2].checkpoint)
+    assert report["batches"] == {t: rollout_key(experiment, ckpt, t, "eval", "base", 0, 0) for t in TINY["sim"]["tasks"]}
+    assert report["n"] == 1
 
 
 def test_generator_device_reaches_the_policy_in_every_rollout_worker(monkeypatch):

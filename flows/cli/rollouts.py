@@ -136,6 +136,9 @@ def evaluate(
     episodes_per_task: EpisodesOption = None,
     repeat: RepeatOption = 0,
     workers: WorkersOption = None,
+    plain: Annotated[bool, typer.Option("--plain", help="the plain policy (one sample, no verifier): the "
+                                        "episodes a flywheel round's unsteered condition runs, which "
+                                        "`veritas experiment compare-checkpoints` pairs")] = False,  # fmt: skip
     json_out: JsonFlag = False,
 ) -> None:
     """Evaluate (checkpoint, the config's verifier, N, H) on the fixed evaluation layouts (the 24 fixed
@@ -144,8 +147,17 @@ def evaluate(
     A learned verifier given no model (verifier.params.model) steers with the newest one a lineage of the data root
     steered that checkpoint with, else one trained on the labels the store holds for it, named on stderr; with
     neither, it exits before any episode, naming the command that makes one."""
-    rollout(config, set_, checkpoint, episodes_per_task, evaluation=True, repeat=repeat, workers=workers,
-            json_out=json_out)  # fmt: skip
+    if not plain:
+        rollout(config, set_, checkpoint, episodes_per_task, evaluation=True, repeat=repeat, workers=workers,
+                json_out=json_out)  # fmt: skip
+        return
+    experiment = _load_or_exit(config, set_)
+    report = _rollout_batches(experiment, checkpoint, purpose="eval", condition="base", episodes=episodes_per_task,
+                              round_=0, repeat=repeat, workers=workers, quiet=json_out)  # fmt: skip
+    if json_out:
+        _print_json(report)
+        return
+    _print_rollout(report, "the plain policy (one sample a decision): success at the final step")
 
 
 @app.command()
