@@ -464,20 +464,30 @@ def test_a_learned_verifier_lineage_gives_its_round_1_and_3_efficiency_as_headli
 
 def test_a_test_split_lineage_gives_round_3s_fine_tune_gain_and_a_dev_one_does_not(tmp_path):
     """finetune_gain.round3.P.test: round 3's policy unsteered against the base, paired, from a lineage evaluated
-    on the test split; a development lineage's round 3 is not a test figure."""
-    from veritas_core.analysis.results import headline
+    on the test split; a development lineage's round 3 is not a test figure. Round 1's distillation efficiency,
+    which the chosen recipe's test run also gives, is in the headline once: the recipe run's."""
+    from veritas_core.analysis.results import TEST_RECIPES, headline
 
     unsteered = {"successes": 40, "trials": 200, "rate": 0.2, "ci95_low": 0.15, "ci95_high": 0.26}
     rows = [{"round": k, "checkpoint": f"ft-{k}", "unsteered": unsteered} for k in range(4)]
+    rows[1] |= {"distillation_efficiency": 0.9, "gain": {"mean": 0.1, "pairs": 200}}
     gain = {"mean": 0.09, "ci95_low": 0.02, "ci95_high": 0.16, "pairs": 200}
+    recipe = {"split": "test", "command": "veritas experiment run finetune-recipes",
+              "recipes": {"config": {"checkpoint": "ft-1", "distillation_efficiency": 1.04}},
+              "differences": {"recipe config - base": {"overall": gain}, "steered - base": {"overall": gain}}}
+    (tmp_path / f"{TEST_RECIPES['generalist']}.json").write_text(json.dumps(recipe))
     for split in ("test", "dev"):
         summary = {"experiment": "lineage", "config": "generalist", "split": split, "command": "veritas flywheel",
                    "rounds": rows, "vs_base": {"3": gain}, "steered_vs_round1": {"3": gain}}  # fmt: skip
         (tmp_path / "lineage-g.json").write_text(json.dumps(summary))
-        figures = {f["figure"]: f for f in headline(tmp_path, {}, {}, {}, {"g": ("lineage-g",)})}
-        assert figures["steering_gain.round3_vs_round1.steered.g"]["split"] == split
+        listed = headline(tmp_path, {}, {}, {}, {"generalist": ("lineage-g",)})
+        figures = {f["figure"]: f for f in listed}
+        assert len(figures) == len(listed)  # one figure a name
+        assert figures["steering_gain.round3_vs_round1.steered.generalist"]["split"] == split
+        assert figures["distillation_efficiency.round1.generalist"]["value"] == 1.04  # the recipe run's
         if split == "test":
-            third = figures["finetune_gain.round3.g.test"]
+            third = figures["finetune_gain.round3.generalist.test"]
             assert (third["value"], third["ci_low"], third["episodes"], third["split"]) == (0.09, 0.02, 200, "test")
         else:
             assert not any(f.startswith("finetune_gain.round3") for f in figures)
+            assert figures["distillation_efficiency.round1.generalist.dev"]["value"] == 0.9

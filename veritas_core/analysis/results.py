@@ -210,7 +210,13 @@ def headline(results_dir: Path, comparisons: dict[str, str] = HEADLINE_COMPARISO
              lineages: dict[str, tuple[str, ...]] = LINEAGES) -> list[dict]:  # fmt: skip
     """Every headline figure, each with its `split` (dev or test); see `_headline`. A test-split figure takes its
     plain name, and a development figure of the same name is kept as NAME.dev."""
-    figures = _headline(results_dir, comparisons, profiles, rounds, lineages)
+    # one figure per name and split, the first source's: round 1 of a test-split lineage is the chosen recipe's
+    # round 1 again, whose distillation_efficiency.round1.P the recipe experiment (read first) already gives
+    figures, seen = [], set()
+    for f in _headline(results_dir, comparisons, profiles, rounds, lineages):
+        if (f["figure"], f["split"]) not in seen:
+            seen.add((f["figure"], f["split"]))
+            figures.append(f)
     tested = {f["figure"] for f in figures if f["split"] == "test"}
     for f in figures:
         if f["split"] != "test" and f["figure"] in tested:
