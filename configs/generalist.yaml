@@ -24,6 +24,17 @@ finetune:
   # random layouts as on the fixed ones (docs/experiments.md)
   lr: 3.0e-4
   interpolate: 0.5
+  # a growing D_auto gets as many passes per verified success: max(2000, 20 x successes) steps (round 1's 85 keep
+  # 2000; round 3's 309 take 6180). At round 3 of the base-started lineage, +6 [0, +12] over 2000 steps
+  steps_per_episode: 20
+flywheel:
+  # Each round fine-tunes the base on every round's verified successes so far, rather than round k-1's policy on
+  # round k's: round 2's successes alone taught the base 8 points less than round 1's (-8 [-14.5, -1.5]), both
+  # together 5 more than round 2's alone, and the lineage started from the parent fell 7 and 2.5 points in rounds
+  # 2 and 3. This way, rounds 2 and 3 are -1 and -0.5 against their parents and +8 [+1, +15] over that lineage's
+  # round 3 (student collecting, 50 development layouts per task, paired; docs/experiments.md)
+  finetune_from: base
+  d_auto: cumulative
 experiments:
   verifiers: [base, veritas, oracle_lookahead]
   # the auto data's collection is rollout.episodes_per_task per task (the paper profile's 250 were sized for the

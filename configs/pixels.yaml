@@ -26,7 +26,12 @@ finetune:
   # is the lineage that asks whether it holds later rounds
   lr: 5.0e-5
   interpolate: 1.0
+  steps_per_episode: 0
 flywheel:
+  # the generalist's since 2026-12-24 (the base fine-tuned on every round's successes) is not measured here yet:
+  # the pixel lineages ran and run Algorithm 1's form
+  finetune_from: parent
+  d_auto: latest
   # D_auto (and its pretraining mix) with the frames as PNG, not video: this policy's update is cheap, so reads
   # set the fine-tune's pace (one random read 2.3 ms from PNG against 9.8 ms from MP4: results/bench/export.json)
   export_images: image
