@@ -195,7 +195,10 @@ TEST_RECIPES = {"specialist": "finetune-recipes-quickstart-test",
                 "pixels": "finetune-recipes-pixels-showcase-test"}  # fmt: skip
 # long lineages (`veritas flywheel --until K`): base_success.P.roundK of the last round and
 # steering_gain.roundk_vs_round1.steered.P (round 3 and the last), whether the wheel compounds
-LINEAGES = {"generalist": ("lineage-generalist-student",), "pixels": ("lineage-pixels-showcase",)}
+# (the generalist's: its profile's lineage run once on the test split, `--set evaluate.split=test`, else the
+# development lineage of the form it had until 2026-12-24)
+LINEAGES = {"generalist": ("lineage-generalist-lineage-test", "lineage-generalist-student"),
+            "pixels": ("lineage-pixels-showcase",)}  # fmt: skip
 # lineages collected by a learned verifier retrained every round: efficiency.learned.roundK (K = 1, 3) from the
 # audit of round K's collection (`veritas flywheel -c configs/quickstart.yaml --until 3`: the counterfactual student)
 # (the generalist's first: 200 collection episodes a round against the quickstart's 40)
