@@ -472,9 +472,12 @@ def test_a_test_split_lineage_gives_round_3s_fine_tune_gain_and_a_dev_one_does_n
     rows = [{"round": k, "checkpoint": f"ft-{k}", "unsteered": unsteered} for k in range(4)]
     rows[1] |= {"distillation_efficiency": 0.9, "gain": {"mean": 0.1, "pairs": 200}}
     gain = {"mean": 0.09, "ci95_low": 0.02, "ci95_high": 0.16, "pairs": 200}
-    recipe = {"split": "test", "command": "veritas experiment run finetune-recipes",
-              "recipes": {"config": {"checkpoint": "ft-1", "distillation_efficiency": 1.04}},
-              "differences": {"recipe config - base": {"overall": gain}, "steered - base": {"overall": gain}}}
+    recipe = {
+        "split": "test",
+        "command": "veritas experiment run finetune-recipes",
+        "recipes": {"config": {"checkpoint": "ft-1", "distillation_efficiency": 1.04}},
+        "differences": {"recipe config - base": {"overall": gain}, "steered - base": {"overall": gain}},
+    }
     (tmp_path / f"{TEST_RECIPES['generalist']}.json").write_text(json.dumps(recipe))
     for split in ("test", "dev"):
         summary = {"experiment": "lineage", "config": "generalist", "split": split, "command": "veritas flywheel",

@@ -657,7 +657,6 @@ def test_a_fine_tune_with_ema_is_its_own_checkpoint_and_says_so_to_lerobot_train
         finetune(foreign, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4, ema_decay=0.9)
 
 
-
 def test_a_fine_tune_takes_steps_in_proportion_to_its_verified_successes_when_asked(tmp_path):
     """finetune.steps_per_episode: max(steps, ceil(rate x the successes D_auto was exported from)); a pretraining
     mix adds no episode to the count, and a dataset exported elsewhere counts its own episodes. Unset, `steps`,

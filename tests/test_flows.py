@@ -222,8 +222,13 @@ def test_a_round_fine_tuned_from_the_base_learns_every_rounds_successes(harness,
     from veritas_core.pipeline.lineage import Lineage, lineage_rows
     from veritas_core.training.finetune import lineage_chain
 
-    config = tiny_flywheel(tiny_pretrain[1], flywheel={"finetune_from": "base", "d_auto": "cumulative",
-                                                      "evaluate_steered": False, "lineage": "tiny-from-base"})  # fmt: skip
+    base_started = {
+        "finetune_from": "base",
+        "d_auto": "cumulative",
+        "evaluate_steered": False,
+        "lineage": "tiny-from-base",
+    }
+    config = tiny_flywheel(tiny_pretrain[1], flywheel=base_started)
     result = flywheel(config)
     summaries = [json.loads((Path(r["report"]).parent / "summary.json").read_text()) for r in result["rounds"]]
     base = summaries[0]["checkpoint_in"]
@@ -246,7 +251,6 @@ flywheel(json.loads(sys.argv[1]))
 """
 
 
-
 # LeRobot's ACT and diffusion, small and from scratch (no hub weights), on what a policy trained elsewhere reads:
 # a camera named its own way, the robot's state and the action; no project environment state.
 FOREIGN_CAMERA = "observation.images.top"
@@ -262,7 +266,6 @@ FOREIGN_POLICIES = {
 # and jaw of the state only, and the jaw first in its action.
 FOREIGN_LAYOUTS = {"diffusion": {"image_size": 96, "state": ["x", "y", "z", "gripper_opening"],
                                  "action": ["gripper", "dx", "dy", "dz", "droll", "dpitch", "dyaw"]}}  # fmt: skip
-
 
 
 @pytest.mark.parametrize("kind", sorted(FOREIGN_POLICIES))

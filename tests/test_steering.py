@@ -473,7 +473,8 @@ def test_eval_command_runs_the_evaluation_layouts_as_split_eval(tiny_pretrain, t
     experiment = load_config(config).model_copy(update={"evaluate": load_config(config).evaluate.model_copy(
         update={"episodes_per_task": 1})})  # fmt: skip
     ckpt = str(tiny_pretrain[2].checkpoint)
-    assert report["batches"] == {t: rollout_key(experiment, ckpt, t, "eval", "base", 0, 0) for t in TINY["sim"]["tasks"]}
+    tasks = TINY["sim"]["tasks"]
+    assert report["batches"] == {t: rollout_key(experiment, ckpt, t, "eval", "base", 0, 0) for t in tasks}
     assert report["n"] == 1
 
 

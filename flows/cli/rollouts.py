@@ -95,6 +95,15 @@ RepeatOption = Annotated[int, typer.Option(help="the same layouts with the k-th 
 RoundOption = Annotated[int, typer.Option("--round", help="flywheel round (collection: its layouts)")]
 WorkersOption = Annotated[int | None, typer.Option(help="spawned rollout processes (default: rollout.workers)")]
 CheckpointOption = Annotated[Path | None, typer.Option(help="a LeRobot pretrained_model folder (default: config's)")]
+PlainOption = Annotated[
+    bool,
+    typer.Option(
+        "--plain",
+        help="the plain policy (one sample, no verifier): the episodes "
+        "a flywheel round's unsteered condition runs, which `veritas experiment "
+        "compare-checkpoints` pairs",
+    ),
+]
 
 
 @app.command()
@@ -136,9 +145,7 @@ def evaluate(
     episodes_per_task: EpisodesOption = None,
     repeat: RepeatOption = 0,
     workers: WorkersOption = None,
-    plain: Annotated[bool, typer.Option("--plain", help="the plain policy (one sample, no verifier): the "
-                                        "episodes a flywheel round's unsteered condition runs, which "
-                                        "`veritas experiment compare-checkpoints` pairs")] = False,  # fmt: skip
+    plain: PlainOption = False,
     json_out: JsonFlag = False,
 ) -> None:
     """Evaluate (checkpoint, the config's verifier, N, H) on the fixed evaluation layouts (the 24 fixed

@@ -112,11 +112,19 @@ def round_markdown(summary: dict, plot: Path | None, overlays: list[Path], out_d
         lines += ["", "## Trace overlays", "", "Plan (waypoints with tolerance circles, object boxes) and the executed "
                   "end-effector path (magenta) on the first frame. Offline planner = VLM stand-in.", ""]  # fmt: skip
         lines += [f"![{p.stem}]({p.relative_to(out_dir)})" for p in overlays]
-    lines += ["", "## Where things are", "", f"- base checkpoint: `{summary['checkpoint_in']}`",
-              f"- fine-tuned checkpoint: `{summary.get('fine_tuned') or summary['checkpoint_out']}` (`veritas lineage` "
-              "prints its chain)"]
+    lines += [
+        "",
+        "## Where things are",
+        "",
+        f"- base checkpoint: `{summary['checkpoint_in']}`",
+        f"- fine-tuned checkpoint: `{summary.get('fine_tuned') or summary['checkpoint_out']}` (`veritas lineage` "
+        "prints its chain)",
+    ]
     if summary.get("finetuned_from"):  # flywheel.finetune_from base: fine-tuned from the lineage's base
-        lines += [f"- fine-tuned from the lineage's base `{summary['finetuned_from']}`, not from the checkpoint that collected (above)"]
+        lines += [
+            f"- fine-tuned from the lineage's base `{summary['finetuned_from']}`, not from the checkpoint "
+            "that collected (above)"
+        ]
     lines += [f"- the round's checkpoint: `{summary['checkpoint_out']}`",
               f"- D_auto: `{summary['dataset']['auto']}`", f"- trained on: `{summary['dataset']['dataset']}`",
               f"- episode store: `{summary['store']}` (version {summary['store_version']})",

@@ -299,10 +299,10 @@ def _lineage_figures(r: dict, profile: str) -> list[dict]:
     if first and first.get("distillation_efficiency") is not None and first.get("gain"):
         figures.append(_figure(f"distillation_efficiency.round1.{profile}", first["distillation_efficiency"], None,
                                None, first["gain"]["pairs"], r["command"]))  # fmt: skip
-    if r.get("split") == "test":  # round 3's policy unsteered against the base, on the split run once
-        if d := (r.get("vs_base") or {}).get("3"):
-            figures.append(_figure(f"finetune_gain.round3.{profile}.test", d["mean"], d["ci95_low"], d["ci95_high"],
-                                   d["pairs"], r["command"]))  # fmt: skip
+    # round 3's policy unsteered against the base, on the split run once
+    if r.get("split") == "test" and (d := (r.get("vs_base") or {}).get("3")):
+        figures.append(_figure(f"finetune_gain.round3.{profile}.test", d["mean"], d["ci95_low"], d["ci95_high"],
+                               d["pairs"], r["command"]))  # fmt: skip
     for k in sorted({3, last["round"]}):
         if d := (r.get("steered_vs_round1") or {}).get(str(k)):
             figures.append(_figure(f"steering_gain.round{k}_vs_round1.steered.{profile}", d["mean"], d["ci95_low"],
