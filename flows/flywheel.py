@@ -185,7 +185,11 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
                                                    else [])  # fmt: skip
     selection = select(config, store, max(b["store_version"] for b in collected), pooled)
     dataset, tuned = None, checkpoint
-    start = base if experiment.flywheel.finetune_from == "base" and base else checkpoint
+    start = checkpoint
+    if experiment.flywheel.finetune_from == "base":
+        if base is None:  # never fine-tune the parent silently where the config asks for the base
+            raise ValueError("flywheel.finetune_from is base: flywheel_round needs the lineage's base (`base`)")
+        start = base
     if selection["episodes"]:
         dataset = materialise(config, selection["path"], selection["selection_id"], start)
         # Phase 2: behaviour cloning on D_auto

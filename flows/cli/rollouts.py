@@ -126,15 +126,22 @@ def rollout(
     A learned verifier given no model (verifier.params.model) steers with the newest one a lineage of the data root
     steered that checkpoint with, else one trained on the labels the store holds for it, named on stderr; with
     neither, it exits before any episode, naming the command that makes one."""
+    _run_and_print(config, set_, checkpoint, "eval" if evaluation else "collect", "steered", episodes_per_task,
+                   round_, repeat, workers, json_out)  # fmt: skip
+
+
+def _run_and_print(config, set_, checkpoint, purpose: str, condition: str, episodes: int | None, round_: int,
+                   repeat: int, workers: int | None, json_out: bool) -> None:  # fmt: skip
+    """`rollout` and `eval`: the batches, then their JSON or their table."""
     experiment = _load_or_exit(config, set_)
-    report = _rollout_batches(experiment, checkpoint, purpose="eval" if evaluation else "collect",
-                              condition="steered", episodes=episodes_per_task, round_=round_, repeat=repeat,
-                              workers=workers, quiet=json_out)  # fmt: skip
+    report = _rollout_batches(experiment, checkpoint, purpose=purpose, condition=condition, episodes=episodes,
+                              round_=round_, repeat=repeat, workers=workers, quiet=json_out)  # fmt: skip
     if json_out:
         _print_json(report)
         return
-    _print_rollout(report, f"{report['verifier']} steering, N={report['n']}, H_exec={report['exec_horizon']}: "
-                           "success at the final step")  # fmt: skip
+    steering = ("the plain policy (one sample a decision)" if condition == "base" else
+                f"{report['verifier']} steering, N={report['n']}, H_exec={report['exec_horizon']}")  # fmt: skip
+    _print_rollout(report, f"{steering}: success at the final step")
 
 
 @app.command("eval")
@@ -154,17 +161,8 @@ def evaluate(
     A learned verifier given no model (verifier.params.model) steers with the newest one a lineage of the data root
     steered that checkpoint with, else one trained on the labels the store holds for it, named on stderr; with
     neither, it exits before any episode, naming the command that makes one."""
-    if not plain:
-        rollout(config, set_, checkpoint, episodes_per_task, evaluation=True, repeat=repeat, workers=workers,
-                json_out=json_out)  # fmt: skip
-        return
-    experiment = _load_or_exit(config, set_)
-    report = _rollout_batches(experiment, checkpoint, purpose="eval", condition="base", episodes=episodes_per_task,
-                              round_=0, repeat=repeat, workers=workers, quiet=json_out)  # fmt: skip
-    if json_out:
-        _print_json(report)
-        return
-    _print_rollout(report, "the plain policy (one sample a decision): success at the final step")
+    _run_and_print(config, set_, checkpoint, "eval", "base" if plain else "steered", episodes_per_task, 0, repeat,
+                   workers, json_out)  # fmt: skip
 
 
 @app.command()

@@ -36,6 +36,7 @@ from veritas_core.images import decode_png
 from veritas_core.staging import build_once
 
 LINEAGE_FILE = "veritas_export.json"
+
 CARD_FILE = "README.md"  # where LeRobot datasets on the Hub keep their card
 # What D_auto's action column holds. "executed": the sampled actions as the robot ran them. "denoised": the same
 # motion without the sampler's step-to-step noise (see denoised_actions), which behaviour cloning would otherwise
@@ -52,6 +53,13 @@ GRIPPER = 6  # action column of the jaw command: 1 open, 0 closed (what the scri
 
 class ExportError(RuntimeError):
     pass
+
+
+def export_record(dataset: Path) -> dict:
+    """What an export here recorded beside the dataset (its selection, mix, encoder); {} for a dataset made
+    elsewhere."""
+    path = Path(dataset) / LINEAGE_FILE
+    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def training_length(episode: dict) -> int:

@@ -24,7 +24,7 @@ from veritas_core.analysis.audit import audit_metrics, replay_scores
 from veritas_core.analysis.stats import rate_with_interval
 from veritas_core.atomic_io import atomic_write_bytes
 from veritas_core.config import ExperimentConfig, config_hash
-from veritas_core.data.export import export_lerobot, mix_with_pretraining
+from veritas_core.data.export import export_lerobot, export_record, mix_with_pretraining
 from veritas_core.data.lerobot_io import IMAGE_KEY
 from veritas_core.data.selection import load_selection, select_episodes
 from veritas_core.data.store import EpisodeStore, batch_rows, labelled_ids
@@ -268,11 +268,9 @@ def finetune_steps(config: ExperimentConfig, dataset: str | Path) -> int:
 def auto_episodes(dataset: Path) -> int:
     """The verified successes a dataset was exported from (its selection, before any pretraining mix); a dataset
     exported elsewhere: its episodes."""
-    record = dataset / "veritas_export.json"
-    if record.is_file():
-        selection = json.loads(record.read_text()).get("selection") or {}
-        if "episode_ids" in selection:
-            return len(selection["episode_ids"])
+    selection = export_record(dataset).get("selection") or {}
+    if "episode_ids" in selection:
+        return len(selection["episode_ids"])
     return int(json.loads((dataset / "meta" / "info.json").read_text())["total_episodes"])
 
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from veritas_core.atomic_io import atomic_write_bytes
+from veritas_core.data.export import export_record
 from veritas_core.envs.tabletop.corpus import CORPUS, phrasings
 from veritas_core.generators.demos import GROUNDING_FILE
 from veritas_core.generators.features import SCENE_CLASSES
@@ -191,9 +192,7 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
             raise FinetuneInputError(f"finetune.ema_decay is for the embedded veritas_flow policy; {base} is a "
                                      f"{kind!r} checkpoint: set finetune.ema_decay to 0")  # fmt: skip
     check_inputs(base, dataset)
-    export = (
-        json.loads((dataset / "veritas_export.json").read_text()) if (dataset / "veritas_export.json").is_file() else {}
-    )
+    export = export_record(dataset)
     parent = lineage_of(base)
     parent_id = parent.get("pretrain_id") or parent.get("finetune_id")
     # a checkpoint built here is named by its id, not its path: the same fine-tune on another data root (a copy,
