@@ -53,6 +53,7 @@ from veritas_core.pipeline.lineage import (
     LineageConflict,
     lineage_config,
     lineage_name,
+    results_name,
     round_key,
     write_lineage_files,
 )
@@ -118,12 +119,13 @@ def artifact_key(*parts: object) -> str:
 @flow(name="flywheel-round", flow_run_name=named_after("flywheel"))
 def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "",
                    history: list[list] | None = None, earlier: list[str] | None = None,
-                   base: str | None = None) -> dict:  # fmt: skip
+                   base: str | None = None, results_as: str | None = None) -> dict:  # fmt: skip
     """One round. `history`: [batch id, store version] of the collection batches of the rounds before, the data
     a learned verifier is retrained on (with a plain-policy bootstrap batch in round 1). `earlier`: the earlier
     rounds' collection batches, whose verified successes join D_auto when flywheel.d_auto is cumulative. `base`:
     the lineage's base, which the fine-tune starts from when flywheel.finetune_from is base (else the checkpoint
-    that collected)."""
+    that collected). `results_as`: the name its results pointer goes under (pipeline/lineage.py: results_name;
+    default the config's name)."""
     experiment = ExperimentConfig.model_validate(config)
     root = data_root_of(config)
     select, materialise, finetune, report = (
@@ -250,7 +252,7 @@ def flywheel_round(config: dict, checkpoint: str, round_k: int, command: str = "
     written = report(config, summary)
     publish(summary, written, round_k)
     pointer = {"results": str(Path(written["report"]).parent / "summary.json"), "report": written["report"]}
-    atomic_write_bytes(root / "experiments" / "flywheel" / f"latest-{experiment.name}.json",
+    atomic_write_bytes(root / "experiments" / "flywheel" / f"latest-{results_as or experiment.name}.json",
                        json.dumps(pointer).encode())  # fmt: skip
     return {"round": round_k, "checkpoint": kept, "report": written["report"], "summary": summary,
             "history": history + [[b["batch_id"], b["store_version"]] for b in collected],
@@ -354,8 +356,9 @@ def flywheel(config: dict, command: str = "", until: int | None = None, add: int
                 kept.append(k)
             else:
                 result = flywheel_round.with_options(task_runner=task_runner(experiment))(
-                    config, checkpoint, k, command, history, earlier, manifest["base_checkpoint"]
-                )
+                    config, checkpoint, k, command, history, earlier, manifest["base_checkpoint"],
+                    results_name(experiment, line.name),
+                )  # fmt: skip
                 if recorded is None:
                     line.record({
                         "round": k, "checkpoint_in": checkpoint, "checkpoint_out": result["checkpoint"],

@@ -240,6 +240,13 @@ def test_a_round_fine_tuned_from_the_base_learns_every_rounds_successes(harness,
     assert "fine-tuned - base" in summaries[1]["differences"]  # still against the checkpoint that collected
     rows = lineage_rows(Lineage(tiny_pretrain[1], "tiny-from-base").load())
     assert [(r["kept"], r["d_auto"]) for r in rows[1:]] == [(4, 4), (4, 8)]  # each round's own, and D_auto's
+    # a lineage named apart keeps its rounds' results apart from the config's own (results/flywheel-<name>.json)
+    pointers = tiny_pretrain[1] / "experiments" / "flywheel"
+    latest = json.loads((pointers / "latest-tiny-from-base.json").read_text())
+    assert latest["report"] == result["rounds"][1]["report"]
+    own = pointers / f"latest-{config['name']}.json"  # other tests' rounds under the config's own name, if any
+    if own.exists():
+        assert json.loads(own.read_text())["report"] not in {r["report"] for r in result["rounds"]}
 
 
 KILL_DURING_ROLLOUTS = """

@@ -388,3 +388,19 @@ def test_a_lineage_summary_names_the_command_that_builds_it_to_its_last_round():
     recorded = flywheel_command(Path("configs/quickstart.yaml"), ["seed=1"], "quickstart-demo-5caff4fd")
     assert recorded == "veritas flywheel -c configs/quickstart.yaml --set seed=1 --lineage quickstart-demo-5caff4fd"
     assert flywheel_command(Path("c.yaml"), None, None) == "veritas flywheel -c c.yaml"
+
+
+def test_a_round_of_a_lineage_named_apart_keeps_its_results_apart_from_the_configs():
+    """`veritas experiment results` writes results/flywheel-<name>.json from the newest round under <name>: a
+    lineage a person named gets its own name there, the config's own lineage and the tool's (the demo's, an
+    experiment's rounds) the config's, as their results always were."""
+    from veritas_core.config import ExperimentConfig
+    from veritas_core.pipeline.lineage import lineage_named_by_config, results_name
+
+    experiment = ExperimentConfig.model_validate({"name": "generalist-student"})
+    assert results_name(experiment, "generalist-student") == "generalist-student"
+    assert results_name(experiment, "generalist-lineage-test") == "generalist-lineage-test"
+    for purpose in ("demo", "rounds"):
+        assert results_name(experiment, lineage_named_by_config(experiment, purpose)) == "generalist-student"
+    with pytest.raises(ValueError, match="no lineage purpose 'nightly'"):
+        lineage_named_by_config(experiment, "nightly")

@@ -71,11 +71,27 @@ def lineage_config(experiment: ExperimentConfig) -> dict:
     return dumped
 
 
+PURPOSES = ("demo", "rounds")  # the lineages the tool names for itself (lineage_named_by_config)
+
+
 def lineage_named_by_config(experiment: ExperimentConfig, purpose: str) -> str:
     """A lineage of its own for `purpose` (the demo, an experiment's rounds), named by what its rounds compute: the
     same config finds its finished rounds (all Cached), another config (a new release's quickstart, other
     settings) starts its own instead of refusing to continue one built with another."""
+    if purpose not in PURPOSES:
+        raise ValueError(f"no lineage purpose {purpose!r}; the purposes: {', '.join(PURPOSES)}")
     return f"{experiment.name}-{purpose}-{content_hash(lineage_config(experiment), 8)}"
+
+
+def results_name(experiment: ExperimentConfig, lineage: str) -> str:
+    """The name a round's results go under (`experiments/flywheel/latest-<name>.json`, then
+    `results/flywheel-<name>.json`): a lineage a person named (`--lineage`, flywheel.lineage) its own, so that a
+    round of another lineage run under the same config does not overwrite the config's; the config's own lineage
+    and those the tool names for itself (the demo's, an experiment's) the config's name, as before lineages had
+    names."""
+    if lineage in {experiment.name, *(lineage_named_by_config(experiment, p) for p in PURPOSES)}:
+        return experiment.name
+    return lineage
 
 
 def config_changes(old: dict, new: dict, prefix: str = "", defaults: dict | None = None) -> list[str]:
