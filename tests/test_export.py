@@ -347,6 +347,43 @@ def test_a_fine_tune_pulled_back_toward_its_parent_is_the_weighted_mean_of_both(
         interpolate(base, tuned, 0.0, tmp_path)
 
 
+def test_fine_tunes_of_one_parent_averaged_are_the_mean_of_their_weights(tiny_pretrain, tiny_store, tmp_path):
+    """A model soup of training seeds (training/finetune.py: average): one checkpoint in the lineage chain, built
+    once whatever the members' order, its weights the members' mean; members of another parent are refused."""
+    from safetensors.torch import load_file
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+    from veritas_core.data.export import export_lerobot
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.training.finetune import average, finetune, interpolate, lineage_chain, lineage_of
+
+    root, store = tiny_store
+    base = tiny_pretrain[2].checkpoint
+    dataset = export_lerobot(store, every_episode(store), FeatureEncoder.load(base), root)
+    seeds = [finetune(base, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4, seed=s) for s in (0, 1)]
+    soup = average(base, seeds, tmp_path)
+    assert soup.parent.name.startswith("ft-") and average(base, seeds[::-1], tmp_path) == soup
+    a, b, m = (load_file(str(p / "model.safetensors")) for p in (*seeds, soup))
+    moved = [k for k in m if m[k].is_floating_point() and not (a[k] == b[k]).all()]
+    assert moved  # the seeds differ, and the soup sits halfway between them
+    for k in moved:
+        assert (m[k] - (a[k] + b[k]) / 2).abs().max() < 1e-6
+    assert [c["kind"] for c in lineage_chain(soup)] == ["finetune", "pretrain"]
+    assert len(lineage_of(soup)["inputs"]["average"]) == 2
+    with pytest.raises(ValueError, match="not fine-tunes of"):
+        average(seeds[0], seeds, tmp_path)
+    with pytest.raises(ValueError, match="two fine-tunes or more"):
+        average(base, seeds[:1], tmp_path)
+    # `veritas blend`: the soup pulled back toward the parent, published where `veritas eval --checkpoint` finds it
+    args = ["blend", *map(str, seeds), "--parent", str(base), "--weight", "0.5", "--root", str(tmp_path), "--json"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert Path(json.loads(result.stdout)["checkpoint"]) == interpolate(base, soup, 0.5, tmp_path)
+    refused = CliRunner().invoke(app, ["blend", *map(str, seeds), "--parent", str(seeds[0]), "--root", str(tmp_path)])
+    assert refused.exit_code == 2 and "not fine-tunes of" in refused.stderr
+
+
 @pytest.mark.parametrize("mode", ["image", "video"])
 def test_export_with_camera_frames_loads_in_lerobot(tiny_pretrain, tiny_store, mode, capfd):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -1,4 +1,4 @@
-"""`veritas pretrain`, `finetune`, `lineage`: the generator's checkpoints and where they came from."""
+"""`veritas pretrain`, `finetune`, `blend`, `lineage`: the generator's checkpoints and where they came from."""
 
 from __future__ import annotations
 
@@ -84,6 +84,35 @@ def finetune(
         _print_json({"checkpoint": str(model), "parent": str(base), "dataset": str(dataset)})
         return
     typer.echo(f"fine-tuned {base} on {dataset} -> {model}")
+
+
+@app.command()
+def blend(
+    tuned: Annotated[list[Path], typer.Argument(help="fine-tunes of --parent (pretrained_model folders)")],
+    parent: Annotated[Path, typer.Option(help="the checkpoint they were fine-tuned from")],
+    weight: Annotated[float, typer.Option(help="the fine-tune's share, (0, 1]; 1: no pull-back")] = 1.0,
+    root: Annotated[Path | None, typer.Option(help="data root the checkpoint is published in")] = None,
+    json_out: JsonFlag = False,
+) -> None:
+    """A checkpoint made from fine-tunes in weight space, no training: their mean where several are given (a model
+    soup of training seeds), then pulled back toward --parent by --weight (WiSE-FT, what finetune.interpolate does
+    after a round's fine-tune). Published under its content id, so `veritas eval --plain --checkpoint` and
+    `veritas experiment compare-checkpoints` measure it like any fine-tune."""
+    from veritas_core.runtime_env import data_root
+    from veritas_core.training.finetune import average, interpolate
+
+    out = Path(root) if root else data_root()
+    try:
+        soup = average(parent, tuned, out) if len(tuned) > 1 else Path(tuned[0])
+        model = interpolate(parent, soup, weight, out)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    if json_out:
+        _print_json({"checkpoint": str(model), "parent": str(parent), "members": [str(t) for t in tuned],
+                     "weight": weight})  # fmt: skip
+        return
+    typer.echo(f"blended {len(tuned)} fine-tune(s) of {parent} at weight {weight} -> {model}")
 
 
 @app.command()

@@ -297,6 +297,48 @@ def interpolate(parent: Path, tuned: Path, weight: float, root: Path) -> Path:
     return final / "pretrained_model"
 
 
+def average(parent: Path, tuned: list[Path], root: Path) -> Path:
+    """A checkpoint whose weights are the mean of several fine-tunes of `parent` (a uniform model soup, Wortsman
+    et al. 2022): fine-tunes of one parent on one dataset that differ only in their training seed land in one
+    basin, and their mean is about as good as their best and moves less by chance than any of them (one seed moved
+    the generalist's round 1 by 3 points). Published as `<root>/checkpoints/ft-<id>/pretrained_model`, a fine-tune
+    of `parent` whose lineage names every member."""
+    from safetensors.torch import load_file, save_file  # lazily: torch (import cost)
+
+    parent, members = Path(parent).resolve(), [Path(t).resolve() for t in tuned]
+    if len(members) < 2:
+        raise ValueError(f"averaging needs two fine-tunes or more, got {len(members)}")
+    lineages = [lineage_of(m) for m in members]
+    pairs = list(zip(members, lineages, strict=True))
+    strangers = [str(m) for m, lin in pairs if Path(lin.get("parent", "")).resolve() != parent]
+    if strangers:
+        raise ValueError(f"not fine-tunes of {parent}: {', '.join(strangers)}")
+    parent_lineage = lineage_of(parent)
+    parent_id = parent_lineage.get("pretrain_id") or parent_lineage.get("finetune_id") or str(parent)
+    ids = [lin.get("finetune_id") or str(m) for m, lin in pairs]
+    inputs = {"average": sorted(ids), "parent": parent_id}
+    finetune_id = content_hash(inputs)
+    final = Path(root) / "checkpoints" / f"ft-{finetune_id}"
+
+    def build(target: Path) -> None:
+        weights = [load_file(str(m / "model.safetensors")) for m in members]
+        first = weights[0]
+        if any(w.keys() != first.keys() or any(w[k].shape != first[k].shape for k in first) for w in weights):
+            raise ValueError(f"{', '.join(map(str, members))}: their weights differ in names or shapes")
+        mixed = {k: (sum(w[k].double() for w in weights) / len(weights)).to(first[k].dtype)
+                 if first[k].is_floating_point() else first[k] for k in first}  # fmt: skip
+        shutil.copytree(members[0], target / "pretrained_model", ignore=shutil.ignore_patterns("model.safetensors"))
+        save_file(mixed, str(target / "pretrained_model" / "model.safetensors"))
+        of = lineages[0]  # the members share their recipe but the seed: the first's inputs, with every member's id
+        lineage = {**of, "kind": "finetune", "finetune_id": finetune_id, "parent": str(parent),
+                   "parent_lineage": parent_lineage, "inputs": {**of.get("inputs", {}), **inputs},
+                   "averaged_from": [str(m) for m in members]}  # fmt: skip
+        atomic_write_bytes(target / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
+
+    build_once(final, build, complete=has_weights)
+    return final / "pretrained_model"
+
+
 def lineage_chain(checkpoint: Path) -> list[dict]:
     """From `checkpoint` back to its pretraining: one entry per checkpoint, newest first."""
     chain, current = [], lineage_of(checkpoint)
