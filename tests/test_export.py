@@ -696,7 +696,8 @@ def test_a_fine_tune_with_ema_is_its_own_checkpoint_and_says_so_to_lerobot_train
 
 def test_a_fine_tune_takes_steps_in_proportion_to_its_verified_successes_when_asked(tmp_path):
     """finetune.steps_per_episode: max(steps, ceil(rate x the successes D_auto was exported from)); a pretraining
-    mix adds no episode to the count, and a dataset exported elsewhere counts its own episodes. Unset, `steps`,
+    mix adds no episode to the count (to a selection's nor to trajectories mixed from elsewhere), and a dataset
+    exported elsewhere counts its own episodes. Unset, `steps`,
     and the config keys as they did before the setting existed."""
     from veritas_core.config import ExperimentConfig, config_hash
     from veritas_core.pipeline.flywheel import finetune_steps
@@ -715,3 +716,10 @@ def test_a_fine_tune_takes_steps_in_proportion_to_its_verified_successes_when_as
         update={"steps_per_episode": 100.5})}), foreign) == 3015  # fmt: skip
     explicit = ExperimentConfig.model_validate({"name": "t", "finetune": {"steps": 2000, "steps_per_episode": 0}})
     assert config_hash(explicit) == config_hash(plain) != config_hash(scaled)
+    # expert demonstrations mixed with the pretraining data (data-scaling's expert K): the 400 of them, not the 640
+    expert = tmp_path / "expert-mix"
+    (expert / "meta").mkdir(parents=True)
+    (expert / "meta" / "info.json").write_text(json.dumps({"total_episodes": 640}))
+    mix = {"mix": {"auto_episodes": 400, "pretraining_episodes": 240}}
+    (expert / "veritas_export.json").write_text(json.dumps(mix))
+    assert finetune_steps(scaled, expert) == 8000

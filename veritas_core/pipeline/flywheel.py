@@ -266,11 +266,15 @@ def finetune_steps(config: ExperimentConfig, dataset: str | Path) -> int:
 
 
 def auto_episodes(dataset: Path) -> int:
-    """The verified successes a dataset was exported from (its selection, before any pretraining mix); a dataset
-    exported elsewhere: its episodes."""
-    selection = export_record(dataset).get("selection") or {}
+    """The verified successes a dataset was exported from (its selection, before any pretraining mix); a mix of
+    trajectories from elsewhere (the expert subsets of `data-scaling`): those, not the replayed pretraining
+    episodes; a dataset exported elsewhere: its episodes."""
+    record = export_record(dataset)
+    selection = record.get("selection") or {}
     if "episode_ids" in selection:
         return len(selection["episode_ids"])
+    if "auto_episodes" in (record.get("mix") or {}):
+        return int(record["mix"]["auto_episodes"])
     return int(json.loads((dataset / "meta" / "info.json").read_text())["total_episodes"])
 
 
