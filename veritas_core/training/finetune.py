@@ -266,35 +266,19 @@ def interpolate(parent: Path, tuned: Path, weight: float, root: Path) -> Path:
     fixed layouts, -9.6 on random ones); the interpolation keeps part of each. `tuned` must be a fine-tune of
     `parent` (the same architecture; its normaliser statistics are the parent's, fine-tuning keeps them). Published
     as `<root>/checkpoints/ft-<id>/pretrained_model`, a fine-tune of `parent` in the lineage chain."""
-    from safetensors.torch import load_file, save_file  # lazily: torch (import cost)
-
     parent, tuned = Path(parent).resolve(), Path(tuned).resolve()
     if not 0 < weight <= 1:
         raise ValueError(f"the fine-tune's weight must be in (0, 1], got {weight}")
     if weight == 1:
         return tuned
-    of, parent_lineage = lineage_of(tuned), lineage_of(parent)
-    parent_id = parent_lineage.get("pretrain_id") or parent_lineage.get("finetune_id") or str(parent)
-    inputs = {"interpolate": weight, "fine_tune": of.get("finetune_id") or str(tuned), "parent": parent_id}
-    finetune_id = content_hash(inputs)
-    final = Path(root) / "checkpoints" / f"ft-{finetune_id}"
 
-    def build(target: Path) -> None:
-        a, b = load_file(str(parent / "model.safetensors")), load_file(str(tuned / "model.safetensors"))
-        if a.keys() != b.keys() or any(a[k].shape != b[k].shape for k in a):
-            raise ValueError(f"{tuned} is not a fine-tune of {parent}: their weights differ in names or shapes")
-        mixed = {k: ((1 - weight) * a[k] + weight * b[k]).to(b[k].dtype) if b[k].is_floating_point() else b[k]
-                 for k in b}  # fmt: skip
-        shutil.copytree(tuned, target / "pretrained_model", ignore=shutil.ignore_patterns("model.safetensors"))
-        save_file(mixed, str(target / "pretrained_model" / "model.safetensors"))
-        # the fine-tune's own inputs (steps, lr, ...) with the interpolation's: the chain says how it was made
-        lineage = {**of, "kind": "finetune", "finetune_id": finetune_id, "parent": str(parent),
-                   "parent_lineage": parent_lineage, "inputs": {**of.get("inputs", {}), **inputs},
-                   "interpolated_from": str(tuned)}  # fmt: skip
-        atomic_write_bytes(target / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
+    def mix(a: dict, b: dict) -> dict:
+        return {k: ((1 - weight) * a[k] + weight * b[k]).to(b[k].dtype) if b[k].is_floating_point() else b[k]
+                for k in b}  # fmt: skip
 
-    build_once(final, build, complete=has_weights)
-    return final / "pretrained_model"
+    inputs = {"interpolate": weight, "fine_tune": lineage_of(tuned).get("finetune_id") or str(tuned)}
+    return _publish_weight_mix(parent, [parent, tuned], tuned, mix, inputs, {"interpolated_from": str(tuned)}, root,
+                               f"{tuned} is not a fine-tune of {parent}")  # fmt: skip
 
 
 def average(parent: Path, tuned: list[Path], root: Path) -> Path:
@@ -303,8 +287,6 @@ def average(parent: Path, tuned: list[Path], root: Path) -> Path:
     basin, and their mean is about as good as their best and moves less by chance than any of them (one seed moved
     the generalist's round 1 by 3 points). Published as `<root>/checkpoints/ft-<id>/pretrained_model`, a fine-tune
     of `parent` whose lineage names every member."""
-    from safetensors.torch import load_file, save_file  # lazily: torch (import cost)
-
     parent, members = Path(parent).resolve(), [Path(t).resolve() for t in tuned]
     if len(members) < 2:
         raise ValueError(f"averaging needs two fine-tunes or more, got {len(members)}")
@@ -313,26 +295,48 @@ def average(parent: Path, tuned: list[Path], root: Path) -> Path:
     strangers = [str(m) for m, lin in pairs if Path(lin.get("parent", "")).resolve() != parent]
     if strangers:
         raise ValueError(f"not fine-tunes of {parent}: {', '.join(strangers)}")
-    parent_lineage = lineage_of(parent)
+
+    def mix(*weights: dict) -> dict:
+        first = weights[0]
+        return {k: (sum(w[k].double() for w in weights) / len(weights)).to(first[k].dtype)
+                if first[k].is_floating_point() else first[k] for k in first}  # fmt: skip
+
+    inputs = {"average": sorted(lin.get("finetune_id") or str(m) for m, lin in pairs)}
+    # the members share their recipe but the seed: the first's files and inputs, with every member's id
+    return _publish_weight_mix(parent, members, members[0], mix, inputs, {"averaged_from": [str(m) for m in members]},
+                               root, ", ".join(map(str, members)))  # fmt: skip
+
+
+def _publish_weight_mix(parent: Path, sources: list[Path], template: Path, mix, inputs: dict, provenance: dict,
+                        root: Path, who: str) -> Path:  # fmt: skip
+    """What interpolate and average share: `mix` of the sources' weights, published once under the content id of
+    `inputs` and the parent's id as a fine-tune of `parent`, its other files and its lineage (steps, lr, ...: the
+    chain says how it was made) `template`'s, with `inputs` and `provenance` added. `who` names the sources
+    in the error their weights' names or shapes differing raise."""
+    from safetensors.torch import load_file, save_file  # lazily: torch (import cost)
+
+    parent_lineage, of = lineage_of(parent), lineage_of(template)
     parent_id = parent_lineage.get("pretrain_id") or parent_lineage.get("finetune_id") or str(parent)
-    ids = [lin.get("finetune_id") or str(m) for m, lin in pairs]
-    inputs = {"average": sorted(ids), "parent": parent_id}
+    inputs = {**inputs, "parent": parent_id}
     finetune_id = content_hash(inputs)
     final = Path(root) / "checkpoints" / f"ft-{finetune_id}"
 
     def build(target: Path) -> None:
-        weights = [load_file(str(m / "model.safetensors")) for m in members]
+        weights = [load_file(str(p / "model.safetensors")) for p in sources]
         first = weights[0]
         if any(w.keys() != first.keys() or any(w[k].shape != first[k].shape for k in first) for w in weights):
-            raise ValueError(f"{', '.join(map(str, members))}: their weights differ in names or shapes")
-        mixed = {k: (sum(w[k].double() for w in weights) / len(weights)).to(first[k].dtype)
-                 if first[k].is_floating_point() else first[k] for k in first}  # fmt: skip
-        shutil.copytree(members[0], target / "pretrained_model", ignore=shutil.ignore_patterns("model.safetensors"))
-        save_file(mixed, str(target / "pretrained_model" / "model.safetensors"))
-        of = lineages[0]  # the members share their recipe but the seed: the first's inputs, with every member's id
-        lineage = {**of, "kind": "finetune", "finetune_id": finetune_id, "parent": str(parent),
-                   "parent_lineage": parent_lineage, "inputs": {**of.get("inputs", {}), **inputs},
-                   "averaged_from": [str(m) for m in members]}  # fmt: skip
+            raise ValueError(f"{who}: their weights differ in names or shapes")
+        shutil.copytree(template, target / "pretrained_model", ignore=shutil.ignore_patterns("model.safetensors"))
+        save_file(mix(*weights), str(target / "pretrained_model" / "model.safetensors"))
+        lineage = {
+            **of,
+            "kind": "finetune",
+            "finetune_id": finetune_id,
+            "parent": str(parent),
+            "parent_lineage": parent_lineage,
+            "inputs": {**of.get("inputs", {}), **inputs},
+            **provenance,
+        }
         atomic_write_bytes(target / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
 
     build_once(final, build, complete=has_weights)
