@@ -74,3 +74,37 @@ def test_pretraining_on_a_fresh_data_root_uses_the_shipped_checkpoint_and_demos(
     finally:
         env.close()
     assert batch.actions.shape[0] == 4 and batch.actions.shape[2] == 7 and np.all(np.isfinite(batch.actions))
+
+
+def test_two_checkpoints_of_one_demonstrations_dataset_ship_it_once(tmp_path, monkeypatch):
+    """generalist and generalist-large train on one demonstrations dataset: the second shipped checkpoint commits
+    no second copy, and installing it on a fresh data root takes the demonstrations from the first."""
+    import veritas_core.shipped as shipped
+    from veritas_core.data.lerobot_io import is_dataset
+
+    monkeypatch.setattr(shipped, "SHIPPED_DIR", tmp_path / "shipped")
+    root = tmp_path / "root"
+    demos = root / "lerobot" / "demos-abc"
+    (demos / "meta" / "episodes").mkdir(parents=True)
+    (demos / "meta" / "info.json").write_text("{}")
+    (demos / "meta" / "episodes" / "file-000.parquet").write_bytes(b"episodes")
+    for pretrain_id in ("small", "large"):
+        model = root / "checkpoints" / f"pretrain-{pretrain_id}" / "pretrained_model"
+        model.mkdir(parents=True)
+        (model / "model.safetensors").write_bytes(pretrain_id.encode())
+        (model / LINEAGE_FILE).write_text(json.dumps({"kind": "pretrain", "dataset": str(demos)}))
+        shipped.ship(model.parent, root)
+    first, second = (tmp_path / "shipped" / f"pretrain-{i}" for i in ("small", "large"))
+    assert is_dataset(first / "demos") and not (second / "demos").exists()
+    assert shipped.shipped_demos("demos-abc") == first / "demos" and shipped.shipped_demos("demos-other") is None
+
+    fresh = tmp_path / "fresh"
+
+    def collect_again(target):
+        raise AssertionError("the demonstrations are shipped: nothing is collected")
+
+    final = fresh / "checkpoints" / "pretrain-large"
+    assert shipped.install_shipped(final, fresh / "lerobot" / "demos-abc", fresh, collect_again)
+    assert is_dataset(fresh / "lerobot" / "demos-abc") and (final / "pretrained_model" / "model.safetensors").is_file()
+    recorded = json.loads((final / "pretrained_model" / LINEAGE_FILE).read_text())["dataset"]
+    assert recorded == str(fresh.resolve() / "lerobot" / "demos-abc")  # this data root's, not the shipping one's

@@ -35,6 +35,18 @@ def folder_bytes(folder: Path) -> int:
     return sum(p.stat().st_size for p in Path(folder).rglob("*") if p.is_file())
 
 
+def shipped_demos(name: str) -> Path | None:
+    """The shipped copy of the demonstrations dataset `name` (demos-<id>), whichever shipped checkpoint holds it:
+    two profiles that differ only in the model (the generalist and generalist-large) train on one dataset, and
+    it is committed once."""
+    for folder in sorted(SHIPPED_DIR.glob("pretrain-*")):
+        lineage = folder / "pretrained_model" / LINEAGE_FILE
+        shipped_name = Path(json.loads(lineage.read_text())["dataset"]).name if lineage.is_file() else None
+        if shipped_name == name and is_dataset(folder / "demos"):
+            return folder / "demos"
+    return None
+
+
 def ship(checkpoint_folder: Path, root: Path) -> Path:
     """Copy a pretrained `<root>/checkpoints/pretrain-<id>` into SHIPPED_DIR (see the module docstring)."""
     source, dest = Path(checkpoint_folder), SHIPPED_DIR / Path(checkpoint_folder).name
@@ -45,7 +57,7 @@ def ship(checkpoint_folder: Path, root: Path) -> Path:
 
     def build(target: Path) -> None:
         shutil.copytree(source / "pretrained_model", target / "pretrained_model")
-        if folder_bytes(demos) <= SHIP_DEMOS_MAX_BYTES:
+        if folder_bytes(demos) <= SHIP_DEMOS_MAX_BYTES and shipped_demos(demos.name) is None:
             shutil.copytree(demos, target / "demos")
         _rewrite_paths(target / "pretrained_model", prefix, ROOT_PLACEHOLDER)
 
@@ -68,12 +80,13 @@ def _rewrite_paths(model_folder: Path, old: str, new: str) -> None:
 
 def install_shipped(final: Path, dataset_root: Path, root: Path, build_demos: Callable[[Path], None]) -> bool:
     """Put the shipped checkpoint named like `final` (and its demonstrations, at `dataset_root`) under the data
-    root; False when none is shipped for this id. Demonstrations not shipped are collected again (`build_demos`)."""
+    root; False when none is shipped for this id. Demonstrations not shipped (with it or with another shipped
+    checkpoint: `shipped_demos`) are collected again (`build_demos`)."""
     shipped = SHIPPED_DIR / Path(final).name
     if not has_weights(shipped):
         return False
-    if is_dataset(shipped / "demos"):
-        build_once(dataset_root, lambda target: shutil.copytree(shipped / "demos", target), complete=is_dataset)
+    if demos := shipped_demos(Path(dataset_root).name):
+        build_once(dataset_root, lambda target: shutil.copytree(demos, target), complete=is_dataset)
     else:
         build_once(dataset_root, build_demos, complete=is_dataset)
     build_once(final, lambda target: unpack(shipped, target, root), complete=has_weights)
