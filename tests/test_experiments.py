@@ -494,3 +494,24 @@ def test_a_test_split_lineage_gives_round_3s_fine_tune_gain_and_a_dev_one_does_n
         else:
             assert not any(f.startswith("finetune_gain.round3") for f in figures)
             assert figures["distillation_efficiency.round1.generalist.dev"]["value"] == 0.9
+
+
+def test_a_round_measured_against_the_base_on_the_test_split_gives_its_fine_tune_gain(tmp_path):
+    """finetune_gain.round3.pixels.test from a compare-checkpoints summary of the round's policy against the base on
+    the test split; the same comparison on the development layouts is no test figure."""
+    from veritas_core.analysis.results import TEST_CHECKPOINT_GAINS, headline
+
+    name = TEST_CHECKPOINT_GAINS["round3.pixels"]
+    (tmp_path / name).parent.mkdir(parents=True)
+    gain = {"mean": 0.12, "ci95_low": 0.06, "ci95_high": 0.18, "pairs": 200}
+    for split in ("test", "eval"):
+        summary = {"experiment": "compare-checkpoints", "a": "pretrain-b", "b": "ft-3", "split": split,
+                   "difference": {"overall": gain}, "command": "veritas experiment compare-checkpoints"}  # fmt: skip
+        (tmp_path / f"{name}.json").write_text(json.dumps(summary))
+        figures = {f["figure"]: f for f in headline(tmp_path, {}, {}, {}, {})}
+        if split == "test":
+            third = figures["finetune_gain.round3.pixels.test"]
+            assert (third["value"], third["ci_low"], third["episodes"], third["split"]) == (0.12, 0.06, 200, "test")
+            assert (third["checkpoint"], third["base"]) == ("ft-3", "pretrain-b")
+        else:
+            assert "finetune_gain.round3.pixels.test" not in figures

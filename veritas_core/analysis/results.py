@@ -199,6 +199,11 @@ TEST_RECIPES = {"specialist": "finetune-recipes-quickstart-test",
 # development lineage of the form it had until 2026-12-24)
 LINEAGES = {"generalist": ("lineage-generalist-lineage-test", "lineage-generalist-student"),
             "pixels": ("lineage-pixels-showcase",)}  # fmt: skip
+# a development lineage's round-K policy measured once against the base on the test split, where running the whole
+# lineage again on test layouts would cost its rounds again: both checkpoints evaluated unsteered on the test
+# layouts (`veritas eval --plain --set evaluate.split=test`), paired by `veritas experiment compare-checkpoints
+# --split test` (b the round's checkpoint, a the base): finetune_gain.roundK.P.test, after any test-split lineage's
+TEST_CHECKPOINT_GAINS = {"round3.pixels": "audit/compare-pixels-round3-generalist-form-vs-base-test"}
 # lineages collected by a learned verifier retrained every round: efficiency.learned.roundK (K = 1, 3) from the
 # audit of round K's collection (`veritas flywheel -c configs/quickstart.yaml --until 3`: the counterfactual student)
 # (the generalist's first: 200 collection episodes a round against the quickstart's 40)
@@ -264,6 +269,12 @@ def _headline(results_dir: Path, comparisons: dict[str, str], profiles: dict[str
     for profile, candidates in lineages.items():
         if summary := _first_summary(results_dir, candidates):
             figures += _split_of(summary, _lineage_figures(summary, profile))
+    for figure, name in TEST_CHECKPOINT_GAINS.items():
+        if (summary := _first_summary(results_dir, (name,))) and summary.get("split") == "test":
+            d = summary["difference"]["overall"]
+            figures.append(_figure(f"finetune_gain.{figure}.test", d["mean"], d["ci95_low"], d["ci95_high"],
+                                   d["pairs"], summary["command"], checkpoint=summary["b"], base=summary["a"],
+                                   split="test"))  # fmt: skip
     if summary := _first_summary(results_dir, LEARNED_LINEAGES):
         figures += _learned_lineage_figures(summary)
     return figures
