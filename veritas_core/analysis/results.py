@@ -202,7 +202,8 @@ LINEAGES = {"generalist": ("lineage-generalist-lineage-test", "lineage-generalis
 # a development lineage's round-K policy measured once against the base on the test split, where running the whole
 # lineage again on test layouts would cost its rounds again: both checkpoints evaluated unsteered on the test
 # layouts (`veritas eval --plain --set evaluate.split=test`), paired by `veritas experiment compare-checkpoints
-# --split test` (b the round's checkpoint, a the base): finetune_gain.roundK.P.test, after any test-split lineage's
+# --split test` (b the round's checkpoint, a the base): finetune_gain.roundK.P.test (a test-split lineage's own
+# figure of the same name, read first, wins)
 TEST_CHECKPOINT_GAINS = {"round3.pixels": "audit/compare-pixels-round3-generalist-form-vs-base-test"}
 # lineages collected by a learned verifier retrained every round: efficiency.learned.roundK (K = 1, 3) from the
 # audit of round K's collection (`veritas flywheel -c configs/quickstart.yaml --until 3`: the counterfactual student)
@@ -271,13 +272,17 @@ def _headline(results_dir: Path, comparisons: dict[str, str], profiles: dict[str
             figures += _split_of(summary, _lineage_figures(summary, profile))
     for figure, name in TEST_CHECKPOINT_GAINS.items():
         if (summary := _first_summary(results_dir, (name,))) and summary.get("split") == "test":
-            d = summary["difference"]["overall"]
-            figures.append(_figure(f"finetune_gain.{figure}.test", d["mean"], d["ci95_low"], d["ci95_high"],
-                                   d["pairs"], summary["command"], checkpoint=summary["b"], base=summary["a"],
-                                   split="test"))  # fmt: skip
+            figures += _split_of(summary, [_checkpoint_gain_figure(summary, f"finetune_gain.{figure}.test")])
     if summary := _first_summary(results_dir, LEARNED_LINEAGES):
         figures += _learned_lineage_figures(summary)
     return figures
+
+
+def _checkpoint_gain_figure(r: dict, name: str) -> dict:
+    """A compare-checkpoints summary's overall paired difference, b - a, as the figure `name`."""
+    d = r["difference"]["overall"]
+    return _figure(name, d["mean"], d["ci95_low"], d["ci95_high"], d["pairs"], r["command"], checkpoint=r["b"],
+                   base=r["a"])  # fmt: skip
 
 
 def _learned_lineage_figures(r: dict) -> list[dict]:
