@@ -411,24 +411,36 @@ def test_a_flywheel_killed_during_rollouts_resumes_without_duplicates(harness, t
     env = {**os.environ, "PREFECT_API_URL": PREFECT_API_URL.value(), "PYTHONPATH": str(ROOT)}
     child = subprocess.Popen([sys.executable, "-c", KILL_DURING_ROLLOUTS, json.dumps(config)], env=env, cwd=ROOT,
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+
+    def collected_so_far() -> dict[str, int]:
+        """The collection's committed episodes: id -> the steps-table version its steps were written at."""
+        if not store.exists():
+            return {}
+        rows = store.episodes(frames=False).to_pylist()
+        return {e["episode_id"]: e["steps_version"] for e in rows if e["split"] == "train"}
+
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and child.poll() is None:
-        if store.exists() and len(store.episodes()) >= 2:  # some jobs committed, the rest still running
+        if len(collected_so_far()) >= 2:  # some jobs committed, the rest still running
             break
         time.sleep(0.2)
     assert child.poll() is None, "the flywheel finished (or died) before it could be killed"
     os.killpg(child.pid, signal.SIGKILL)
     child.wait()
-    before = len(store.episodes())
-    assert 2 <= before < 8
+    before = collected_so_far()
+    assert 2 <= len(before) < 8
 
     result = flywheel(config)
     episodes = store.episodes().to_pylist()
     collected = [e for e in episodes if e["split"] == "train"]
     keys = [(e["batch_id"], e["label"], e["sample_seed"]) for e in collected]
     assert len(keys) == len(set(keys)) == 2 * 4  # every collection episode exactly once
+    # the killed run's episodes were kept, not run again: each is there with the steps it was written with, whether
+    # its task's batch was cut midway (resumed) or had finished before the kill (cached); which of the two a kill
+    # lands on is timing, so both count
+    after = collected_so_far()
+    assert {i: after.get(i) for i in before} == before
     summary = json.loads((Path(result["rounds"][0]["report"]).parent / "summary.json").read_text())
-    assert sum(b["resumed"] for b in summary["collect"]) >= 2  # the killed run's episodes were kept, not re-run
     assert sum(b["trials"] for b in summary["collect"]) == 8
     report = Path(result["rounds"][0]["report"])  # VERITAS collected (the default): its plans drawn on the frames
     assert "## Trace overlays" in report.read_text() and list((report.parent / "overlays").glob("*.png"))
