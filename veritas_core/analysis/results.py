@@ -198,11 +198,13 @@ TEST_RECIPES = {"specialist": "finetune-recipes-quickstart-test",
 # (the generalist's: its profile's lineage run once on the test split, `--set evaluate.split=test`, else the
 # development lineage of the form it had until 2026-12-24)
 # (generalist_large: configs/generalist-large.yaml's development lineage, the student collecting; pixels_large:
-# configs/pixels-large.yaml's, VERITAS informative collecting, the pixel showcase's form at 4x the MLP)
+# configs/pixels-large.yaml's, VERITAS informative collecting, the pixel showcase's form at 4x the MLP;
+# pixels_large_frombase: configs/pixels-large-frombase.yaml's, the same base and collector in the generalist's form)
 LINEAGES = {"generalist": ("lineage-generalist-lineage-test", "lineage-generalist-student"),
             "pixels": ("lineage-pixels-showcase",),
             "generalist_large": ("lineage-generalist-large-student",),
-            "pixels_large": ("lineage-pixels-large",)}  # fmt: skip
+            "pixels_large": ("lineage-pixels-large",),
+            "pixels_large_frombase": ("lineage-pixels-large-frombase",)}  # fmt: skip
 # a development lineage's round-K policy measured once against the base on the test split, where running the whole
 # lineage again on test layouts would cost its rounds again: both checkpoints evaluated unsteered on the test
 # layouts (`veritas eval --plain --set evaluate.split=test`), paired by `veritas experiment compare-checkpoints
@@ -210,7 +212,9 @@ LINEAGES = {"generalist": ("lineage-generalist-lineage-test", "lineage-generalis
 # figure of the same name, read first, wins)
 TEST_CHECKPOINT_GAINS = {"round3.pixels": "audit/compare-pixels-round3-generalist-form-vs-base-test",
                          "round3.generalist_large": "audit/compare-generalist-large-round3-vs-base-test",
-                         "round1.pixels_large": "audit/compare-pixels-large-round1-vs-base-test"}  # fmt: skip
+                         "round1.pixels_large": "audit/compare-pixels-large-round1-vs-base-test",
+                         "round1.pixels_large_frombase":
+                             "audit/compare-pixels-large-frombase-round1-vs-base-test"}  # fmt: skip
 # lineages collected by a learned verifier retrained every round: efficiency.learned.roundK (K = 1, 3) from the
 # audit of round K's collection (`veritas flywheel -c configs/quickstart.yaml --until 3`: the counterfactual student)
 # (the generalist's first: 200 collection episodes a round against the quickstart's 40)
