@@ -214,7 +214,9 @@ TEST_CHECKPOINT_GAINS = {"round3.pixels": "audit/compare-pixels-round3-generalis
                          "round3.generalist_large": "audit/compare-generalist-large-round3-vs-base-test",
                          "round1.pixels_large": "audit/compare-pixels-large-round1-vs-base-test",
                          "round1.pixels_large_frombase":
-                             "audit/compare-pixels-large-frombase-round1-vs-base-test"}  # fmt: skip
+                             "audit/compare-pixels-large-frombase-round1-vs-base-test",
+                         "round2.pixels_large_frombase":
+                             "audit/compare-pixels-large-frombase-round2-vs-base-test"}  # fmt: skip
 # lineages collected by a learned verifier retrained every round: efficiency.learned.roundK (K = 1, 3) from the
 # audit of round K's collection (`veritas flywheel -c configs/quickstart.yaml --until 3`: the counterfactual student)
 # (the generalist's first: 200 collection episodes a round against the quickstart's 40)
