@@ -311,6 +311,69 @@ def test_finetuning_changes_the_policy_and_records_its_lineage(tiny_pretrain, ti
     assert finetune(base, dataset, tmp_path, steps=3, lr=1e-2, batch_size=4) == tuned  # same inputs: reused
 
 
+# A fine-tune in a process of its own, killed with its lerobot-train as a session's end kills a flywheel.
+FINETUNE = """
+import sys
+from pathlib import Path
+from veritas_core.runtime_env import apply_project_env
+apply_project_env()
+from veritas_core.training.finetune import finetune
+
+base, dataset, root, steps, every = sys.argv[1:6]
+finetune(Path(base), Path(dataset), Path(root), steps=int(steps), lr=1e-3, batch_size=4, checkpoint_every=int(every))
+"""
+
+
+def _weights(checkpoint: Path) -> dict:
+    from safetensors.numpy import load_file
+
+    return load_file(checkpoint / "model.safetensors")
+
+
+def test_a_killed_fine_tune_resumes_from_its_last_checkpoint_to_the_uninterrupted_weights(tiny_pretrain, tiny_store,
+                                                                                          tmp_path):  # fmt: skip
+    """Issue 40: a killed round resumes with nothing lost. The fine-tune checkpoints every `checkpoint_every`
+    steps; killed (the whole process group, SIGKILL) after a checkpoint, the same call goes on from it and ends
+    on bitwise the weights of a run that saved only at the end, so the checkpoint's id, which leaves the
+    interval out, names one set of weights however often it was killed."""
+    import os
+    import signal
+    import time
+
+    from veritas_core.data.export import export_lerobot
+    from veritas_core.generators.features import FeatureEncoder
+    from veritas_core.generators.lerobot_train import resumed_from
+    from veritas_core.training.finetune import finetune
+
+    root, store = tiny_store
+    base = tiny_pretrain[2].checkpoint
+    dataset = export_lerobot(store, every_episode(store), FeatureEncoder.load(base), root)
+    steps, every = 240, 20  # 200 steps or more start loader workers, as a round's fine-tunes do
+    whole = finetune(base, dataset, tmp_path / "whole", steps=steps, lr=1e-3, batch_size=4, checkpoint_every=steps)
+
+    killed_root = tmp_path / "killed"
+    process = subprocess.Popen([sys.executable, "-c", FINETUNE, str(base), str(dataset), str(killed_root), str(steps),
+                                str(every)], start_new_session=True)  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not list(killed_root.glob("checkpoints/.ft-*.resume.staging/train/checkpoints/last/training_state")):
+        assert process.poll() is None, "the fine-tune ended before its first checkpoint could be interrupted"
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    os.killpg(process.pid, signal.SIGKILL)
+    assert process.wait(timeout=60) == -signal.SIGKILL
+    assert not list(killed_root.glob("checkpoints/ft-*"))  # nothing published under a final name
+
+    resumed = finetune(base, dataset, killed_root, steps=steps, lr=1e-3, batch_size=4, checkpoint_every=every)
+    assert resumed.parent.name == whole.parent.name  # one id: the interval and the kill are not inputs
+    step = resumed_from(resumed.parent / "train.log")
+    assert step is not None and 0 < step < steps, step
+    assert json.loads((resumed / "veritas_lineage.json").read_text())["resumed_from_step"] == step
+    tuned, reference = _weights(resumed), _weights(whole)
+    assert tuned.keys() == reference.keys()
+    assert all(np.array_equal(tuned[name], reference[name]) for name in reference)
+    assert not list(killed_root.glob("checkpoints/.*.staging"))  # the kept training folder went with the publish
+
+
 def test_a_fine_tune_pulled_back_toward_its_parent_is_the_weighted_mean_of_both(tiny_pretrain, tiny_store, tmp_path):
     """finetune.interpolate: weight-space interpolation (WiSE-FT) after the fine-tune, a checkpoint of its own in
     the lineage chain, built once; its weights the weighted mean of parent's and fine-tune's, tensor by tensor."""

@@ -63,6 +63,31 @@ def test_a_killed_build_leaves_no_final_folder_and_the_next_build_completes(tmp_
     assert (final / "done").is_file() and not list(final.parent.glob("*.staging"))
 
 
+def test_a_resumable_build_finds_what_its_interrupted_attempt_left_and_removes_it_once_published(tmp_path):
+    """A training run's checkpoints outlive an interrupted build (the lerobot-train resume is test_export's)."""
+    from veritas_core.staging import build_once, resume_folder
+
+    final = tmp_path / "checkpoints" / "ft-abc"
+
+    def interrupted(target):
+        target.mkdir()
+        (target.parent / "checkpoint").write_text("step 1000")
+        raise KeyboardInterrupt  # what Ctrl-C raises; a SIGKILL runs no cleanup at all
+
+    with pytest.raises(KeyboardInterrupt):
+        build_once(final, interrupted, complete=lambda p: (p / "done").is_file(), resumable=True)
+    assert not final.exists() and (resume_folder(final) / "checkpoint").read_text() == "step 1000"
+    found = []
+
+    def resumed(target):
+        found.append((target.parent / "checkpoint").read_text())
+        target.mkdir(exist_ok=True)
+        (target / "done").write_text("whole")
+
+    assert build_once(final, resumed, complete=lambda p: (p / "done").is_file(), resumable=True)
+    assert found == ["step 1000"] and (final / "done").is_file() and not list(final.parent.glob(".*.staging"))
+
+
 def test_an_incomplete_folder_under_the_final_name_is_an_error_and_kept(tmp_path):
     from veritas_core.staging import StagingError, build_once
 

@@ -6,7 +6,7 @@ suite and a demo), and any of them can be killed mid-build. `build_once` makes b
 name (flock, which the kernel drops when the holder dies) lets one process build while the others wait and then
 reuse its result; the build writes into a hidden folder beside the final name and is renamed into place only when
 complete, so no half-written folder ever sits under a final name; staging left by a killed build is removed by
-the next one.
+the next one, except where the build can go on from it (`resumable`: a training run's checkpoints).
 """
 
 from __future__ import annotations
@@ -62,7 +62,14 @@ def exclusive(lock_file: Path) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def build_once(final: Path, build: Callable[[Path], None], *, complete: Callable[[Path], bool]) -> bool:
+def resume_folder(final: Path) -> Path:
+    """The private folder a resumable build of `final` keeps across attempts (one name: the lock makes it one
+    builder's at a time)."""
+    return final.parent / f".{final.name}.resume.staging"
+
+
+def build_once(final: Path, build: Callable[[Path], None], *, complete: Callable[[Path], bool],
+               resumable: bool = False) -> bool:  # fmt: skip
     """Make `final` a complete folder, building it at most once across processes. Returns True when this call
     built it, False when a complete one was there (or another process finished it while this one waited).
 
@@ -70,7 +77,11 @@ def build_once(final: Path, build: Callable[[Path], None], *, complete: Callable
     `lerobot-train` want) inside a private hidden folder beside `final`, where it may also keep scratch files;
     `target` is renamed to `final` when `build` returns and the private folder is removed. `complete(path)` says
     whether a folder is finished (a LeRobot dataset's meta/info.json, a checkpoint's weights). A folder at
-    `final` that is not complete was not made here: it is an error, never deleted."""
+    `final` that is not complete was not made here: it is an error, never deleted.
+
+    `resumable`: the private folder has one name (`resume_folder`) and outlives a build that did not finish, so
+    the next attempt's `build(target)` finds what the killed one left there (`target` itself may then exist):
+    a lerobot-train run's last checkpoint, which it goes on from. It is removed once `final` is published."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     with exclusive(final.parent / LOCKS / f"{final.name}.lock"):
@@ -79,15 +90,23 @@ def build_once(final: Path, build: Callable[[Path], None], *, complete: Callable
                 return False
             raise StagingError(f"{final} exists but is incomplete (not built by this tool, or damaged since): "
                                "move it away to build it again")  # fmt: skip
+        kept = resume_folder(final) if resumable else None
         for stale in final.parent.glob(f".{final.name}.*.staging"):  # left by a killed build
-            shutil.rmtree(stale, ignore_errors=True)
-        work = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.", suffix=".staging"))
+            if stale != kept:
+                shutil.rmtree(stale, ignore_errors=True)
+        if kept is not None:
+            kept.mkdir(exist_ok=True)
+            work = kept
+        else:
+            work = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.", suffix=".staging"))
+        published = False
         try:
             target = work / final.name
             build(target)
             if not complete(target):
                 raise StagingError(f"building {final.name} finished without a complete result")
             target.rename(final)
+            published = True
         except Exception as exc:
             if is_disk_full(exc):
                 raise DiskFullError(
@@ -98,7 +117,8 @@ def build_once(final: Path, build: Callable[[Path], None], *, complete: Callable
                 ) from exc
             raise
         finally:
-            shutil.rmtree(work, ignore_errors=True)
+            if published or not resumable:  # a resumable build that failed keeps its checkpoints for the next try
+                shutil.rmtree(work, ignore_errors=True)
     return True
 
 

@@ -45,6 +45,11 @@ def _final_names(folder: Path) -> list[Path]:
 
 def _leftovers(folder: Path, report: RootReport) -> None:
     for p in sorted(folder.glob(".*.staging")) + sorted(folder.glob(".*.tmp")):
+        if p.name.endswith(".resume.staging"):  # staging.resume_folder: a training's checkpoints, kept on purpose
+            report.findings.append(Finding("warning", "leftover", str(p), "a killed training's kept checkpoints",
+                                           "harmless: the next run of that step resumes from them, then removes "
+                                           "them"))  # fmt: skip
+            continue
         report.findings.append(Finding("warning", "leftover", str(p), "a killed build's staging or temporary file",
                                        "harmless: the next build of that name replaces it"))  # fmt: skip
 

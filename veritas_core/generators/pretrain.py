@@ -173,7 +173,9 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
                       mode="image" if frames else "none")  # fmt: skip
 
     def build_checkpoint(target: Path) -> None:
-        work = target.parent  # build_once's private folder: lerobot-train's output stays out of the final one
+        # build_once's private folder, kept across a kill: lerobot-train's output (its last checkpoint, which the
+        # next attempt goes on from) stays out of the final one
+        work = target.parent
         run = TrainRun(
             dataset_root=dataset_root,
             repo_id=f"local/demos-{demos_id}",
@@ -186,7 +188,7 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
             policy_args=policy_arguments(config, encoder)
             | (grounding_arguments(dataset_root) if config.pretrain.policy == "veritas_flow" else {}),
         )
-        target.mkdir()
+        target.mkdir(exist_ok=True)  # a killed attempt's holds its log; its checkpoint is resumed from
         model = run_lerobot_train(run, target / "train.log", threads=config.runtime.torch_threads,
                                   on_progress=on_progress)  # fmt: skip
         shutil.move(str(model), target / "pretrained_model")
@@ -202,5 +204,5 @@ def pretrain(config: ExperimentConfig, *, workers: int = 2, root: Path | None = 
     if install_shipped(final, dataset_root, root, build_demos):  # trained here before and committed
         return PretrainResult(final / "pretrained_model", dataset_root, pretrain_id, True, time.perf_counter() - start)
     build_once(dataset_root, build_demos, complete=is_dataset)
-    built = build_once(final, build_checkpoint, complete=has_weights)
+    built = build_once(final, build_checkpoint, complete=has_weights, resumable=True)
     return PretrainResult(final / "pretrained_model", dataset_root, pretrain_id, not built, time.perf_counter() - start)

@@ -23,7 +23,7 @@ from veritas_core.data.export import export_record
 from veritas_core.envs.tabletop.corpus import CORPUS, phrasings
 from veritas_core.generators.demos import GROUNDING_FILE
 from veritas_core.generators.features import SCENE_CLASSES
-from veritas_core.generators.lerobot_train import TrainRun, run_lerobot_train
+from veritas_core.generators.lerobot_train import TrainRun, resumable_checkpoint, resumed_from, run_lerobot_train
 from veritas_core.generators.pretrain import has_weights
 from veritas_core.hashing import content_hash
 from veritas_core.staging import build_once
@@ -177,11 +177,13 @@ def lineage_of(checkpoint: Path) -> dict:
 
 def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, batch_size: int, seed: int = 0,
              config_hash: str | None = None, threads: int = 1, device: str = "cpu", ema_decay: float = 0.0,
-             on_progress=None) -> Path:  # fmt: skip
+             on_progress=None, checkpoint_every: int | None = None) -> Path:  # fmt: skip
     """Fine-tune `base` on the exported LeRobot dataset `dataset`; returns the new pretrained_model folder
     (`<root>/checkpoints/ft-<id>/pretrained_model`, reused when the same inputs were trained before).
     `on_progress` gets lerobot-train's steps (see veritas_core.progress); `device` is lerobot-train's (resolved:
-    cpu, cuda, ...); `ema_decay` > 0 saves the moving average of the weights (a veritas_flow base only)."""
+    cpu, cuda, ...); `ema_decay` > 0 saves the moving average of the weights (a veritas_flow base only).
+    `checkpoint_every`: steps between the checkpoints a killed fine-tune resumes from (None: lerobot_train's
+    RESUME_EVERY_STEPS); not part of the id, since resuming reproduces the uninterrupted weights bitwise."""
     FinetuneRun = _finetune_run_class()
     base, dataset = Path(base).resolve(), Path(dataset).resolve()
     if not 0 <= ema_decay < 1:
@@ -211,25 +213,30 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
     final = Path(root) / "checkpoints" / f"ft-{finetune_id}"
 
     def build(target: Path) -> None:
-        work = target.parent  # build_once's private folder: the dataset view and lerobot-train's output
+        # build_once's private folder: the dataset view and lerobot-train's output, kept when a build is killed
+        # after its first checkpoint, so that the next attempt resumes the training (the view is complete then)
+        work = target.parent
         start = time.perf_counter()
         view = work / "dataset"
-        shutil.copytree(dataset, view)
-        stats = json.loads((view / "meta" / "stats.json").read_text())
-        base_stats = checkpoint_stats(base)
-        for feature in POLICY_FEATURES:
-            if feature in base_stats:
-                stats[feature] = base_stats[feature]
-        (view / "meta" / "stats.json").write_text(json.dumps(stats))
+        if resumable_checkpoint(work / "train") is None:
+            shutil.rmtree(view, ignore_errors=True)
+            shutil.copytree(dataset, view)
+            stats = json.loads((view / "meta" / "stats.json").read_text())
+            base_stats = checkpoint_stats(base)
+            for feature in POLICY_FEATURES:
+                if feature in base_stats:
+                    stats[feature] = base_stats[feature]
+            (view / "meta" / "stats.json").write_text(json.dumps(stats))
         plugin = FLOW_PLUGIN if base_config.get("type") == "veritas_flow" else None
         labels = _write_grounding_labels(base_config, view)
         policy_args = _grounding_arguments(base_config, labels)
         if ema_decay or base_config.get("ema_decay"):  # said either way: a parent's saved setting is not inherited
             policy_args["ema_decay"] = str(ema_decay)
+        # a moving average is swapped into the weights at every save, so its run could not resume from one
         run = FinetuneRun(view, f"local/{dataset.name}", work / "train", steps=steps, batch_size=batch_size, lr=lr,
-                          seed=seed, init_from=base, plugin=plugin, device=device,
-                          policy_args=policy_args)  # fmt: skip
-        target.mkdir()
+                          seed=seed, init_from=base, plugin=plugin, device=device, policy_args=policy_args,
+                          checkpoint_every=steps if ema_decay else checkpoint_every)  # fmt: skip
+        target.mkdir(exist_ok=True)  # a killed attempt's holds its log, which this one appends to
         model = run_lerobot_train(run, target / "train.log", threads=threads, on_progress=on_progress)
         shutil.move(str(model), target / "pretrained_model")
         if labels is not None:  # the view goes with the build: the labels stay beside the weights, where the next
@@ -252,10 +259,11 @@ def finetune(base: Path, dataset: Path, root: Path, *, steps: int, lr: float, ba
         lineage = {"kind": "finetune", "finetune_id": finetune_id, "parent": str(base), "parent_lineage": parent,
                    "dataset": str(dataset), "dataset_id": dataset.name, "selection": export.get("selection"),
                    "store": export.get("store"), "config_hash": config_hash, "inputs": inputs,
-                   "seconds": time.perf_counter() - start, "lerobot_train_args": run.arguments()}  # fmt: skip
+                   "seconds": time.perf_counter() - start, "lerobot_train_args": run.arguments(),
+                   "resumed_from_step": resumed_from(target / "train.log")}  # fmt: skip
         atomic_write_bytes(target / "pretrained_model" / LINEAGE_FILE, json.dumps(lineage, indent=2).encode())
 
-    build_once(final, build, complete=has_weights)
+    build_once(final, build, complete=has_weights, resumable=True)
     return final / "pretrained_model"
 
 
