@@ -42,7 +42,14 @@ def _children() -> list[int]:
     return found
 
 
+_finishing = threading.Event()  # set by the first signal: one grace period, however many handlers see it
+
+
 def _finish_after(grace_s: float, code: int) -> None:
+    if _finishing.is_set():
+        return
+    _finishing.set()
+
     def finish() -> None:
         time.sleep(grace_s)
         for pid in _children():
@@ -71,3 +78,25 @@ def end_with_signals(exception: type[BaseException] = SystemExit) -> None:
     for number in SIGNALS:
         if signal.getsignal(number) in (signal.SIG_DFL, None):
             signal.signal(number, unwind)
+    _grace_under_prefect_flows_too()
+
+
+def _grace_under_prefect_flows_too() -> None:
+    """While a flow runs, Prefect swaps its own SIGTERM handler in (a bridge that raises TerminationSignal in the
+    main thread) and puts the previous one back only once the flow has unwound, which waits for the flow's
+    in-flight tasks: a flywheel sent SIGTERM mid-collection went on collecting for minutes (2026-12-25), its
+    grace period never started. So Prefect's bridge starts the grace period too, then does what it did. The
+    bridge is looked up by name when a flow starts (prefect.utilities.engine.capture_sigterm), so wrapping the
+    module's function is enough; a Prefect without it is left as it is (tests/test_flows.py would say so)."""
+    from prefect.utilities import engine
+
+    bridge = getattr(engine, "_prefect_sigterm_handler", None)
+    if bridge is None or getattr(bridge, "starts_grace", False):
+        return
+
+    def bridge_with_grace(sig_num, *args):
+        _finish_after(GRACE_S, 128 + sig_num)
+        return bridge(sig_num, *args)
+
+    bridge_with_grace.starts_grace = True
+    engine._prefect_sigterm_handler = bridge_with_grace

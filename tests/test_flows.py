@@ -563,6 +563,40 @@ def test_a_command_stopped_by_sigterm_stops_the_prefect_server_it_started(tmp_pa
             raise AssertionError(f"{what} ({pid}) outlived the process that started it")
 
 
+def test_a_flow_with_a_task_in_flight_stopped_by_sigterm_ends_within_its_grace_period(tmp_path):
+    """Issue 40: a flywheel sent SIGTERM mid-collection went on collecting for minutes. Inside a flow run Prefect's
+    own SIGTERM handler replaces the command's, and hands the signal on only once the flow has unwound, which waits
+    for its in-flight tasks; its handler now starts the grace period too."""
+    script = (
+        "import time\n"
+        "import flows.cli, flows.shutdown\n"
+        "from prefect import flow, task\n"
+        "flows.shutdown.GRACE_S = 1.0\n"
+        "@task\n"
+        "def collect():\n"
+        "    print('collecting', flush=True)\n"
+        "    time.sleep(300)\n"
+        "@flow\n"
+        "def round_():\n"
+        "    collect.submit().result()\n"
+        "if __name__ == '__main__':\n"
+        "    round_()\n"
+    )
+    env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect")}
+    process = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 180
+        while process.stdout.readline().strip() != "collecting":
+            assert process.poll() is None and time.monotonic() < deadline, "the flow never started its task"
+        sent = time.monotonic()
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=120) == 128 + signal.SIGTERM  # not after the task's 300 s
+        assert time.monotonic() - sent < 60
+    finally:
+        if process.poll() is None:
+            process.kill()
+
+
 def test_the_ui_served_on_another_port_and_host_tells_its_page_that_address(tmp_path):
     """`veritas ui --port P --host H`: the page's API URL (Prefect's /ui-settings) is H:P, not the default port's."""
     import socket
