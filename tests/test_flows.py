@@ -563,27 +563,34 @@ def test_a_command_stopped_by_sigterm_stops_the_prefect_server_it_started(tmp_pa
             raise AssertionError(f"{what} ({pid}) outlived the process that started it")
 
 
+# A flywheel in miniature: a flow waiting on a task that takes minutes, in a process with the CLI's signal handling.
+FLOW_IN_FLIGHT = """
+import time
+import flows.cli, flows.shutdown
+from prefect import flow, task
+flows.shutdown.GRACE_S = 1.0
+
+@task
+def collect():
+    print("collecting", flush=True)
+    time.sleep(300)
+
+@flow
+def round_():
+    collect.submit().result()
+
+if __name__ == "__main__":
+    round_()
+"""
+
+
 def test_a_flow_with_a_task_in_flight_stopped_by_sigterm_ends_within_its_grace_period(tmp_path):
     """Issue 40: a flywheel sent SIGTERM mid-collection went on collecting for minutes. Inside a flow run Prefect's
     own SIGTERM handler replaces the command's, and hands the signal on only once the flow has unwound, which waits
     for its in-flight tasks; its handler now starts the grace period too."""
-    script = (
-        "import time\n"
-        "import flows.cli, flows.shutdown\n"
-        "from prefect import flow, task\n"
-        "flows.shutdown.GRACE_S = 1.0\n"
-        "@task\n"
-        "def collect():\n"
-        "    print('collecting', flush=True)\n"
-        "    time.sleep(300)\n"
-        "@flow\n"
-        "def round_():\n"
-        "    collect.submit().result()\n"
-        "if __name__ == '__main__':\n"
-        "    round_()\n"
-    )
     env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect")}
-    process = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
+    process = subprocess.Popen([sys.executable, "-c", FLOW_IN_FLIGHT], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                               text=True)  # fmt: skip
     try:
         deadline = time.monotonic() + 180
         while process.stdout.readline().strip() != "collecting":
