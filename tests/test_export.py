@@ -363,10 +363,13 @@ def test_a_killed_fine_tune_resumes_from_its_last_checkpoint_to_the_uninterrupte
     assert process.wait(timeout=60) == -signal.SIGKILL
     assert not list(killed_root.glob("checkpoints/ft-*"))  # nothing published under a final name
 
-    resumed = finetune(base, dataset, killed_root, steps=steps, lr=1e-3, batch_size=4, checkpoint_every=every)
+    seen = []
+    resumed = finetune(base, dataset, killed_root, steps=steps, lr=1e-3, batch_size=4, checkpoint_every=every,
+                       on_progress=lambda *update: seen.append(update))  # fmt: skip
     assert resumed.parent.name == whole.parent.name  # one id: the interval and the kill are not inputs
     step = resumed_from(resumed.parent / "train.log")
     assert step is not None and 0 < step < steps, step
+    assert seen[-1] == ("lerobot-train steps", steps, steps) and all(t == steps and step <= d for _, d, t in seen)
     assert json.loads((resumed / "veritas_lineage.json").read_text())["resumed_from_step"] == step
     tuned, reference = _weights(resumed), _weights(whole)
     assert tuned.keys() == reference.keys()

@@ -172,7 +172,7 @@ def run_lerobot_train(run: TrainRun, log_path: Path, threads: int = 1,
         with log_path.open("ab") as log:
             log.write(f"\n[veritas] resuming from step {found[1]} of {run.steps} ({found[0]})\n".encode())
         resume = [sys.executable, "-m", "veritas_core.generators.lerobot_resume", *run.resume_arguments(found[0])]
-        if _train(resume, run.output_dir, log_path, env, on_progress) != 0:
+        if _train(resume, run.output_dir, log_path, env, _counted_from(on_progress, found[1], run.steps)) != 0:
             with log_path.open("ab") as log:
                 log.write(f"\n{RESUME_FAILED}: training again from step 0\n".encode())
             shutil.rmtree(run.output_dir, ignore_errors=True)
@@ -188,6 +188,13 @@ def run_lerobot_train(run: TrainRun, log_path: Path, threads: int = 1,
     if on_progress:
         on_progress("lerobot-train steps", run.steps, run.steps)
     return model.resolve()
+
+
+def _counted_from(on_progress, start: int, total: int):
+    """A resumed run's bar counts the steps left; they are reported as steps of the whole run."""
+    if on_progress is None:
+        return None
+    return lambda what, done, _left: on_progress(what, start + done, total)
 
 
 def _train(command: list[str], output_dir: Path, log_path: Path, env: dict, on_progress) -> int:
