@@ -62,10 +62,13 @@ def exclusive(lock_file: Path) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
+RESUME_SUFFIX = ".resume.staging"
+
+
 def resume_folder(final: Path) -> Path:
     """The private folder a resumable build of `final` keeps across attempts (one name: the lock makes it one
     builder's at a time)."""
-    return final.parent / f".{final.name}.resume.staging"
+    return final.parent / f".{final.name}{RESUME_SUFFIX}"
 
 
 def build_once(final: Path, build: Callable[[Path], None], *, complete: Callable[[Path], bool],

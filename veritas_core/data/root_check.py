@@ -15,6 +15,7 @@ from pathlib import Path
 
 from veritas_core.data.lerobot_io import is_dataset
 from veritas_core.data.store_check import Finding, Verdict, check_store, parquet_footer_problem
+from veritas_core.staging import RESUME_SUFFIX
 
 
 @dataclass
@@ -45,13 +46,11 @@ def _final_names(folder: Path) -> list[Path]:
 
 def _leftovers(folder: Path, report: RootReport) -> None:
     for p in sorted(folder.glob(".*.staging")) + sorted(folder.glob(".*.tmp")):
-        if p.name.endswith(".resume.staging"):  # staging.resume_folder: a training's checkpoints, kept on purpose
-            report.findings.append(Finding("warning", "leftover", str(p), "a killed training's kept checkpoints",
-                                           "harmless: the next run of that step resumes from them, then removes "
-                                           "them"))  # fmt: skip
-            continue
-        report.findings.append(Finding("warning", "leftover", str(p), "a killed build's staging or temporary file",
-                                       "harmless: the next build of that name replaces it"))  # fmt: skip
+        if p.name.endswith(RESUME_SUFFIX):  # a training's checkpoints, kept on purpose (staging.resume_folder)
+            what, why = "a killed training's kept checkpoints", "the next run of that step resumes from them"
+        else:
+            what, why = "a killed build's staging or temporary file", "the next build of that name replaces it"
+        report.findings.append(Finding("warning", "leftover", str(p), what, f"harmless: {why}"))
 
 
 def dataset_problem(path: str | Path) -> str | None:

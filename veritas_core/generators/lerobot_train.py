@@ -117,8 +117,15 @@ def resumable_checkpoint(output_dir: Path) -> tuple[Path, int] | None:
     return last.resolve(), step
 
 
-RESUMING = re.compile(r"\[veritas\] resuming from step (\d+) of")
+# what run_lerobot_train writes into a run's log when it resumes it, and what resumed_from reads back
+RESUME_NOTE = "[veritas] resuming from step"
+RESUMING = re.compile(re.escape(RESUME_NOTE) + r" (\d+) of")
 RESUME_FAILED = "[veritas] the resume failed"
+
+
+def _note(log_path: Path, line: str) -> None:
+    with log_path.open("ab") as log:
+        log.write(f"\n{line}\n".encode())
 
 
 def resumed_from(log_path: Path) -> int | None:
@@ -169,12 +176,10 @@ def run_lerobot_train(run: TrainRun, log_path: Path, threads: int = 1,
     if found is None and run.output_dir.exists():
         shutil.rmtree(run.output_dir)
     if found is not None and found[1] < run.steps:  # at run.steps: killed after its last save, before collected
-        with log_path.open("ab") as log:
-            log.write(f"\n[veritas] resuming from step {found[1]} of {run.steps} ({found[0]})\n".encode())
+        _note(log_path, f"{RESUME_NOTE} {found[1]} of {run.steps} ({found[0]})")
         resume = [sys.executable, "-m", "veritas_core.generators.lerobot_resume", *run.resume_arguments(found[0])]
         if _train(resume, run.output_dir, log_path, env, _counted_from(on_progress, found[1], run.steps)) != 0:
-            with log_path.open("ab") as log:
-                log.write(f"\n{RESUME_FAILED}: training again from step 0\n".encode())
+            _note(log_path, f"{RESUME_FAILED}: training again from step 0")
             shutil.rmtree(run.output_dir, ignore_errors=True)
             found = None
     if found is None:
